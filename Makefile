@@ -1,0 +1,52 @@
+# Any2Any study harness. `make install` then `make smoke` on a fresh machine.
+PY      ?= python3
+VENV    ?= .venv
+BIN     := $(VENV)/bin
+STUDY   := $(BIN)/python -m study
+SCALE   ?= gpu
+export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.jax_cache
+
+.PHONY: install test smoke figures bench bench-physics export-robots \
+        sweep-scope sweep-transfer sweep-peft sweep-data sweep-gpu sweep-rank clean
+
+$(BIN)/python:
+	$(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+
+install: $(BIN)/python
+	$(BIN)/python -m pip install -q -e '.[test]'
+
+test:
+	$(BIN)/python -m pytest -q
+
+smoke:
+	$(STUDY) sweep run sweeps/smoke.toml --scale cpu
+	$(STUDY) figures --sweep smoke
+
+figures:
+	$(STUDY) figures
+
+bench:
+	$(STUDY) bench train
+
+bench-physics:
+	$(STUDY) bench physics
+
+export-robots:
+	$(STUDY) robots export build/robots
+
+sweep-scope:
+	$(STUDY) sweep run sweeps/scope.toml --scale $(SCALE)
+sweep-transfer:
+	$(STUDY) sweep run sweeps/transfer.toml --scale $(SCALE)
+sweep-peft:
+	$(STUDY) sweep run sweeps/peft.toml --scale $(SCALE)
+sweep-data:
+	$(STUDY) sweep run sweeps/data_fraction.toml --scale $(SCALE)
+sweep-gpu:
+	$(STUDY) sweep run sweeps/gpu_budget.toml --scale $(SCALE)
+sweep-rank:
+	$(STUDY) sweep run sweeps/rank.toml --scale $(SCALE)
+
+clean:
+	rm -rf $(VENV) build .jax_cache

@@ -1,0 +1,717 @@
+"""Kinematic alignment of a target robot to a source policy (paper Sec. 3.3.1).
+
+Level 1 (observation layout): the target's observation terms, each with a history
+axis, are rearranged into the source policy's layout, term by term and step by step.
+
+Level 2 (joint space): a target joint vector ``x`` (N_r) goes to the source layout (T)
+through ``Phi_r = J_r D_r^-1 S_r`` and a source-layout vector comes back through
+``Phi_r+ = S_r^T D_r J_r^-1``, so ``Phi_r+ Phi_r`` is the identity on matched target
+joints (and zero on dropped ones):
+
+- ``S_r`` (T x N_r): ``(S_r)_ij = 1[pi_r(j) = i]`` for the partial injection ``pi_r``
+  from canonical joint names. Source joints without a target counterpart are zero
+  rows (padded), target joints without a source counterpart are zero columns
+  (dropped). A closed-chain target acts in motor space: the motors of a chain are
+  matched, in the order the config lists them, onto the source's serial joints of that
+  chain (Luna ``left_A/B_achilles`` -> ``left_ankle_pitch/roll``); ``J_r`` then mixes them.
+  A chain whose serial joints are not all in the source is dropped as a whole.
+- ``D_r`` (T x T): identity except the left/right (hip_pitch, hip_yaw) 2x2 blocks of the
+  source layout. Convention (see below): ``D_r^-1`` maps target hip coordinates to
+  source hip coordinates, ``D_r`` maps them back.
+- ``J_r`` (T x T): identity except, per closed chain, the block of
+  d(serial joint)/d(motor) at the nominal pose, from the real linkage (MuJoCo).
+
+Hip convention. Write a robot's hip-pitch axis in the hip's y-z plane as
+``u = (0, cos a, -s sin a)`` with ``s = +1`` left, ``-1`` right (the axes read from the
+MJCF: Oli left ``(0, 0.906, -0.423)``, Luna left ``(0, 0.866, -0.5)``), so ``a`` is the
+signed inclination of each side. To first order a rotation ``theta`` about ``u`` plus a
+yaw ``y`` about ``z`` is the rotation vector ``theta u + y z``; on an orthogonal hip (pitch
+about ``y``, yaw about ``z``) that is pitch ``cos a * theta`` and yaw ``y - s sin a *
+theta``, i.e. ``[p, y]_orth = H(a) [theta, y]`` with the paper's block
+``H(a) = [[cos a, 0], [-s sin a, 1]]``. Decomposing the target's rotation vector on the
+source's own (pitch axis, yaw axis) gives the target -> source map
+``D_r^-1 = H(a_s)^-1 H(a_t) = [[cos a_t / cos a_s, 0], [-s sin(a_t - a_s) / cos a_s, 1]]``
+and ``D_r = H(a_t)^-1 H(a_s)``. Hence:
+
+- inclined source, orthogonal target (Oli -> G1, Oli -> H1): ``D_r = H(a_s)``, the paper's
+  block form literally ("the source embodiment contains an inclined hip-pitch axis");
+- orthogonal source, inclined target (G1 -> Oli, G1 -> Luna): ``D_r^-1 = H(a_t)``, the
+  released Any2Any code's observation map (source pitch = cos a * theta, source yaw
+  gets -/+ sin a * theta), and ``D_r = H(a_t)^-1`` its action map (pitch / cos a, yaw
+  +/- tan a * pitch);
+- both inclined (Oli 25 deg -> Luna 30 deg): the exact composition above. It depends
+  on the difference ``a_t - a_s`` in the yaw term and on both angles in the pitch gain
+  (0.956 here, against cos 5 deg = 0.996 for ``H(a_t - a_s)``, which would wrongly
+  tilt the source's yaw axis along with its pitch axis); the two agree to first order
+  in both angles;
+- both orthogonal: identity.
+
+Closed chains. For each chain of a robot, the nominal pose is the robot's standing
+qpos with the chain's passive coordinates (its serial joints and the rod joints in the
+subtrees of its motors) solved onto the connect constraints by Gauss-Newton on the
+constraint residual (MuJoCo ``mj_jac`` Jacobians, minimum-norm steps, ball joints
+integrated with ``mj_integratePos``). Each motor is then moved by +/-h with the other
+motors fixed, the constraints solved again, and the serial joint angles read:
+central differences give d serial / d motor. A closed-chain *source* is handled too:
+its policy slots hold motors, so a serial target value goes through the inverse
+block; in general ``J_r = J_source^-1 J_target`` in the source layout.
+
+Joint positions are mapped as offsets from each robot's default pose (``q - q_default``,
+what policies observe); velocities, action history and actions are linear and map as
+they are. For absolute positions use ``to_source_joint_pos`` / ``to_target_joint_pos``
+(``q_src = q0_src + Phi (q - q0_tgt)``; dropped target joints come back at their default).
+Actions are in each robot's own normalized action units (the paper's ``a_r = Phi_r+ a~``).
+
+``mode="none"`` is the "no alignment" baseline: target vectors are zero-padded or
+truncated in the target's own order to length T, ``Phi = eye(T, N_r)``.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+MODES = ("aligned", "none")
+
+# Pairs of the paper (source, target); g1 -> t1 is an extra target beyond the paper.
+PAIRS = (
+    ("g1", "oli"),
+    ("g1", "luna"),
+    ("g1", "h1"),
+    ("oli", "g1"),
+    ("oli", "h1"),
+    ("oli", "luna"),
+    ("g1", "t1"),
+)
+
+# ----------------------------------------------------------------------------- observation terms
+
+PROPRIO_TERMS = ("base_ang_vel", "projected_gravity", "joint_pos", "joint_vel", "last_action")
+REFERENCE_TERMS = ("ref_joint_pos", "ref_joint_vel", "ref_anchor_ori", "ref_anchor_pos")
+PRIVILEGED_TERMS = ("base_lin_vel", "body_pos", "body_pos_err", "foot_contact")
+OBS_TERMS = PROPRIO_TERMS + REFERENCE_TERMS  # the actor's layout, in this order
+JOINT_TERMS = ("joint_pos", "joint_vel", "last_action", "ref_joint_pos", "ref_joint_vel")
+ALL_TERMS = OBS_TERMS + PRIVILEGED_TERMS
+
+
+def term_size(term: str, robot) -> int:
+    """Per-step size of an observation term for ``robot`` (joint terms: its N)."""
+    if term in JOINT_TERMS:
+        return robot.num_joints
+    fixed = {"base_ang_vel": 3, "projected_gravity": 3, "ref_anchor_ori": 6, "ref_anchor_pos": 3,
+             "base_lin_vel": 3, "foot_contact": 2}
+    if term in fixed:
+        return fixed[term]
+    if term in ("body_pos", "body_pos_err"):
+        return 3 * len(robot.tracked_bodies)
+    raise ValueError(f"unknown observation term {term!r}; valid: {', '.join(ALL_TERMS)}")
+
+
+def obs_layout(robot, terms: Sequence[str] | None = None) -> list[tuple[str, int]]:
+    """The robot's per-step observation layout: ``[(term, size), ...]`` in order.
+
+    ``terms`` defaults to ``OBS_TERMS`` (proprioception, then reference). A robot whose
+    policy was trained with another order passes it here; Level 1 then places each
+    target term where that order expects it.
+    """
+    terms = tuple(OBS_TERMS if terms is None else terms)
+    if len(set(terms)) != len(terms):
+        raise ValueError(f"observation layout repeats a term: {terms}")
+    return [(t, term_size(t, robot)) for t in terms]
+
+
+# ----------------------------------------------------------------------------- matrix builders
+
+
+def hip_block(alpha: float, side: str) -> np.ndarray:
+    """The paper's block ``H(a) = [[cos a, 0], [-/+ sin a, 1]]`` (``-`` left, ``+`` right), ``a`` in rad.
+
+    It maps (pitch about the inclined axis, yaw) of a robot with that hip to the
+    (pitch, yaw) of an orthogonal hip, to first order.
+    """
+    s = _side_sign(side)
+    return np.array([[math.cos(alpha), 0.0], [-s * math.sin(alpha), 1.0]])
+
+
+def _side_sign(side: str) -> int:
+    if side not in ("left", "right"):
+        raise ValueError(f"side {side!r}; valid: left, right")
+    return 1 if side == "left" else -1
+
+
+def signed_inclination(axis, side: str) -> float:
+    """Signed inclination (rad) of a hip-pitch axis read from the MJCF: ``u = (0, cos a, -/+ sin a)``.
+
+    The x component (none on the robots here) is ignored; mirrored axes give equal
+    left and right angles.
+    """
+    u = np.asarray(axis, float)
+    return math.atan2(-_side_sign(side) * u[2], u[1])
+
+
+def injection(source_names: Sequence[str], target_names: Sequence[str]):
+    """Partial injection by equal names: ``pi[j]`` = source index of target joint ``j``, or -1.
+
+    Returns ``(pi, padded, dropped)`` with the padded source names and the dropped target names.
+    """
+    src_index = {n: i for i, n in enumerate(source_names)}
+    if len(src_index) != len(source_names):
+        raise ValueError(f"source joint names repeat: {list(source_names)}")
+    if len(set(target_names)) != len(target_names):
+        raise ValueError(f"target joint names repeat: {list(target_names)}")
+    pi = np.array([src_index.get(n, -1) for n in target_names], dtype=np.int64)
+    hit = set(int(i) for i in pi if i >= 0)
+    padded = tuple(n for i, n in enumerate(source_names) if i not in hit)
+    dropped = tuple(n for n, i in zip(target_names, pi) if i < 0)
+    return pi, padded, dropped
+
+
+def scatter_matrix(pi: np.ndarray, t: int) -> np.ndarray:
+    """``S`` in {0,1}^{T x N}: ``S[i, j] = 1[pi(j) = i]``."""
+    pi = np.asarray(pi)
+    s = np.zeros((t, len(pi)))
+    for j, i in enumerate(pi):
+        if i >= 0:
+            s[i, j] = 1.0
+    return s
+
+
+def hip_decoupling(source_names: Sequence[str], alpha_source: Mapping[str, float] | float,
+                   alpha_target: Mapping[str, float] | float):
+    """``D`` and ``D^-1`` (T x T) on the source layout, angles in rad (a float means both sides).
+
+    ``D^-1 = H(a_s)^-1 H(a_t)`` maps target (hip_pitch, hip_yaw) to source coordinates,
+    ``D = H(a_t)^-1 H(a_s)`` maps them back (module docstring). Returns
+    ``(D, D_inv, blocks)`` with ``blocks = ((side, (i_pitch, i_yaw), D_block), ...)``
+    for the sides whose block is not the identity.
+    """
+    t = len(source_names)
+    d = np.eye(t)
+    d_inv = np.eye(t)
+    blocks = []
+    idx = {n: i for i, n in enumerate(source_names)}
+    for side in ("left", "right"):
+        a_s = alpha_source[side] if isinstance(alpha_source, Mapping) else float(alpha_source)
+        a_t = alpha_target[side] if isinstance(alpha_target, Mapping) else float(alpha_target)
+        if a_s == a_t:  # same hip (both orthogonal, or equally inclined): identity
+            continue
+        p, y = f"{side}_hip_pitch", f"{side}_hip_yaw"
+        if p not in idx:
+            continue
+        if y not in idx:
+            raise ValueError(f"inclined hip ({math.degrees(a_s):.1f} / {math.degrees(a_t):.1f} deg) but the source "
+                             f"has no {y!r} joint to take the yaw component; source joints: {list(source_names)}")
+        sg = _side_sign(side)
+        c_s, c_t, sin_d = math.cos(a_s), math.cos(a_t), math.sin(a_t - a_s)
+        fwd = np.array([[c_t / c_s, 0.0], [-sg * sin_d / c_s, 1.0]])  # D^-1 = H(a_s)^-1 H(a_t): target -> source
+        back = np.array([[c_s / c_t, 0.0], [sg * sin_d / c_t, 1.0]])  # D = H(a_t)^-1 H(a_s): source -> target
+        ij = np.ix_([idx[p], idx[y]], [idx[p], idx[y]])
+        d[ij] = back
+        d_inv[ij] = fwd
+        blocks.append((side, (idx[p], idx[y]), back))
+    return d, d_inv, tuple(blocks)
+
+
+def chain_matrix(t: int, blocks: Sequence[tuple[Sequence[int], np.ndarray]]) -> np.ndarray:
+    """``J`` (T x T): identity with each ``(indices, block)`` written on rows/cols ``indices``."""
+    j = np.eye(t)
+    for ids, blk in blocks:
+        ids = list(ids)
+        j[np.ix_(ids, ids)] = blk
+    return j
+
+
+def matrices(source_names: Sequence[str], target_names: Sequence[str], alpha_source=0.0, alpha_target=0.0,
+             chain_blocks: Sequence[tuple[Sequence[int], np.ndarray]] = (),
+             source_chain_blocks: Sequence[tuple[Sequence[int], np.ndarray]] = ()) -> dict:
+    """All Level-2 matrices from canonical (semantic) name lists, hip angles (rad) and chain blocks.
+
+    ``chain_blocks``: target chains, ``(source indices, d serial / d motor)``;
+    ``source_chain_blocks``: the source's own chains, same form (they enter inverted).
+    Returns a dict with pi, padded, dropped, S, D, D_inv, J, Phi, Phi_plus, hip_blocks.
+    """
+    t = len(source_names)
+    pi, padded, dropped = injection(source_names, target_names)
+    s = scatter_matrix(pi, t)
+    d, d_inv, hip_blocks = hip_decoupling(source_names, alpha_source, alpha_target)
+    j_t = chain_matrix(t, chain_blocks)
+    j_s = chain_matrix(t, source_chain_blocks)
+    j = np.linalg.solve(j_s, j_t)
+    j_inv = np.linalg.solve(j_t, j_s)
+    phi = j @ d_inv @ s
+    phi_plus = s.T @ d @ j_inv
+    return dict(pi=pi, padded=padded, dropped=dropped, S=s, D=d, D_inv=d_inv, J=j, Phi=phi, Phi_plus=phi_plus,
+                hip_blocks=hip_blocks)
+
+
+# ----------------------------------------------------------------------------- closed chains (MuJoCo)
+
+
+@dataclass(frozen=True, eq=False)
+class ChainJacobian:
+    """d(serial joints)/d(motors) of one closed chain at its nominal pose."""
+
+    name: str
+    motors: tuple[str, ...]  # canonical motor names (policy joints)
+    serial: tuple[str, ...]  # canonical serial joint names
+    block: np.ndarray  # (len(serial), len(motors))
+    motor_angles: np.ndarray  # nominal motor angles (rad)
+    serial_angles: np.ndarray  # nominal serial angles (rad)
+    residual: float  # max constraint violation at the nominal pose (m)
+
+
+def _dofs(model: mujoco.MjModel, jid: int) -> list[int]:
+    n = {int(mujoco.mjtJoint.mjJNT_FREE): 6, int(mujoco.mjtJoint.mjJNT_BALL): 3}.get(int(model.jnt_type[jid]), 1)
+    a = int(model.jnt_dofadr[jid])
+    return list(range(a, a + n))
+
+
+def _subtree(model: mujoco.MjModel, roots: Sequence[int]) -> set[int]:
+    roots = set(int(r) for r in roots)
+    out = set()
+    for b in range(model.nbody):
+        x = b
+        while x > 0:
+            if x in roots:
+                out.add(b)
+                break
+            x = int(model.body_parentid[x])
+    return out
+
+
+def _eq_body(model, e: int, which: int) -> int:
+    oid = int(model.eq_obj1id[e] if which == 1 else model.eq_obj2id[e])
+    if int(model.eq_objtype[e]) == int(mujoco.mjtObj.mjOBJ_SITE):
+        return int(model.site_bodyid[oid])
+    return oid
+
+
+class ChainSetup:
+    """The passive coordinates and connect constraints of one chain in a model."""
+
+    def __init__(self, model: mujoco.MjModel, motor_mjcf: Sequence[str], serial_mjcf: Sequence[str], name=""):
+        self.model = model
+        jid = lambda n: _joint_id(model, n, name)  # noqa: E731
+        self.motor_ids = [jid(n) for n in motor_mjcf]
+        self.serial_ids = [jid(n) for n in serial_mjcf]
+        if len(self.motor_ids) != len(self.serial_ids):
+            raise ValueError(f"closed chain {name!r}: {len(self.motor_ids)} motors for {len(self.serial_ids)} "
+                             "serial joints; the map must be square")
+        sub = _subtree(model, [model.jnt_bodyid[j] for j in self.motor_ids])
+        actuated = {int(model.actuator_trnid[i, 0]) for i in range(model.nu)
+                    if model.actuator_trntype[i] == mujoco.mjtTrn.mjTRN_JOINT}
+        self.rod_ids = [j for j in range(model.njnt) if int(model.jnt_bodyid[j]) in sub
+                        and j not in self.motor_ids and j not in actuated
+                        and model.jnt_type[j] != mujoco.mjtJoint.mjJNT_FREE]
+        self.eq_ids = [e for e in range(model.neq) if model.eq_active0[e]
+                       and (_eq_body(model, e, 1) in sub or _eq_body(model, e, 2) in sub)]
+        if not self.eq_ids:
+            raise ValueError(f"closed chain {name!r}: no active equality constraint touches the bodies moved by "
+                             f"motors {list(motor_mjcf)}")
+        for e in self.eq_ids:
+            if model.eq_type[e] != mujoco.mjtEq.mjEQ_CONNECT:
+                raise ValueError(f"closed chain {name!r}: equality {model.eq(e).name!r} is not a connect "
+                                 "constraint; only connect linkages are supported")
+        self.passive = sum((_dofs(model, j) for j in self.serial_ids + self.rod_ids), [])
+        self.serial_qadr = [int(model.jnt_qposadr[j]) for j in self.serial_ids]
+        self.motor_qadr = [int(model.jnt_qposadr[j]) for j in self.motor_ids]
+        self.data = mujoco.MjData(model)
+
+    def residual(self, qpos: np.ndarray, with_jac: bool = True):
+        m, d = self.model, self.data
+        d.qpos[:] = qpos
+        mujoco.mj_kinematics(m, d)
+        if with_jac:
+            mujoco.mj_comPos(m, d)
+        rs, js = [], []
+        for e in self.eq_ids:
+            pts = []
+            for which in (1, 2):
+                oid = int(m.eq_obj1id[e] if which == 1 else m.eq_obj2id[e])
+                body = _eq_body(m, e, which)
+                if int(m.eq_objtype[e]) == int(mujoco.mjtObj.mjOBJ_SITE):
+                    p = d.site_xpos[oid].copy()
+                else:
+                    anchor = m.eq_data[e, 0:3] if which == 1 else m.eq_data[e, 3:6]
+                    p = d.xpos[body] + d.xmat[body].reshape(3, 3) @ anchor
+                pts.append((p, body))
+            rs.append(pts[0][0] - pts[1][0])
+            if with_jac:
+                jac = np.zeros((3, m.nv))
+                for sign, (p, body) in zip((1.0, -1.0), pts):
+                    jp = np.zeros((3, m.nv))
+                    mujoco.mj_jac(m, d, jp, None, p, body)
+                    jac += sign * jp
+                js.append(jac)
+        r = np.concatenate(rs)
+        return (r, np.concatenate(js)) if with_jac else r
+
+    def solve(self, qpos: np.ndarray, tol: float = 1e-13, max_iter: int = 100) -> tuple[np.ndarray, float]:
+        """Move the passive coordinates so the connect constraints hold; the motors stay."""
+        q = np.array(qpos, float)
+        for _ in range(max_iter):
+            r, jac = self.residual(q)
+            err = float(np.abs(r).max())
+            if err < tol:
+                return q, err
+            dx = -np.linalg.lstsq(jac[:, self.passive], r, rcond=None)[0]
+            dq = np.zeros(self.model.nv)
+            dq[self.passive] = dx
+            mujoco.mj_integratePos(self.model, q, dq, 1.0)
+        err = float(np.abs(self.residual(q, with_jac=False)).max())
+        if err > 1e-9:
+            raise RuntimeError(f"closed chain: constraints not solved (residual {err:.2e} m after {max_iter} steps)")
+        return q, err
+
+
+def _joint_id(model, name, chain=""):
+    j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+    if j < 0:
+        raise ValueError(f"closed chain {chain!r}: joint {name!r} is not in the model")
+    return j
+
+
+def linkage_jacobian(model: mujoco.MjModel, qpos: np.ndarray, motor_mjcf: Sequence[str],
+                     serial_mjcf: Sequence[str], h: float = 1e-4, name: str = ""):
+    """Central-difference d serial / d motor of a connect linkage at ``qpos`` (projected first).
+
+    Returns ``(block (n_serial, n_motor), qpos_nominal, residual)``.
+    """
+    setup = ChainSetup(model, motor_mjcf, serial_mjcf, name)
+    q0, res = setup.solve(qpos)
+    blk = np.zeros((len(setup.serial_ids), len(setup.motor_ids)))
+    for k, adr in enumerate(setup.motor_qadr):
+        out = []
+        for sgn in (1.0, -1.0):
+            q = q0.copy()
+            q[adr] += sgn * h
+            q, _ = setup.solve(q)
+            out.append(q[setup.serial_qadr])
+        blk[:, k] = (out[0] - out[1]) / (2 * h)
+    return blk, q0, res
+
+
+@functools.lru_cache(maxsize=32)
+def chain_jacobians(robot) -> tuple[ChainJacobian, ...]:
+    """Every closed chain of ``robot`` at its standing pose (cached per Robot)."""
+    out = []
+    for ch in robot.closed_chains:
+        blk, q0, res = linkage_jacobian(robot.mj_model, robot.default_qpos, ch.motor_mjcf, ch.serial_mjcf,
+                                        name=ch.name)
+        m = robot.mj_model
+        out.append(ChainJacobian(
+            name=ch.name, motors=tuple(ch.motors), serial=tuple(ch.serial), block=blk,
+            motor_angles=np.array([q0[m.jnt_qposadr[_joint_id(m, n)]] for n in ch.motor_mjcf]),
+            serial_angles=np.array([q0[m.jnt_qposadr[_joint_id(m, n)]] for n in ch.serial_mjcf]),
+            residual=res))
+    return tuple(out)
+
+
+def semantic_names(robot) -> tuple[str, ...]:
+    """Policy joint names with each chain motor replaced by the serial joint it is matched to."""
+    sem = {}
+    for ch in robot.closed_chains:
+        for mot, ser in zip(ch.motors, ch.serial):
+            sem[mot] = ser
+    return tuple(sem.get(n, n) for n in robot.joint_names)
+
+
+# ----------------------------------------------------------------------------- Alignment
+
+
+@dataclass(frozen=True)
+class AlignmentArrays:
+    """The jit-side form of an Alignment (a pytree: arrays are data, layouts are static)."""
+
+    Phi: jax.Array  # (T, N)
+    Phi_plus: jax.Array  # (N, T)
+    q_default_source: jax.Array  # (T,)
+    q_default_target: jax.Array  # (N,)
+    source_layout: tuple = ()
+    target_layout: tuple = ()
+
+
+jax.tree_util.register_dataclass(AlignmentArrays,
+                                 data_fields=["Phi", "Phi_plus", "q_default_source", "q_default_target"],
+                                 meta_fields=["source_layout", "target_layout"])
+
+
+@dataclass(frozen=True, eq=False)
+class Alignment:
+    """Alignment of a target robot to a source policy: the paper's S, D, J, Phi, Phi+ and layouts."""
+
+    source: str
+    target: str
+    mode: str
+    source_joints: tuple[str, ...]  # T, source policy order
+    target_joints: tuple[str, ...]  # N, target policy order
+    pi: np.ndarray  # (N,) source index of each target joint, -1 if dropped
+    padded: tuple[str, ...]  # source joints without a target counterpart (zero rows of S)
+    dropped: tuple[str, ...]  # target joints without a source counterpart (zero columns of S)
+    S: np.ndarray  # (T, N)
+    D: np.ndarray  # (T, T); D^-1 maps target hip coordinates to source ones
+    J: np.ndarray  # (T, T); motor increments -> serial increments
+    Phi: np.ndarray  # (T, N) = J D^-1 S
+    Phi_plus: np.ndarray  # (N, T) = S^T D J^-1
+    hip_inclination_deg: tuple[float, float]  # (source, target), as read from the MJCF
+    hip_blocks: tuple  # ((side, (i_pitch, i_yaw), D block), ...) non-identity blocks of D
+    chain_blocks: tuple  # ((chain name, source indices, J block), ...) non-identity blocks of J
+    q_default_source: np.ndarray  # (T,)
+    q_default_target: np.ndarray  # (N,)
+    source_layout: tuple  # ((term, size), ...) the source policy's per-step observation layout
+    target_layout: tuple
+
+    @property
+    def T(self) -> int:
+        return len(self.source_joints)
+
+    @property
+    def N(self) -> int:
+        return len(self.target_joints)
+
+    @property
+    def matched(self) -> np.ndarray:
+        """(N,) bool: target joints with a source counterpart."""
+        return self.pi >= 0
+
+    @property
+    def pair(self) -> str:
+        return f"{self.source}->{self.target}"
+
+    def round_trip_error(self) -> float:
+        """``max |Phi+ Phi - diag(matched)|``: zero when Phi+ inverts Phi on matched joints."""
+        return float(np.abs(self.Phi_plus @ self.Phi - np.diag(self.matched.astype(float))).max())
+
+    def jax(self) -> AlignmentArrays:
+        return AlignmentArrays(Phi=jnp.asarray(self.Phi, jnp.float32), Phi_plus=jnp.asarray(self.Phi_plus, jnp.float32),
+                               q_default_source=jnp.asarray(self.q_default_source, jnp.float32),
+                               q_default_target=jnp.asarray(self.q_default_target, jnp.float32),
+                               source_layout=self.source_layout, target_layout=self.target_layout)
+
+
+def make(source, target, mode: str = "aligned", source_terms: Sequence[str] | None = None,
+         target_terms: Sequence[str] | None = None) -> Alignment:
+    """Alignment of ``target`` to a policy of ``source`` (Robot objects or robot names).
+
+    ``source_terms`` / ``target_terms``: per-step observation term order of each side
+    (default ``OBS_TERMS``).
+    """
+    if mode not in MODES:
+        raise ValueError(f"alignment mode {mode!r}; valid: {', '.join(MODES)}")
+    if isinstance(source, str) or isinstance(target, str):
+        from study import robots
+
+        source = robots.load(source) if isinstance(source, str) else source
+        target = robots.load(target) if isinstance(target, str) else target
+    t, n = source.num_joints, target.num_joints
+    layouts = dict(source_layout=tuple(obs_layout(source, source_terms)),
+                   target_layout=tuple(obs_layout(target, target_terms)))
+    common = dict(source=source.name, target=target.name, mode=mode, source_joints=tuple(source.joint_names),
+                  target_joints=tuple(target.joint_names),
+                  hip_inclination_deg=(float(source.hip_inclination_deg), float(target.hip_inclination_deg)),
+                  q_default_source=np.array(source.default_joint_pos, float),
+                  q_default_target=np.array(target.default_joint_pos, float), **layouts)
+    if mode == "none":
+        pi = np.array([j if j < t else -1 for j in range(n)], dtype=np.int64)
+        s = np.eye(t, n)
+        return Alignment(pi=pi, padded=tuple(source.joint_names[n:]), dropped=tuple(target.joint_names[t:]),
+                         S=s, D=np.eye(t), J=np.eye(t), Phi=s.copy(), Phi_plus=s.T.copy(), hip_blocks=(),
+                         chain_blocks=(), **common)
+
+    src_sem, tgt_sem = semantic_names(source), list(semantic_names(target))
+    src_idx = {nm: i for i, nm in enumerate(src_sem)}
+    # A target chain whose serial joints are not all in the source is dropped whole.
+    tgt_blocks, names = [], []
+    for cj in chain_jacobians(target):
+        if all(s_ in src_idx for s_ in cj.serial):
+            tgt_blocks.append(([src_idx[s_] for s_ in cj.serial], cj.block))
+            names.append(cj.name)
+        else:
+            for mot in cj.motors:
+                tgt_sem[target.joint_names.index(mot)] = f"{target.name}:{mot}"  # no source counterpart
+    src_blocks = [([src_idx[s_] for s_ in cj.serial], cj.block) for cj in chain_jacobians(source)]
+    alpha_s = {side: signed_inclination(source.hip_pitch_axis[side], side) for side in ("left", "right")}
+    alpha_t = {side: signed_inclination(target.hip_pitch_axis[side], side) for side in ("left", "right")}
+    mats = matrices(src_sem, tgt_sem, alpha_s, alpha_t, tgt_blocks, src_blocks)
+    chain_report = []
+    for cj in chain_jacobians(target):
+        if cj.name in names:
+            ids = [src_idx[s_] for s_ in cj.serial]
+            chain_report.append((f"{target.name}:{cj.name}", tuple(ids), mats["J"][np.ix_(ids, ids)].copy()))
+    for cj in chain_jacobians(source):
+        ids = [src_idx[s_] for s_ in cj.serial]
+        if not any(tuple(ids) == c[1] for c in chain_report):
+            chain_report.append((f"{source.name}:{cj.name}", tuple(ids), mats["J"][np.ix_(ids, ids)].copy()))
+    pi = mats["pi"]
+    hit = {int(x) for x in pi if x >= 0}
+    padded = tuple(source.joint_names[i] for i in range(t) if i not in hit)
+    dropped = tuple(target.joint_names[j] for j in range(n) if pi[j] < 0)
+    return Alignment(pi=pi, padded=padded, dropped=dropped, S=mats["S"], D=mats["D"], J=mats["J"], Phi=mats["Phi"],
+                     Phi_plus=mats["Phi_plus"], hip_blocks=mats["hip_blocks"], chain_blocks=tuple(chain_report),
+                     **common)
+
+
+# ----------------------------------------------------------------------------- jit-able maps
+
+
+def _check_last(x, size, what):
+    if x.shape[-1] != size:
+        raise ValueError(f"{what}: last axis is {x.shape[-1]}, expected {size}")
+
+
+def to_source_joints(al, x):
+    """Target joint vectors (..., N) -> source layout (..., T): ``Phi x`` (offsets, velocities, actions)."""
+    x = jnp.asarray(x)
+    phi = jnp.asarray(al.Phi, jnp.result_type(x, jnp.float32))
+    _check_last(x, phi.shape[1], "to_source_joints")
+    return x @ phi.T
+
+
+def to_target_joints(al, y):
+    """Source-layout joint vectors (..., T) -> target (..., N): ``Phi+ y``."""
+    y = jnp.asarray(y)
+    phi_plus = jnp.asarray(al.Phi_plus, jnp.result_type(y, jnp.float32))
+    _check_last(y, phi_plus.shape[1], "to_target_joints")
+    return y @ phi_plus.T
+
+
+def action_to_target(al, a_src):
+    """Source-convention policy action (..., T) -> target action (..., N): ``a_r = Phi+ a~``."""
+    return to_target_joints(al, a_src)
+
+
+def to_source_joint_pos(al, q):
+    """Absolute target joint positions (..., N) -> absolute source positions: ``q0_s + Phi (q - q0_t)``."""
+    q0t = jnp.asarray(al.q_default_target)
+    return jnp.asarray(al.q_default_source) + to_source_joints(al, jnp.asarray(q) - q0t)
+
+
+def to_target_joint_pos(al, q_src):
+    """Absolute source-layout positions (..., T) -> absolute target positions: ``q0_t + Phi+ (q - q0_s)``."""
+    q0s = jnp.asarray(al.q_default_source)
+    return jnp.asarray(al.q_default_target) + to_target_joints(al, jnp.asarray(q_src) - q0s)
+
+
+def _as_steps(v, size, term):
+    v = jnp.asarray(v)
+    if v.ndim == 1:
+        v = v[None]
+    if v.shape[-1] != size:
+        raise ValueError(f"observation term {term!r}: per-step size {v.shape[-1]}, expected {size}")
+    return v
+
+
+def to_source_terms(al, obs: Mapping[str, jax.Array]) -> dict:
+    """Target observation terms ``{term: (..., H, size_t)}`` -> source terms ``{term: (..., H, size_s)}``.
+
+    The result is ordered as the source layout; joint terms go through ``Phi`` at every
+    history step, the others are copied. Terms the source layout does not use are left out.
+    """
+    n_target = al.Phi.shape[1]
+    unknown = [k for k in obs if k not in ALL_TERMS]
+    if unknown:
+        raise ValueError(f"unknown observation term(s) {unknown}; valid: {', '.join(ALL_TERMS)}")
+    missing = [k for k, _ in al.source_layout if k not in obs]
+    if missing:
+        raise ValueError(f"observation lacks term(s) {missing} of the source layout "
+                         f"{[k for k, _ in al.source_layout]}")
+    out = {}
+    for term, size in al.source_layout:
+        v = _as_steps(obs[term], n_target if term in JOINT_TERMS else size, term)
+        out[term] = to_source_joints(al, v) if term in JOINT_TERMS else v
+    return out
+
+
+def flatten_obs(layout, terms: Mapping[str, jax.Array]):
+    """``{term: (..., H, size)}`` -> flat (..., sum H*size), term by term in ``layout`` order.
+
+    Each term's history is flattened step-major inside its slot (IsaacLab's layout).
+    """
+    parts = []
+    for term, size in layout:
+        v = _as_steps(terms[term], size, term)
+        parts.append(v.reshape(*v.shape[:-2], v.shape[-2] * size))
+    return jnp.concatenate(parts, -1)
+
+
+def split_obs(layout, flat, history: int | Mapping[str, int]):
+    """Inverse of ``flatten_obs``: flat (..., D) -> ``{term: (..., H, size)}``."""
+    flat = jnp.asarray(flat)
+    hist = (lambda t: history[t]) if isinstance(history, Mapping) else (lambda t: int(history))
+    total = sum(hist(t) * s for t, s in layout)
+    _check_last(flat, total, "split_obs")
+    out, o = {}, 0
+    for term, size in layout:
+        h = hist(term)
+        out[term] = flat[..., o:o + h * size].reshape(*flat.shape[:-1], h, size)
+        o += h * size
+    return out
+
+
+def to_source_obs(al, obs: Mapping[str, jax.Array]):
+    """Target observation terms (each (..., H, size)) -> the source policy's flat observation."""
+    return flatten_obs(al.source_layout, to_source_terms(al, obs))
+
+
+# ----------------------------------------------------------------------------- report and CLI
+
+
+def _fmt_block(b: np.ndarray) -> str:
+    return "[" + "; ".join(" ".join(f"{v:+.4f}" for v in row) for row in np.asarray(b)) + "]"
+
+
+def describe(al: Alignment) -> str:
+    """Human-readable report: correspondence, padded/dropped joints, D and J blocks, round trip."""
+    lines = [f"alignment {al.pair} (mode {al.mode}): T = {al.T} source joints, N = {al.N} target joints",
+             f"hip inclination (deg, from the MJCF): source {al.hip_inclination_deg[0]:.2f}, "
+             f"target {al.hip_inclination_deg[1]:.2f}", ""]
+    w = max(len(n) for n in al.target_joints)
+    lines.append(f"{'#':>3}  {'target joint':<{w}}  ->  source joint (index)")
+    for j, nm in enumerate(al.target_joints):
+        i = int(al.pi[j])
+        lines.append(f"{j:>3}  {nm:<{w}}  ->  " + (f"{al.source_joints[i]} ({i})" if i >= 0 else "(dropped)"))
+    lines += ["", f"padded source joints (zero rows): {', '.join(al.padded) or '-'}",
+              f"dropped target joints (zero columns): {', '.join(al.dropped) or '-'}", ""]
+    if al.hip_blocks:
+        lines.append("D_r non-identity blocks (rows/cols: source hip_pitch, hip_yaw; D^-1 maps target -> source):")
+        for side, (ip, iy), blk in al.hip_blocks:
+            lines.append(f"  {side:<5} ({al.source_joints[ip]}, {al.source_joints[iy]}): D = {_fmt_block(blk)}  "
+                         f"D^-1 = {_fmt_block(np.linalg.inv(blk))}")
+    else:
+        lines.append("D_r: identity")
+    if al.chain_blocks:
+        lines.append("J_r non-identity blocks (J_r = J_source^-1 J_target; a target chain gives d serial / d motor "
+                     "at the nominal pose, a source chain its inverse):")
+        for name, ids, blk in al.chain_blocks:
+            cols = ", ".join(al.source_joints[i] for i in ids)
+            lines.append(f"  {name:<16} ({cols}): J = {_fmt_block(blk)}")
+    else:
+        lines.append("J_r: identity")
+    lines += ["", f"round trip max|Phi+ Phi - I| on matched joints: {al.round_trip_error():.3e}"]
+    return "\n".join(lines)
+
+
+def _cli(args) -> int:
+    from study import robots
+
+    src = robots.load(args.source, args.assets)
+    tgt = robots.load(args.target, args.assets)
+    print(describe(make(src, tgt, mode=args.mode)))
+    return 0
+
+
+def register_cli(subparsers) -> None:
+    p = subparsers.add_parser("align", help="joint correspondence and alignment matrices of a (source, target) pair",
+                              description="Print the kinematic alignment of TARGET to a SOURCE policy.")
+    p.add_argument("source", help="source robot (the pretrained policy's)")
+    p.add_argument("target", help="target robot")
+    p.add_argument("--mode", default="aligned", choices=MODES, help="'none' = zero-pad/truncate baseline")
+    p.add_argument("--assets", help="folder with the upstream robot files (else ANY2ANY_ASSETS, ../shared/robots)")
+    p.set_defaults(func=_cli)

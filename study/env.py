@@ -1,0 +1,329 @@
+"""The MJX whole-body tracking environment (one instance; the trainer vmaps it).
+
+Control at 50 Hz over ``Physics.substeps`` MJX steps. The policy's action is a joint
+position offset: ctrl = default_pose + action_scale * action. Observations are a dict
+of named terms with an (H+1)-step history on the leading axis, so the alignment can
+map each joint term into the source robot's layout (Level 1 and 2 of the paper).
+
+State is an explicit pytree (``EnvState``); ``reset`` and ``step`` are pure.
+Domain randomization (pair friction, link masses) lives in a per-environment copy of
+the few model fields it changes, vmapped by the trainer; pushes are velocity kicks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from study import metrics, quat, rewards
+from study.robots import DT_CONTROL, Robot
+
+PROP_TERMS = ("base_ang_vel", "projected_gravity", "joint_pos", "joint_vel", "last_action")
+REF_TERMS = ("ref_joint_pos", "ref_joint_vel", "ref_anchor_ori", "ref_anchor_pos")
+PRIV_TERMS = ("base_lin_vel", "body_pos", "body_pos_err", "foot_contact")
+JOINT_TERMS = ("joint_pos", "joint_vel", "last_action", "ref_joint_pos", "ref_joint_vel")
+
+
+def pytree_dataclass(cls):
+    """A frozen dataclass registered as a pytree, with ``.replace``."""
+    cls = dataclass(frozen=True)(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    jax.tree_util.register_dataclass(cls, data_fields=names, meta_fields=[])
+    cls.replace = lambda self, **kw: dataclasses.replace(self, **kw)
+    return cls
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    history: int = 4  # H: the window holds H+1 steps
+    episode_s: float = 10.0  # time limit (truncation)
+    joint_noise: float = 0.05  # rad, reset noise on joint positions
+    push_interval_s: tuple = (1.0, 3.0)
+    push_vel: float = 0.5  # m/s, max horizontal kick
+    friction_range: tuple = (0.4, 1.2)
+    mass_scale_range: tuple = (0.9, 1.1)
+    randomize: bool = True
+    rewards: rewards.RewardConfig = field(default_factory=rewards.RewardConfig)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "EnvConfig":
+        valid = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - valid
+        if unknown:
+            raise ValueError(f"env: unknown field(s) {sorted(unknown)}; valid: {sorted(valid)}")
+        d = dict(d)
+        if "rewards" in d:
+            d["rewards"] = rewards.RewardConfig.from_dict(d["rewards"])
+        for k in ("push_interval_s", "friction_range", "mass_scale_range"):
+            if k in d:
+                d[k] = tuple(d[k])
+        return cls(**d)
+
+
+@pytree_dataclass
+class Bank:
+    """Reference clips for one robot, padded to the longest clip: (C, F, ...)."""
+
+    qpos: jax.Array  # (C, F, nq)
+    qvel: jax.Array  # (C, F, nv)
+    joint_pos: jax.Array  # (C, F, N)
+    joint_vel: jax.Array  # (C, F, N)
+    body_pos: jax.Array  # (C, F, B, 3)
+    body_quat: jax.Array  # (C, F, B, 4)
+    body_lin_vel: jax.Array  # (C, F, B, 3)
+    body_ang_vel: jax.Array  # (C, F, B, 3)
+    length: jax.Array  # (C,) frames
+
+
+def make_bank(robot: Robot, motions) -> Bank:
+    """Stack Motion clips (study.motion.Motion) into a Bank; qpos/qvel rebuilt for resets."""
+    if not motions:
+        raise ValueError(f"{robot.name}: no reference motions to build the bank from")
+    fmax = max(m.joint_pos.shape[0] for m in motions)
+    model = robot.mj_model
+
+    def pad(x):
+        out = np.repeat(x[-1:], fmax - x.shape[0], axis=0)
+        return np.concatenate([x, out], 0)
+
+    cols = {k: [] for k in ("qpos", "qvel", "joint_pos", "joint_vel", "body_pos", "body_quat", "body_lin_vel",
+                            "body_ang_vel")}
+    for m in motions:
+        if m.robot != robot.name:
+            raise ValueError(f"motion {m.name!r} is for robot {m.robot!r}, not {robot.name!r}")
+        qpos = getattr(m, "qpos", None)
+        if qpos is None:
+            qpos = np.tile(robot.default_qpos, (m.joint_pos.shape[0], 1))
+            qpos[:, :3] = m.root_pos
+            qpos[:, 3:7] = m.root_quat
+            qpos[:, robot.qpos_adr] = m.joint_pos
+        qvel = np.zeros((qpos.shape[0], model.nv))
+        for t in range(qpos.shape[0] - 1):
+            mujoco.mj_differentiatePos(model, qvel[t], DT_CONTROL, qpos[t], qpos[t + 1])
+        qvel[-1] = qvel[-2] if qpos.shape[0] > 1 else 0
+        for k, v in (("qpos", qpos), ("qvel", qvel), ("joint_pos", m.joint_pos), ("joint_vel", m.joint_vel),
+                     ("body_pos", m.body_pos), ("body_quat", m.body_quat), ("body_lin_vel", m.body_lin_vel),
+                     ("body_ang_vel", m.body_ang_vel)):
+            cols[k].append(pad(np.asarray(v, np.float32)))
+    arrays = {k: jnp.asarray(np.stack(v), jnp.float32) for k, v in cols.items()}
+    return Bank(**arrays, length=jnp.asarray([m.joint_pos.shape[0] for m in motions], jnp.int32))
+
+
+@pytree_dataclass
+class EnvState:
+    data: Any  # mjx.Data
+    clip: jax.Array  # () int32
+    frame: jax.Array  # () int32, index of the reference frame the robot should match now
+    t: jax.Array  # () int32, control steps since reset
+    last_action: jax.Array  # (N,)
+    hist: dict  # term -> (H+1, size)
+    push_timer: jax.Array  # () int32
+    key: jax.Array
+    friction: jax.Array  # () pair friction scale
+    mass_scale: jax.Array  # (nbody,)
+
+
+@dataclass(frozen=True)
+class Env:
+    """Static description of the task for one robot; its methods are pure and jit-able."""
+
+    robot: Robot
+    cfg: EnvConfig
+    model: Any  # mjx.Model
+
+    # ------------------------------------------------------------------ sizes
+    @property
+    def n(self) -> int:
+        return self.robot.num_joints
+
+    @property
+    def n_bodies(self) -> int:
+        return len(self.robot.tracked_bodies)
+
+    def term_sizes(self) -> dict:
+        n, b = self.n, self.n_bodies
+        return {"base_ang_vel": 3, "projected_gravity": 3, "joint_pos": n, "joint_vel": n, "last_action": n,
+                "ref_joint_pos": n, "ref_joint_vel": n, "ref_anchor_ori": 6, "ref_anchor_pos": 3,
+                "base_lin_vel": 3, "body_pos": 3 * b, "body_pos_err": 3 * b, "foot_contact": 2}
+
+    @property
+    def steps(self) -> int:
+        return self.cfg.history + 1
+
+    @property
+    def max_episode_steps(self) -> int:
+        return int(round(self.cfg.episode_s / DT_CONTROL))
+
+    # ------------------------------------------------------------------ physics
+    def _model_for(self, state: EnvState):
+        m = self.model
+        return m.replace(pair_friction=m.pair_friction.at[:, :2].multiply(state.friction),
+                         body_mass=m.body_mass * state.mass_scale,
+                         body_inertia=m.body_inertia * state.mass_scale[:, None])
+
+    def _physics(self, state: EnvState, ctrl):
+        model = self._model_for(state) if self.cfg.randomize else self.model
+        data = state.data.replace(ctrl=ctrl)
+
+        def sub(d, _):
+            return mjx.step(model, d), None
+
+        data, _ = jax.lax.scan(sub, data, None, length=self.robot.physics.substeps)
+        return data
+
+    # ------------------------------------------------------------------ observations
+    def _bodies(self, data):
+        ids = jnp.asarray(self.robot.tracked_body_ids)
+        # cvel is (rot, lin) at the subtree com, in world orientation; convert to body-origin velocity.
+        cvel = data.cvel[ids]
+        offset = data.xpos[ids] - data.subtree_com[jnp.asarray(self.robot.mj_model.body_rootid)[ids]]
+        ang = cvel[:, :3]
+        lin = cvel[:, 3:] + jnp.cross(ang, offset)
+        return {"body_pos": data.xpos[ids], "body_quat": data.xquat[ids], "body_lin_vel": lin, "body_ang_vel": ang}
+
+    def _ref(self, bank: Bank, clip, frame):
+        return {k: getattr(bank, k)[clip, frame] for k in
+                ("joint_pos", "joint_vel", "body_pos", "body_quat", "body_lin_vel", "body_ang_vel", "qpos")}
+
+    def _foot_contact(self, data):
+        r = self.robot.physics.sphere_radius
+        z = data.geom_xpos[jnp.asarray(self._sphere_ids), 2].reshape(2, 4)
+        return (z.min(-1) < r + 0.005).astype(jnp.float32)
+
+    @property
+    def _sphere_ids(self):
+        m = self.robot.mj_model
+        return [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{s}_foot_contact{i}")
+                for s in ("left", "right") for i in range(4)]
+
+    def _obs_now(self, data, ref, last_action):
+        r = self.robot
+        q_root = data.qpos[3:7]
+        a = r.anchor_index
+        bodies = self._bodies(data)
+        anchor_p, anchor_q = bodies["body_pos"][a], bodies["body_quat"][a]
+        ref_anchor_p, ref_anchor_q = ref["body_pos"][a], ref["body_quat"][a]
+        default = jnp.asarray(r.default_joint_pos, jnp.float32)
+        rel_q = quat.mul(quat.conj(anchor_q), ref_anchor_q)
+        body_rel = quat.rotate_inv(anchor_q[None], bodies["body_pos"] - anchor_p)
+        ref_rel, _ = rewards.relative_ref_bodies(ref["body_pos"], ref["body_quat"], ref_anchor_p, ref_anchor_q,
+                                                 anchor_p, anchor_q)
+        err = quat.rotate_inv(anchor_q[None], ref_rel - bodies["body_pos"])
+        return {
+            "base_ang_vel": data.qvel[3:6],
+            "projected_gravity": quat.projected_gravity(q_root),
+            "joint_pos": data.qpos[jnp.asarray(r.qpos_adr)] - default,
+            "joint_vel": data.qvel[jnp.asarray(r.qvel_adr)],
+            "last_action": last_action,
+            "ref_joint_pos": ref["joint_pos"] - default,
+            "ref_joint_vel": ref["joint_vel"],
+            "ref_anchor_ori": quat.tan_norm(rel_q),
+            "ref_anchor_pos": quat.rotate_inv(anchor_q, ref_anchor_p - anchor_p),
+            "base_lin_vel": quat.rotate_inv(q_root, data.qvel[0:3]),
+            "body_pos": body_rel.reshape(-1),
+            "body_pos_err": err.reshape(-1),
+            "foot_contact": self._foot_contact(data),
+        }
+
+    def _next_frame(self, bank, clip, frame):
+        return jnp.minimum(frame + 1, bank.length[clip] - 1)
+
+    # ------------------------------------------------------------------ API
+    def reset(self, bank: Bank, key, clip_probs) -> EnvState:
+        """A fresh episode at a random clip (drawn from clip_probs) and phase."""
+        k_clip, k_frame, k_noise, k_push, k_fric, k_mass, k_next = jax.random.split(key, 7)
+        r = self.robot
+        clip = jax.random.choice(k_clip, clip_probs.shape[0], p=clip_probs)
+        frame = jax.random.randint(k_frame, (), 0, jnp.maximum(bank.length[clip] - 1, 1))
+        qpos = bank.qpos[clip, frame]
+        qpos = qpos.at[jnp.asarray(r.qpos_adr)].add(
+            jax.random.uniform(k_noise, (self.n,), minval=-self.cfg.joint_noise, maxval=self.cfg.joint_noise))
+        lo, hi = jnp.asarray(r.joint_limits[:, 0]), jnp.asarray(r.joint_limits[:, 1])
+        qpos = qpos.at[jnp.asarray(r.qpos_adr)].set(jnp.clip(qpos[jnp.asarray(r.qpos_adr)], lo, hi))
+        data = mjx.make_data(self.model).replace(qpos=qpos, qvel=bank.qvel[clip, frame])
+        # Kinematics and com velocities are all the observation needs; the next mjx.step
+        # runs the full forward pass (collision, constraints) itself.
+        data = mjx.com_vel(self.model, mjx.com_pos(self.model, mjx.kinematics(self.model, data)))
+        last_action = jnp.zeros((self.n,), jnp.float32)
+        ref = self._ref(bank, clip, self._next_frame(bank, clip, frame))
+        now = self._obs_now(data, ref, last_action)
+        hist = {k: jnp.broadcast_to(v, (self.steps,) + v.shape) for k, v in now.items()}
+        nb = self.robot.mj_model.nbody
+        lo_m, hi_m = self.cfg.mass_scale_range
+        lo_f, hi_f = self.cfg.friction_range
+        return EnvState(
+            data=data, clip=clip.astype(jnp.int32), frame=frame.astype(jnp.int32), t=jnp.zeros((), jnp.int32),
+            last_action=last_action, hist=hist, push_timer=self._push_time(k_push), key=k_next,
+            friction=jax.random.uniform(k_fric, (), minval=lo_f, maxval=hi_f),
+            mass_scale=jax.random.uniform(k_mass, (nb,), minval=lo_m, maxval=hi_m).at[0].set(1.0),
+        )
+
+    def _push_time(self, key):
+        lo, hi = self.cfg.push_interval_s
+        return jax.random.randint(key, (), int(lo / DT_CONTROL), int(hi / DT_CONTROL) + 1)
+
+    def observe(self, state: EnvState) -> dict:
+        return state.hist
+
+    def step(self, bank: Bank, state: EnvState, action, clip_probs):
+        """One 50 Hz step. action (N,) in the robot's own joint order.
+
+        Returns (state, reward, done, truncated, info); an ended episode is reset in
+        place (its final observation is in info['final_hist'] for bootstrapping).
+        """
+        r = self.robot
+        key, k_push, k_reset = jax.random.split(state.key, 3)
+        action = jnp.clip(action, -100.0, 100.0)
+        ctrl = jnp.asarray(r.default_joint_pos, jnp.float32) + jnp.asarray(r.action_scale, jnp.float32) * action
+        # Push: a random horizontal velocity kick when the timer runs out.
+        push = state.push_timer <= 0
+        kick = jax.random.uniform(k_push, (2,), minval=-self.cfg.push_vel, maxval=self.cfg.push_vel)
+        qvel = state.data.qvel.at[0:2].add(jnp.where(push & self.cfg.randomize, kick, 0.0))
+        data = self._physics(state.replace(data=state.data.replace(qvel=qvel)), ctrl)
+        frame = self._next_frame(bank, state.clip, state.frame)
+        ref = self._ref(bank, state.clip, frame)
+        bodies = self._bodies(data)
+        a = r.anchor_index
+        joint_abs = data.qpos[jnp.asarray(r.qpos_adr)]
+        terms = rewards.compute(self.cfg.rewards, ref=ref, robot_bodies=bodies, anchor_index=a,
+                                joint_pos=joint_abs, ref_joint_pos=ref["joint_pos"], action=action,
+                                last_action=state.last_action, joint_pos_abs=joint_abs,
+                                limits=jnp.asarray(r.joint_limits, jnp.float32))
+        reward = rewards.total(self.cfg.rewards, terms)
+        failed = self.failure(ref, bodies)
+        nonfinite = ~jnp.all(jnp.isfinite(data.qpos)) | ~jnp.all(jnp.isfinite(data.qvel))
+        t = state.t + 1
+        clip_end = frame >= bank.length[state.clip] - 1
+        timeout = (t >= self.max_episode_steps) | clip_end
+        terminated = failed | nonfinite
+        done = terminated | timeout
+        truncated = timeout & ~terminated
+        reward = jnp.where(nonfinite, 0.0, reward)
+        next_ref = self._ref(bank, state.clip, self._next_frame(bank, state.clip, frame))
+        now = self._obs_now(data, next_ref, action)
+        hist = {k: jnp.concatenate([state.hist[k][1:], now[k][None]], 0) for k in now}
+        stepped = state.replace(data=data, frame=frame, t=t, last_action=action, hist=hist, key=key,
+                                push_timer=jnp.where(push, self._push_time(k_push), state.push_timer - 1))
+        fresh = self.reset(bank, k_reset, clip_probs)
+        new_state = jax.tree.map(lambda f, s: jnp.where(done, f, s), fresh, stepped)
+        info = {"terms": terms, "final_hist": hist, "clip": state.clip, "failed": terminated,
+                "episode_length": t}
+        return new_state, reward, done, truncated, info
+
+    def failure(self, ref, bodies):
+        """The paper's termination criteria, defined once in study.metrics (strict '>')."""
+        root = 0  # BODY_KEYS[0] is the pelvis / floating base
+        return metrics.failure(ref["body_pos"][root], bodies["body_pos"][root], ref["body_quat"][root],
+                               bodies["body_quat"][root], ref["body_pos"][:, 2], bodies["body_pos"][:, 2])
+
+
+def make_env(robot: Robot, cfg: EnvConfig | None = None) -> Env:
+    cfg = cfg or EnvConfig()
+    return Env(robot=robot, cfg=cfg, model=mjx.put_model(robot.mj_model))

@@ -1,0 +1,847 @@
+"""Reference motions: the per-robot ``Motion`` at the 50 Hz control rate, the corpus, the CLI.
+
+A ``Motion`` holds the root pose, joint positions and velocities (policy order,
+motor coordinates for closed chains) and the world poses and velocities of the
+robot's tracked bodies from forward kinematics. ``from_qpos`` builds one from any
+MuJoCo qpos sequence: it validates, clips joint-limit violations (and reports them
+on ``Motion.clipped``), resamples to 50 Hz (linear for positions and joint angles,
+slerp for quaternions), solves the closed chains of robots that have them, runs
+``mj_kinematics`` per frame, and takes finite differences for all velocities.
+
+File formats live in ``study.motion_io``; the synthetic generator in ``study.synthetic``.
+
+Corpus (``corpus``): G1 and H1 use the real clips under ``<motions>/train``,
+``heldout/static`` or ``heldout/lafan``. Every other robot uses retargeted clips from
+``results/cache/retarget/<robot>/*.npz`` (train) or
+``results/cache/retarget/<robot>/heldout/<static|lafan>/*.npz`` (written with ``save``),
+and falls back to the synthetic corpus (seed 0 for train, 1 static, 2 lafan). A
+retargeted training clip whose source lies under ``heldout/`` is refused.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import json
+import logging
+import math
+import os
+import struct
+import sys
+import zlib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from study import motion_io, paths
+from study.motion_io import MotionFormatError, WrongRobotError
+
+FPS = 50.0  # control rate (study.robots.DT_CONTROL = 0.02 s)
+SPLITS = {"train": ("train",), "static": ("heldout", "static"), "lafan": ("heldout", "lafan")}
+SYNTH_SEED = {"train": 0, "static": 1, "lafan": 2}
+REAL_CLIP_ROBOTS = ("g1", "h1")  # robots the shared corpus has clips for
+LIMIT_TOL = 1e-6  # rad; excess below this is float rounding: clipped, not reported
+FORMAT = motion_io.STUDY_FORMAT
+
+log = logging.getLogger("study.motion")
+if not log.handlers and not logging.getLogger().handlers:
+    _h = logging.StreamHandler(sys.stderr)
+    _h.setFormatter(logging.Formatter("[motion] %(message)s"))
+    log.addHandler(_h)
+    log.setLevel(logging.INFO)
+
+
+# ----------------------------------------------------------------------------- types
+
+
+@dataclass(frozen=True)
+class JointClip:
+    """One joint that left its range: frames affected (source frames) and the worst excess."""
+
+    joint: str
+    frames: int
+    max_excess: float  # rad (m for slide joints)
+
+
+@dataclass(frozen=True)
+class LimitReport:
+    """Joint-limit violations found (and clipped) while building a Motion."""
+
+    joints: tuple[JointClip, ...] = ()
+    frames: int = 0  # frames with at least one violation
+    total_frames: int = 0  # frames checked (at the rate they were checked)
+
+    def __bool__(self) -> bool:
+        return bool(self.joints)
+
+    def summary(self) -> str:
+        if not self.joints:
+            return "none"
+        worst = max(self.joints, key=lambda c: c.max_excess)
+        per = ", ".join(f"{c.joint} ({c.frames} fr, {c.max_excess:.3f})" for c in self.joints)
+        return (f"{len(self.joints)} joint(s) in {self.frames}/{self.total_frames} frames, worst {worst.joint} "
+                f"by {worst.max_excess:.3f} rad: {per}")
+
+    def merged(self, other: "LimitReport") -> "LimitReport":
+        if not other:
+            return self
+        if not self:
+            return other
+        by = {c.joint: c for c in self.joints}
+        for c in other.joints:
+            o = by.get(c.joint)
+            by[c.joint] = c if o is None else JointClip(c.joint, o.frames + c.frames, max(o.max_excess, c.max_excess))
+        return LimitReport(tuple(by.values()), self.frames + other.frames, self.total_frames)
+
+    def to_json(self) -> str:
+        return json.dumps({"joints": [[c.joint, c.frames, c.max_excess] for c in self.joints],
+                           "frames": self.frames, "total_frames": self.total_frames})
+
+    @classmethod
+    def from_json(cls, s: str) -> "LimitReport":
+        d = json.loads(s)
+        return cls(tuple(JointClip(j, int(n), float(e)) for j, n, e in d["joints"]), int(d["frames"]),
+                   int(d["total_frames"]))
+
+
+@dataclass(frozen=True, eq=False)
+class Motion:
+    """A reference motion for one robot at the control rate (numpy arrays, F frames).
+
+    Fields as in docs/CONTRACTS.md, plus ``qpos`` (the full MuJoCo qpos per frame, passive
+    closed-chain joints included; the environment resets from it) and ``clipped`` (the
+    joint-limit violations that were clipped).
+    """
+
+    robot: str
+    name: str
+    source: str
+    fps: float
+    root_pos: np.ndarray  # (F, 3)
+    root_quat: np.ndarray  # (F, 4) wxyz
+    joint_pos: np.ndarray  # (F, N) robot.joint_names order
+    joint_vel: np.ndarray  # (F, N)
+    body_pos: np.ndarray  # (F, B, 3) robot.tracked_bodies
+    body_quat: np.ndarray  # (F, B, 4) wxyz
+    body_lin_vel: np.ndarray  # (F, B, 3) world frame
+    body_ang_vel: np.ndarray  # (F, B, 3) world frame
+    qpos: np.ndarray | None = None  # (F, nq)
+    clipped: LimitReport = field(default_factory=LimitReport)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.joint_pos.shape[0])
+
+    @property
+    def duration(self) -> float:
+        """Seconds from the first to the last frame."""
+        return (self.num_frames - 1) / self.fps
+
+    def frames(self, start: int, stop: int, name: str | None = None) -> "Motion":
+        """Frames [start, stop) as a new Motion (velocities kept as computed on the whole clip)."""
+        if not 0 <= start < stop <= self.num_frames:
+            raise ValueError(f"motion {self.name!r}: frames [{start}, {stop}) outside 0..{self.num_frames}")
+        s = slice(start, stop)
+        return replace(self, name=name or self.name, root_pos=self.root_pos[s], root_quat=self.root_quat[s],
+                       joint_pos=self.joint_pos[s], joint_vel=self.joint_vel[s], body_pos=self.body_pos[s],
+                       body_quat=self.body_quat[s], body_lin_vel=self.body_lin_vel[s],
+                       body_ang_vel=self.body_ang_vel[s], qpos=None if self.qpos is None else self.qpos[s])
+
+
+ARRAY_FIELDS = ("root_pos", "root_quat", "joint_pos", "joint_vel", "body_pos", "body_quat", "body_lin_vel",
+                "body_ang_vel")
+_VEL_FIELDS = ("joint_vel", "body_lin_vel", "body_ang_vel")
+
+
+@dataclass(frozen=True, eq=False)
+class MotionBank:
+    """Clips of one robot stacked and padded to the longest: (C, Fmax, ...) float32 numpy arrays.
+
+    Past its length a clip repeats its last pose with zero velocities. ``weights`` (C,) is
+    the per-clip sampling weight (data-fraction masks set some to 0).
+    """
+
+    robot: str
+    names: tuple[str, ...]
+    sources: tuple[str, ...]
+    fps: float
+    lengths: np.ndarray  # (C,) int32
+    weights: np.ndarray  # (C,) float32
+    root_pos: np.ndarray
+    root_quat: np.ndarray
+    joint_pos: np.ndarray
+    joint_vel: np.ndarray
+    body_pos: np.ndarray
+    body_quat: np.ndarray
+    body_lin_vel: np.ndarray
+    body_ang_vel: np.ndarray
+    qpos: np.ndarray | None = None  # (C, Fmax, nq) when every clip has one
+
+    @property
+    def num_clips(self) -> int:
+        return len(self.names)
+
+    @property
+    def max_frames(self) -> int:
+        return int(self.joint_pos.shape[1])
+
+    @property
+    def valid(self) -> np.ndarray:
+        """(C, Fmax) bool: frame f of clip c is real (not padding)."""
+        return np.arange(self.max_frames)[None, :] < self.lengths[:, None]
+
+    def arrays(self) -> dict:
+        """The array fields by name (ready for jnp.asarray)."""
+        out = {k: getattr(self, k) for k in ARRAY_FIELDS + ("lengths", "weights")}
+        if self.qpos is not None:
+            out["qpos"] = self.qpos
+        return out
+
+    def with_weights(self, weights) -> "MotionBank":
+        return replace(self, weights=_weights(weights, self.num_clips))
+
+
+# ----------------------------------------------------------------------------- quaternions (numpy, wxyz)
+
+
+def qmul(a, b):
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
+
+
+def qconj(q):
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def qlog(q):
+    """Rotation vector (axis * angle) of unit quaternions, shortest rotation."""
+    q = np.where(q[..., :1] < 0, -q, q)
+    v = q[..., 1:]
+    s = np.linalg.norm(v, axis=-1, keepdims=True)
+    ang = 2.0 * np.arctan2(s, q[..., :1])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        k = np.where(s > 1e-12, ang / np.maximum(s, 1e-300), 2.0)
+    return v * k
+
+
+def qexp(r):
+    """Unit quaternion of a rotation vector."""
+    ang = np.linalg.norm(r, axis=-1, keepdims=True)
+    half = 0.5 * ang
+    with np.errstate(invalid="ignore", divide="ignore"):
+        k = np.where(ang > 1e-12, np.sin(half) / np.maximum(ang, 1e-300), 0.5)
+    return np.concatenate([np.cos(half), r * k], -1)
+
+
+def continuous(q):
+    """Flip signs along axis 0 so consecutive quaternions lie in the same hemisphere."""
+    q = np.array(q, np.float64)
+    if len(q) < 2:
+        return q
+    dots = np.sum(q[1:] * q[:-1], -1)
+    flips = np.concatenate([np.ones((1,) + dots.shape[1:]), np.cumprod(np.where(dots < 0, -1.0, 1.0), 0)], 0)
+    return q * flips[..., None]
+
+
+def slerp(q0, q1, t):
+    """Spherical interpolation between unit quaternions (shortest arc), t in [0, 1] broadcast."""
+    t = np.asarray(t, np.float64)[..., None]
+    d = np.sum(q0 * q1, -1, keepdims=True)
+    q1 = np.where(d < 0, -q1, q1)
+    d = np.clip(np.abs(d), 0.0, 1.0)
+    theta = np.arccos(d)
+    s = np.sin(theta)
+    small = s < 1e-8
+    s_safe = np.where(small, 1.0, s)
+    w0 = np.where(small, 1.0 - t, np.sin((1.0 - t) * theta) / s_safe)
+    w1 = np.where(small, t, np.sin(t * theta) / s_safe)
+    out = w0 * q0 + w1 * q1
+    return out / np.linalg.norm(out, axis=-1, keepdims=True)
+
+
+# ----------------------------------------------------------------------------- building motions
+
+
+def _robot(robot):
+    if isinstance(robot, str):
+        from study import robots
+
+        return robots.load(robot)
+    return robot
+
+
+def _quat_adrs(model) -> list[int]:
+    out = []
+    for j in range(model.njnt):
+        t = int(model.jnt_type[j])
+        if t == int(mujoco.mjtJoint.mjJNT_FREE):
+            out.append(int(model.jnt_qposadr[j]) + 3)
+        elif t == int(mujoco.mjtJoint.mjJNT_BALL):
+            out.append(int(model.jnt_qposadr[j]))
+    return out
+
+
+def _scalar_joints(model) -> list[int]:
+    return [j for j in range(model.njnt)
+            if int(model.jnt_type[j]) in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))]
+
+
+def resample(model, qpos: np.ndarray, fps: float, target: float = FPS) -> np.ndarray:
+    """Resample a qpos sequence from ``fps`` to ``target`` Hz over the same time span.
+
+    Output frame k is at time k / target for k = 0 .. floor(duration * target): joint
+    angles and positions are interpolated linearly, quaternions (free and ball joints) by
+    slerp after making the sequence sign-continuous.
+    """
+    qpos = np.asarray(qpos, np.float64)
+    F = qpos.shape[0]
+    if F == 1 or abs(fps - target) < 1e-9:
+        return qpos.copy()
+    n = int(math.floor((F - 1) / fps * target + 1e-9)) + 1
+    s = np.arange(n) * (fps / target)
+    i0 = np.minimum(np.floor(s).astype(np.int64), F - 2)
+    a = np.clip(s - i0, 0.0, 1.0)
+    out = (1.0 - a)[:, None] * qpos[i0] + a[:, None] * qpos[i0 + 1]
+    for adr in _quat_adrs(model):
+        q = continuous(qpos[:, adr:adr + 4])
+        out[:, adr:adr + 4] = slerp(q[i0], q[i0 + 1], a)
+    return out
+
+
+def clip_limits(robot, qpos: np.ndarray) -> tuple[np.ndarray, LimitReport]:
+    """Clip every limited hinge/slide joint into its range; report what was outside."""
+    model = robot.mj_model
+    canon = dict(zip(robot.mjcf_joint_names, robot.joint_names))
+    qpos = np.array(qpos, np.float64)
+    entries, any_bad = [], np.zeros(qpos.shape[0], bool)
+    for j in _scalar_joints(model):
+        if not model.jnt_limited[j]:
+            continue
+        lo, hi = model.jnt_range[j]
+        adr = model.jnt_qposadr[j]
+        col = qpos[:, adr]
+        excess = np.maximum(lo - col, col - hi)
+        bad = excess > LIMIT_TOL
+        if bad.any():
+            name = model.joint(j).name
+            entries.append(JointClip(canon.get(name, name), int(bad.sum()), float(excess.max())))
+            any_bad |= bad
+        qpos[:, adr] = np.clip(col, lo, hi)
+    return qpos, LimitReport(tuple(entries), int(any_bad.sum()), int(qpos.shape[0]))
+
+
+def _fd(x: np.ndarray, dt: float) -> np.ndarray:
+    if x.shape[0] < 2:
+        return np.zeros_like(x)
+    return np.gradient(x, dt, axis=0)
+
+
+def angular_velocity(q: np.ndarray, dt: float) -> np.ndarray:
+    """World-frame angular velocity (F, ..., 3) of a unit-quaternion sequence (F, ..., 4).
+
+    Central differences of orientation, w_k = log(q_{k+1} q_{k-1}^*) / (2 dt), one-sided at the ends.
+    """
+    F = q.shape[0]
+    out = np.zeros(q.shape[:-1] + (3,))
+    if F < 2:
+        return out
+    out[1:-1] = qlog(qmul(q[2:], qconj(q[:-2]))) / (2 * dt)
+    out[0] = qlog(qmul(q[1], qconj(q[0]))) / dt
+    out[-1] = qlog(qmul(q[-1], qconj(q[-2]))) / dt
+    return out
+
+
+def forward_kinematics(robot, qpos: np.ndarray, body_ids=None) -> tuple[np.ndarray, np.ndarray]:
+    """World positions (F, B, 3) and quaternions (F, B, 4) of bodies (default: tracked) per frame."""
+    model = robot.mj_model
+    ids = np.asarray(robot.tracked_body_ids if body_ids is None else body_ids)
+    d = mujoco.MjData(model)
+    F = qpos.shape[0]
+    pos = np.empty((F, len(ids), 3))
+    quat = np.empty((F, len(ids), 4))
+    for f in range(F):
+        d.qpos[:] = qpos[f]
+        mujoco.mj_kinematics(model, d)
+        pos[f] = d.xpos[ids]
+        quat[f] = d.xquat[ids]
+    return pos, quat
+
+
+def _check_qpos(model, qpos, fps, label) -> tuple[np.ndarray, float]:
+    try:
+        qpos = np.asarray(qpos, np.float64)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{label}: qpos is not numeric ({e})") from None
+    if qpos.ndim != 2 or qpos.shape[1] != model.nq or qpos.shape[0] < 1:
+        raise ValueError(f"{label}: qpos has shape {qpos.shape}, expected (frames >= 1, nq={model.nq})")
+    bad = ~np.isfinite(qpos)
+    if bad.any():
+        f, c = np.argwhere(bad)[0]
+        raise ValueError(f"{label}: {int(bad.sum())} NaN/inf value(s) in qpos (first at frame {f}, column {c})")
+    try:
+        fps = float(fps)
+    except (TypeError, ValueError):
+        raise ValueError(f"{label}: fps {fps!r} is not a number") from None
+    if not (math.isfinite(fps) and fps > 0):
+        raise ValueError(f"{label}: fps {fps} must be positive")
+    qpos = qpos.copy()
+    for adr in _quat_adrs(model):
+        try:
+            qpos[:, adr:adr + 4] = motion_io.unit_quat(label, qpos[:, adr:adr + 4], f"quaternion at qpos[{adr}:{adr + 4}]")
+        except MotionFormatError as e:
+            raise ValueError(str(e)) from None
+    return qpos, fps
+
+
+def from_qpos(robot, qpos, fps, name: str, source: str) -> Motion:
+    """Build a Motion from a MuJoCo qpos sequence (F, nq) at ``fps``.
+
+    Steps: validate (shape, finite, unit quaternions; small norm errors are normalized),
+    clip joint-limit violations (reported on ``Motion.clipped``, counted in source
+    frames), resample to 50 Hz, solve closed chains (robots with equality constraints:
+    motor and linkage joints follow the serial joints), forward kinematics per frame,
+    finite-difference velocities at 50 Hz.
+    """
+    robot = _robot(robot)
+    model = robot.mj_model
+    label = f"{source} ({name})" if source else name
+    qpos, fps = _check_qpos(model, qpos, fps, label)
+    qpos, report = clip_limits(robot, qpos)
+    q = resample(model, qpos, fps, FPS)
+    if model.neq:
+        from study import synthetic
+
+        q = synthetic.solve_closed_chains(robot, q)
+        q, extra = clip_limits(robot, q)
+        report = report.merged(extra)
+    dt = 1.0 / FPS
+    pos, quat = forward_kinematics(robot, q)
+    quat_c = continuous(quat)
+    joint_pos = q[:, robot.qpos_adr]
+    return Motion(
+        robot=robot.name, name=name, source=source, fps=FPS, root_pos=q[:, :3].copy(), root_quat=q[:, 3:7].copy(),
+        joint_pos=joint_pos, joint_vel=_fd(joint_pos, dt), body_pos=pos, body_quat=quat,
+        body_lin_vel=_fd(pos, dt), body_ang_vel=angular_velocity(quat_c, dt), qpos=q, clipped=report)
+
+
+# ----------------------------------------------------------------------------- windows, stacking
+
+
+def windows(motion: Motion, length_s: float, stride_s: float | None = None) -> list[Motion]:
+    """Cut a clip into windows of ``length_s`` seconds, every ``stride_s`` (default: back to back).
+
+    Windows start at frames 0, s, 2s, ... while they fit; if frames remain after the last
+    one, a final window ends at the last frame (so every frame is covered). A clip no
+    longer than one window is returned whole. Names are ``<clip>[start:stop]``.
+    """
+    if not (length_s > 0 and math.isfinite(length_s)):
+        raise ValueError(f"windows: length_s {length_s} must be positive")
+    n = max(1, int(round(length_s * motion.fps)))
+    s = n if stride_s is None else int(round(stride_s * motion.fps))
+    if s < 1:
+        raise ValueError(f"windows: stride_s {stride_s} is below one frame at {motion.fps} fps")
+    F = motion.num_frames
+    if F <= n:
+        return [motion.frames(0, F, f"{motion.name}[0:{F}]")]
+    starts = list(range(0, F - n + 1, s))
+    if starts[-1] + n < F:
+        starts.append(F - n)
+    return [motion.frames(a, a + n, f"{motion.name}[{a}:{a + n}]") for a in starts]
+
+
+def _weights(weights, n: int) -> np.ndarray:
+    if weights is None:
+        return np.ones(n, np.float32)
+    w = np.asarray(weights, np.float32).reshape(-1)
+    if w.shape != (n,):
+        raise ValueError(f"weights: {w.shape[0]} values for {n} clips")
+    if not np.all(np.isfinite(w)) or (w < 0).any():
+        raise ValueError("weights must be finite and >= 0")
+    return w
+
+
+def stack(motions, weights=None) -> MotionBank:
+    """Stack clips of one robot into a padded MotionBank (poses edge-padded, velocities zero-padded)."""
+    motions = list(motions)
+    if not motions:
+        raise ValueError("stack: no motions")
+    robot, fps = motions[0].robot, motions[0].fps
+    for m in motions:
+        if m.robot != robot:
+            raise ValueError(f"stack: motion {m.name!r} is for {m.robot!r}, the first is for {robot!r}")
+        if abs(m.fps - fps) > 1e-9:
+            raise ValueError(f"stack: motion {m.name!r} is at {m.fps} fps, the first at {fps}")
+        for k in ARRAY_FIELDS:
+            if getattr(m, k).shape[1:] != getattr(motions[0], k).shape[1:]:
+                raise ValueError(f"stack: motion {m.name!r} field {k} has shape {getattr(m, k).shape}, "
+                                 f"the first {getattr(motions[0], k).shape}")
+    lengths = np.array([m.num_frames for m in motions], np.int32)
+    fmax = int(lengths.max())
+
+    def pad(x, zero):
+        x = np.asarray(x, np.float32)
+        extra = fmax - x.shape[0]
+        if extra == 0:
+            return x
+        tail = np.zeros((extra,) + x.shape[1:], np.float32) if zero else np.repeat(x[-1:], extra, 0)
+        return np.concatenate([x, tail], 0)
+
+    arrays = {k: np.stack([pad(getattr(m, k), k in _VEL_FIELDS) for m in motions]) for k in ARRAY_FIELDS}
+    qpos = None
+    if all(m.qpos is not None for m in motions):
+        qpos = np.stack([pad(m.qpos, False) for m in motions])
+    return MotionBank(robot=robot, names=tuple(m.name for m in motions), sources=tuple(m.source for m in motions),
+                      fps=fps, lengths=lengths, weights=_weights(weights, len(motions)), qpos=qpos, **arrays)
+
+
+# ----------------------------------------------------------------------------- files
+
+
+def save(motion: Motion, path) -> Path:
+    """Write a Motion in the harness's NPZ layout (atomic: temp file, then rename)."""
+    path = Path(path)
+    if path.suffix != ".npz":
+        path = path.with_name(path.name + ".npz")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    robot = _robot(motion.robot)
+    data = {
+        "format": np.array(FORMAT), "robot": np.array(motion.robot), "name": np.array(motion.name),
+        "source": np.array(motion.source), "fps": np.array(float(motion.fps)),
+        "joint_names": np.array(robot.joint_names), "body_names": np.array(robot.tracked_bodies),
+        "clipped": np.array(motion.clipped.to_json()),
+    }
+    for k in ARRAY_FIELDS:
+        data[k] = np.asarray(getattr(motion, k), np.float64 if k in ("root_pos", "root_quat", "joint_pos")
+                             else np.float32)
+    qpos = motion.qpos
+    if qpos is None:
+        qpos = np.tile(robot.default_qpos, (motion.num_frames, 1))
+        qpos[:, :3], qpos[:, 3:7], qpos[:, robot.qpos_adr] = motion.root_pos, motion.root_quat, motion.joint_pos
+    data["qpos"] = np.asarray(qpos, np.float64)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, **data)
+    os.replace(tmp, path)
+    return path
+
+
+def is_study_npz(path) -> bool:
+    path = Path(path)
+    if path.suffix.lower() != ".npz" or not path.is_file():
+        return False
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return "format" in z.files
+    except Exception:
+        return False
+
+
+def load_npz(path, robot=None) -> Motion:
+    """Read a Motion written by ``save``; with ``robot``, check it matches that robot's config."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            d = {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise MotionFormatError(f"{path}: no such file") from None
+    except Exception as e:
+        raise MotionFormatError(f"{path}: not a readable NPZ ({e})") from None
+    if str(d.get("format", "")) != FORMAT:
+        raise MotionFormatError(f"{path}: not a study motion NPZ (format key {d.get('format')!r}, expected {FORMAT!r})")
+    need = set(ARRAY_FIELDS) | {"robot", "name", "source", "fps", "joint_names", "body_names", "qpos"}
+    if need - set(d):
+        raise MotionFormatError(f"{path}: study motion NPZ lacks key(s) {sorted(need - set(d))}")
+    arrs = {k: np.asarray(d[k], np.float64) for k in ARRAY_FIELDS + ("qpos",)}
+    F = arrs["joint_pos"].shape[0]
+    for k, v in arrs.items():
+        if v.shape[0] != F:
+            raise MotionFormatError(f"{path}: {k} has {v.shape[0]} frames, joint_pos {F}")
+        if not np.all(np.isfinite(v)):
+            raise MotionFormatError(f"{path}: NaN/inf in {k}")
+    name = str(d["robot"])
+    if robot is not None:
+        robot = _robot(robot)
+        if name != robot.name:
+            raise WrongRobotError(f"{path}: motion is for robot {name!r}, not {robot.name!r}")
+        jn, bn = tuple(map(str, d["joint_names"])), tuple(map(str, d["body_names"]))
+        if jn != robot.joint_names or bn != robot.tracked_bodies or arrs["qpos"].shape[1] != robot.mj_model.nq:
+            raise MotionFormatError(f"{path}: saved for another version of robot {name!r} (joints, tracked bodies or "
+                                    "nq differ from robots/" f"{name}.toml); rebuild it")
+    clipped = LimitReport.from_json(str(d["clipped"])) if "clipped" in d else LimitReport()
+    return Motion(robot=name, name=str(d["name"]), source=str(d["source"]), fps=float(d["fps"]),
+                  clipped=clipped, **arrs)
+
+
+def load_all(path, robot, quat_order: str | None = None, fps: float | None = None) -> list[Motion]:
+    """Every clip of a motion file as Motions for ``robot`` (format by extension and content)."""
+    robot = _robot(robot)
+    if is_study_npz(path):
+        return [load_npz(path, robot)]
+    return [from_qpos(robot, q, raw.fps, raw.name, str(path))
+            for raw, q in motion_io.read(path, robot, quat_order, fps)]
+
+
+def load(path, robot, clip: str | None = None, quat_order: str | None = None, fps: float | None = None) -> Motion:
+    """One Motion from a file; ``clip`` picks one clip of a multi-clip pickle."""
+    robot = _robot(robot)
+    if is_study_npz(path):
+        return load_npz(path, robot)
+    items = motion_io.read(path, robot, quat_order, fps)
+    if clip is not None:
+        items = [(r, q) for r, q in items if r.name == clip]
+        if not items:
+            names = [r.name for r in motion_io.parse(path, quat_order, fps)]
+            raise MotionFormatError(f"{path}: no clip {clip!r}; clips: {names}")
+    elif len(items) > 1:
+        raise MotionFormatError(f"{path}: holds {len(items)} clips {[r.name for r, _ in items]}; pass clip=NAME "
+                                "(or use load_all)")
+    raw, q = items[0]
+    return from_qpos(robot, q, raw.fps, raw.name, str(path))
+
+
+def motion_files(folder) -> tuple[list[Path], list[Path]]:
+    """(motion files, other files) under a folder, recursively, sorted."""
+    mine, other = [], []
+    for p in sorted(Path(folder).rglob("*")):
+        if p.is_file():
+            (mine if p.suffix.lower() in motion_io.MOTION_EXTS else other).append(p)
+    return mine, other
+
+
+def cache_dir(robot_name: str, split: str = "train") -> Path:
+    """Where retargeted clips of a robot are cached for a split."""
+    base = paths.RESULTS_DIR / "cache" / "retarget" / robot_name
+    return base if split == "train" else base / "heldout" / split
+
+
+def corpus(robot, split: str = "train", motions_dir=None) -> list[Motion]:
+    """The motions of ``robot`` for a split: real clips, else retargeted cache, else synthetic."""
+    if split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}; valid: {', '.join(SPLITS)}")
+    robot = _robot(robot)
+    root = paths.motions_dir(motions_dir)
+    if robot.name in REAL_CLIP_ROBOTS and root is not None:
+        folder = root.joinpath(*SPLITS[split])
+        files, _ = motion_files(folder) if folder.is_dir() else ([], [])
+        out, other = [], {}
+        for p in files:
+            try:
+                out.extend(load_all(p, robot))
+            except WrongRobotError:
+                raw = motion_io.parse(p)
+                key = motion_io.robot_of(raw[0]) or "unknown"
+                other[key] = other.get(key, 0) + 1
+        skipped = ", ".join(f"{n} for {k}" for k, n in sorted(other.items())) or "none"
+        if out:
+            log.info("corpus %s/%s: %d real clips from %s (files for other robots skipped: %s)",
+                     robot.name, split, len(out), folder, skipped)
+            return out
+        log.info("corpus %s/%s: no real clips for %s in %s (files for other robots: %s)",
+                 robot.name, split, robot.name, folder, skipped)
+    cache = cache_dir(robot.name, split)
+    files = sorted(cache.glob("*.npz")) if cache.is_dir() else []
+    if files:
+        out = [load_npz(p, robot) for p in files]
+        if split == "train":
+            leaked = [m.source for m in out if "/heldout/" in m.source.replace(os.sep, "/")]
+            if leaked:
+                raise ValueError(f"{cache}: retargeted training clip(s) come from held-out sources: {leaked[:3]}")
+        log.info("corpus %s/%s: %d retargeted clips from %s", robot.name, split, len(out), cache)
+        return out
+    from study import synthetic
+
+    out = synthetic.synthetic_corpus(robot, seed=SYNTH_SEED[split])
+    why = "no motion corpus (../shared/motions)" if root is None else "no real or retargeted clips"
+    log.info("corpus %s/%s: %d synthetic clips (seed %d; %s, no %s)", robot.name, split, len(out),
+             SYNTH_SEED[split], why, cache)
+    return out
+
+
+# ----------------------------------------------------------------------------- preview
+
+
+def _png(path: Path, img: np.ndarray) -> None:
+    h, w, _ = img.shape
+    raw = b"".join(b"\x00" + img[y].tobytes() for y in range(h))
+
+    def chunk(tag, data):
+        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+                     + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
+
+
+class RenderError(RuntimeError):
+    """No offscreen OpenGL context could be created."""
+
+
+def filmstrip(robot, motion: Motion, frames: int = 6, width: int = 320, height: int = 400) -> np.ndarray:
+    """Render ``frames`` evenly spaced frames side by side (H, frames * W, 3) uint8, offscreen."""
+    robot = _robot(robot)
+    model = robot.mj_model
+    gl = os.environ.get("MUJOCO_GL", "")
+    if gl == "egl":
+        os.environ.setdefault("EGL_PLATFORM", "surfaceless")
+    try:
+        renderer = mujoco.Renderer(model, height, width)
+    except Exception as e:  # the GL backend is fixed when mujoco is imported
+        raise RenderError(f"could not create an offscreen OpenGL context (MUJOCO_GL={gl or 'unset'}): "
+                          f"{type(e).__name__}: {e}. Set MUJOCO_GL=egl (GPU or Mesa EGL) or MUJOCO_GL=osmesa "
+                          "before starting") from None
+    try:
+        d = mujoco.MjData(model)
+        cam = mujoco.MjvCamera()
+        cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+        cam.distance = 1.6 * robot.height + 0.5
+        cam.azimuth, cam.elevation = 135.0, -12.0
+        idx = np.unique(np.linspace(0, motion.num_frames - 1, frames).round().astype(int))
+        tiles = []
+        for f in idx:
+            if motion.qpos is not None:
+                d.qpos[:] = motion.qpos[f]
+            else:
+                d.qpos[:] = robot.default_qpos
+                d.qpos[:3], d.qpos[3:7], d.qpos[robot.qpos_adr] = motion.root_pos[f], motion.root_quat[f], \
+                    motion.joint_pos[f]
+            mujoco.mj_forward(model, d)
+            cam.lookat[:] = [motion.root_pos[f, 0], motion.root_pos[f, 1], 0.55 * robot.height]
+            renderer.update_scene(d, cam)
+            tiles.append(renderer.render().copy())
+            tiles.append(np.full((height, 3, 3), 255, np.uint8))
+        return np.concatenate(tiles[:-1], 1)
+    finally:
+        renderer.close()
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def _check_file(p: Path, args) -> tuple[bool, str]:
+    from study import robots
+
+    try:
+        if is_study_npz(p):
+            name = str(np.load(p, allow_pickle=False)["robot"])
+            raws = None
+        else:
+            raws = motion_io.parse(p, args.quat_order, args.fps)
+            name = args.robot or motion_io.robot_of(raws[0])
+        name = args.robot or name
+        if not name:
+            return False, "the file does not say which robot it is for; pass --robot"
+        if name not in robots.names():
+            if raws is None:
+                return False, f"robot {name!r} is not configured (no robots/{name}.toml)"
+            r = raws[0]
+            return True, (f"{name:5s} {r.format:12s} {sum(x.frames for x in raws)} frames @ {r.fps:.2f} fps "
+                          f"({(r.frames - 1) / r.fps:.2f} s); format only: robot {name!r} is not configured "
+                          f"(no robots/{name}.toml), joints and limits not checked")
+        robot = robots.load(name)
+        motions = load_all(p, robot, args.quat_order, args.fps)
+        raws = raws or [None]
+        parts = []
+        for m, r in zip(motions, raws * len(motions) if len(raws) == 1 else raws):
+            src = (f"{r.frames} frames @ {r.fps:.2f} fps ({(r.frames - 1) / r.fps:.2f} s) -> "
+                   if r is not None else "")
+            fmt = r.format if r is not None else "study_npz"
+            parts.append(f"{name:5s} {fmt:12s} {src}{m.num_frames} @ 50 Hz; clipped: {m.clipped.summary()}")
+        return True, " | ".join(parts)
+    except (MotionFormatError, ValueError, OSError) as e:
+        msg = str(e)
+        return False, msg.split(f"{p}: ", 1)[-1] if msg.startswith(str(p)) else msg
+
+
+def _cli_check(args) -> int:
+    files, others = [], 0
+    missing = []
+    for a in args.paths:
+        p = Path(a)
+        if p.is_dir():
+            mine, other = motion_files(p)
+            files += mine
+            others += len(other)
+        elif p.exists():
+            files.append(p)
+        else:
+            missing.append(p)
+    ok = failed = 0
+    for p in missing:
+        print(f"FAILED  {p}: no such file or folder")
+        failed += 1
+    for p in files:
+        good, msg = _check_file(p, args)
+        if good:
+            ok += 1
+            print(f"ok      {p}: {msg}")
+        else:
+            failed += 1
+            print(f"FAILED  {p}: {msg}")
+    extra = f" ({others} non-motion files skipped)" if others else ""
+    print(f"{ok} ok, {failed} failed{extra}")
+    return 1 if failed else 0
+
+
+def _cli_preview(args) -> int:
+    from study import robots
+
+    try:
+        robot = robots.load(args.robot)
+        m = load(args.clip, robot, clip=args.name)
+        img = filmstrip(robot, m, args.frames, args.width, args.height)
+    except (MotionFormatError, ValueError, RenderError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    _png(Path(args.out), img)
+    print(f"{args.out}: {img.shape[1]}x{img.shape[0]} px, {args.frames} frames of {m.name} ({m.duration:.2f} s)")
+    return 0
+
+
+def _cli_synth(args) -> int:
+    from study import robots, synthetic
+
+    robot = robots.load(args.robot)
+    out = Path(args.out)
+    for m in synthetic.synthetic_corpus(robot, seed=args.seed, seconds=args.seconds):
+        p = save(m, out / f"{m.name}.npz")
+        print(f"{p}: {m.num_frames} frames ({m.duration:.2f} s), clipped: {m.clipped.summary()}")
+    return 0
+
+
+def register_cli(sub) -> None:
+    p = sub.add_parser("motions", help="reference motions: check files, preview a clip, write the synthetic corpus")
+    ms = p.add_subparsers(dest="motions_command", metavar="ACTION")
+    p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
+
+    c = ms.add_parser("check", help="validate motion files or folders (recursive): one line per file and a summary")
+    c.add_argument("paths", nargs="+", help="files or folders")
+    c.add_argument("--robot", help="check against this robot (default: the robot each file is for)")
+    c.add_argument("--quat-order", choices=("xyzw", "wxyz"), help="CSV root quaternion order (default: by source)")
+    c.add_argument("--fps", type=float, help="CSV frame rate (default: by source, SOURCES.md)")
+    c.set_defaults(func=_cli_check)
+
+    v = ms.add_parser("preview", help="render a filmstrip PNG of a clip (offscreen; MUJOCO_GL=egl or osmesa)")
+    v.add_argument("clip", help="motion file")
+    v.add_argument("--robot", required=True)
+    v.add_argument("--out", required=True, help="PNG file")
+    v.add_argument("--name", help="clip name inside a multi-clip file")
+    v.add_argument("--frames", type=int, default=6)
+    v.add_argument("--width", type=int, default=320)
+    v.add_argument("--height", type=int, default=400)
+    v.set_defaults(func=_cli_preview)
+
+    s = ms.add_parser("synth", help="write the synthetic corpus of a robot as NPZ files")
+    s.add_argument("--robot", required=True)
+    s.add_argument("--out", required=True, help="output folder")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seconds", type=float, default=6.0, help="mean clip length")
+    s.set_defaults(func=_cli_synth)
+
+    # `study motions retarget ...` belongs to study.retarget (robot-to-robot IK); it adds its own
+    # subcommands to this group when the module exists.
+    if importlib.util.find_spec("study.retarget") is not None:
+        importlib.import_module("study.retarget").register_motions_cli(ms)

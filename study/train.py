@@ -1,0 +1,399 @@
+"""make_train(cell): the pure, compiled PPO iteration (rollout plus update) for one cell.
+
+All Python-side work happens once in ``make_train``: robots, alignment, environment,
+reference bank, networks, PEFT injection and the frozen partition. It returns pure
+``init(key, masks) -> TrainState`` and ``step(state) -> (state, metrics)``. What
+changes shapes is static (robot pair, backbone, method, max rank, env count);
+seeds, scope and rank masks, clip weights (data fraction) and PPO numbers are data,
+so ``jax.vmap(step)`` trains many cells in one program (see ``make_group``).
+
+The target policy is the frozen source network, aligned: target observations go
+through Phi into the source layout, the network (with its trainable modules) acts
+in source joint space, and Phi+ brings the action back to the target's joints.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from study import align as align_mod
+from study import checkpoint, env as env_mod, nets, peft, ppo, rewards
+from study.env import JOINT_TERMS, PRIV_TERMS, PROP_TERMS, REF_TERMS, pytree_dataclass
+
+BACKBONES = ("mlp", "transformer", "sonic")
+ALIGN_MODES = ("aligned", "none")
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    """Network widths by backbone (static)."""
+
+    hidden: tuple = (512, 256, 128)
+    d_model: int = 128
+    n_layers: int = 2
+    n_heads: int = 4
+    enc_hidden: tuple = (512, 256)
+    init_std: float = 0.6
+
+    @classmethod
+    def from_dict(cls, d):
+        return _from_dict(cls, d, "net")
+
+
+def _from_dict(cls, d: dict, what: str):
+    valid = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(d) - valid
+    if unknown:
+        raise ValueError(f"{what}: unknown field(s) {sorted(unknown)}; valid: {sorted(valid)}")
+    kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
+    return cls(**kw)
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One grid point of the study. ``source == target`` and method scratch is pretraining."""
+
+    source: str = "g1"
+    target: str = "g1"
+    backbone: str = "mlp"
+    method: str = "scratch"  # scratch | full | lora | adapter | prefix
+    align: str = "aligned"  # aligned | none
+    rank: int = 16
+    max_rank: int = 64
+    alpha: float = 32.0
+    rslora: bool = False
+    adapter_dim: int = 32
+    prefix_len: int = 4
+    scope: str = "S7"
+    data_fraction: float = 1.0
+    num_envs: int = 4096
+    iterations: int = 100
+    seed: int = 0
+    gpus: int = 1
+    source_ckpt: str = ""  # checkpoint of the pretrained source policy (transfer cells)
+    motions: str = "train"  # corpus split for training
+    ppo: ppo.PPOConfig = field(default_factory=ppo.PPOConfig)
+    env: env_mod.EnvConfig = field(default_factory=env_mod.EnvConfig)
+    net: NetConfig = field(default_factory=NetConfig)
+
+    def __post_init__(self):
+        if self.backbone not in BACKBONES:
+            raise ValueError(f"cell.backbone {self.backbone!r}; valid: {', '.join(BACKBONES)}")
+        if self.align not in ALIGN_MODES:
+            raise ValueError(f"cell.align {self.align!r}; valid: {', '.join(ALIGN_MODES)}")
+        if not 0.0 < self.data_fraction <= 1.0:
+            raise ValueError(f"cell.data_fraction must be in (0, 1], got {self.data_fraction}")
+        if self.method != "scratch" and self.source == self.target and not self.source_ckpt:
+            pass  # fine-tuning on the source robot itself is allowed with a checkpoint
+        if self.method != "scratch" and not self.source_ckpt:
+            raise ValueError(f"cell.method {self.method!r} needs source_ckpt (a pretrained source policy)")
+        if self.num_envs % self.ppo.minibatches and (self.num_envs * self.ppo.num_steps) % self.ppo.minibatches:
+            raise ValueError("cell.num_envs x ppo.num_steps must be divisible by ppo.minibatches")
+
+    @property
+    def peft_spec(self) -> peft.PeftSpec:
+        scope = self.scope if self.method in peft.PEFT_METHODS else "-"
+        return peft.PeftSpec(method=self.method, rank=self.rank, max_rank=self.max_rank, alpha=self.alpha,
+                             rslora=self.rslora, adapter_dim=self.adapter_dim, prefix_len=self.prefix_len,
+                             scope=scope)
+
+    @property
+    def pair(self) -> str:
+        return f"{self.source}->{self.target}"
+
+    def static_key(self) -> tuple:
+        """Cells with equal keys share one compiled program (scope, rank, seed, data fraction are data)."""
+        d = dataclasses.asdict(self)
+        for k in ("rank", "alpha", "scope", "seed", "data_fraction", "iterations"):
+            d.pop(k)
+        d["peft_static"] = dataclasses.asdict(self.peft_spec.static())
+        return tuple(sorted((k, json.dumps(v, sort_keys=True, default=str)) for k, v in d.items()))
+
+    def to_dict(self) -> dict:
+        return json.loads(json.dumps(dataclasses.asdict(self), default=list))
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Cell":
+        d = dict(d)
+        valid = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - valid
+        if unknown:
+            raise ValueError(f"cell: unknown field(s) {sorted(unknown)}; valid: {sorted(valid)}")
+        if "ppo" in d and isinstance(d["ppo"], dict):
+            d["ppo"] = ppo.PPOConfig.from_dict(d["ppo"])
+        if "env" in d and isinstance(d["env"], dict):
+            d["env"] = env_mod.EnvConfig.from_dict(d["env"])
+        if "net" in d and isinstance(d["net"], dict):
+            d["net"] = NetConfig.from_dict(d["net"])
+        return cls(**d)
+
+
+@pytree_dataclass
+class TrainState:
+    trainable: Any  # {"net": trainable part of the network, "log_std": (T,)}
+    frozen: Any  # frozen part of the network (empty for scratch / full)
+    opt_state: Any
+    norm: Any  # observation normalizer over {"prop", "ref", "priv"}
+    env_state: Any  # batched EnvState (E, ...)
+    clip_fail: jax.Array  # (C,) EMA of the failure rate per clip (adaptive sampling)
+    clip_weight: jax.Array  # (C,) data-fraction mask (1 = clip used for training)
+    masks: Any  # PEFT scope and rank masks (data)
+    hp: Any  # PPO numbers (data)
+    lr: jax.Array  # () current learning rate (adaptive KL)
+    key: jax.Array
+    iteration: jax.Array  # () int32
+    env_steps: jax.Array  # () float32 (int32 overflows at 2^31)
+    status: jax.Array  # () int32: 0 ok, 1 non-finite loss or parameters (cell stopped)
+
+
+@dataclass(frozen=True)
+class Program:
+    """What make_train builds: pure functions plus the static facts a caller needs."""
+
+    cell: Cell
+    init: Any  # (key, masks, clip_weight) -> TrainState
+    step: Any  # TrainState -> (TrainState, metrics)
+    act: Any  # (trainable, frozen, norm, masks, hist, key|None) -> target action (deterministic if key None)
+    env: env_mod.Env
+    bank: env_mod.Bank
+    net_spec: nets.NetSpec
+    alignment: Any
+    n_clips: int
+    clip_names: tuple
+    params_count: dict
+
+
+def clip_weights(n_clips: int, fraction: float, seed: int = 0) -> np.ndarray:
+    """Deterministic data-fraction mask: keep ceil(fraction * C) clips chosen by a fixed permutation."""
+    keep = max(1, math.ceil(fraction * n_clips - 1e-9))
+    order = np.random.default_rng(seed).permutation(n_clips)
+    w = np.zeros(n_clips, np.float32)
+    w[order[:keep]] = 1.0
+    return w
+
+
+def _source_dims(n_src: int, n_bodies: int):
+    prop = 3 + 3 + 3 * n_src
+    ref = 2 * n_src + 6 + 3
+    priv = prop + ref + 3 + 6 * n_bodies + 2
+    return prop, ref, priv
+
+
+def load_motions(robot, split: str, motions_dir=None):
+    from study import motion
+
+    return motion.corpus(robot, split=split, motions_dir=motions_dir)
+
+
+def make_train(cell: Cell, motions=None, robots_override=None) -> Program:
+    """Build everything for one cell and return its pure init/step functions."""
+    from study import robots as robots_mod
+
+    src = robots_mod.load(cell.source) if robots_override is None else robots_override[0]
+    tgt = robots_mod.load(cell.target) if robots_override is None else robots_override[1]
+    al = align_mod.make(src, tgt, mode=cell.align)
+    phi = jnp.asarray(al.Phi, jnp.float32)  # (T, N)
+    phi_plus = jnp.asarray(al.Phi_plus, jnp.float32)  # (N, T)
+    act_mask = jnp.asarray((np.abs(al.Phi_plus).sum(0) > 0).astype(np.float32))  # (T,) source dims that act
+    env = env_mod.make_env(tgt, cell.env)
+    if motions is None:
+        motions = load_motions(tgt, cell.motions)
+    bank = env_mod.make_bank(tgt, motions)
+    n_clips = len(motions)
+    t_dim = src.num_joints
+    dp, dr, dc = _source_dims(t_dim, len(src.tracked_bodies))
+    nc = cell.net
+    spec = nets.NetSpec(backbone=cell.backbone, steps=env.steps, prop_dim=dp, ref_dim=dr, priv_dim=dc,
+                        action_dim=t_dim, hidden=tuple(nc.hidden), d_model=nc.d_model, n_layers=nc.n_layers,
+                        n_heads=nc.n_heads, enc_hidden=tuple(nc.enc_hidden))
+    pspec = cell.peft_spec
+    E = cell.num_envs
+    T = cell.ppo.num_steps
+    cfg_ppo = cell.ppo
+
+    source_params = None
+    if cell.method != "scratch":
+        tree, src_cfg, _, _ = checkpoint.load(cell.source_ckpt)
+        if src_cfg.get("target") != cell.source:
+            raise ValueError(f"{cell.source_ckpt}: policy was trained on {src_cfg.get('target')!r}, "
+                             f"but the cell's source is {cell.source!r}")
+        if src_cfg.get("backbone") != cell.backbone:
+            raise ValueError(f"{cell.source_ckpt}: backbone {src_cfg.get('backbone')!r} != cell {cell.backbone!r}")
+        source_params = jax.tree.map(jnp.asarray, tree)
+
+    # --------------------------------------------------------------- observation plumbing
+    def to_source(hist):
+        """Target observation terms (..., S, size) -> source-layout {"prop", "ref", "priv"}."""
+        h = {k: (v @ phi.T if k in JOINT_TERMS else v) for k, v in hist.items()}
+        prop = jnp.concatenate([h[k] for k in PROP_TERMS], -1)
+        ref = jnp.concatenate([h[k] for k in REF_TERMS], -1)
+        priv = jnp.concatenate([prop, ref] + [h[k] for k in PRIV_TERMS], -1)
+        return {"prop": prop, "ref": ref, "priv": priv}
+
+    def forward(trainable, frozen, masks, obs):
+        base, delta = peft.combine(pspec, trainable["net"], frozen)
+        mean = peft.actor_apply(base, delta, masks, spec, pspec, {"prop": obs["prop"], "ref": obs["ref"]})
+        value = peft.critic_apply(base, delta, masks, spec, pspec, {"priv": obs["priv"]})
+        return mean, value
+
+    def normalize(norm, obs):
+        return ppo.norm_apply(norm, obs)
+
+    def act(trainable, frozen, norm, masks, hist, key=None):
+        obs = normalize(norm, to_source(hist))
+        mean, _ = forward(trainable, frozen, masks, obs)
+        a_src = mean if key is None else ppo.gaussian_sample(key, mean, trainable["log_std"])
+        return a_src @ phi_plus.T
+
+    def log_prob(mean, log_std, a):
+        return ppo.gaussian_log_prob(mean, log_std, a, act_mask)
+
+    # --------------------------------------------------------------- init
+    opt = ppo_optimizer()
+
+    def init(key, masks, clip_weight):
+        k_net, k_peft, k_env, k_next = jax.random.split(key, 4)
+        if source_params is None:
+            base = nets.init(k_net, spec)
+            log_std = jnp.full((t_dim,), math.log(nc.init_std), jnp.float32)
+        else:
+            base = source_params["net"]
+            log_std = source_params["log_std"]
+        delta = peft.init(k_peft, spec, pspec)
+        tr, fr = peft.split(pspec, base, delta)
+        trainable = {"net": tr, "log_std": log_std}
+        probs = _clip_probs(jnp.zeros(n_clips), clip_weight)
+        env_state = jax.vmap(lambda k: env.reset(bank, k, probs))(jax.random.split(k_env, E))
+        shapes = to_source(jax.tree.map(lambda x: x[0], env_state.hist))
+        norm = ppo.norm_init(jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, jnp.float32), shapes))
+        if source_params is not None and "norm" in source_params:
+            norm = jax.tree.map(jnp.asarray, source_params["norm"])
+        hp = ppo.hparams(cfg_ppo)
+        return TrainState(trainable=trainable, frozen=fr, opt_state=opt.init(trainable), norm=norm,
+                          env_state=env_state, clip_fail=jnp.zeros(n_clips), clip_weight=clip_weight,
+                          masks=masks, hp=hp, lr=hp["lr"], key=k_next, iteration=jnp.zeros((), jnp.int32),
+                          env_steps=jnp.zeros((), jnp.float32), status=jnp.zeros((), jnp.int32))
+
+    # --------------------------------------------------------------- rollout
+    def rollout(state: TrainState):
+        probs = _clip_probs(state.clip_fail, state.clip_weight)
+
+        def one(carry, _):
+            env_state, key = carry
+            key, k_act = jax.random.split(key)
+            obs_raw = jax.vmap(to_source)(env_state.hist)
+            obs = normalize(state.norm, obs_raw)
+            mean, value = jax.vmap(forward, in_axes=(None, None, None, 0))(state.trainable, state.frozen,
+                                                                             state.masks, obs)
+            log_std = state.trainable["log_std"]
+            a_src = ppo.gaussian_sample(k_act, mean, log_std)
+            a_tgt = a_src @ phi_plus.T
+            env_state, reward, done, trunc, info = jax.vmap(env.step, in_axes=(None, 0, 0, None))(
+                bank, env_state, a_tgt, probs)
+            final = normalize(state.norm, jax.vmap(to_source)(info["final_hist"]))
+            _, final_value = jax.vmap(forward, in_axes=(None, None, None, 0))(state.trainable, state.frozen,
+                                                                                state.masks, final)
+            tr = {"obs": obs, "obs_raw": obs_raw, "actions": a_src, "mean": mean,
+                  "log_std": jnp.broadcast_to(log_std, mean.shape), "log_prob": log_prob(mean, log_std, a_src),
+                  "value": value, "reward": reward, "done": done.astype(jnp.float32),
+                  "trunc": trunc.astype(jnp.float32), "next_value": final_value, "terms": info["terms"],
+                  "clip": info["clip"], "failed": info["failed"], "ep_len": info["episode_length"]}
+            return (env_state, key), tr
+
+        (env_state, key), traj = jax.lax.scan(one, (state.env_state, state.key), None, length=T)
+        obs_last = normalize(state.norm, jax.vmap(to_source)(env_state.hist))
+        _, last_value = jax.vmap(forward, in_axes=(None, None, None, 0))(state.trainable, state.frozen,
+                                                                           state.masks, obs_last)
+        return env_state, key, traj, last_value
+
+    # --------------------------------------------------------------- update
+    def loss_fn(trainable, frozen, masks, mb, hp):
+        mean, value = jax.vmap(forward, in_axes=(None, None, None, 0))(trainable, frozen, masks, mb["obs"])
+        return ppo.ppo_loss(mean, trainable["log_std"], value, mb, hp, act_mask)
+
+    grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+
+    def update(state: TrainState, traj, last_value, key):
+        adv, ret = ppo.gae(traj["reward"], traj["value"], traj["done"], traj["trunc"], last_value,
+                           state.hp["gamma"], state.hp["lam"], next_values=traj["next_value"])
+        batch = {"obs": traj["obs"], "actions": traj["actions"], "mean": traj["mean"], "log_std": traj["log_std"],
+                 "log_prob": traj["log_prob"], "value": traj["value"], "advantages": adv, "returns": ret}
+        batch = jax.tree.map(lambda x: x.reshape((T * E,) + x.shape[2:]), batch)
+
+        def upd(carry, mb):
+            trainable, opt_state, lr = carry
+            (loss, m), grads = grad_fn(trainable, state.frozen, state.masks, mb, state.hp)
+            grads, gnorm = ppo.clip_by_global_norm(grads, state.hp["max_grad_norm"])
+            updates, opt_state = opt.update(grads, opt_state)
+            trainable = jax.tree.map(lambda p, u: p - lr * u, trainable, updates)
+            lr = ppo.adapt_lr(lr, m["approx_kl"], state.hp)
+            return (trainable, opt_state, lr), dict(m, loss=loss, grad_norm=gnorm)
+
+        (trainable, opt_state, lr), metrics = ppo.minibatch_epochs(
+            key, batch, cfg_ppo.epochs, cfg_ppo.minibatches, upd, (state.trainable, state.opt_state, state.lr))
+        return trainable, opt_state, lr, metrics
+
+    def step(state: TrainState):
+        t0_env = state.env_state
+        env_state, key, traj, last_value = rollout(state)
+        key, k_upd = jax.random.split(key)
+        trainable, opt_state, lr, m = update(state, traj, last_value, k_upd)
+        norm = ppo.norm_update(state.norm, jax.tree.map(lambda x: x.reshape((T * E,) + x.shape[2:]),
+                                                       traj["obs_raw"]))
+        # Adaptive clip sampling: EMA of failures per clip over the episodes that ended.
+        ends = jax.ops.segment_sum(traj["done"].reshape(-1), traj["clip"].reshape(-1), n_clips)
+        fails = jax.ops.segment_sum((traj["failed"] & (traj["done"] > 0)).reshape(-1).astype(jnp.float32),
+                                    traj["clip"].reshape(-1), n_clips)
+        rate = jnp.where(ends > 0, fails / jnp.maximum(ends, 1.0), state.clip_fail)
+        clip_fail = 0.9 * state.clip_fail + 0.1 * rate
+        ok = jnp.all(jnp.array([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(trainable)])) & jnp.isfinite(
+            m["loss"])
+        ok = ok & (state.status == 0)
+        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)
+        new = state.replace(
+            trainable=keep(trainable, state.trainable), opt_state=keep(opt_state, state.opt_state),
+            norm=keep(norm, state.norm), env_state=keep(env_state, t0_env), clip_fail=keep(clip_fail, state.clip_fail),
+            lr=keep(lr, state.lr), key=key, iteration=state.iteration + 1,
+            env_steps=state.env_steps + jnp.float32(T * E), status=jnp.where(ok, state.status, 1))
+        dn = traj["done"]
+        metrics = {
+            "reward_total": traj["reward"].mean(),
+            **{f"reward_{k}": traj["terms"][k].mean() for k in rewards.TERMS},
+            "episode_length": jnp.sum(traj["ep_len"] * dn) / jnp.maximum(dn.sum(), 1.0),
+            "done_frac": dn.mean(),
+            "fail_frac": jnp.sum(traj["failed"] * dn) / jnp.maximum(dn.sum(), 1.0),
+            "value_loss": m["value_loss"], "policy_loss": m["policy_loss"], "entropy": m["entropy"],
+            "kl": m["approx_kl"], "lr": lr, "grad_norm": m["grad_norm"], "action_std": jnp.exp(
+                trainable["log_std"]).mean(), "status": new.status,
+        }
+        return new, metrics
+
+    counts = peft.count_params(spec, pspec)
+    counts["trainable"] += t_dim  # log_std
+    counts["total"] += t_dim
+    counts["trainable_pct"] = 100.0 * counts["trainable"] / counts["total"]
+    return Program(cell=cell, init=init, step=step, act=act, env=env, bank=bank, net_spec=spec, alignment=al,
+                   n_clips=n_clips, clip_names=tuple(m.name for m in motions), params_count=counts)
+
+
+def ppo_optimizer():
+    """Adam moments only: the learning rate is data (adaptive KL) and applied in the update."""
+    import optax
+
+    return optax.scale_by_adam()
+
+
+def _clip_probs(clip_fail, clip_weight):
+    """Sampling distribution over clips: proportional to failure rate plus a floor, masked by data fraction."""
+    p = clip_weight * (clip_fail + 0.2)
+    return p / jnp.maximum(p.sum(), 1e-8)

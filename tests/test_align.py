@@ -1,0 +1,456 @@
+"""Kinematic alignment (paper Sec. 3.3.1): S, D, J, Phi, Phi+, observation layout, jit."""
+
+import argparse
+import math
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from study import align, paths, robots
+
+TOY_PAIRS = (("toy_a", "toy_b"), ("toy_b", "toy_a"))
+
+
+def load_or_skip(name):
+    """The built robot, or a skip that says why it cannot be built here."""
+    if not (robots.config_dir() / f"{name}.toml").is_file():
+        pytest.skip(f"robots/{name}.toml is not written yet")
+    try:
+        return robots.load(name)
+    except paths.AssetError as e:
+        pytest.skip(f"{name}: upstream robot files not available ({e})")
+
+
+def make_or_skip(source, target, mode="aligned"):
+    return align.make(load_or_skip(source), load_or_skip(target), mode=mode)
+
+
+def rand_obs(rng, robot, steps, batch=(3,)):
+    return {t: rng.normal(size=(*batch, steps, s)).astype(np.float32) for t, s in align.obs_layout(robot)}
+
+
+# --------------------------------------------------------------------------- round trip, every pair
+
+
+@pytest.mark.parametrize("mode", align.MODES)
+@pytest.mark.parametrize("pair", TOY_PAIRS + align.PAIRS + (("luna", "g1"), ("luna", "luna")),
+                         ids=lambda p: f"{p[0]}->{p[1]}")
+def test_round_trip_identity_on_matched_joints(pair, mode):
+    al = make_or_skip(*pair, mode=mode)
+    t, n = al.T, al.N
+    assert al.S.shape == (t, n) and al.D.shape == (t, t) and al.J.shape == (t, t)
+    assert al.Phi.shape == (t, n) and al.Phi_plus.shape == (n, t)
+    matched = al.matched
+    np.testing.assert_allclose(al.Phi_plus @ al.Phi, np.diag(matched.astype(float)), atol=1e-6)
+    assert al.round_trip_error() < 1e-6
+    # Dropped target joints: zero columns of S and Phi, zero rows of Phi+.
+    assert not al.S[:, ~matched].any() and not al.Phi[:, ~matched].any() and not al.Phi_plus[~matched].any()
+    # Padded source joints: zero rows of S.
+    pad = [al.source_joints.index(nm) for nm in al.padded]
+    assert not al.S[pad].any()
+    # S is the partial injection, exactly.
+    assert set(np.unique(al.S)) <= {0.0, 1.0}
+    assert (al.S.sum(0) == matched).all() and (al.S.sum(1) <= 1).all()
+    for j in np.flatnonzero(matched):
+        assert al.S[al.pi[j], j] == 1.0
+    assert len(al.padded) == t - matched.sum() and len(al.dropped) == n - matched.sum()
+    # Phi = J D^-1 S and Phi+ = S^T D J^-1 as the paper writes them.
+    np.testing.assert_allclose(al.Phi, al.J @ np.linalg.inv(al.D) @ al.S, atol=1e-12)
+    np.testing.assert_allclose(al.Phi_plus, al.S.T @ al.D @ np.linalg.inv(al.J), atol=1e-12)
+
+
+def test_names_match_by_canonical_semantics():
+    al = make_or_skip("toy_a", "toy_b")
+    for j, nm in enumerate(al.target_joints):
+        if al.pi[j] >= 0:
+            assert al.source_joints[al.pi[j]] == nm
+    assert al.padded == ("waist_yaw",)
+    assert al.dropped == ("left_shoulder_yaw", "right_shoulder_yaw")
+
+
+def test_same_robot_is_identity():
+    for name in ("toy_a", "toy_b"):
+        al = make_or_skip(name, name)
+        np.testing.assert_array_equal(al.Phi, np.eye(al.T))
+        np.testing.assert_array_equal(al.Phi_plus, np.eye(al.T))
+
+
+def test_closed_chain_robot_to_itself_is_identity():
+    al = make_or_skip("luna", "luna")  # J = J_source^-1 J_target = I
+    np.testing.assert_allclose(al.Phi, np.eye(al.T), atol=1e-12)
+
+
+# --------------------------------------------------------------------------- no-alignment baseline
+
+
+def test_mode_none_pads_and_truncates_in_target_order():
+    a, b = load_or_skip("toy_a"), load_or_skip("toy_b")  # 19 and 20 joints
+    trunc = align.make(a, b, mode="none")  # target 20 -> source 19: truncate
+    np.testing.assert_array_equal(trunc.Phi, np.eye(19, 20))
+    np.testing.assert_array_equal(trunc.Phi_plus, np.eye(20, 19))
+    assert trunc.dropped == (b.joint_names[19],) and trunc.padded == ()
+    pad = align.make(b, a, mode="none")  # target 19 -> source 20: zero-pad
+    np.testing.assert_array_equal(pad.Phi, np.eye(20, 19))
+    assert pad.padded == (b.joint_names[19],) and pad.dropped == ()
+    x = np.arange(19.0)
+    np.testing.assert_array_equal(np.asarray(align.to_source_joints(pad, x)), np.r_[x, 0.0])
+    np.testing.assert_array_equal(pad.D, np.eye(20))
+    np.testing.assert_array_equal(pad.J, np.eye(20))
+
+
+def test_unknown_mode_and_term_raise():
+    a, b = load_or_skip("toy_a"), load_or_skip("toy_b")
+    with pytest.raises(ValueError, match="valid: aligned, none"):
+        align.make(a, b, mode="partial")
+    with pytest.raises(ValueError, match="valid: base_ang_vel"):
+        align.obs_layout(a, ("joint_pos", "joint_acc"))
+    al = align.make(a, b)
+    obs = rand_obs(np.random.default_rng(0), b, 2)
+    obs["joint_acc"] = obs["joint_pos"]
+    with pytest.raises(ValueError, match="unknown observation term"):
+        align.to_source_obs(al, obs)
+    del obs["joint_acc"], obs["joint_vel"]
+    with pytest.raises(ValueError, match="lacks term"):
+        align.to_source_obs(al, obs)
+
+
+# --------------------------------------------------------------------------- D_r
+
+
+def test_hip_block_is_the_papers_form():
+    a = math.radians(30.0)
+    c, s = math.cos(a), math.sin(a)
+    np.testing.assert_allclose(align.hip_block(a, "left"), [[c, 0.0], [-s, 1.0]], atol=0)
+    np.testing.assert_allclose(align.hip_block(a, "right"), [[c, 0.0], [s, 1.0]], atol=0)
+    np.testing.assert_array_equal(align.hip_block(0.0, "left"), np.eye(2))
+
+
+def _expected_D(t, idx, left, right):
+    d = np.eye(t)
+    for (ip, iy), blk in ((idx["left"], left), (idx["right"], right)):
+        d[np.ix_([ip, iy], [ip, iy])] = blk
+    return d
+
+
+def test_D_inclined_source_is_H():
+    """toy_b (20 deg) -> toy_a (orthogonal): D_r has the paper's blocks exactly."""
+    al = make_or_skip("toy_b", "toy_a")
+    c, s = math.cos(math.radians(20.0)), math.sin(math.radians(20.0))
+    idx = {side: (al.source_joints.index(f"{side}_hip_pitch"), al.source_joints.index(f"{side}_hip_yaw"))
+           for side in ("left", "right")}
+    expected = _expected_D(al.T, idx, [[c, 0.0], [-s, 1.0]], [[c, 0.0], [s, 1.0]])
+    np.testing.assert_allclose(al.D, expected, atol=1e-6)  # the MJCF axis is written to 6 digits
+
+
+def test_D_inclined_target_inverse_is_H():
+    """toy_a (orthogonal) -> toy_b (20 deg): D_r^-1 (target -> source) has the paper's blocks."""
+    al = make_or_skip("toy_a", "toy_b")
+    c, s = math.cos(math.radians(20.0)), math.sin(math.radians(20.0))
+    idx = {side: (al.source_joints.index(f"{side}_hip_pitch"), al.source_joints.index(f"{side}_hip_yaw"))
+           for side in ("left", "right")}
+    expected_inv = _expected_D(al.T, idx, [[c, 0.0], [-s, 1.0]], [[c, 0.0], [s, 1.0]])
+    np.testing.assert_allclose(np.linalg.inv(al.D), expected_inv, atol=1e-6)
+    expected = _expected_D(al.T, idx, [[1 / c, 0.0], [s / c, 1.0]], [[1 / c, 0.0], [-s / c, 1.0]])
+    np.testing.assert_allclose(al.D, expected, atol=1e-6)
+    # Target hip pitch theta -> source pitch cos a * theta, source yaw -/+ sin a * theta.
+    theta = 0.1
+    x = np.zeros(al.N)
+    x[al.target_joints.index("left_hip_pitch")] = theta
+    x[al.target_joints.index("right_hip_pitch")] = theta
+    y = np.asarray(align.to_source_joints(al, x))
+    np.testing.assert_allclose(y[[idx["left"][0], idx["left"][1], idx["right"][0], idx["right"][1]]],
+                               [c * theta, -s * theta, c * theta, s * theta], atol=1e-6)
+
+
+def test_D_both_inclined_composes_and_zero_is_identity():
+    names = ("left_hip_pitch", "left_hip_yaw", "right_hip_pitch", "right_hip_yaw")
+    a_s, a_t = math.radians(25.0), math.radians(30.0)
+    d, d_inv, _ = align.hip_decoupling(names, a_s, a_t)
+    k = math.sin(a_t - a_s) / math.cos(a_s)
+    g = math.cos(a_t) / math.cos(a_s)
+    expected_inv = np.array([[g, 0, 0, 0], [-k, 1, 0, 0], [0, 0, g, 0], [0, 0, k, 1]])
+    np.testing.assert_allclose(d_inv, expected_inv, atol=1e-12)
+    np.testing.assert_allclose(d @ d_inv, np.eye(4), atol=1e-12)
+    d0, d0_inv, blocks = align.hip_decoupling(names, 0.0, 0.0)
+    np.testing.assert_array_equal(d0, np.eye(4))
+    assert blocks == ()
+    np.testing.assert_array_equal(make_or_skip("toy_a", "toy_a").D, np.eye(19))
+
+
+def _hip_rotation(robot, values):
+    """Orientation of the left hip-yaw link relative to the pelvis with the given joint values."""
+    m = robot.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = m.qpos0
+    d.qpos[3:7] = [1, 0, 0, 0]
+    for name, v in values.items():
+        d.qpos[robot.qpos_adr[robot.joint_names.index(name)]] = v
+    mujoco.mj_kinematics(m, d)
+    pel = d.xmat[m.body("pelvis").id].reshape(3, 3)
+    return pel.T @ d.xmat[m.body("left_hip_yaw_link").id].reshape(3, 3)
+
+
+def test_D_sign_matches_the_kinematics():
+    """A small inclined-hip pitch on toy_b equals, to first order, the mapped pitch + yaw on toy_a."""
+    a, b = load_or_skip("toy_a"), load_or_skip("toy_b")
+    al = align.make(a, b)
+    theta = 1e-3
+    x = np.zeros(b.num_joints)
+    x[b.joint_names.index("left_hip_pitch")] = theta
+    y = np.asarray(align.to_source_joints(al, x), float)
+    r_b = _hip_rotation(b, {"left_hip_pitch": theta})
+    r_a = _hip_rotation(a, {n: y[a.joint_names.index(n)] for n in ("left_hip_pitch", "left_hip_yaw")})
+    r_wrong = _hip_rotation(a, {"left_hip_pitch": y[0], "left_hip_yaw": -y[a.joint_names.index("left_hip_yaw")]})
+    err = np.abs(r_a - r_b).max()
+    assert err < 1e-2 * theta  # second order
+    assert np.abs(r_wrong - r_b).max() > 0.5 * theta  # the mirrored sign would be first-order wrong
+
+
+# --------------------------------------------------------------------------- hand-worked small case
+
+
+def test_hand_worked_three_joint_source_two_joint_target():
+    src = ("left_hip_pitch", "left_hip_yaw", "left_knee")
+    tgt = ("left_knee", "left_hip_pitch")
+    m = align.matrices(src, tgt, alpha_source=0.0, alpha_target=math.radians(30.0))
+    r3 = math.sqrt(3.0)
+    np.testing.assert_array_equal(m["pi"], [2, 0])
+    assert m["padded"] == ("left_hip_yaw",) and m["dropped"] == ()
+    np.testing.assert_array_equal(m["S"], [[0, 1], [0, 0], [1, 0]])
+    np.testing.assert_allclose(m["D"], [[2 / r3, 0, 0], [1 / r3, 1, 0], [0, 0, 1]], atol=1e-15)
+    np.testing.assert_allclose(m["D_inv"], [[r3 / 2, 0, 0], [-0.5, 1, 0], [0, 0, 1]], atol=1e-15)
+    np.testing.assert_array_equal(m["J"], np.eye(3))
+    np.testing.assert_allclose(m["Phi"], [[0, r3 / 2], [0, -0.5], [1, 0]], atol=1e-15)
+    np.testing.assert_allclose(m["Phi_plus"], [[0, 0, 1], [2 / r3, 0, 0]], atol=1e-15)
+    np.testing.assert_allclose(m["Phi_plus"] @ m["Phi"], np.eye(2), atol=1e-15)
+
+
+def test_hand_worked_closed_chain_and_dropped_joint():
+    # Source: serial ankle (pitch, roll) and a knee; target: two ankle motors (already
+    # given the serial semantics they are matched to) and a head joint the source lacks.
+    src = ("left_ankle_pitch", "left_ankle_roll", "left_knee")
+    tgt = ("left_ankle_pitch", "left_ankle_roll", "head_yaw")
+    blk = np.array([[0.5, 0.5], [1.0, -1.0]])  # d(pitch, roll) / d(motor a, motor b)
+    m = align.matrices(src, tgt, chain_blocks=[([0, 1], blk)])
+    assert m["padded"] == ("left_knee",) and m["dropped"] == ("head_yaw",)
+    np.testing.assert_array_equal(m["S"], [[1, 0, 0], [0, 1, 0], [0, 0, 0]])
+    np.testing.assert_array_equal(m["J"], [[0.5, 0.5, 0], [1, -1, 0], [0, 0, 1]])
+    np.testing.assert_allclose(m["Phi"], [[0.5, 0.5, 0], [1, -1, 0], [0, 0, 0]], atol=1e-15)
+    np.testing.assert_allclose(m["Phi_plus"], [[1, 0.5, 0], [1, -0.5, 0], [0, 0, 0]], atol=1e-15)
+    np.testing.assert_allclose(m["Phi_plus"] @ m["Phi"], np.diag([1, 1, 0]), atol=1e-15)
+    # The same chain on the source side enters inverted, so source == target cancels.
+    same = align.matrices(src, src, chain_blocks=[([0, 1], blk)], source_chain_blocks=[([0, 1], blk)])
+    np.testing.assert_allclose(same["Phi"], np.eye(3), atol=1e-15)
+
+
+# --------------------------------------------------------------------------- J_r from the real linkage
+
+
+def _residual(model, data, qpos, eqs):
+    """Connect-constraint violation from positions only (no MuJoCo Jacobians)."""
+    data.qpos[:] = qpos
+    mujoco.mj_kinematics(model, data)
+    out = []
+    for e in eqs:
+        b1, b2 = model.eq_obj1id[e], model.eq_obj2id[e]
+        p1 = data.xpos[b1] + data.xmat[b1].reshape(3, 3) @ model.eq_data[e, 0:3]
+        p2 = data.xpos[b2] + data.xmat[b2].reshape(3, 3) @ model.eq_data[e, 3:6]
+        out.append(p1 - p2)
+    return np.concatenate(out)
+
+
+def _close_loop(model, qpos, passive, eqs, iters=60):
+    """Independent closure: Gauss-Newton with a finite-difference Jacobian over the passive dofs."""
+    d = mujoco.MjData(model)
+    q = qpos.copy()
+    eps = 1e-7
+    for _ in range(iters):
+        r = _residual(model, d, q, eqs)
+        if np.abs(r).max() < 1e-12:
+            break
+        jac = np.zeros((r.size, len(passive)))
+        for k, dof in enumerate(passive):
+            qp = q.copy()
+            dq = np.zeros(model.nv)
+            dq[dof] = eps
+            mujoco.mj_integratePos(model, qp, dq, 1.0)
+            jac[:, k] = (_residual(model, d, qp, eqs) - r) / eps
+        step = np.zeros(model.nv)
+        step[passive] = -np.linalg.lstsq(jac, r, rcond=None)[0]
+        mujoco.mj_integratePos(model, q, step, 1.0)
+    assert np.abs(_residual(model, d, q, eqs)).max() < 1e-10
+    return q
+
+
+def test_luna_J_matches_finite_differences_of_the_linkage():
+    luna = load_or_skip("luna")
+    g1 = load_or_skip("g1")
+    al = align.make(g1, luna)
+    m = luna.mj_model
+    assert luna.closed_chains, "luna.toml declares no closed chain"
+    h = 1e-3
+    for ch in luna.closed_chains:
+        mot = [m.joint(n).id for n in ch.motor_mjcf]
+        ser = [m.joint(n).id for n in ch.serial_mjcf]
+        # Passive: the serial joints and the unactuated joints (rods) on the motor links' subtrees.
+        motor_bodies = {m.jnt_bodyid[j] for j in mot}
+        rods = []
+        for j in range(m.njnt):
+            b = m.jnt_bodyid[j]
+            while b > 0 and b not in motor_bodies:
+                b = m.body_parentid[b]
+            if b > 0 and j not in mot:
+                rods.append(j)
+        passive = []
+        for j in ser + rods:
+            width = 3 if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_BALL else 1
+            passive += list(range(m.jnt_dofadr[j], m.jnt_dofadr[j] + width))
+        eqs = [e for e in range(m.neq) if {m.eq_obj1id[e], m.eq_obj2id[e]} & _subtree_bodies(m, motor_bodies)]
+        q0 = _close_loop(m, luna.default_qpos, passive, eqs)
+        fd = np.zeros((len(ser), len(mot)))
+        for k, j in enumerate(mot):
+            cols = []
+            for sgn in (1, -1):
+                q = q0.copy()
+                q[m.jnt_qposadr[j]] += sgn * h
+                q = _close_loop(m, q, passive, eqs)
+                cols.append(q[[m.jnt_qposadr[s] for s in ser]])
+            fd[:, k] = (cols[0] - cols[1]) / (2 * h)
+        ids = [al.source_joints.index(s) for s in ch.serial]
+        np.testing.assert_allclose(al.J[np.ix_(ids, ids)], fd, atol=1e-3, err_msg=ch.name)
+        # The motors land on the source's serial joints of their chain.
+        for mot_name, ser_name in zip(ch.motors, ch.serial):
+            assert al.source_joints[al.pi[luna.joint_names.index(mot_name)]] == ser_name
+        assert abs(np.linalg.det(fd)) > 0.1  # a usable, invertible linkage
+
+
+def _subtree_bodies(m, roots):
+    out = set()
+    for b in range(m.nbody):
+        x = b
+        while x > 0:
+            if x in roots:
+                out.add(b)
+                break
+            x = m.body_parentid[x]
+    return out
+
+
+def test_luna_joint_observation_goes_through_the_chain():
+    al = make_or_skip("g1", "luna")
+    luna = load_or_skip("luna")
+    x = np.zeros(al.N)
+    a, b = luna.joint_names.index("left_ankle_motor_a"), luna.joint_names.index("left_ankle_motor_b")
+    x[a] = x[b] = 0.1  # both motors together pitch the ankle
+    y = np.asarray(align.to_source_joints(al, x))
+    ip, ir = al.source_joints.index("left_ankle_pitch"), al.source_joints.index("left_ankle_roll")
+    assert y[ip] == pytest.approx(0.1, abs=2e-3) and abs(y[ir]) < 2e-3
+    np.testing.assert_allclose(np.asarray(align.to_target_joints(al, y)), x, atol=1e-6)
+
+
+# --------------------------------------------------------------------------- G1 motion through H1
+
+
+def test_g1_motion_to_h1_and_back_keeps_matched_joints():
+    g1, h1 = load_or_skip("g1"), load_or_skip("h1")
+    al = align.make(g1, h1)
+    rng = np.random.default_rng(0)
+    lo, hi = g1.joint_limits.T
+    motion = rng.uniform(lo, hi, size=(50, g1.num_joints))  # 50 frames inside the G1 limits
+    on_h1 = np.asarray(align.to_target_joint_pos(al, motion), float)
+    assert on_h1.shape == (50, h1.num_joints)
+    back = np.asarray(align.to_source_joint_pos(al, on_h1), float)
+    kept = sorted(int(i) for i in al.pi[al.matched])
+    np.testing.assert_allclose(back[:, kept], motion[:, kept], atol=1e-5)
+    padded = [g1.joint_names.index(n) for n in al.padded]
+    np.testing.assert_allclose(back[:, padded], np.broadcast_to(g1.default_joint_pos[padded], (50, len(padded))),
+                               atol=1e-6)
+    # Neither robot has an inclined hip: each H1 joint carries the G1 offset from the default
+    # pose of the same-named joint (positions map as offsets, what the policies observe).
+    for j, nm in enumerate(h1.joint_names):
+        i = g1.joint_names.index(nm)
+        np.testing.assert_allclose(on_h1[:, j] - h1.default_joint_pos[j], motion[:, i] - g1.default_joint_pos[i],
+                                   atol=1e-5)
+
+
+# --------------------------------------------------------------------------- observation layout
+
+
+def test_obs_layout_sizes():
+    b = load_or_skip("toy_b")
+    lay = align.obs_layout(b)
+    assert [t for t, _ in lay] == list(align.OBS_TERMS)
+    sizes = dict(lay)
+    assert sizes["joint_pos"] == sizes["last_action"] == sizes["ref_joint_vel"] == 20
+    assert (sizes["base_ang_vel"], sizes["projected_gravity"], sizes["ref_anchor_ori"], sizes["ref_anchor_pos"]) == \
+        (3, 3, 6, 3)
+
+
+def test_to_source_obs_places_each_term_for_every_step():
+    a, b = load_or_skip("toy_a"), load_or_skip("toy_b")
+    # The target's policy lists its terms in another order; Level 1 restores the source's.
+    t_order = ("joint_vel", "base_ang_vel", "ref_anchor_pos", "last_action", "ref_joint_pos", "projected_gravity",
+               "joint_pos", "ref_anchor_ori", "ref_joint_vel")
+    al = align.make(a, b, target_terms=t_order)
+    rng = np.random.default_rng(1)
+    steps = 4
+    obs = rand_obs(rng, b, steps, batch=(2,))
+    flat_target = align.flatten_obs(al.target_layout, obs)
+    obs_back = align.split_obs(al.target_layout, flat_target, steps)
+    for k in obs:
+        np.testing.assert_array_equal(np.asarray(obs_back[k]), obs[k])
+    out = np.asarray(align.to_source_obs(al, obs_back))
+    assert out.shape == (2, steps * sum(s for _, s in al.source_layout))
+    o = 0
+    for term, size in al.source_layout:
+        seg = out[:, o:o + steps * size].reshape(2, steps, size)
+        expected = obs[term] @ al.Phi.T if term in align.JOINT_TERMS else obs[term]
+        np.testing.assert_allclose(seg, expected, atol=1e-5, err_msg=term)
+        o += steps * size
+
+
+@pytest.mark.parametrize("pair", (("toy_a", "toy_b"), ("g1", "luna")), ids=lambda p: f"{p[0]}->{p[1]}")
+def test_jit_matches_numpy(pair):
+    al = make_or_skip(*pair)
+    tgt = load_or_skip(pair[1])
+    rng = np.random.default_rng(2)
+    obs = rand_obs(rng, tgt, 5)
+    ref = np.concatenate([(obs[t] @ al.Phi.T if t in align.JOINT_TERMS else obs[t]).reshape(3, -1)
+                          for t, _ in al.source_layout], -1)
+    arrs = al.jax()
+    const = jax.jit(lambda o: align.to_source_obs(al, o))(obs)
+    passed = jax.jit(align.to_source_obs)(arrs, obs)
+    np.testing.assert_allclose(np.asarray(const), ref, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(passed), ref, atol=1e-5)
+    a_src = rng.normal(size=(7, al.T)).astype(np.float32)
+    np.testing.assert_allclose(np.asarray(jax.jit(align.action_to_target)(arrs, a_src)), a_src @ al.Phi_plus.T,
+                               atol=1e-5)
+    x = rng.normal(size=(7, al.N)).astype(np.float32)
+    np.testing.assert_allclose(np.asarray(jax.jit(align.to_source_joints)(arrs, x)), x @ al.Phi.T, atol=1e-5)
+    q = tgt.default_joint_pos + 0.1 * x
+    np.testing.assert_allclose(np.asarray(jax.jit(align.to_source_joint_pos)(arrs, q)),
+                               al.q_default_source + (q - al.q_default_target) @ al.Phi.T, atol=1e-5)
+    # The pytree form is a valid jit argument and vmaps over a batch of observations.
+    batched = jax.vmap(lambda o: align.to_source_obs(arrs, o))(obs)
+    np.testing.assert_allclose(np.asarray(batched), ref, atol=1e-5)
+    assert jnp.asarray(passed).dtype == jnp.float32
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def test_cli_prints_table_blocks_and_round_trip(capsys):
+    parser = argparse.ArgumentParser()
+    align.register_cli(parser.add_subparsers())
+    args = parser.parse_args(["align", "toy_a", "toy_b"])
+    assert args.func(args) == 0
+    out = capsys.readouterr().out
+    assert "left_shoulder_yaw" in out and "(dropped)" in out and "waist_yaw" in out
+    assert "D_r non-identity blocks" in out and "J_r: identity" in out
+    assert "round trip max|Phi+ Phi - I| on matched joints: " in out
+    args = parser.parse_args(["align", "toy_a", "toy_b", "--mode", "none"])
+    assert args.func(args) == 0
+    assert "D_r: identity" in capsys.readouterr().out

@@ -1,0 +1,187 @@
+"""Backbones: shapes, sites, the MLP's split first layer, causality, FSQ."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from study import nets
+
+SMALL = dict(steps=3, prop_dim=7, ref_dim=5, priv_dim=9, action_dim=4, hidden=(16, 12, 8), d_model=8,
+             n_layers=2, n_heads=2, enc_hidden=(12,), fsq_levels=(8, 5, 5), fsq_codes=2, prop_embed=6)
+
+
+def spec(backbone, **kw):
+    return nets.NetSpec(backbone, **{**SMALL, **kw})
+
+
+@functools.lru_cache(maxsize=None)
+def params(s, seed=0):
+    """Jitted init (one compile per spec), cached across tests."""
+    return jax.jit(nets.init, static_argnums=1)(jax.random.key(seed), s)
+
+
+def obs(s, lead=(4,), seed=0):
+    """Normalized-looking observations from numpy (no per-shape compiles)."""
+    rng = np.random.default_rng(seed)
+    f = lambda d: jnp.asarray(rng.standard_normal(lead + (s.steps, d)), jnp.float32)
+    return {"prop": f(s.prop_dim), "ref": f(s.ref_dim)}, {"priv": f(s.priv_dim)}
+
+
+def test_spec_validation():
+    with pytest.raises(ValueError, match="mlp, transformer, sonic"):
+        spec("gru")
+    with pytest.raises(ValueError, match="divisible"):
+        spec("transformer", d_model=10, n_heads=4)
+    with pytest.raises(ValueError, match="hidden"):
+        spec("mlp", hidden=(16,))
+    with pytest.raises(ValueError, match="fsq_levels"):
+        spec("sonic", fsq_levels=(8, 1))
+    assert spec("mlp", hidden=[16, 8]).hidden == (16, 8)  # lists become tuples (hashable spec)
+    hash(spec("sonic"))
+
+
+actor_jit = jax.jit(nets.actor_apply, static_argnums=1)
+critic_jit = jax.jit(nets.critic_apply, static_argnums=1)
+
+
+@pytest.mark.parametrize("backbone", nets.BACKBONES)
+def test_shapes_jit_finite(backbone):
+    s = spec(backbone)
+    p = params(s)
+    o_a, o_c = obs(s, (2, 3))
+    a, v = actor_jit(p, s, o_a), critic_jit(p, s, o_c)
+    assert a.shape == (2, 3, s.action_dim) and v.shape == (2, 3)
+    assert np.all(np.isfinite(a)) and np.all(np.isfinite(v))
+    assert float(jnp.std(a)) > 0 and float(jnp.std(v)) > 0
+    # no batch dims at all: one observation gives the same numbers as its batched row
+    one = lambda o: jax.tree_util.tree_map(lambda x: x[1, 2], o)
+    a1, v1 = actor_jit(p, s, one(o_a)), critic_jit(p, s, one(o_c))
+    assert a1.shape == (s.action_dim,) and v1.shape == ()
+    np.testing.assert_allclose(a1, a[1, 2], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(v1, v[1, 2], rtol=1e-5, atol=1e-6)
+
+
+def test_bad_obs_shape_is_explained():
+    s = spec("mlp")
+    p = params(s)
+    o_a, _ = obs(s)
+    with pytest.raises(ValueError, match="prop"):
+        nets.actor_apply(p, s, {"prop": o_a["prop"][..., :-1], "ref": o_a["ref"]})
+    with pytest.raises(ValueError, match="priv"):
+        nets.critic_apply(p, s, o_a)
+
+
+EXPECTED_LINEARS = {
+    # (net, site) -> number of linears
+    "mlp": {("actor", "ref_in"): 1, ("actor", "prop_in"): 1, ("actor", "backbone"): 2, ("actor", "out"): 1,
+            ("critic", "in"): 1, ("critic", "backbone"): 2, ("critic", "out"): 1},
+    "transformer": {("actor", "ref_in"): 1, ("actor", "prop_in"): 1, ("actor", "backbone"): 12, ("actor", "out"): 1,
+                    ("critic", "in"): 1, ("critic", "backbone"): 12, ("critic", "out"): 1},
+    "sonic": {("actor", "ref_in"): 2, ("actor", "prop_in"): 1, ("actor", "backbone"): 3, ("actor", "out"): 1,
+              ("critic", "in"): 1, ("critic", "backbone"): 2, ("critic", "out"): 1},
+}
+
+
+@pytest.mark.parametrize("backbone", nets.BACKBONES)
+def test_every_linear_has_one_site_and_apply_uses_exactly_those(backbone):
+    s = spec(backbone)
+    sites = nets.linear_sites(s)
+    counts = {}
+    for path, site in sites.items():
+        assert site in nets.SITES[path[0]], path
+        counts[(path[0], site)] = counts.get((path[0], site), 0) + 1
+    assert counts == EXPECTED_LINEARS[backbone]
+
+    # a recording hook sees each linear path exactly once per forward pass
+    p = params(s)
+    seen = []
+
+    def record(path, lin, x):
+        assert lin["w"].shape[0] == x.shape[-1]
+        seen.append(path)
+        return nets.dense(lin, x)
+
+    o_a, o_c = obs(s)
+    jax.eval_shape(lambda p: nets.actor_apply(p, s, o_a, nets.Hooks(linear=record)), p)  # traces, no compile
+    jax.eval_shape(lambda p: nets.critic_apply(p, s, o_c, nets.Hooks(linear=record)), p)
+    assert sorted(seen) == sorted(sites) and len(seen) == len(set(seen))
+
+
+def test_mlp_first_layer_is_linear_of_concatenated_windows():
+    s = spec("mlp")
+    p = params(s, 1)
+    o_a, o_c = obs(s)
+    a = p["actor"]
+    x = np.concatenate([np.reshape(o_a["ref"], (4, -1)), np.reshape(o_a["prop"], (4, -1))], -1)
+    w = np.concatenate([a["ref_in"]["w"], a["prop_in"]["w"]], 0)
+    gelu = lambda z: jax.nn.gelu(z, approximate=False)
+    h = gelu(x @ w + a["ref_in"]["b"] + a["prop_in"]["b"])
+    for i in range(len(s.hidden) - 1):
+        h = gelu(h @ a["backbone"][f"l{i}"]["w"] + a["backbone"][f"l{i}"]["b"])
+    expect = h @ a["out"]["w"] + a["out"]["b"]
+    np.testing.assert_allclose(actor_jit(p, s, o_a), expect, rtol=1e-5, atol=1e-5)
+
+
+def test_transformer_is_causal_and_reads_current_step():
+    s = spec("transformer")
+    p = params(s, 2)
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.standard_normal((2, 6, s.d_model)), jnp.float32)
+    bump = jnp.asarray(rng.standard_normal((2, s.d_model)), jnp.float32)
+    blocks = jax.jit(lambda x: nets._blocks(p["actor"]["backbone"], "actor", x, s, None))
+    y, y2 = blocks(x), blocks(x.at[:, -1].add(bump))
+    np.testing.assert_allclose(y[:, :-1], y2[:, :-1], rtol=1e-6, atol=1e-6)  # past tokens ignore the future
+    assert not np.allclose(y[:, -1], y2[:, -1])
+    # the action depends on the oldest step of the window (through attention)
+    o_a, _ = obs(s)
+    o_b = {"prop": o_a["prop"].at[:, 0].multiply(-1.0), "ref": o_a["ref"]}
+    assert not np.allclose(actor_jit(p, s, o_a), actor_jit(p, s, o_b))
+
+
+def test_prompt_kv_shapes():
+    s = spec("transformer")
+    p = params(s)
+    k, v = jax.eval_shape(lambda p: nets.prompt_kv(p, s, "actor", "prop_in", jnp.ones((3, s.prop_dim))), p)
+    assert k.shape == v.shape == (s.n_layers, s.n_heads, 3, s.head_dim)
+    with pytest.raises(ValueError, match="transformer"):
+        nets.prompt_kv(p, spec("mlp"), "actor", "prop_in", jnp.ones((3, s.prop_dim)))
+
+
+def test_fsq_grid_and_straight_through_gradient():
+    levels = (8, 5, 3)
+    z = jnp.asarray(3.0 * np.random.default_rng(0).standard_normal((1000, 3)), jnp.float32)
+    q = jax.jit(nets.fsq, static_argnums=1)(z, levels)
+    half = np.array([4, 2, 1])
+    ints = np.asarray(q) * half
+    np.testing.assert_allclose(ints, np.round(ints), atol=1e-5)  # on the integer grid
+    for j, L in enumerate(levels):
+        assert len(np.unique(np.round(ints[:, j]))) == L  # all L levels used, no more
+    assert np.all(np.abs(q) <= 1.0)
+    g = jax.jit(jax.grad(lambda z: jnp.sum(nets.fsq(z, levels) * jnp.arange(1.0, 4.0))))(z[:5])
+    assert np.all(np.abs(g) > 0)
+    # straight-through: the gradient is that of the bounded (unrounded) map
+    lv = np.array(levels, np.float32)
+    h = (lv - 1) * (1 - 1e-3) / 2
+    shift = np.arctanh(np.where(lv % 2 == 0, 0.5, 0.0) / h)
+    expect = (1 - np.tanh(np.asarray(z[:5]) + shift) ** 2) * h / np.floor(lv / 2) * np.arange(1.0, 4.0)
+    np.testing.assert_allclose(g, expect, rtol=1e-4, atol=1e-6)
+
+
+def test_sonic_encoder_gets_gradient_through_fsq():
+    s = spec("sonic")
+    p = params(s)
+    o_a, _ = obs(s)
+    g = jax.jit(jax.grad(lambda p: jnp.sum(nets.actor_apply(p, s, o_a) ** 2)))(p)
+    for path, lin in nets.iter_linears(g["actor"]["ref_in"]):
+        assert float(jnp.abs(lin["w"]).max()) > 0, path
+
+
+def test_param_count():
+    s = spec("mlp", steps=2, prop_dim=3, ref_dim=2, priv_dim=4, action_dim=2, hidden=(4, 3))
+    p = params(s)
+    # actor: ref_in 4*4+4, prop_in 6*4+4, backbone 4*3+3, out 3*2+2; critic: in 8*4+4, backbone 15, out 3+1
+    assert nets.param_count(p["actor"]) == 20 + 28 + 15 + 8
+    assert nets.param_count(p["critic"]) == 36 + 15 + 4

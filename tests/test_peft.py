@@ -1,0 +1,343 @@
+"""PEFT: scope table, identity at init, what a gradient step may touch, vmapped cells,
+LoRA merging, parameter counts and the ``study peft`` command."""
+
+import argparse
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from study import nets, peft
+
+SMALL = dict(steps=3, prop_dim=7, ref_dim=5, priv_dim=9, action_dim=4, hidden=(16, 12, 8), d_model=8,
+             n_layers=2, n_heads=2, enc_hidden=(12,), fsq_levels=(8, 5, 5), fsq_codes=2, prop_embed=6)
+PEFT_KW = dict(rank=3, max_rank=6, alpha=6.0, adapter_dim=3, prefix_len=2)
+ALL_SITES = [(net, s) for net, sites in nets.SITES.items() for s in sites]
+
+
+def spec(backbone, **kw):
+    return nets.NetSpec(backbone, **{**SMALL, **kw})
+
+
+@functools.lru_cache(maxsize=None)
+def base_params(s):
+    return jax.jit(nets.init, static_argnums=1)(jax.random.key(0), s)
+
+
+@functools.lru_cache(maxsize=None)
+def delta_params(s, ps):
+    return jax.jit(peft.init, static_argnums=(1, 2))(jax.random.key(1), s, ps)
+
+
+def obs(s, n=6, seed=0):
+    rng = np.random.default_rng(seed)
+    f = lambda d: jnp.asarray(rng.standard_normal((n, s.steps, d)), jnp.float32)
+    return {"prop": f(s.prop_dim), "ref": f(s.ref_dim)}, {"priv": f(s.priv_dim)}
+
+
+def perturb(tree, seed=2, scale=0.3):
+    """Move every delta leaf off its init, so each module has a visible effect."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    rng = np.random.default_rng(seed)
+    return treedef.unflatten([x + scale * jnp.asarray(rng.standard_normal(x.shape), jnp.float32) for x in leaves])
+
+
+def forward(base, delta, m, s, ps, o_a, o_c):
+    return peft.actor_apply(base, delta, m, s, ps, o_a), peft.critic_apply(base, delta, m, s, ps, o_c)
+
+
+def site_changed(before, after, net, site):
+    return any(not np.array_equal(a, b) for a, b in
+               zip(jax.tree_util.tree_leaves(before[net][site]), jax.tree_util.tree_leaves(after[net][site])))
+
+
+# --------------------------------------------------------------------------- specs and table
+
+
+def test_scope_table_is_the_papers():
+    # Actor: Backbone, Ref. In., Prop. In., Out. | Critic: Backbone, In., Out.  (1 = checkmark)
+    paper = {
+        "S1": (1, 0, 0, 0, 0, 0, 0),
+        "S2": (1, 0, 0, 0, 1, 0, 0),
+        "S3": (1, 1, 0, 0, 1, 0, 0),
+        "S4": (1, 0, 1, 0, 1, 0, 0),
+        "S5": (1, 0, 0, 1, 1, 0, 0),
+        "S6": (1, 0, 0, 0, 1, 1, 0),
+        "S7": (1, 0, 1, 1, 1, 0, 0),
+        "S8": (1, 1, 1, 1, 0, 0, 0),
+        "S9": (1, 1, 1, 1, 1, 1, 1),
+    }
+    cols = [("actor", "backbone"), ("actor", "ref_in"), ("actor", "prop_in"), ("actor", "out"),
+            ("critic", "backbone"), ("critic", "in"), ("critic", "out")]
+    assert list(peft.SCOPES) == list(paper)
+    for name, row in paper.items():
+        got = tuple(int(site in peft.SCOPES[name][net]) for net, site in cols)
+        assert got == row, name
+    assert peft.PeftSpec("lora").scope == "S7"
+    m = peft.masks(peft.PeftSpec("lora", scope="S7"))
+    assert [float(m[net][site]) for net, site in cols] == [1, 0, 1, 1, 1, 0, 0]
+
+
+def test_peft_spec_validation():
+    with pytest.raises(ValueError, match="scratch, full, lora, adapter, prefix"):
+        peft.PeftSpec("dora")
+    with pytest.raises(ValueError, match="S1, S2, S3, S4, S5, S6, S7, S8, S9"):
+        peft.PeftSpec("lora", scope="S10")
+    with pytest.raises(ValueError, match="max_rank"):
+        peft.PeftSpec("lora", rank=65)
+    with pytest.raises(ValueError, match="alpha"):
+        peft.PeftSpec("lora", alpha=0.0)
+    with pytest.raises(ValueError, match="rank"):
+        peft.PeftSpec("lora", rank=0)
+    with pytest.raises(ValueError, match="scope"):
+        peft.PeftSpec("lora", scope="-")
+    assert peft.PeftSpec("full", scope="-").scope == "-"
+
+
+def test_masks_are_data_and_cells_share_a_program():
+    a, b = peft.PeftSpec("lora", rank=4, scope="S2"), peft.PeftSpec("lora", rank=16, alpha=8.0, scope="S9")
+    assert a.static() == b.static() and hash(a.static()) == hash(b.static())
+    assert a.static() != peft.PeftSpec("lora", max_rank=32).static()
+    np.testing.assert_array_equal(peft.masks(a)["rank"], [1] * 4 + [0] * 60)
+    st = peft.stack_masks([a, b])
+    assert st["rank"].shape == (2, 64) and st["actor"]["out"].shape == (2,)
+    np.testing.assert_array_equal(st["critic"]["in"], [0.0, 1.0])
+    with pytest.raises(ValueError, match="share one program"):
+        peft.stack_masks([a, peft.PeftSpec("adapter")])
+
+
+# --------------------------------------------------------------------------- identity at init
+
+
+@pytest.mark.parametrize("method", peft.PEFT_METHODS)
+@pytest.mark.parametrize("backbone", nets.BACKBONES)
+def test_untrained_modules_leave_the_network_unchanged(backbone, method):
+    s, ps = spec(backbone), peft.PeftSpec(method, scope="S9", **PEFT_KW)
+    base, delta = base_params(s), delta_params(s, ps)
+    o_a, o_c = obs(s)
+
+    @jax.jit
+    def both(base, delta, m):
+        return forward(base, delta, m, s, ps, o_a, o_c), (nets.actor_apply(base, s, o_a), nets.critic_apply(base, s, o_c))
+
+    (a, v), (a0, v0) = both(base, delta, peft.masks(ps))
+    np.testing.assert_array_equal(a, a0)
+    np.testing.assert_array_equal(v, v0)
+    # and the modules do act once trained (a perturbed delta moves the outputs)
+    (a1, v1), _ = both(base, perturb(delta), peft.masks(ps))
+    assert not np.allclose(a1, a0) and not np.allclose(v1, v0)
+
+
+@pytest.mark.parametrize("method", ["scratch", "full"])
+def test_baselines_have_no_delta_and_train_the_base(method):
+    s, ps = spec("mlp"), peft.PeftSpec(method)
+    base = base_params(s)
+    assert peft.init(jax.random.key(0), s, ps) == {}
+    assert peft.hooks(base, {}, peft.masks(ps), s, ps, "actor") is None
+    trainable, frozen = peft.split(ps, base, {})
+    assert trainable is base and frozen == {}
+    assert peft.combine(ps, trainable, frozen) == (base, {})
+    lora = peft.PeftSpec("lora")
+    d = {"x": jnp.ones(2)}
+    assert peft.split(lora, base, d) == (d, base) and peft.combine(lora, d, base) == (base, d)
+
+
+# --------------------------------------------------------------------------- gradient steps
+
+
+def _loss(base, delta, m, s, ps, o_a, o_c):
+    a, v = forward(base, delta, m, s, ps, o_a, o_c)
+    return jnp.mean(jnp.square(a - 1.0)) + jnp.mean(jnp.square(v - 1.0))
+
+
+def _adam_step(ps, s, o_a, o_c, opt):
+    def step(trainable, frozen, m):
+        def loss(tr):
+            base, delta = peft.combine(ps, tr, frozen)
+            return _loss(base, delta, m, s, ps, o_a, o_c)
+
+        state = opt.init(trainable)
+        updates, state = opt.update(jax.grad(loss)(trainable), state, trainable)
+        return optax.apply_updates(trainable, updates), state
+    return step
+
+
+@pytest.mark.parametrize("method", peft.PEFT_METHODS)
+@pytest.mark.parametrize("backbone", nets.BACKBONES)
+def test_adam_step_touches_only_the_scope(backbone, method):
+    s = spec(backbone)
+    cells = [peft.PeftSpec(method, scope=sc, **PEFT_KW) for sc in ("S7", "S9")]
+    ps = cells[0].static()
+    base, delta = base_params(s), delta_params(s, ps)
+    o_a, o_c = obs(s)
+    opt = optax.adam(1e-2)
+    trainable, frozen = peft.split(ps, base, delta)
+    assert trainable is delta and frozen is base
+    # the two scopes as one vmapped program, as a sweep runs them
+    new, state = jax.jit(jax.vmap(_adam_step(ps, s, o_a, o_c, opt), in_axes=(None, None, 0)))(
+        trainable, frozen, peft.stack_masks(cells))
+    # optimizer state exists only for the delta: Adam's mu and nu (+ a step count)
+    n_state = sum(x.size for x in jax.tree_util.tree_leaves(state)) // 2  # per cell
+    assert n_state == 2 * nets.param_count(delta) + 1
+    for i, cell in enumerate(cells):
+        after = jax.tree_util.tree_map(lambda x: x[i], new)
+        for net, site in ALL_SITES:
+            assert site_changed(delta, after, net, site) == (site in peft.SCOPES[cell.scope][net]), (cell.scope, net, site)
+
+
+@pytest.mark.parametrize("backbone", nets.BACKBONES)
+def test_full_finetuning_moves_every_base_parameter(backbone):
+    s, ps = spec(backbone), peft.PeftSpec("full")
+    base = base_params(s)
+    o_a, o_c = obs(s)
+    trainable, frozen = peft.split(ps, base, peft.init(jax.random.key(0), s, ps))
+    new, _ = jax.jit(_adam_step(ps, s, o_a, o_c, optax.adam(1e-2)))(trainable, frozen, peft.masks(ps))
+    flat_old = jax.tree_util.tree_flatten_with_path(base)[0]
+    flat_new = jax.tree_util.tree_leaves(new)
+    for (path, old), upd in zip(flat_old, flat_new):
+        assert not np.array_equal(old, upd), jax.tree_util.keystr(path)
+
+
+# --------------------------------------------------------------------------- vmapped cells
+
+
+def _value_and_grads(ps, s, o_a, o_c):
+    def f(base, delta, m):
+        return jax.value_and_grad(lambda d: _loss(base, d, m, s, ps, o_a, o_c))(delta)
+    return f
+
+
+VMAP_CASES = [
+    ("mlp", "lora", [dict(scope="S7"), dict(scope="S4")]),
+    ("mlp", "lora", [dict(rank=2), dict(rank=5)]),
+    ("transformer", "lora", [dict(rank=1, rslora=True), dict(rank=6, rslora=True)]),
+    ("transformer", "prefix", [dict(scope="S3"), dict(scope="S4")]),
+    ("sonic", "adapter", [dict(scope="S5"), dict(scope="S8")]),
+]
+
+
+@pytest.mark.parametrize("backbone,method,diffs", VMAP_CASES)
+def test_vmapped_cells_match_one_at_a_time(backbone, method, diffs):
+    s = spec(backbone)
+    cells = [peft.PeftSpec(method, **{**PEFT_KW, **d}) for d in diffs]
+    ps = cells[0].static()
+    base = base_params(s)
+    delta = perturb(delta_params(s, ps))
+    o_a, o_c = obs(s)
+    f = _value_and_grads(ps, s, o_a, o_c)
+    (lv, gv) = jax.jit(jax.vmap(f, in_axes=(None, None, 0)))(base, delta, peft.stack_masks(cells))
+    one = jax.jit(f)  # one program for both cells: masks are arguments
+    singles = [one(base, delta, peft.masks(c)) for c in cells]
+    assert not np.isclose(singles[0][0], singles[1][0])  # the cells do differ
+    for i, (l1, g1) in enumerate(singles):
+        np.testing.assert_allclose(lv[i], l1, rtol=1e-5)
+        jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a[i], b, rtol=1e-4, atol=1e-6), gv, g1)
+        for net, site in ALL_SITES:  # masked-out sites get exactly zero gradient
+            if site not in peft.SCOPES[cells[i].scope][net]:
+                assert all(float(jnp.abs(x).max()) == 0.0 for x in jax.tree_util.tree_leaves(g1[net][site]))
+
+
+# --------------------------------------------------------------------------- merging and counting
+
+
+@pytest.mark.parametrize("backbone", nets.BACKBONES)
+def test_merged_lora_reproduces_adapted_outputs(backbone):
+    s = spec(backbone)
+    ps = peft.PeftSpec("lora", scope="S9", rslora=(backbone == "transformer"), **PEFT_KW)
+    base, delta = base_params(s), perturb(delta_params(s, ps))
+    m = peft.masks(ps)
+    o_a, o_c = obs(s)
+
+    @jax.jit
+    def both(base, delta, m):
+        merged = peft.merge_lora(base, delta, m, ps)
+        return forward(base, delta, m, s, ps, o_a, o_c), (nets.actor_apply(merged, s, o_a),
+                                                         nets.critic_apply(merged, s, o_c)), merged
+
+    (a, v), (am, vm), merged = both(base, delta, m)
+    np.testing.assert_allclose(am, a, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(vm, v, rtol=1e-5, atol=1e-5)
+    # by hand for one linear: W + (alpha / r or alpha / sqrt r) A[:, :r] B[:r]
+    d = delta["actor"]["out"]
+    scale = ps.alpha / (np.sqrt(ps.rank) if ps.rslora else ps.rank)
+    expect = base["actor"]["out"]["w"] + scale * np.asarray(d["A"])[:, :ps.rank] @ np.asarray(d["B"])[:ps.rank]
+    np.testing.assert_allclose(merged["actor"]["out"]["w"], expect, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="LoRA"):
+        peft.merge_lora(base, delta, m, peft.PeftSpec("adapter"))
+
+
+TINY = dict(steps=2, prop_dim=3, ref_dim=2, priv_dim=4, action_dim=2, hidden=(4, 3))
+# MLP base: actor ref_in 4*4+4=20, prop_in 6*4+4=28, backbone 4*3+3=15, out 3*2+2=8 (71);
+# critic in 8*4+4=36, backbone 15, out 3*1+1=4 (55). Total 126.
+
+
+def test_count_params_by_hand():
+    s = nets.NetSpec("mlp", **TINY)
+    # LoRA r=2 on S7: actor backbone 2*(4+3)=14, prop_in 2*(6+4)=20, out 2*(3+2)=10; critic backbone 14
+    c = peft.count_params(s, peft.PeftSpec("lora", rank=2, max_rank=8, scope="S7"))
+    assert (c["base"], c["trainable"], c["total"]) == (126, 58, 184)
+    assert c["trainable_pct"] == pytest.approx(100 * 58 / 184)
+    rows = {(r["net"], r["site"]): r for r in c["sites"]}
+    assert rows[("actor", "prop_in")] == dict(net="actor", site="prop_in", linears=1, base=28, added=20,
+                                              trainable=True)
+    assert rows[("actor", "ref_in")]["added"] == 0 and not rows[("actor", "ref_in")]["trainable"]
+    # adapter d=2 on S1: actor backbone l0 output 3 -> down 3*2+2, up 2*3+3 = 17
+    c = peft.count_params(s, peft.PeftSpec("adapter", adapter_dim=2, scope="S1"))
+    assert (c["trainable"], c["total"]) == (17, 143)
+    # S9: post-adapters on outputs of width 4 (ref_in, prop_in, critic in: 4*2+2 + 2*4+4 = 22 each) and 3
+    # (both backbone l0: 17); "out" adapters sit on the head's 3 input features (17 each, actor and critic)
+    assert peft.count_params(s, peft.PeftSpec("adapter", adapter_dim=2, scope="S9"))["trainable"] == 3 * 22 + 4 * 17
+    # prefix on S5: input offsets of actor backbone l0 (4) and out (3), critic backbone l0 (4)
+    assert peft.count_params(s, peft.PeftSpec("prefix", scope="S5"))["trainable"] == 11
+    full = peft.count_params(s, peft.PeftSpec("full"))
+    assert (full["trainable"], full["total"], full["trainable_pct"]) == (126, 126, 100.0)
+
+
+def test_count_params_transformer_prefix_by_hand():
+    s = nets.NetSpec("transformer", **TINY, d_model=4, n_layers=1, n_heads=2)
+    # block: ln1 8, q/k/v/o 4*(4*4+4)=80, ln2 8, fc1 4*16+16=80, fc2 16*4+4=68; + ln_f 8 -> 252
+    # actor: ref_in 2*4+4=12, prop_in 3*4+4=16, embed pos 2*4 + mod 2*4 = 16, out 4*2+2=10 -> 306
+    # critic: in 4*4+4=20, embed pos 8, out 4+1=5 -> 285
+    c = peft.count_params(s, peft.PeftSpec("prefix", prefix_len=3, scope="S7"))
+    # S7: actor backbone k,v 2*(1 layer*2 heads*3*2)=24; prop_in prompts 3*3 + gate 1*2 = 11;
+    # out input offset 4; critic backbone 24
+    assert (c["base"], c["trainable"], c["total"]) == (591, 63, 654)
+    rows = {(r["net"], r["site"]): r for r in c["sites"]}
+    assert rows[("actor", "embed")] == dict(net="actor", site="embed", linears=0, base=16, added=0, trainable=False)
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def _run_cli(argv, capsys):
+    parser = argparse.ArgumentParser()
+    peft.register_cli(parser.add_subparsers())
+    args = parser.parse_args(["peft"] + argv)
+    rc = args.func(args)
+    return rc, capsys.readouterr().out
+
+
+def test_cli_site_table(capsys):
+    rc, out = _run_cli(["--backbone", "mlp", "--method", "lora", "--rank", "16", "--scope", "S7"], capsys)
+    assert rc == 0
+    s = nets.NetSpec("mlp", steps=5, prop_dim=93, ref_dim=67, priv_dim=150, action_dim=29)
+    c = peft.count_params(s, peft.PeftSpec("lora", rank=16, scope="S7"))
+    assert f"{c['trainable']:,}" in out and f"{c['trainable_pct']:.2f} %" in out
+    lines = {tuple(line.split()[:2]): line.split() for line in out.splitlines() if line.startswith(("actor", "critic"))}
+    assert lines[("actor", "ref_in")][-1] == "no" and lines[("actor", "prop_in")][-1] == "yes"
+    assert lines[("critic", "backbone")][-2] == f"{16 * (512 + 256) + 16 * (256 + 128):,}"
+
+
+def test_cli_all_scopes(capsys):
+    rc, out = _run_cli(["--backbone", "transformer", "--method", "adapter", "--all-scopes", "--d-model", "16",
+                        "--n-heads", "2"], capsys)
+    assert rc == 0
+    head = out.splitlines()[1].split()
+    assert head[-9:] == list(peft.SCOPES)
+    ref_row = next(line for line in out.splitlines() if line.startswith("actor/ref_in")).split()[1:]
+    assert [x != "." for x in ref_row] == [sc in ("S3", "S8", "S9") for sc in peft.SCOPES]
+    rc, out = _run_cli(["--method", "lora", "--scope", "S12"], capsys)
+    assert rc == 2 and "S12" in out

@@ -1,0 +1,232 @@
+"""Figures, tables and notebooks from a small synthetic results folder with the contract schema."""
+
+import argparse
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from study import plots
+
+ROOT = Path(__file__).resolve().parent.parent
+TERMS = plots.TERMS
+ITERS = 10
+SEEDS = (0, 1)
+ENVS = 64
+
+
+def _cell(sweep, i, pair="oli->luna", backbone="transformer", method="lora", align=True, rank=8,
+          scope="S7", data_fraction=1.0, gpus=1, status="done"):
+    src, tgt = pair.split("->")
+    total = 100_000
+    trainable = total if method in ("scratch", "full") else 5_000 + 100 * rank + 50 * int(scope[1:] if scope != "-" else 0)
+    return {
+        "sweep": sweep, "cell_id": f"{sweep}-{i:03d}", "group_id": f"{sweep}-g{i % 2}", "source": src,
+        "target": tgt, "pair": pair, "backbone": backbone, "method": method, "align": align, "rank": rank,
+        "scope": scope, "data_fraction": data_fraction, "gpus": gpus, "gpus_used": 1, "num_envs": ENVS * gpus,
+        "iterations": ITERS, "seeds": ",".join(map(str, SEEDS)), "trainable_params": trainable,
+        "total_params": total, "trainable_pct": 100.0 * trainable / total, "status": status,
+        "reason": "" if status == "done" else "nan loss", "compile_s": 3.0 + i, "wall_s": 20.0 + i,
+        "fps": 1000.0 * (150 + 7 * i), "git_rev": "abc1234", "config_json": json.dumps({"i": i}),
+    }
+
+
+def _curves(cell, k):
+    rows = []
+    for seed in SEEDS:
+        for it in range(ITERS):
+            r = {"sweep": cell["sweep"], "cell_id": cell["cell_id"], "seed": seed, "iteration": it,
+                 "env_steps": (it + 1) * cell["num_envs"] * 24,
+                 "reward_total": 2.0 + 0.3 * k + 0.1 * it + 0.05 * seed,
+                 "episode_length": 10.0 + it, "fps": cell["fps"], "collect_s": 0.2 + 0.01 * k + 0.001 * it,
+                 "learn_s": 0.1 + 0.02 * k + 0.002 * seed, "kl": 0.01, "lr": 3e-4, "value_loss": 1.0 / (it + 1),
+                 "policy_loss": -0.01, "entropy": 1.0}
+            for j, t in enumerate(TERMS):
+                r[f"reward_{t}"] = 0.01 * (j + 1) + 0.02 * k + 0.003 * it + 0.001 * seed
+            rows.append(r)
+    return rows
+
+
+def _eval(cell, k, sets=("static", "lafan", "train")):
+    rows = []
+    for seed in SEEDS:
+        for j, s in enumerate(sets):
+            rows.append({"sweep": cell["sweep"], "cell_id": cell["cell_id"], "seed": seed, "set": s, "n_clips": 20,
+                         "success_rate": min(1.0, 0.5 + 0.05 * k + 0.05 * seed - 0.1 * j),
+                         "mpjpe_mm": 80.0 - 5 * k + seed + j, "base_pos_err_cm": 12.0 - k + 0.5 * seed,
+                         "base_ori_err_deg": 8.0 - 0.5 * k, "smoothness_mm_per_frame": 30.0 - k})
+    return rows
+
+
+def _write(root, sweep, cells, with_eval=True):
+    folder = root / sweep
+    folder.mkdir(parents=True)
+    curves, ev = [], []
+    for k, c in enumerate(cells):
+        if c["status"] != "done":
+            continue
+        curves += _curves(c, k)
+        ev += _eval(c, k)
+    pd.DataFrame(cells).to_parquet(folder / "cells.parquet")
+    pd.DataFrame(curves).to_parquet(folder / "curves.parquet")
+    if with_eval:
+        pd.DataFrame(ev).to_parquet(folder / "eval.parquet")
+
+
+def make_results(root: Path) -> Path:
+    """Several sweeps covering every figure; the peft sweep has no eval.parquet."""
+    root.mkdir(parents=True, exist_ok=True)
+    i = iter(range(1000))
+    tr = []
+    for pair in ("g1->oli", "oli->luna"):
+        tr.append(_cell("transfer", next(i), pair=pair))
+        tr.append(_cell("transfer", next(i), pair=pair, method="scratch", align=False, rank=0, scope="-"))
+    tr.append(_cell("transfer", next(i), pair="g1->oli", method="full", status="failed"))
+    _write(root, "transfer", tr)
+    pe = [_cell("peft", next(i), method=m, align=a, rank=r, scope=s) for m, a, r, s in (
+        ("lora", True, 8, "S7"), ("adapter", True, 8, "S7"), ("prefix", True, 8, "S7"),
+        ("full", True, 0, "-"), ("full", False, 0, "-"), ("scratch", False, 0, "-"))]
+    _write(root, "peft", pe, with_eval=False)
+    sc = [_cell("scope", next(i), backbone=b, scope=s) for b in ("mlp", "transformer") for s in ("S1", "S5", "S7")]
+    sc.append(_cell("scope", next(i), backbone="mlp", method="scratch", align=False, rank=0, scope="-"))
+    _write(root, "scope", sc)
+    df = [_cell("data_fraction", next(i), method=m, align=m == "lora", rank=8 if m == "lora" else 0,
+                scope="S7" if m == "lora" else "-", data_fraction=f, pair="g1->oli")
+          for m in ("lora", "scratch") for f in (0.25, 0.5, 1.0)]
+    _write(root, "data_fraction", df)
+    gp = [_cell("gpu_budget", next(i), method=m, align=m == "lora", rank=8 if m == "lora" else 0,
+                scope="S7" if m == "lora" else "-", gpus=g, pair="g1->oli")
+          for m in ("lora", "scratch") for g in (1, 2)]
+    _write(root, "gpu_budget", gp)
+    rk = [_cell("rank", next(i), rank=r) for r in (4, 16)]
+    _write(root, "rank", rk)
+    return root
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    return make_results(tmp_path_factory.mktemp("r") / "results")
+
+
+@pytest.fixture(scope="module")
+def rendered(results):
+    return plots.figures(results, results / "figures")
+
+
+def test_labels_and_loading(results):
+    sw = plots.load_sweep(results, "transfer")
+    assert sw.n_cells == 5 and len(sw.cells) == 4  # the failed cell is left out
+    assert set(sw.cells["label"]) == {"Any2Any (LoRA)", "Scratch"}
+    assert set(sw.curves["cell_id"]) == set(sw.cells["cell_id"])
+    sc = plots.load_sweep(results, "scope")
+    assert {"Any2Any (LoRA) S1", "Any2Any (LoRA) S5", "Any2Any (LoRA) S7", "Scratch"} == set(sc.cells["label"])
+    assert plots.find_sweeps(results) == ["data_fraction", "gpu_budget", "peft", "rank", "scope", "transfer"]
+    with pytest.raises(ValueError):
+        plots.method_label("lorax", True)
+
+
+def test_figures_written(results, rendered):
+    assert all(p.is_file() and p.stat().st_size > 0 for p in rendered)
+    kinds = {a.kind for a in rendered.artifacts}
+    assert kinds == set(plots.KINDS)
+    names = {(a.sweep, a.name) for a in rendered.artifacts}
+    for s in ("static", "lafan"):
+        for pair in ("g1-oli", "oli-luna"):
+            assert ("transfer", f"radar_{pair}_{s}") in names
+    assert ("transfer", "curves_g1-oli") in names
+    assert {("scope", "scope_oli-luna_mlp"), ("scope", "scope_oli-luna_transformer")} <= names
+    assert ("peft", "peft_oli-luna") in names
+    assert ("data_fraction", "data_fraction_g1-oli") in names
+    assert ("gpu_budget", "gpu_budget_g1-oli") in names
+    assert ("rank", "rank_oli-luna") in names
+    for a in rendered.artifacts:
+        exts = {p.suffix for p in a.paths}
+        assert exts == ({".md", ".tex"} if a.kind == "cost" else {".png", ".pdf"})
+    # Absent data is reported, not drawn; figures a grid does not call for are not listed.
+    assert rendered.skipped == ["radar [peft]: no eval.parquet"]
+    assert not any(a.sweep == "peft" and a.kind == "radar" for a in rendered.artifacts)
+
+
+def test_readme(results, rendered):
+    readme = results / "README.md"
+    assert readme == rendered[-1] and readme.is_file()
+    text = readme.read_text()
+    for a in rendered.artifacts:
+        if a.kind != "cost":
+            rel = f"figures/{a.sweep}/{a.name}.png"
+            assert f"]({rel})" in text and (results / rel).is_file()
+    assert "4 of 5 cells done" in text and "failed (nan loss)" in text
+    assert "## Not rendered" in text and "radar [peft]: no eval.parquet" in text
+
+
+def _numbers(line):
+    return [float(x) for x in re.findall(r"-?\d+\.\d+", line.replace("**", ""))]
+
+
+def test_cost_table_numbers_match_fixture(results, rendered):
+    md = (results / "figures" / "peft" / "cost_oli-luna.md").read_text()
+    rows = {l.split("|")[1].strip(): l for l in md.splitlines()[2:]}
+    assert list(rows) == ["Any2Any (LoRA)", "Adapter", "Prefix", "Full FT (align)", "Full FT (no align)", "Scratch"]
+    cells = pd.read_parquet(results / "peft" / "cells.parquet")
+    curves = pd.read_parquet(results / "peft" / "curves.parquet")
+    labels = {("lora", True): "Any2Any (LoRA)", ("adapter", True): "Adapter", ("prefix", True): "Prefix",
+              ("full", True): "Full FT (align)", ("full", False): "Full FT (no align)", ("scratch", False): "Scratch"}
+    for _, c in cells.iterrows():
+        cv = curves[curves["cell_id"] == c["cell_id"]]
+        last = cv[cv["iteration"] == cv["iteration"].max()]
+        want = [c["trainable_pct"], c["fps"] / 1e3, cv["collect_s"].mean(), cv["learn_s"].mean(),
+                last["reward_joint_pos"].mean(), last["reward_total"].mean()]
+        decimals = (2, 1, 3, 3, 3, 2)  # the table's display precision
+        got = _numbers(rows[labels[(c["method"], bool(c["align"]))]])
+        assert len(got) == len(want)
+        for g, w, d in zip(got, want, decimals):
+            assert abs(g - w) <= 0.5 * 10.0**-d + 1e-12, (g, w, d)
+    tex = (results / "figures" / "peft" / "cost_oli-luna.tex").read_text()
+    assert r"\toprule" in tex and r"\textbf{" in tex and "Any2Any (LoRA)" in tex
+    # The README embeds the same table.
+    assert md in (results / "README.md").read_text()
+
+
+def test_radar_scores_outward_is_better():
+    raw = np.array([[0.9, 50.0, 8.0, 5.0, 20.0], [0.6, 100.0, 10.0, 5.0, 40.0]])
+    s = plots._radar_scores(raw)
+    np.testing.assert_allclose(s[0], [1, 1, 1, 1, 1])
+    np.testing.assert_allclose(s[1], [2 / 3, 0.5, 0.8, 1.0, 0.5])
+
+
+def test_empty_results_and_cli(tmp_path, capsys):
+    out = plots.figures(tmp_path / "none", tmp_path / "none" / "figures")
+    assert out.skipped and "no sweep found" in out.skipped[0]
+    assert (tmp_path / "none" / "README.md").is_file()
+    parser = argparse.ArgumentParser()
+    plots.register_cli(parser.add_subparsers())
+    res = make_results(tmp_path / "results")
+    args = parser.parse_args(["figures", "--results", str(res), "--out", str(tmp_path / "figs"),
+                              "--sweep", "rank", "--sweep", "peft"])
+    assert args.func(args) == 0
+    assert (tmp_path / "figs" / "rank" / "rank_oli-luna.png").is_file()
+    assert (tmp_path / "figs" / "README.md").is_file()  # out is outside results: README beside the figures
+    assert not (tmp_path / "figs" / "transfer").exists()
+    args = parser.parse_args(["figures", "--results", str(res), "--sweep", "nope"])
+    assert args.func(args) == 2
+
+
+def test_notebooks_execute(results, tmp_path):
+    nbs = sorted((ROOT / "analysis").glob("*.ipynb"))
+    assert {p.name for p in nbs} >= {"transfer.ipynb", "ablations.ipynb", "efficiency.ipynb"}
+    for p in nbs:
+        import nbformat
+
+        nb = nbformat.read(p, as_version=4)
+        assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code")
+    done = plots.run_notebooks(nbs, results_dir=results, out_dir=tmp_path / "nbfig", timeout=120)
+    assert done == nbs
+    assert (tmp_path / "nbfig" / "transfer" / "radar_g1-oli_lafan.png").is_file()
+    assert (tmp_path / "nbfig" / "data_fraction" / "data_fraction_g1-oli.png").is_file()
+    assert (tmp_path / "nbfig" / "peft" / "cost_oli-luna.md").is_file()
+    # With no parquet at all they still run, and say what is missing.
+    plots.run_notebooks(nbs, results_dir=tmp_path / "empty", out_dir=tmp_path / "nbfig2", timeout=120)
+    assert not (tmp_path / "nbfig2").exists()
