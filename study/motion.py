@@ -20,6 +20,7 @@ retargeted training clip whose source lies under ``heldout/`` is refused.
 
 from __future__ import annotations
 
+import copy
 import importlib
 import importlib.util
 import json
@@ -312,8 +313,11 @@ def resample(model, qpos: np.ndarray, fps: float, target: float = FPS) -> np.nda
     return out
 
 
-def clip_limits(robot, qpos: np.ndarray) -> tuple[np.ndarray, LimitReport]:
-    """Clip every limited hinge/slide joint into its range; report what was outside."""
+def clip_limits(robot, qpos: np.ndarray, tol: float = LIMIT_TOL) -> tuple[np.ndarray, LimitReport]:
+    """Clip every limited hinge/slide joint into its range; report excess beyond ``tol``.
+
+    (SOURCES.md counts H1 frames "beyond limits" with tol = 0.02 rad.)
+    """
     model = robot.mj_model
     canon = dict(zip(robot.mjcf_joint_names, robot.joint_names))
     qpos = np.array(qpos, np.float64)
@@ -325,7 +329,7 @@ def clip_limits(robot, qpos: np.ndarray) -> tuple[np.ndarray, LimitReport]:
         adr = model.jnt_qposadr[j]
         col = qpos[:, adr]
         excess = np.maximum(lo - col, col - hi)
-        bad = excess > LIMIT_TOL
+        bad = excess > tol
         if bad.any():
             name = model.joint(j).name
             entries.append(JointClip(canon.get(name, name), int(bad.sum()), float(excess.max())))
@@ -371,6 +375,116 @@ def forward_kinematics(robot, qpos: np.ndarray, body_ids=None) -> tuple[np.ndarr
     return pos, quat
 
 
+def _chain_dofs(robot) -> tuple[np.ndarray, list[int]]:
+    """Dofs the closed-chain solve moves (chain motors and passive linkage joints) and their joints."""
+    model = robot.mj_model
+    actuated = set(robot.mjcf_joint_names)
+    motors = {m for ch in robot.closed_chains for m in ch.motor_mjcf}
+    serial = {s for ch in robot.closed_chains for s in ch.serial_mjcf}
+    ndof = {int(mujoco.mjtJoint.mjJNT_BALL): 3, int(mujoco.mjtJoint.mjJNT_HINGE): 1,
+            int(mujoco.mjtJoint.mjJNT_SLIDE): 1}
+    dofs, joints = [], []
+    for j in range(model.njnt):
+        t = int(model.jnt_type[j])
+        name = model.joint(j).name
+        if t == int(mujoco.mjtJoint.mjJNT_FREE):
+            continue
+        if name in motors or (name not in actuated and name not in serial):
+            joints.append(j)
+            dofs += list(range(model.jnt_dofadr[j], model.jnt_dofadr[j] + ndof[t]))
+    return np.array(dofs, int), joints
+
+
+def _eq_residual(model, d, jac_tmp, rows):
+    """Residual and Jacobian (rows, nv) of the active connect/joint equality constraints."""
+    res, jac = [], []
+    for e in rows:
+        t = int(model.eq_type[e])
+        if t == int(mujoco.mjtEq.mjEQ_CONNECT):
+            o1, o2 = int(model.eq_obj1id[e]), int(model.eq_obj2id[e])
+            if int(model.eq_objtype[e]) == int(mujoco.mjtObj.mjOBJ_SITE):
+                p1, p2 = d.site_xpos[o1].copy(), d.site_xpos[o2].copy()
+                b1, b2 = int(model.site_bodyid[o1]), int(model.site_bodyid[o2])
+            else:
+                b1, b2 = o1, o2
+                p1 = d.xpos[b1] + d.xmat[b1].reshape(3, 3) @ model.eq_data[e, 0:3]
+                p2 = d.xpos[b2] + d.xmat[b2].reshape(3, 3) @ model.eq_data[e, 3:6]
+            mujoco.mj_jac(model, d, jac_tmp[0], None, p1, b1)
+            mujoco.mj_jac(model, d, jac_tmp[1], None, p2, b2)
+            res.append(p1 - p2)
+            jac.append(jac_tmp[0] - jac_tmp[1])
+        else:  # joint equality: q1 = poly(q2)
+            j1, j2 = int(model.eq_obj1id[e]), int(model.eq_obj2id[e])
+            c = model.eq_data[e, :5]
+            q1 = d.qpos[model.jnt_qposadr[j1]]
+            row = np.zeros((1, model.nv))
+            row[0, model.jnt_dofadr[j1]] = 1.0
+            if j2 >= 0:
+                q2 = d.qpos[model.jnt_qposadr[j2]]
+                res.append(np.array([q1 - (c[0] + c[1] * q2 + c[2] * q2 ** 2 + c[3] * q2 ** 3 + c[4] * q2 ** 4)]))
+                row[0, model.jnt_dofadr[j2]] -= c[1] + 2 * c[2] * q2 + 3 * c[3] * q2 ** 2 + 4 * c[4] * q2 ** 3
+            else:
+                res.append(np.array([q1 - c[0]]))
+            jac.append(row)
+    return np.concatenate(res), np.concatenate(jac, 0)
+
+
+def solve_closed_chains(robot, qpos: np.ndarray, label: str = "", tol: float = 1e-6) -> np.ndarray:
+    """Close the kinematic loops of every frame: chain motors and passive linkage joints follow.
+
+    The root, the serial joints (``ClosedChain.serial``) and the other actuated joints are
+    held; the motor and linkage (e.g. rod ball) joints are solved by damped Gauss-Newton on
+    the residuals of the model's connect and joint equality constraints, warm-started from
+    the previous frame. Robots without equality constraints are returned unchanged.
+    """
+    model = robot.mj_model
+    rows = [e for e in range(model.neq) if model.eq_active0[e]]
+    if not rows:
+        return qpos
+    supported = (int(mujoco.mjtEq.mjEQ_CONNECT), int(mujoco.mjtEq.mjEQ_JOINT))
+    bad = [model.eq(e).name or str(e) for e in rows if int(model.eq_type[e]) not in supported]
+    if bad:
+        raise ValueError(f"robot {robot.name}: closed-chain equality constraint(s) {bad} are neither connect nor "
+                         "joint constraints; only those can be solved")
+    dofs, joints = _chain_dofs(robot)
+    if dofs.size == 0:
+        raise ValueError(f"robot {robot.name}: the model has equality constraints but no motor or linkage joint "
+                         "to solve them with (check closed_chain in its config)")
+    adrs = np.concatenate([np.arange(model.jnt_qposadr[j], model.jnt_qposadr[j] + (
+        4 if int(model.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_BALL) else 1)) for j in joints])
+    d = mujoco.MjData(model)
+    jac_tmp = np.zeros((2, 3, model.nv))
+    out = np.array(qpos, np.float64)
+    prev = None
+    v = np.zeros(model.nv)
+    for f in range(out.shape[0]):
+        q = out[f]
+        if prev is not None:
+            q[adrs] = prev
+        for _ in range(60):
+            d.qpos[:] = q
+            mujoco.mj_kinematics(model, d)
+            mujoco.mj_comPos(model, d)
+            r, J = _eq_residual(model, d, jac_tmp, rows)
+            err = np.abs(r).max()
+            if err < tol:
+                break
+            Js = J[:, dofs]
+            dq = -Js.T @ np.linalg.solve(Js @ Js.T + 1e-8 * np.eye(len(r)), r)
+            m = np.abs(dq).max()
+            if m > 0.2:
+                dq *= 0.2 / m
+            v[:] = 0
+            v[dofs] = dq
+            mujoco.mj_integratePos(model, q, v, 1.0)
+        else:
+            raise ValueError(f"{label or robot.name}: closed chains of robot {robot.name} do not close at frame {f} "
+                             f"(residual {err:.2e} m after 60 iterations); the serial joints are out of the "
+                             "linkage's reach")
+        prev = q[adrs].copy()
+    return out
+
+
 def _check_qpos(model, qpos, fps, label) -> tuple[np.ndarray, float]:
     try:
         qpos = np.asarray(qpos, np.float64)
@@ -413,9 +527,7 @@ def from_qpos(robot, qpos, fps, name: str, source: str) -> Motion:
     qpos, report = clip_limits(robot, qpos)
     q = resample(model, qpos, fps, FPS)
     if model.neq:
-        from study import synthetic
-
-        q = synthetic.solve_closed_chains(robot, q)
+        q = solve_closed_chains(robot, q, label)
         q, extra = clip_limits(robot, q)
         report = report.merged(extra)
     dt = 1.0 / FPS
@@ -683,7 +795,11 @@ class RenderError(RuntimeError):
 def filmstrip(robot, motion: Motion, frames: int = 6, width: int = 320, height: int = 400) -> np.ndarray:
     """Render ``frames`` evenly spaced frames side by side (H, frames * W, 3) uint8, offscreen."""
     robot = _robot(robot)
-    model = robot.mj_model
+    if frames < 1 or width < 16 or height < 16:
+        raise ValueError(f"filmstrip: frames {frames} must be >= 1 and width/height >= 16 px")
+    model = copy.copy(robot.mj_model)  # own copy: the offscreen buffer size is set on it
+    model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), width)
+    model.vis.global_.offheight = max(int(model.vis.global_.offheight), height)
     gl = os.environ.get("MUJOCO_GL", "")
     if gl == "egl":
         os.environ.setdefault("EGL_PLATFORM", "surfaceless")

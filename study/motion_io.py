@@ -118,6 +118,14 @@ OLI_31 = JointOrder("Oli 31-DoF (Isaac Lab order)", "oli", tuple(f"{n}_joint" fo
     "right_shoulder_yaw", "left_elbow", "right_elbow", "left_wrist_yaw", "right_wrist_yaw", "left_wrist_pitch",
     "right_wrist_pitch", "left_wrist_roll", "right_wrist_roll")))
 
+# Body order of the mjlab/BeyondMimic G1 NPZ (body_pos_w etc.): mjlab g1.xml, no names in the file.
+MJLAB_G1_BODIES = ("pelvis",) + tuple(
+    f"{side}_{link}_link" for side in ("left", "right")
+    for link in ("hip_pitch", "hip_roll", "hip_yaw", "knee", "ankle_pitch", "ankle_roll")) + (
+    "waist_yaw_link", "waist_roll_link", "torso_link") + tuple(
+    f"{side}_{link}_link" for side in ("left", "right")
+    for link in ("shoulder_pitch", "shoulder_roll", "shoulder_yaw", "elbow", "wrist_roll", "wrist_pitch", "wrist_yaw"))
+
 CSV_ORDERS = {7 + len(G1_29.joints): G1_29, 7 + len(H1_19.joints): H1_19}  # columns -> order
 DOF_ORDERS = {23: G1_23, 29: G1_29, 31: OLI_31}  # pickle dof count -> order
 

@@ -76,7 +76,7 @@ class Cell:
     prefix_len: int = 4
     scope: str = "S7"
     data_fraction: float = 1.0
-    num_envs: int = 4096
+    num_envs: int = 4096  # environments per GPU (the gpu_budget sweep keeps this fixed)
     iterations: int = 100
     seed: int = 0
     gpus: int = 1
@@ -93,12 +93,12 @@ class Cell:
             raise ValueError(f"cell.align {self.align!r}; valid: {', '.join(ALIGN_MODES)}")
         if not 0.0 < self.data_fraction <= 1.0:
             raise ValueError(f"cell.data_fraction must be in (0, 1], got {self.data_fraction}")
-        if self.method != "scratch" and self.source == self.target and not self.source_ckpt:
-            pass  # fine-tuning on the source robot itself is allowed with a checkpoint
         if self.method != "scratch" and not self.source_ckpt:
             raise ValueError(f"cell.method {self.method!r} needs source_ckpt (a pretrained source policy)")
-        if self.num_envs % self.ppo.minibatches and (self.num_envs * self.ppo.num_steps) % self.ppo.minibatches:
-            raise ValueError("cell.num_envs x ppo.num_steps must be divisible by ppo.minibatches")
+        if (self.num_envs * self.gpus * self.ppo.num_steps) % self.ppo.minibatches:
+            raise ValueError("cell.num_envs x gpus x ppo.num_steps must be divisible by ppo.minibatches")
+        if self.gpus < 1:
+            raise ValueError(f"cell.gpus must be >= 1, got {self.gpus}")
 
     @property
     def peft_spec(self) -> peft.PeftSpec:
@@ -106,6 +106,10 @@ class Cell:
         return peft.PeftSpec(method=self.method, rank=self.rank, max_rank=self.max_rank, alpha=self.alpha,
                              rslora=self.rslora, adapter_dim=self.adapter_dim, prefix_len=self.prefix_len,
                              scope=scope)
+
+    @property
+    def total_envs(self) -> int:
+        return self.num_envs * self.gpus
 
     @property
     def pair(self) -> str:
@@ -217,7 +221,7 @@ def make_train(cell: Cell, motions=None, robots_override=None) -> Program:
                         action_dim=t_dim, hidden=tuple(nc.hidden), d_model=nc.d_model, n_layers=nc.n_layers,
                         n_heads=nc.n_heads, enc_hidden=tuple(nc.enc_hidden))
     pspec = cell.peft_spec
-    E = cell.num_envs
+    E = cell.total_envs
     T = cell.ppo.num_steps
     cfg_ppo = cell.ppo
 
@@ -397,3 +401,142 @@ def _clip_probs(clip_fail, clip_weight):
     """Sampling distribution over clips: proportional to failure rate plus a floor, masked by data fraction."""
     p = clip_weight * (clip_fail + 0.2)
     return p / jnp.maximum(p.sum(), 1e-8)
+
+
+# ============================================================================ groups and runs
+
+
+@dataclass(frozen=True)
+class Group:
+    """K cells that share one compiled program: state and metrics carry a leading K axis."""
+
+    cells: tuple
+    program: Program
+    init: Any  # (keys (K,), masks (K,...), clip_weight (K, C)) -> TrainState (K, ...)
+    step: Any  # jitted vmapped step
+    masks: Any
+    clip_weight: Any
+    keys: Any
+
+
+def make_group(cells, motions=None) -> Group:
+    """One vmapped program for cells that differ only in data (seed, scope, rank, data fraction)."""
+    cells = tuple(cells)
+    keys = {c.static_key() for c in cells}
+    if len(keys) != 1:
+        raise ValueError("make_group: cells differ in static settings (robot pair, backbone, method, sizes); "
+                         "group them with study.sweep.group_cells")
+    prog = make_train(cells[0], motions=motions)
+    masks = jax.tree.map(lambda *x: jnp.stack(x), *[peft.masks(c.peft_spec) for c in cells])
+    cw = jnp.asarray(np.stack([clip_weights(prog.n_clips, c.data_fraction) for c in cells]))
+    init = jax.jit(jax.vmap(prog.init))
+    step = jax.jit(jax.vmap(prog.step), donate_argnums=0)
+    rng = jnp.stack([jax.random.key(c.seed) for c in cells])
+    return Group(cells=cells, program=prog, init=init, step=step, masks=masks, clip_weight=cw, keys=rng)
+
+
+LEARNER_FIELDS = ("trainable", "frozen", "opt_state", "norm", "clip_fail", "lr", "key", "iteration",
+                  "env_steps", "status")
+
+
+def learner_tree(state: TrainState) -> dict:
+    """The part of the state a checkpoint keeps (environments are re-reset on resume, as rsl_rl does)."""
+    tree = {k: getattr(state, k) for k in LEARNER_FIELDS}
+    tree["key"] = jax.random.key_data(tree["key"])
+    return tree
+
+
+def restore_learner(state: TrainState, tree: dict) -> TrainState:
+    """Put a checkpoint's learner tree (loaded with ``like=learner_tree(state)``) back into state."""
+    tree = dict(tree)
+    tree["key"] = jax.random.wrap_key_data(jnp.asarray(tree["key"]))
+    return state.replace(**{k: jax.tree.map(jnp.asarray, tree[k]) for k in LEARNER_FIELDS})
+
+
+def policy_tree(program: Program, state: TrainState) -> dict:
+    """What a deployed or transferred policy needs: the base network, PEFT delta, masks, std, normalizer."""
+    base, delta = peft.combine(program.cell.peft_spec, state.trainable["net"], state.frozen)
+    return {"net": base, "delta": delta, "masks": state.masks, "log_std": state.trainable["log_std"],
+            "norm": state.norm}
+
+
+def policy_config(cell: Cell) -> dict:
+    d = cell.to_dict()
+    d["robot"] = cell.target
+    return d
+
+
+def _index(tree, i):
+    return jax.tree.map(lambda x: x[i], tree)
+
+
+def train_group(group: Group, run_dir, iterations: int | None = None, ckpt_every: int = 50,
+                on_iteration=None, resume: bool = True, time_budget_s: float | None = None) -> dict:
+    """Run a group for its iterations (resuming from run_dir's checkpoint), saving checkpoints and policies.
+
+    Returns {"curves": list of per-(cell, iteration) metric dicts, "compile_s", "wall_s",
+    "status": per-cell list, "policies": paths, "finished": bool}. ``on_iteration(it, metrics)``
+    is called on the host after each iteration (progress bars, wandb).
+    """
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    cells = group.cells
+    K = len(cells)
+    total = iterations or max(c.iterations for c in cells)
+    t_start = time.time()
+    state = group.init(group.keys, group.masks, group.clip_weight)
+    start_it = 0
+    ck = checkpoint.latest(run_dir) if resume else None
+    if ck is not None:
+        tree, _, start_it, _ = checkpoint.load(ck, like=jax.device_get(learner_tree(state)))
+        state = restore_learner(state, tree)
+    curves_path = run_dir / "curves.jsonl"
+    rows = []
+    if curves_path.exists() and ck is not None:
+        rows = [r for r in map(json.loads, curves_path.read_text().splitlines()) if r["iteration"] <= start_it]
+    t0 = time.time()
+    compiled = group.step.lower(state).compile()
+    compile_s = time.time() - t0
+    it = start_it
+    finished = it >= total
+    while it < total:
+        t_it = time.time()
+        state, metrics = compiled(state)
+        metrics = jax.device_get(metrics)
+        dt = time.time() - t_it
+        it += 1
+        env_steps = cells[0].total_envs * cells[0].ppo.num_steps
+        for k in range(K):
+            row = {"member": k, "seed": cells[k].seed, "iteration": it, "env_steps": it * env_steps,
+                   "fps": env_steps / dt, "iter_s": dt, **{m: float(v[k]) for m, v in metrics.items()}}
+            rows.append(row)
+        if on_iteration is not None:
+            on_iteration(it, metrics)
+        if it % ckpt_every == 0 or it == total:
+            _save_run(run_dir, group, state, it, rows)
+        if bool(np.all(metrics["status"] != 0)):
+            _save_run(run_dir, group, state, it, rows)
+            break
+        if time_budget_s is not None and time.time() - t_start > time_budget_s:
+            _save_run(run_dir, group, state, it, rows)
+            break
+    finished = it >= total or bool(np.all(np.asarray(jax.device_get(state.status)) != 0))
+    status = np.asarray(jax.device_get(state.status)).tolist()
+    policies = []
+    if finished:
+        for k, c in enumerate(cells):
+            p = run_dir / f"policy_{k}.npz"
+            checkpoint.save(p, jax.device_get(policy_tree(group.program, _index(state, k))), policy_config(c),
+                            it, extra={"status": int(status[k])})
+            policies.append(str(p))
+    return {"curves": rows, "compile_s": compile_s, "wall_s": time.time() - t_start, "status": status,
+            "policies": policies, "finished": finished, "iteration": it, "state": state}
+
+
+def _save_run(run_dir: Path, group: Group, state, it: int, rows) -> None:
+    checkpoint.save(checkpoint.ckpt_path(run_dir, it), jax.device_get(learner_tree(state)),
+                    {"cells": [c.to_dict() for c in group.cells]}, it)
+    checkpoint.prune(run_dir, keep=2)
+    tmp = run_dir / "curves.jsonl.tmp"
+    tmp.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    tmp.replace(run_dir / "curves.jsonl")

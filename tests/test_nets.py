@@ -9,6 +9,10 @@ import pytest
 
 from study import nets
 
+# Tests compile many small programs; LLVM's optimizations cost more than they save here.
+FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
+jit = functools.partial(jax.jit, compiler_options=FAST_COMPILE if jax.default_backend() == "cpu" else None)
+
 SMALL = dict(steps=3, prop_dim=7, ref_dim=5, priv_dim=9, action_dim=4, hidden=(16, 12, 8), d_model=8,
              n_layers=2, n_heads=2, enc_hidden=(12,), fsq_levels=(8, 5, 5), fsq_codes=2, prop_embed=6)
 
@@ -20,7 +24,7 @@ def spec(backbone, **kw):
 @functools.lru_cache(maxsize=None)
 def params(s, seed=0):
     """Jitted init (one compile per spec), cached across tests."""
-    return jax.jit(nets.init, static_argnums=1)(jax.random.key(seed), s)
+    return jit(nets.init, static_argnums=1)(jax.random.key(seed), s)
 
 
 def obs(s, lead=(4,), seed=0):
@@ -43,8 +47,8 @@ def test_spec_validation():
     hash(spec("sonic"))
 
 
-actor_jit = jax.jit(nets.actor_apply, static_argnums=1)
-critic_jit = jax.jit(nets.critic_apply, static_argnums=1)
+actor_jit = jit(nets.actor_apply, static_argnums=1)
+critic_jit = jit(nets.critic_apply, static_argnums=1)
 
 
 @pytest.mark.parametrize("backbone", nets.BACKBONES)
@@ -131,7 +135,7 @@ def test_transformer_is_causal_and_reads_current_step():
     rng = np.random.default_rng(3)
     x = jnp.asarray(rng.standard_normal((2, 6, s.d_model)), jnp.float32)
     bump = jnp.asarray(rng.standard_normal((2, s.d_model)), jnp.float32)
-    blocks = jax.jit(lambda x: nets._blocks(p["actor"]["backbone"], "actor", x, s, None))
+    blocks = jit(lambda x: nets._blocks(p["actor"]["backbone"], "actor", x, s, None))
     y, y2 = blocks(x), blocks(x.at[:, -1].add(bump))
     np.testing.assert_allclose(y[:, :-1], y2[:, :-1], rtol=1e-6, atol=1e-6)  # past tokens ignore the future
     assert not np.allclose(y[:, -1], y2[:, -1])
@@ -153,14 +157,14 @@ def test_prompt_kv_shapes():
 def test_fsq_grid_and_straight_through_gradient():
     levels = (8, 5, 3)
     z = jnp.asarray(3.0 * np.random.default_rng(0).standard_normal((1000, 3)), jnp.float32)
-    q = jax.jit(nets.fsq, static_argnums=1)(z, levels)
+    q = jit(nets.fsq, static_argnums=1)(z, levels)
     half = np.array([4, 2, 1])
     ints = np.asarray(q) * half
     np.testing.assert_allclose(ints, np.round(ints), atol=1e-5)  # on the integer grid
     for j, L in enumerate(levels):
         assert len(np.unique(np.round(ints[:, j]))) == L  # all L levels used, no more
     assert np.all(np.abs(q) <= 1.0)
-    g = jax.jit(jax.grad(lambda z: jnp.sum(nets.fsq(z, levels) * jnp.arange(1.0, 4.0))))(z[:5])
+    g = jit(jax.grad(lambda z: jnp.sum(nets.fsq(z, levels) * jnp.arange(1.0, 4.0))))(z[:5])
     assert np.all(np.abs(g) > 0)
     # straight-through: the gradient is that of the bounded (unrounded) map
     lv = np.array(levels, np.float32)
@@ -174,7 +178,7 @@ def test_sonic_encoder_gets_gradient_through_fsq():
     s = spec("sonic")
     p = params(s)
     o_a, _ = obs(s)
-    g = jax.jit(jax.grad(lambda p: jnp.sum(nets.actor_apply(p, s, o_a) ** 2)))(p)
+    g = jit(jax.grad(lambda p: jnp.sum(nets.actor_apply(p, s, o_a) ** 2)))(p)
     for path, lin in nets.iter_linears(g["actor"]["ref_in"]):
         assert float(jnp.abs(lin["w"]).max()) > 0, path
 

@@ -12,6 +12,10 @@ import pytest
 
 from study import nets, peft
 
+# Tests compile many small programs; LLVM's optimizations cost more than they save here.
+FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
+jit = functools.partial(jax.jit, compiler_options=FAST_COMPILE if jax.default_backend() == "cpu" else None)
+
 SMALL = dict(steps=3, prop_dim=7, ref_dim=5, priv_dim=9, action_dim=4, hidden=(16, 12, 8), d_model=8,
              n_layers=2, n_heads=2, enc_hidden=(12,), fsq_levels=(8, 5, 5), fsq_codes=2, prop_embed=6)
 PEFT_KW = dict(rank=3, max_rank=6, alpha=6.0, adapter_dim=3, prefix_len=2)
@@ -24,12 +28,12 @@ def spec(backbone, **kw):
 
 @functools.lru_cache(maxsize=None)
 def base_params(s):
-    return jax.jit(nets.init, static_argnums=1)(jax.random.key(0), s)
+    return jit(nets.init, static_argnums=1)(jax.random.key(0), s)
 
 
 @functools.lru_cache(maxsize=None)
 def delta_params(s, ps):
-    return jax.jit(peft.init, static_argnums=(1, 2))(jax.random.key(1), s, ps)
+    return jit(peft.init, static_argnums=(1, 2))(jax.random.key(1), s, ps)
 
 
 def obs(s, n=6, seed=0):
@@ -177,7 +181,7 @@ def test_adam_step_touches_only_the_scope(backbone, method):
     trainable, frozen = peft.split(ps, base, delta)
     assert trainable is delta and frozen is base
     # the two scopes as one vmapped program, as a sweep runs them
-    new, state = jax.jit(jax.vmap(_adam_step(ps, s, o_a, o_c, opt), in_axes=(None, None, 0)))(
+    new, state = jit(jax.vmap(_adam_step(ps, s, o_a, o_c, opt), in_axes=(None, None, 0)))(
         trainable, frozen, peft.stack_masks(cells))
     # optimizer state exists only for the delta: Adam's mu and nu (+ a step count)
     n_state = sum(x.size for x in jax.tree_util.tree_leaves(state)) // 2  # per cell
@@ -194,7 +198,7 @@ def test_full_finetuning_moves_every_base_parameter(backbone):
     base = base_params(s)
     o_a, o_c = obs(s)
     trainable, frozen = peft.split(ps, base, peft.init(jax.random.key(0), s, ps))
-    new, _ = jax.jit(_adam_step(ps, s, o_a, o_c, optax.adam(1e-2)))(trainable, frozen, peft.masks(ps))
+    new, _ = jit(_adam_step(ps, s, o_a, o_c, optax.adam(1e-2)))(trainable, frozen, peft.masks(ps))
     flat_old = jax.tree_util.tree_flatten_with_path(base)[0]
     flat_new = jax.tree_util.tree_leaves(new)
     for (path, old), upd in zip(flat_old, flat_new):
@@ -228,8 +232,8 @@ def test_vmapped_cells_match_one_at_a_time(backbone, method, diffs):
     delta = perturb(delta_params(s, ps))
     o_a, o_c = obs(s)
     f = _value_and_grads(ps, s, o_a, o_c)
-    (lv, gv) = jax.jit(jax.vmap(f, in_axes=(None, None, 0)))(base, delta, peft.stack_masks(cells))
-    one = jax.jit(f)  # one program for both cells: masks are arguments
+    (lv, gv) = jit(jax.vmap(f, in_axes=(None, None, 0)))(base, delta, peft.stack_masks(cells))
+    one = jit(f)  # one program for both cells: masks are arguments
     singles = [one(base, delta, peft.masks(c)) for c in cells]
     assert not np.isclose(singles[0][0], singles[1][0])  # the cells do differ
     for i, (l1, g1) in enumerate(singles):
