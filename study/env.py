@@ -265,6 +265,38 @@ class Env:
             mass_scale=jax.random.uniform(k_mass, (nb,), minval=lo_m, maxval=hi_m).at[0].set(1.0),
         )
 
+    def reset_at(self, bank: Bank, clip, frame, key) -> EnvState:
+        """A fresh episode at a given clip and frame (evaluation starts every window at its first frame).
+
+        The state ``reset`` builds when it draws this clip and phase: the same joint noise
+        (``cfg.joint_noise``; 0 starts exactly at the reference frame), push timer and
+        friction / mass draws from ``key``.
+        """
+        k_noise, k_push, k_fric, k_mass, k_next = jax.random.split(key, 5)
+        r = self.robot
+        clip = jnp.asarray(clip, jnp.int32)
+        frame = jnp.clip(jnp.asarray(frame, jnp.int32), 0, bank.length[clip] - 1)
+        qpos = bank.qpos[clip, frame]
+        qpos = qpos.at[jnp.asarray(r.qpos_adr)].add(
+            jax.random.uniform(k_noise, (self.n,), minval=-self.cfg.joint_noise, maxval=self.cfg.joint_noise))
+        lo, hi = jnp.asarray(r.joint_limits[:, 0]), jnp.asarray(r.joint_limits[:, 1])
+        qpos = qpos.at[jnp.asarray(r.qpos_adr)].set(jnp.clip(qpos[jnp.asarray(r.qpos_adr)], lo, hi))
+        data = mjx.make_data(self.model).replace(qpos=qpos, qvel=bank.qvel[clip, frame])
+        data = mjx.com_vel(self.model, mjx.com_pos(self.model, mjx.kinematics(self.model, data)))
+        last_action = jnp.zeros((self.n,), jnp.float32)
+        ref = self._ref(bank, clip, self._next_frame(bank, clip, frame))
+        now = self._obs_now(data, ref, last_action)
+        hist = {k: jnp.broadcast_to(v, (self.steps,) + v.shape) for k, v in now.items()}
+        nb = self.robot.mj_model.nbody
+        lo_m, hi_m = self.cfg.mass_scale_range
+        lo_f, hi_f = self.cfg.friction_range
+        return EnvState(
+            data=data, clip=clip, frame=frame, t=jnp.zeros((), jnp.int32), last_action=last_action, hist=hist,
+            push_timer=self._push_time(k_push), key=k_next,
+            friction=jax.random.uniform(k_fric, (), minval=lo_f, maxval=hi_f),
+            mass_scale=jax.random.uniform(k_mass, (nb,), minval=lo_m, maxval=hi_m).at[0].set(1.0),
+        )
+
     def _push_time(self, key):
         lo, hi = self.cfg.push_interval_s
         return jax.random.randint(key, (), int(lo / DT_CONTROL), int(hi / DT_CONTROL) + 1)

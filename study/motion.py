@@ -59,7 +59,7 @@ if not log.handlers and not logging.getLogger().handlers:
 
 @dataclass(frozen=True)
 class JointClip:
-    """One joint that left its range: frames affected (source frames) and the worst excess."""
+    """One joint that left its range: frames affected and the worst excess."""
 
     joint: str
     frames: int
@@ -68,11 +68,15 @@ class JointClip:
 
 @dataclass(frozen=True)
 class LimitReport:
-    """Joint-limit violations found (and clipped) while building a Motion."""
+    """Joint-limit violations found (and clipped) while building a Motion.
+
+    Counted in source frames; closed-chain motors, solved after resampling, add their
+    violations counted in 50 Hz frames.
+    """
 
     joints: tuple[JointClip, ...] = ()
     frames: int = 0  # frames with at least one violation
-    total_frames: int = 0  # frames checked (at the rate they were checked)
+    total_frames: int = 0  # source frames checked
 
     def __bool__(self) -> bool:
         return bool(self.joints)
@@ -88,8 +92,6 @@ class LimitReport:
     def merged(self, other: "LimitReport") -> "LimitReport":
         if not other:
             return self
-        if not self:
-            return other
         by = {c.joint: c for c in self.joints}
         for c in other.joints:
             o = by.get(c.joint)
@@ -227,15 +229,6 @@ def qlog(q):
     with np.errstate(invalid="ignore", divide="ignore"):
         k = np.where(s > 1e-12, ang / np.maximum(s, 1e-300), 2.0)
     return v * k
-
-
-def qexp(r):
-    """Unit quaternion of a rotation vector."""
-    ang = np.linalg.norm(r, axis=-1, keepdims=True)
-    half = 0.5 * ang
-    with np.errstate(invalid="ignore", divide="ignore"):
-        k = np.where(ang > 1e-12, np.sin(half) / np.maximum(ang, 1e-300), 0.5)
-    return np.concatenate([np.cos(half), r * k], -1)
 
 
 def continuous(q):
@@ -536,7 +529,7 @@ def from_qpos(robot, qpos, fps, name: str, source: str) -> Motion:
     joint_pos = q[:, robot.qpos_adr]
     return Motion(
         robot=robot.name, name=name, source=source, fps=FPS, root_pos=q[:, :3].copy(), root_quat=q[:, 3:7].copy(),
-        joint_pos=joint_pos, joint_vel=_fd(joint_pos, dt), body_pos=pos, body_quat=quat,
+        joint_pos=joint_pos, joint_vel=_fd(joint_pos, dt), body_pos=pos, body_quat=quat_c,
         body_lin_vel=_fd(pos, dt), body_ang_vel=angular_velocity(quat_c, dt), qpos=q, clipped=report)
 
 
@@ -613,13 +606,21 @@ def stack(motions, weights=None) -> MotionBank:
 # ----------------------------------------------------------------------------- files
 
 
-def save(motion: Motion, path) -> Path:
-    """Write a Motion in the harness's NPZ layout (atomic: temp file, then rename)."""
+def save(motion: Motion, path, robot=None) -> Path:
+    """Write a Motion in the harness's NPZ layout (atomic: temp file, then rename).
+
+    Keys: ``format`` (``study.motion/1``), robot, name, source, fps, the Motion arrays,
+    ``qpos``, ``joint_names`` and ``body_names`` (to detect a changed robot config on load)
+    and ``clipped`` (the limit report as JSON). Strings are 0-d unicode arrays, so the file
+    loads with ``allow_pickle=False``.
+    """
     path = Path(path)
     if path.suffix != ".npz":
         path = path.with_name(path.name + ".npz")
     path.parent.mkdir(parents=True, exist_ok=True)
-    robot = _robot(motion.robot)
+    robot = _robot(motion.robot if robot is None else robot)
+    if robot.name != motion.robot:
+        raise ValueError(f"save: motion {motion.name!r} is for {motion.robot!r}, not {robot.name!r}")
     data = {
         "format": np.array(FORMAT), "robot": np.array(motion.robot), "name": np.array(motion.name),
         "source": np.array(motion.source), "fps": np.array(float(motion.fps)),
@@ -842,7 +843,8 @@ def _check_file(p: Path, args) -> tuple[bool, str]:
 
     try:
         if is_study_npz(p):
-            name = str(np.load(p, allow_pickle=False)["robot"])
+            with np.load(p, allow_pickle=False) as z:
+                name = str(z["robot"]) if "robot" in z.files else ""
             raws = None
         else:
             raws = motion_io.parse(p, args.quat_order, args.fps)
@@ -865,7 +867,8 @@ def _check_file(p: Path, args) -> tuple[bool, str]:
             src = (f"{r.frames} frames @ {r.fps:.2f} fps ({(r.frames - 1) / r.fps:.2f} s) -> "
                    if r is not None else "")
             fmt = r.format if r is not None else "study_npz"
-            parts.append(f"{name:5s} {fmt:12s} {src}{m.num_frames} @ 50 Hz; clipped: {m.clipped.summary()}")
+            notes = f" [{'; '.join(r.notes)}]" if r is not None and r.notes else ""
+            parts.append(f"{name:5s} {fmt:12s} {src}{m.num_frames} @ 50 Hz; clipped: {m.clipped.summary()}{notes}")
         return True, " | ".join(parts)
     except (MotionFormatError, ValueError, OSError) as e:
         msg = str(e)

@@ -276,7 +276,7 @@ def _parse_csv(path: Path, quat_order: str | None, fps: float | None) -> list[Ra
     qw, notes = _root_quat(path, data[:, 3:7], quat_order)
     if fps is None:
         fps = _csv_fps(path)
-        notes += (f"fps {fps:g} by the source rule of SOURCES.md (CSVs do not store it)",)
+        notes += (f"fps {fps:g} from the source rule (not stored in CSVs)",)
     else:
         fps = _fps(path, fps)
     return [Raw(str(path), path.stem, fmt, fps, data[:, :3], qw, data[:, 7:], order, notes)]

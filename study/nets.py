@@ -22,6 +22,7 @@ trainer keeps it beside them).
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -97,8 +98,9 @@ class NetSpec:
         for name in ("steps", "prop_dim", "ref_dim", "priv_dim", "action_dim", "d_model", "n_layers",
                      "n_heads", "ff_mult", "fsq_codes", "prop_embed"):
             v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
                 raise ValueError(f"NetSpec.{name} must be a positive int, got {v!r}")
+            object.__setattr__(self, name, int(v))  # numpy ints from configs hash like ints
         if len(self.hidden) < 2 or min(self.hidden) < 1:
             raise ValueError(f"NetSpec.hidden needs >= 2 positive widths (input layer + backbone), got {self.hidden}")
         if min(self.enc_hidden, default=1) < 1:
@@ -148,10 +150,10 @@ def _lin(p: Params, path: Path, x: jax.Array, hooks: Hooks | None) -> jax.Array:
 
 @dataclass(frozen=True)
 class Rand:
-    """A random leaf to be filled by ``materialize``: normal(0, std) or uniform(-std, std)."""
+    """A random leaf to be filled by ``materialize``: normal(0, scale) or uniform(-scale, scale)."""
 
     shape: tuple[int, ...]
-    std: float
+    scale: float
     kind: str = "normal"
 
 
@@ -175,17 +177,17 @@ def materialize(tree: Any, key: jax.Array) -> Any:
         return tree
     sizes = [math.prod(r.shape) for _, r in leaves]
     flat = jax.random.normal(key, (sum(sizes),), jnp.float32)
+    # normal -> uniform(-1, 1), once for the whole draw
+    uniform = 2.0 * jax.scipy.special.ndtr(flat) - 1.0 if any(r.kind == "uniform" for _, r in leaves) else None
     out = _copy(tree)
     start = 0
     for (path, r), n in zip(leaves, sizes):
-        z = flat[start:start + n].reshape(r.shape)
+        z = (uniform if r.kind == "uniform" else flat)[start:start + n].reshape(r.shape)
         start += n
-        if r.kind == "uniform":
-            z = 2.0 * jax.scipy.special.ndtr(z) - 1.0  # normal -> uniform(-1, 1)
         node = out
         for k in path[:-1]:
             node = node[k]
-        node[path[-1]] = r.std * z
+        node[path[-1]] = r.scale * z
     return out
 
 

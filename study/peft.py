@@ -5,8 +5,7 @@ Design: the delta parameters cover *every* site of both networks, and which site
 in effect is data (``masks``): each site's contribution is multiplied by a 0/1 scope
 mask, and LoRA's rank is a 0/1 mask over ``max_rank`` columns. So cells that differ
 only in scope, rank or alpha share one compiled program and can be ``jax.vmap``-ed
-together over their masks. Masked-out modules get exactly zero gradients, so Adam
-leaves them where they started.
+together over their masks.
 
 Every module starts as the identity, so the adapted policy starts as the pretrained one:
 
@@ -27,7 +26,12 @@ Every module starts as the identity, so the adapted policy starts as the pretrai
   with value prefixes zero, and prompt gates (tanh, per layer and head) zero, it is
   exactly the pretrained network. MLP and Sonic have no token sequence to prepend to,
   so each linear of a site gets a learned additive prefix (zero init) on its input:
-  a soft prompt in the site's input space.
+  a soft prompt in the site's input space. Through the frozen W it amounts to a shift
+  of that linear's bias confined to the row space of W, which is the MLP's analogue
+  of conditioning the input only (the paper finds prefix the weakest mechanism).
+
+Masked-out modules get exactly zero gradients; with Adam (no weight decay) they stay
+at their initial values.
 
 ``apply`` functions read only the *static* fields of ``PeftSpec`` (method, max_rank,
 rslora, adapter_dim, prefix_len); rank, alpha and scope reach them through ``masks``.
@@ -38,6 +42,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import numbers
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -113,15 +118,18 @@ class PeftSpec:
             raise ValueError(f"unknown PEFT method {self.method!r}; valid: {', '.join(METHODS)}")
         valid_scopes = tuple(SCOPES) + ((NO_SCOPE,) if self.method not in PEFT_METHODS else ())
         if self.scope not in valid_scopes:
-            raise ValueError(f"unknown scope {self.scope!r} for method {self.method!r}; valid: {', '.join(valid_scopes)}")
+            raise ValueError(f"unknown scope {self.scope!r} for method {self.method!r}; "
+                             f"valid: {', '.join(valid_scopes)}")
         for name in ("rank", "max_rank", "adapter_dim", "prefix_len"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
                 raise ValueError(f"PeftSpec.{name} must be a positive int, got {v!r}")
+            object.__setattr__(self, name, int(v))  # numpy ints from configs hash like ints
         if self.rank > self.max_rank:
             raise ValueError(f"PeftSpec.rank ({self.rank}) exceeds max_rank ({self.max_rank}); raise max_rank")
-        if not (isinstance(self.alpha, (int, float)) and math.isfinite(self.alpha) and self.alpha > 0):
+        if not (isinstance(self.alpha, numbers.Real) and math.isfinite(self.alpha) and self.alpha > 0):
             raise ValueError(f"PeftSpec.alpha must be a positive finite number, got {self.alpha!r}")
+        object.__setattr__(self, "alpha", float(self.alpha))
         if not isinstance(self.rslora, bool):
             raise ValueError(f"PeftSpec.rslora must be a bool, got {self.rslora!r}")
 

@@ -7,9 +7,9 @@ oscillations of the upper-body joints around the default pose. The legs are solv
 frame by a small numeric IK (``mj_jacBody``; the foot position first, its orientation in
 the null space), warm-started from the previous frame, so a stance foot stays fixed in
 the world and a swing foot follows its arc. Finally the root height is shifted so the
-lowest sole point is on the ground in every frame. Plans whose feet cannot be reached
-within the joint limits are scaled down until they can (the scale is in the clip name's
-record, ``Motion.source``), so every clip respects the limits without foot sliding.
+lowest sole point is on the ground in every frame. A plan whose foot targets cannot be
+reached within the joint limits is scaled down until they can (``Motion.source`` then
+says ``synthetic:<kind> (scale s)``), so every clip respects the limits without foot sliding.
 
 Everything is sized from the robot: leg length, hip height and foot spacing from forward
 kinematics of the default pose, joint ranges from the model. Deterministic for a seed.
@@ -25,7 +25,7 @@ import mujoco
 import numpy as np
 
 from study import motion as motion_mod
-from study.motion import FPS, qconj, qexp, qlog, qmul
+from study.motion import FPS, qconj, qlog, qmul
 
 KINDS = ("stand", "squat", "arm_swing", "torso_twist", "step_in_place", "walk")
 SCALES = (1.0, 0.75, 0.55, 0.4, 0.3, 0.2)  # plan intensities tried until the feet are reachable
@@ -78,26 +78,32 @@ def _kinematics(robot) -> _Kin:
     d = mujoco.MjData(model)
     d.qpos[:] = robot.default_qpos
     mujoco.mj_kinematics(model, d)
-    legs, chains = [], []
-    radius = robot.physics.sphere_radius
-    for side, foot_name in zip(("left", "right"), robot.feet):
-        foot = model.body(foot_name).id
-        joints, b = [], foot
+    chains = []
+    for foot_name in robot.feet:
+        joints, b = [], model.body(foot_name).id
         while b != root_body and b > 0:
             for j in range(model.body_jntadr[b], model.body_jntadr[b] + model.body_jntnum[b]):
                 if _hinge(model, j):
                     joints.append(j)
             b = int(model.body_parentid[b])
-        if b != root_body or len(joints) < 3:
-            raise ValueError(f"robot {robot.name}: foot {foot_name!r} is not on a chain of >= 3 hinges below the root")
-        joints = joints[::-1]
+        chains.append(joints[::-1])
+    # Joints above both legs (e.g. a waist between the root and the hips) are planned
+    # directly, like the upper body; the IK moves only each leg's own joints.
+    shared = set(chains[0]) & set(chains[1])
+    chains = [[j for j in c if j not in shared] for c in chains]
+    legs = []
+    radius = robot.physics.sphere_radius
+    for side, foot_name, joints in zip(("left", "right"), robot.feet, chains):
+        if len(joints) < 3:
+            raise ValueError(f"robot {robot.name}: foot {foot_name!r} is not on a chain of >= 3 own hinges below "
+                             "the root")
+        foot = model.body(foot_name).id
         lim = np.array([model.jnt_range[j] if model.jnt_limited[j] else (-math.pi, math.pi) for j in joints], float)
         soles = np.array([g for g in range(model.ngeom) if model.geom(g).name.startswith(f"{side}_foot_contact")])
         if soles.size == 0:
             raise ValueError(f"robot {robot.name}: no sole contact geoms '{side}_foot_contact*' on the built model")
         legs.append(_Leg(side, foot, np.array([model.jnt_qposadr[j] for j in joints]),
                          np.array([model.jnt_dofadr[j] for j in joints]), lim[:, 0], lim[:, 1], soles))
-        chains.append(joints)
     foot_pos0 = np.array([d.xpos[leg.foot] for leg in legs])
     hip = d.xanchor[chains[0][0]]
     # Straight-leg length: hip anchor -> each later joint anchor -> foot origin.
@@ -143,12 +149,11 @@ def _rpy_quat(rpy):
     return qmul(qy, qmul(qp, qr))
 
 
-def _joint_ids(robot, kin, *patterns, side=None):
+def _joint_ids(robot, kin, *patterns):
+    """Directly planned joints whose canonical name contains one of ``patterns``."""
     out = []
     for i in kin.upper:
         n = robot.joint_names[i].lower()
-        if side and not n.startswith(side):
-            continue
         if any(p in n for p in patterns):
             out.append(int(i))
     return out
@@ -167,17 +172,19 @@ def _base_plan(robot, kin, F) -> _Plan:
     return _Plan(np.zeros((F, 3)), np.zeros((F, 3)), np.zeros((F, 2, 3)), np.zeros((F, 2)), up)
 
 
-def _gait(t, T, stride, period, swing_h, sway, first, rng_ds):
+def _gait(t, T, stride, period, swing_h, sway, first, ds_frac):
     """Foot offsets (F, 2, 3) and root offsets (F, 3) for stepping (stride 0: in place).
 
-    Steps start after 0.6 s; the first moves half a stride, later ones a full stride past
-    the other foot, the last brings the feet together. Horizontal foot motion happens in
-    the middle 80 % of a swing so feet lift and land vertically.
+    Steps start after 0.6 s, one every ``period`` s (the last ``ds_frac`` of it in double
+    support). Each step lands half a stride ahead of the other foot (so after the first,
+    a swing covers a full stride); the last brings the feet together. Horizontal foot
+    motion happens in the middle 80 % of a swing, so feet lift and land vertically. The
+    root follows the mean of the feet and sways toward the stance foot.
     """
     F = t.size
     feet = np.zeros((F, 2, 3))
     x = [0.0, 0.0]
-    t_sw = period * (1.0 - rng_ds)
+    t_sw = period * (1.0 - ds_frac)
     t_cur, k, steps = 0.6, 0, []
     while t_cur + 2 * period + t_sw <= T - 0.4:
         i = (first + k) % 2
@@ -285,8 +292,13 @@ def _dls(J, e, lam):
 
 
 def _solve_legs(model, d, q, kin, tpos, tquat, jacp, jacr, iters=40):
-    """Move the leg joints of ``q`` so each foot reaches its target; returns the position errors (2,)."""
+    """Move the leg joints of ``q`` so each foot reaches its target; returns the position errors (2,).
+
+    Stops when both feet are within 1 um and either their orientations match or the
+    orientation task has stalled (legs with fewer than 6 joints cannot match it fully).
+    """
     errs = np.zeros(2)
+    last_step = np.inf
     for it in range(iters + 1):
         d.qpos[:] = q
         mujoco.mj_kinematics(model, d)
@@ -296,10 +308,12 @@ def _solve_legs(model, d, q, kin, tpos, tquat, jacp, jacr, iters=40):
             ep = tpos[k] - d.xpos[leg.foot]
             eo = qlog(qmul(tquat[k], qconj(d.xquat[leg.foot])))
             errs[k] = np.linalg.norm(ep)
-            steps.append((leg, ep, eo, np.abs(eo).max()))
-        if it == iters or all(np.linalg.norm(ep) < 1e-6 and eo_max < 1e-5 for _, ep, _, eo_max in steps):
+            steps.append((leg, ep, eo))
+        if it == iters or (errs.max() < 1e-6 and (last_step < 1e-7 or all(
+                np.abs(eo).max() < 1e-5 for _, _, eo in steps))):
             break
-        for leg, ep, eo, _ in steps:
+        last_step = 0.0
+        for leg, ep, eo in steps:
             mujoco.mj_jacBody(model, d, jacp, jacr, leg.foot)
             Jp, Jo = jacp[:, leg.dadr], jacr[:, leg.dadr]
             dq1 = _dls(Jp, ep, 1e-4)
@@ -309,7 +323,9 @@ def _solve_legs(model, d, q, kin, tpos, tquat, jacp, jacr, iters=40):
             m = np.abs(dq).max()
             if m > 0.3:
                 dq *= 0.3 / m
-            q[leg.qadr] = np.clip(q[leg.qadr] + dq, leg.lo, leg.hi)
+            new = np.clip(q[leg.qadr] + dq, leg.lo, leg.hi)
+            last_step = max(last_step, float(np.abs(new - q[leg.qadr]).max()))
+            q[leg.qadr] = new
     return errs
 
 
@@ -372,5 +388,5 @@ def synthetic_corpus(robot, seed: int = 0, seconds: float = 6.0) -> list[motion_
     """One clip of each kind; clip lengths are drawn around ``seconds`` (x0.7 .. x1.3, at least 3 s)."""
     robot = motion_mod._robot(robot)
     rng = np.random.default_rng(seed)
-    lengths = np.maximum(3.0, seconds * rng.uniform(0.7, 1.3, len(KINDS)))
-    return [synthesize(robot, k, float(np.round(s, 2)), seed) for k, s in zip(KINDS, lengths)]
+    lengths = np.round(np.maximum(3.0, seconds * rng.uniform(0.7, 1.3, len(KINDS))) * FPS) / FPS  # whole frames
+    return [synthesize(robot, k, float(s), seed) for k, s in zip(KINDS, lengths)]

@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from jax.flatten_util import ravel_pytree
 
 from study import nets, peft
 
@@ -26,13 +27,23 @@ def spec(backbone, **kw):
     return nets.NetSpec(backbone, **{**SMALL, **kw})
 
 
+def gspec(backbone):
+    """Spec for the gradient tests: a one-layer Transformer (a backward pass through two
+    layers compiles twice as long and checks nothing more about sites)."""
+    return spec(backbone, n_layers=1) if backbone == "transformer" else spec(backbone)
+
+
 @functools.lru_cache(maxsize=None)
 def base_params(s):
     return jit(nets.init, static_argnums=1)(jax.random.key(0), s)
 
 
-@functools.lru_cache(maxsize=None)
 def delta_params(s, ps):
+    return _delta_params(s, ps.static().replace(rslora=False))  # init reads only shape fields
+
+
+@functools.lru_cache(maxsize=None)
+def _delta_params(s, ps):
     return jit(peft.init, static_argnums=(1, 2))(jax.random.key(1), s, ps)
 
 
@@ -43,14 +54,65 @@ def obs(s, n=6, seed=0):
 
 
 def perturb(tree, seed=2, scale=0.3):
-    """Move every delta leaf off its init, so each module has a visible effect."""
+    """Move every delta leaf off its init (in numpy: no per-shape compiles), so each module acts."""
     leaves, treedef = jax.tree_util.tree_flatten(tree)
     rng = np.random.default_rng(seed)
-    return treedef.unflatten([x + scale * jnp.asarray(rng.standard_normal(x.shape), jnp.float32) for x in leaves])
+    return treedef.unflatten([jnp.asarray(np.asarray(x) + scale * rng.standard_normal(x.shape), jnp.float32)
+                              for x in leaves])
 
 
 def forward(base, delta, m, s, ps, o_a, o_c):
     return peft.actor_apply(base, delta, m, s, ps, o_a), peft.critic_apply(base, delta, m, s, ps, o_c)
+
+
+def _loss(base, delta, m, s, ps, o_a, o_c):
+    a, v = forward(base, delta, m, s, ps, o_a, o_c)
+    return jnp.mean(jnp.square(a - 1.0)) + jnp.mean(jnp.square(v - 1.0)), (a, v)
+
+
+@functools.lru_cache(maxsize=None)
+def forwards(s, ps):
+    """One program: (base, delta, m, o_a, o_c) -> (adapted, frozen, (merged, merged params)).
+
+    Adapted and frozen outputs come from one compilation, so that "exactly equal" does
+    not depend on two compilations rounding alike. merged (LoRA only) runs the plain
+    networks on ``merge_lora``'s weights (None for other methods).
+    """
+    def plain(p, o_a, o_c):
+        return nets.actor_apply(p, s, o_a), nets.critic_apply(p, s, o_c)
+
+    def f(base, delta, m, o_a, o_c):
+        merged = peft.merge_lora(base, delta, m, ps) if ps.method == "lora" else None
+        return (forward(base, delta, m, s, ps, o_a, o_c), plain(base, o_a, o_c),
+                merged and (plain(merged, o_a, o_c), merged))
+    return jit(f)
+
+
+@functools.lru_cache(maxsize=None)
+def programs(s, ps):
+    """(one, many), compiled once per static spec and shared by the tests below.
+
+    one(trainable, frozen, m, o_a, o_c) -> ((loss, (action, value)), grads). many: the
+    same vmapped over masks, plus one Adam step from a fresh state -> (loss, grads, new,
+    state). Adam runs on the raveled trainable tree: the same elementwise update, in a
+    program a fraction of the size.
+    """
+    opt = optax.adam(1e-2)
+
+    def one(trainable, frozen, m, o_a, o_c):
+        def loss(tr):
+            base, delta = peft.combine(ps, tr, frozen)
+            return _loss(base, delta, m, s, ps, o_a, o_c)
+        return jax.value_and_grad(loss, has_aux=True)(trainable)
+
+    def step(trainable, frozen, m, o_a, o_c):
+        (loss, _), g = one(trainable, frozen, m, o_a, o_c)
+        flat, unravel = ravel_pytree(trainable)
+        state = opt.init(flat)
+        updates, state = opt.update(ravel_pytree(g)[0], state, flat)
+        return loss, g, unravel(optax.apply_updates(flat, updates)), state
+
+    return jit(one), jit(jax.vmap(step, in_axes=(None, None, 0, None, None)))
 
 
 def site_changed(before, after, net, site):
@@ -119,19 +181,16 @@ def test_masks_are_data_and_cells_share_a_program():
 @pytest.mark.parametrize("method", peft.PEFT_METHODS)
 @pytest.mark.parametrize("backbone", nets.BACKBONES)
 def test_untrained_modules_leave_the_network_unchanged(backbone, method):
-    s, ps = spec(backbone), peft.PeftSpec(method, scope="S9", **PEFT_KW)
+    # two Transformer layers for prefix (per-layer prefixes), one elsewhere (faster to compile)
+    s = spec(backbone) if method == "prefix" else gspec(backbone)
+    ps = peft.PeftSpec(method, scope="S9", **PEFT_KW)
     base, delta = base_params(s), delta_params(s, ps)
-    o_a, o_c = obs(s)
-
-    @jax.jit
-    def both(base, delta, m):
-        return forward(base, delta, m, s, ps, o_a, o_c), (nets.actor_apply(base, s, o_a), nets.critic_apply(base, s, o_c))
-
-    (a, v), (a0, v0) = both(base, delta, peft.masks(ps))
+    o = obs(s)
+    (a, v), (a0, v0), _ = forwards(s, ps.static())(base, delta, peft.masks(ps), *o)
     np.testing.assert_array_equal(a, a0)
     np.testing.assert_array_equal(v, v0)
     # and the modules do act once trained (a perturbed delta moves the outputs)
-    (a1, v1), _ = both(base, perturb(delta), peft.masks(ps))
+    (a1, v1), _, _ = forwards(s, ps.static())(base, perturb(delta), peft.masks(ps), *o)
     assert not np.allclose(a1, a0) and not np.allclose(v1, v0)
 
 
@@ -152,55 +211,37 @@ def test_baselines_have_no_delta_and_train_the_base(method):
 # --------------------------------------------------------------------------- gradient steps
 
 
-def _loss(base, delta, m, s, ps, o_a, o_c):
-    a, v = forward(base, delta, m, s, ps, o_a, o_c)
-    return jnp.mean(jnp.square(a - 1.0)) + jnp.mean(jnp.square(v - 1.0))
-
-
-def _adam_step(ps, s, o_a, o_c, opt):
-    def step(trainable, frozen, m):
-        def loss(tr):
-            base, delta = peft.combine(ps, tr, frozen)
-            return _loss(base, delta, m, s, ps, o_a, o_c)
-
-        state = opt.init(trainable)
-        updates, state = opt.update(jax.grad(loss)(trainable), state, trainable)
-        return optax.apply_updates(trainable, updates), state
-    return step
-
-
 @pytest.mark.parametrize("method", peft.PEFT_METHODS)
 @pytest.mark.parametrize("backbone", nets.BACKBONES)
 def test_adam_step_touches_only_the_scope(backbone, method):
-    s = spec(backbone)
+    s = gspec(backbone)
     cells = [peft.PeftSpec(method, scope=sc, **PEFT_KW) for sc in ("S7", "S9")]
     ps = cells[0].static()
     base, delta = base_params(s), delta_params(s, ps)
-    o_a, o_c = obs(s)
-    opt = optax.adam(1e-2)
     trainable, frozen = peft.split(ps, base, delta)
     assert trainable is delta and frozen is base
     # the two scopes as one vmapped program, as a sweep runs them
-    new, state = jit(jax.vmap(_adam_step(ps, s, o_a, o_c, opt), in_axes=(None, None, 0)))(
-        trainable, frozen, peft.stack_masks(cells))
+    _, _, new, state = programs(s, ps)[1](trainable, frozen, peft.stack_masks(cells), *obs(s))
     # optimizer state exists only for the delta: Adam's mu and nu (+ a step count)
     n_state = sum(x.size for x in jax.tree_util.tree_leaves(state)) // 2  # per cell
     assert n_state == 2 * nets.param_count(delta) + 1
+    new = jax.device_get(new)  # index on the host: eager slicing would compile per leaf shape
     for i, cell in enumerate(cells):
         after = jax.tree_util.tree_map(lambda x: x[i], new)
         for net, site in ALL_SITES:
-            assert site_changed(delta, after, net, site) == (site in peft.SCOPES[cell.scope][net]), (cell.scope, net, site)
+            expect = site in peft.SCOPES[cell.scope][net]
+            assert site_changed(delta, after, net, site) == expect, (cell.scope, net, site)
 
 
 @pytest.mark.parametrize("backbone", nets.BACKBONES)
 def test_full_finetuning_moves_every_base_parameter(backbone):
-    s, ps = spec(backbone), peft.PeftSpec("full")
+    s, ps = gspec(backbone), peft.PeftSpec("full")
     base = base_params(s)
-    o_a, o_c = obs(s)
     trainable, frozen = peft.split(ps, base, peft.init(jax.random.key(0), s, ps))
-    new, _ = jit(_adam_step(ps, s, o_a, o_c, optax.adam(1e-2)))(trainable, frozen, peft.masks(ps))
+    _, _, new, _ = programs(s, ps)[1](trainable, frozen, peft.stack_masks([ps]), *obs(s))
     flat_old = jax.tree_util.tree_flatten_with_path(base)[0]
-    flat_new = jax.tree_util.tree_leaves(new)
+    flat_new = [x[0] for x in jax.tree_util.tree_leaves(jax.device_get(new))]
+    assert len(flat_old) == len(flat_new)
     for (path, old), upd in zip(flat_old, flat_new):
         assert not np.array_equal(old, upd), jax.tree_util.keystr(path)
 
@@ -208,67 +249,55 @@ def test_full_finetuning_moves_every_base_parameter(backbone):
 # --------------------------------------------------------------------------- vmapped cells
 
 
-def _value_and_grads(ps, s, o_a, o_c):
-    def f(base, delta, m):
-        return jax.value_and_grad(lambda d: _loss(base, d, m, s, ps, o_a, o_c))(delta)
-    return f
-
-
-VMAP_CASES = [
-    ("mlp", "lora", [dict(scope="S7"), dict(scope="S4")]),
-    ("mlp", "lora", [dict(rank=2), dict(rank=5)]),
-    ("transformer", "lora", [dict(rank=1, rslora=True), dict(rank=6, rslora=True)]),
-    ("transformer", "prefix", [dict(scope="S3"), dict(scope="S4")]),
-    ("sonic", "adapter", [dict(scope="S5"), dict(scope="S8")]),
+SCOPE_PAIR = [dict(scope="S7"), dict(scope="S4")]
+RANK_PAIR = [dict(rank=2, alpha=2.0), dict(rank=5, alpha=7.0)]
+VMAP_CASES = [(m, "scope", SCOPE_PAIR) for m in peft.PEFT_METHODS] + [("lora", "rank-alpha", RANK_PAIR)]
+VMAP_CASES = [("mlp",) + c for c in VMAP_CASES] + [
+    ("transformer", "lora", "rank-alpha", RANK_PAIR),
+    ("transformer", "prefix", "scope", [dict(scope="S3"), dict(scope="S6")]),  # prompts of ref_in vs critic in
+    ("sonic", "adapter", "scope", SCOPE_PAIR),
 ]
 
 
-@pytest.mark.parametrize("backbone,method,diffs", VMAP_CASES)
-def test_vmapped_cells_match_one_at_a_time(backbone, method, diffs):
-    s = spec(backbone)
+@pytest.mark.parametrize("backbone,method,differ,diffs", VMAP_CASES, ids=[f"{c[0]}-{c[1]}-{c[2]}" for c in VMAP_CASES])
+def test_vmapped_cells_match_one_at_a_time(backbone, method, differ, diffs):
+    s = gspec(backbone)
     cells = [peft.PeftSpec(method, **{**PEFT_KW, **d}) for d in diffs]
     ps = cells[0].static()
     base = base_params(s)
     delta = perturb(delta_params(s, ps))
-    o_a, o_c = obs(s)
-    f = _value_and_grads(ps, s, o_a, o_c)
-    (lv, gv) = jit(jax.vmap(f, in_axes=(None, None, 0)))(base, delta, peft.stack_masks(cells))
-    one = jit(f)  # one program for both cells: masks are arguments
-    singles = [one(base, delta, peft.masks(c)) for c in cells]
-    assert not np.isclose(singles[0][0], singles[1][0])  # the cells do differ
-    for i, (l1, g1) in enumerate(singles):
+    one, many = programs(s, ps)  # the programs of the tests above: nothing new to compile
+    o = obs(s)
+    lv, gv, _, _ = jax.device_get(many(delta, base, peft.stack_masks(cells), *o))
+    singles = jax.device_get([one(delta, base, peft.masks(c), *o) for c in cells])
+    assert not np.isclose(singles[0][0][0], singles[1][0][0])  # the cells do differ
+    for i, ((l1, _), g1) in enumerate(singles):
         np.testing.assert_allclose(lv[i], l1, rtol=1e-5)
         jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a[i], b, rtol=1e-4, atol=1e-6), gv, g1)
         for net, site in ALL_SITES:  # masked-out sites get exactly zero gradient
             if site not in peft.SCOPES[cells[i].scope][net]:
-                assert all(float(jnp.abs(x).max()) == 0.0 for x in jax.tree_util.tree_leaves(g1[net][site]))
+                assert all(not np.any(x) for x in jax.tree_util.tree_leaves(g1[net][site]))
 
 
 # --------------------------------------------------------------------------- merging and counting
 
 
-@pytest.mark.parametrize("backbone", nets.BACKBONES)
-def test_merged_lora_reproduces_adapted_outputs(backbone):
-    s = spec(backbone)
-    ps = peft.PeftSpec("lora", scope="S9", rslora=(backbone == "transformer"), **PEFT_KW)
+@pytest.mark.parametrize("backbone,rslora", [("mlp", True), ("mlp", False), ("transformer", False),
+                                            ("sonic", False)])
+def test_merged_lora_reproduces_adapted_outputs(backbone, rslora):
+    s = gspec(backbone)
+    ps = peft.PeftSpec("lora", scope="S9", **{**PEFT_KW, "rslora": rslora})
     base, delta = base_params(s), perturb(delta_params(s, ps))
     m = peft.masks(ps)
-    o_a, o_c = obs(s)
-
-    @jax.jit
-    def both(base, delta, m):
-        merged = peft.merge_lora(base, delta, m, ps)
-        return forward(base, delta, m, s, ps, o_a, o_c), (nets.actor_apply(merged, s, o_a),
-                                                         nets.critic_apply(merged, s, o_c)), merged
-
-    (a, v), (am, vm), merged = both(base, delta, m)
+    (a, v), _, ((am, vm), merged) = forwards(s, ps.static())(base, delta, m, *obs(s))
     np.testing.assert_allclose(am, a, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(vm, v, rtol=1e-5, atol=1e-5)
-    # by hand for one linear: W + (alpha / r or alpha / sqrt r) A[:, :r] B[:r]
+    # by hand for one linear: W + (alpha / r, or alpha / sqrt r) A[:, :r] B[:r]
     d = delta["actor"]["out"]
-    scale = ps.alpha / (np.sqrt(ps.rank) if ps.rslora else ps.rank)
+    scale = ps.alpha / (np.sqrt(ps.rank) if rslora else ps.rank)
     expect = base["actor"]["out"]["w"] + scale * np.asarray(d["A"])[:, :ps.rank] @ np.asarray(d["B"])[:ps.rank]
     np.testing.assert_allclose(merged["actor"]["out"]["w"], expect, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(merged["actor"]["out"]["b"], base["actor"]["out"]["b"])
     with pytest.raises(ValueError, match="LoRA"):
         peft.merge_lora(base, delta, m, peft.PeftSpec("adapter"))
 

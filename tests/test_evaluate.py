@@ -1,0 +1,188 @@
+"""Held-out evaluation: a tiny toy_a policy on short windows, MJX vs MuJoCo, failure, CLI and video.
+
+Compiling on CPU dominates the runtime, so one Evaluator (one bank, one batch size) serves the
+backend-agreement and failure tests, and the CLI test runs the cheap MuJoCo backend.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from study import checkpoint, evaluate, metrics, motion, nets, paths, peft, ppo, robots, synthetic, train
+
+WINDOW_S = 0.2  # 10 frames: 9 control steps per window
+E = 4  # one batch size for every rollout of the shared Evaluator
+
+
+@pytest.fixture(scope="module")
+def toy():
+    return robots.load("toy_a")
+
+
+def _lifted(robot, rise_per_frame: float, cap: float, frames: int = 12) -> motion.Motion:
+    """The standing pose, still for a frame (the robot starts at rest), then the reference root
+    rises while the robot, which cannot follow it up, stays below."""
+    qpos = np.tile(robot.default_qpos, (frames, 1))
+    qpos[:, 2] += np.clip(rise_per_frame * (np.arange(frames) - 1), 0.0, cap)
+    return motion.from_qpos(robot, qpos, motion.FPS, f"lift_{cap:g}", "synthetic:lift")
+
+
+@pytest.fixture(scope="module")
+def clips(toy):
+    return {"stand": synthetic.synthesize(toy, "stand", 1.0, seed=1).frames(0, 20),  # two 0.2 s windows
+            "walk": synthetic.synthesize(toy, "walk", 1.0, seed=2).frames(0, 20),
+            "lift": _lifted(toy, 0.07, 0.6),  # 0.21 m at frame 4, 0.28 m at frame 5
+            "lift_small": _lifted(toy, 0.07, 0.2)}  # stays below every threshold
+
+
+@pytest.fixture(scope="module")
+def policy_path(tmp_path_factory, toy, clips):
+    """A policy checkpoint as train_group writes it: a fresh toy_a MLP (hidden 32, 32)."""
+    cell = train.Cell(source="toy_a", target="toy_a", backbone="mlp", num_envs=4, iterations=1,
+                      ppo=ppo.PPOConfig(num_steps=4, minibatches=2), net=train.NetConfig(hidden=(32, 32)))
+    prog = train.make_train(cell, motions=[clips["stand"]])
+    masks = peft.masks(cell.peft_spec)
+    shapes = jax.eval_shape(prog.init, jax.random.key(0), masks, jnp.ones(prog.n_clips))  # traced, not compiled
+    tree = {"net": nets.init(jax.random.key(1), prog.net_spec),
+            "delta": peft.init(jax.random.key(2), prog.net_spec, cell.peft_spec), "masks": masks,
+            "log_std": jnp.full((toy.num_joints,), math.log(0.6), jnp.float32),
+            "norm": ppo.norm_init(shapes.norm["mean"])}
+    path = tmp_path_factory.mktemp("policy") / "policy_0.npz"
+    checkpoint.save(path, jax.device_get(tree), train.policy_config(cell), 1, extra={"status": 0})
+    return path
+
+
+@pytest.fixture(scope="module")
+def ev(toy, clips, policy_path):
+    wins = [w for k in ("stand", "walk") for w in motion.windows(clips[k], WINDOW_S)]
+    return evaluate.Evaluator(policy_path, wins + [clips["lift"], clips["lift_small"]], robot="toy_a")
+
+
+def _ids(ev, prefix):
+    return [i for i, w in enumerate(ev.windows) if w.name.startswith(prefix)]
+
+
+# ----------------------------------------------------------------------------- evaluate_policy via the CLI
+
+
+def test_eval_cli_on_synthetic_heldout_sets(policy_path, tmp_path, capsys):
+    """`study eval` on toy_a's held-out sets (the synthetic fallback corpus), MuJoCo backend."""
+    out = tmp_path / "eval.json"
+    rc = evaluate.main(["eval", str(policy_path), "--robot", "toy_a", "--sets", "static,lafan", "--backend",
+                        "mujoco", "--window-s", str(WINDOW_S), "--max-clips", "3", "--out", str(out)])
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    assert "success" in text and "static" in text and "lafan" in text
+    rows = json.loads(out.read_text())
+    assert [r["set"] for r in rows] == ["static", "lafan"]
+    for r in rows:
+        assert set(evaluate.EVAL_COLUMNS) <= set(r)
+        assert r["n_clips"] == 3 and len(r["clips"]) == 3 and r["source"] == "synthetic"
+        assert 0.0 <= r["success_rate"] <= 1.0
+        for k in metrics.METRIC_KEYS[1:]:
+            assert math.isfinite(r[k]), (k, r[k])
+        assert r["robot"] == "toy_a" and r["backend"] == "mujoco"
+
+
+def test_wrong_robot_and_window_selection(policy_path, toy, clips):
+    with pytest.raises(ValueError, match="trained for robot 'toy_a'"):
+        evaluate.evaluate_policy(policy_path, robot="toy_b")
+    es = evaluate.make_set(toy, "static", [clips["stand"], clips["walk"]], WINDOW_S, max_clips=3)
+    assert len(es.windows) == 3 and es.source == "synthetic" and es.n_motions == 2
+    assert {w.name.split("[")[0] for w in es.windows} == {clips["stand"].name, clips["walk"].name}
+    assert all(w.num_frames == 10 for w in es.windows)
+
+
+# ----------------------------------------------------------------------------- backends agree
+
+
+def test_mjx_and_mujoco_agree(ev):
+    ids = _ids(ev, "stand") + _ids(ev, "walk")
+    assert len(ids) == E
+    a = ev.rollout(ids, "mjx", num_envs=E)
+    b = ev.rollout(ids, "mujoco", num_envs=E)
+    for ta, tb in zip(a, b):
+        assert ta["steps"] == tb["steps"] == 9
+        np.testing.assert_allclose(ta["qpos0"], tb["qpos0"], atol=1e-6)  # both start at the reference frame
+        np.testing.assert_allclose(ta["qpos0"], ev.bank_np.qpos[ta["clip"], 0], atol=1e-6)
+        # float32 MJX vs float64 MuJoCo, same model and substeps: 0.18 s of closed-loop control
+        np.testing.assert_allclose(ta["body_pos"], tb["body_pos"], atol=2e-3)
+        np.testing.assert_allclose(ta["root_quat"], tb["root_quat"], atol=5e-3)
+        np.testing.assert_allclose(ta["target"], tb["target"], atol=5e-3)
+        ma, mb = ev.window_metrics(ta), ev.window_metrics(tb)
+        assert ma["success"] == mb["success"]
+        assert abs(ma["mpjpe_mm"] - mb["mpjpe_mm"]) < 1.0 and abs(ma["base_pos_err_cm"] - mb["base_pos_err_cm"]) < 0.2
+
+
+# ----------------------------------------------------------------------------- failure
+
+
+@pytest.mark.parametrize("backend", ["mujoco", "mjx"])
+def test_failure_at_the_root_height_threshold(ev, backend):
+    lift, small = _ids(ev, "lift_0.6")[0], _ids(ev, "lift_0.2")[0]
+    tr, ok = ev.rollout([lift, small], backend, num_envs=E)
+    m = ev.window_metrics(tr)
+    assert not m["success"] and "root_height" in m["failure_reason"]
+    f = m["failure_frame"]
+    dz = np.abs(tr["root_pos"][:, 2] - tr["ref_root_pos"][:, 2])
+    assert dz[f] > metrics.ROOT_HEIGHT_THRESHOLD >= dz[:f].max()  # the first crossing, strict '>'
+    assert tr["steps"] == f + 1 < ev.bank_np.length[lift] - 1  # the episode ended there
+    assert bool(tr["failed"][-1]) and not tr["failed"][:-1].any()  # Env.failure agrees on the frame
+    m_ok = ev.window_metrics(ok)
+    assert m_ok["success"] and ok["steps"] == ev.bank_np.length[small] - 1
+
+
+# ----------------------------------------------------------------------------- video
+
+
+def _gl_backend():
+    """A MUJOCO_GL value under which a subprocess can create an offscreen context, else None."""
+    probe = ("import mujoco; m = mujoco.MjModel.from_xml_string('<mujoco/>'); "
+             "r = mujoco.Renderer(m, 16, 16); r.close()")
+    cands = [os.environ["MUJOCO_GL"]] if os.environ.get("MUJOCO_GL") else []
+    for gl in cands + ["egl", "osmesa"]:
+        env = dict(os.environ, MUJOCO_GL=gl, EGL_PLATFORM=os.environ.get("EGL_PLATFORM", "surfaceless"))
+        try:
+            r = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, timeout=60)
+        except subprocess.TimeoutExpired:
+            continue
+        if r.returncode == 0:
+            return gl
+    return None
+
+
+def test_video_gif(policy_path, clips, tmp_path):
+    gl = _gl_backend()
+    if gl is None:
+        pytest.skip("no offscreen OpenGL (MUJOCO_GL=egl and osmesa both fail)")
+    clip = motion.save(clips["stand"], tmp_path / "stand.npz")
+    out = tmp_path / "rollout.gif"
+    env = dict(os.environ, MUJOCO_GL=gl)
+    r = subprocess.run([sys.executable, "-m", "study.evaluate", "video", str(policy_path), "--robot", "toy_a",
+                        "--clip", str(clip), "--out", str(out), "--seconds", "0.12", "--width", "96", "--height",
+                        "112"], env=env, capture_output=True, text=True, timeout=300,
+                       cwd=str(paths.PROJECT_ROOT))
+    assert r.returncode == 0, r.stdout + r.stderr
+    from PIL import Image
+
+    with Image.open(out) as im:
+        assert im.size == (2 * 96 + 4, 112) and im.n_frames >= 3
+
+
+def test_video_without_gl_says_how_to_fix(toy):
+    try:
+        mujoco_renderer = evaluate._renderer(toy.mj_model, 32, 32)
+    except motion.RenderError as e:
+        assert "MUJOCO_GL=egl" in str(e) and "osmesa" in str(e)
+    else:
+        mujoco_renderer.close()
+        pytest.skip("this process has an OpenGL context")

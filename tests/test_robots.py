@@ -1,0 +1,440 @@
+"""Robots: the built models against their upstream MJCFs, standing, closed chains, bad input, CLI, export.
+
+The real robots (g1, h1, oli, luna, t1) need the upstream files and are marked ``shared``;
+the built-in toy robots always run.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import re
+
+import mujoco
+import numpy as np
+import pytest
+
+from study import paths, robots
+
+REAL = ("g1", "h1", "oli", "luna", "t1")
+TOYS = ("toy_a", "toy_b")
+
+
+def _real(name):
+    return pytest.param(name, marks=pytest.mark.shared, id=name)
+
+
+ALL = [_real(n) for n in REAL] + [pytest.param(n, id=n) for n in TOYS]
+REAL_ONLY = [_real(n) for n in REAL]
+# MJX on the CPU compiles for 20-60 s per robot, so the jitted hold runs on the toys, G1 (the
+# Sonic source) and Luna (closed chains, ball joints, equalities); every robot holds in MuJoCo.
+MJX_HOLD = [pytest.param(n, id=n) for n in TOYS] + [_real("g1"), _real("luna")]
+
+N_CONTROL = 100  # 2 s at 50 Hz
+# The deployment gains are compliant (10 Hz natural frequency on the armature, as
+# mjlab/BeyondMimic; Oli 5 Hz as in its release): the ankles alone are weaker than m g h, so
+# a robot that only holds its pose folds and falls within ~1.5 s, as on the real hardware
+# without a policy. This is a model sanity test (masses, feet, pose, chains), so stiffen kp
+# x10. kd stays as deployed: x10 (or x sqrt 10) on the light feet and forearms exceeds what
+# explicit Euler at 5 ms can damp stably (kd h / I > 2), and the damping ratio stays 0.6..0.7.
+KP_SCALE = 10.0
+HOLD_HEIGHT_TOL = 0.03  # m, anchor height change over 2 s
+HOLD_TILT_TOL = 10.0  # deg, anchor tilt from vertical
+
+
+@pytest.fixture(autouse=True)
+def _clear_cache():
+    robots._CACHE.clear()
+    robots._BUILT_XML.clear()
+    yield
+    robots._CACHE.clear()
+    robots._BUILT_XML.clear()
+
+
+def _stiff(model: mujoco.MjModel) -> mujoco.MjModel:
+    m = copy.deepcopy(model)
+    m.actuator_gainprm[:, 0] *= KP_SCALE
+    m.actuator_biasprm[:, 1] *= KP_SCALE
+    return m
+
+
+def _tilt_deg(zz) -> np.ndarray:
+    return np.degrees(np.arccos(np.clip(np.asarray(zz), -1.0, 1.0)))
+
+
+def _eq_residual(model, data) -> float:
+    rows = data.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY
+    return float(np.abs(data.efc_pos[rows]).max()) if rows.any() else 0.0
+
+
+# ----------------------------------------------------------------------------- build
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_builds_in_mujoco_and_mjx(name):
+    from mujoco import mjx
+
+    r = robots.load(name)
+    m = r.mj_model
+    assert m.nu == r.num_joints == len(r.mjcf_joint_names) == len(r.groups)
+    assert not any(m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH for g in range(m.ngeom))
+    assert m.nmesh == 0 and m.npair == 8  # four sole spheres per foot against the floor
+    assert m.opt.timestep * r.physics.substeps == pytest.approx(robots.DT_CONTROL)
+    assert set(r.groups) <= set(robots.GROUPS)
+    lo, hi = r.joint_limits.T
+    assert np.all((lo <= r.default_joint_pos) & (r.default_joint_pos <= hi))
+    assert np.all(r.kp > 0) and np.all(r.kd > 0) and np.all(r.action_scale > 0)
+    assert r.tracked_bodies[r.anchor_index] == r.anchor_body
+    mjx.put_model(m)  # every robot's model is accepted by MJX
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_pd_hold_stands_in_mujoco(name):
+    r = robots.load(name)
+    m = _stiff(r.mj_model)
+    d = mujoco.MjData(m)
+    d.qpos[:] = r.default_qpos
+    d.ctrl[:] = r.default_joint_pos
+    mujoco.mj_forward(m, d)
+    assert _eq_residual(m, d) < 1e-6  # the standing pose closes every chain
+    a = m.body(r.anchor_body).id
+    h0 = d.xpos[a, 2]
+    heights, ups, eq = [], [], []
+    for _ in range(N_CONTROL):
+        for _ in range(r.physics.substeps):
+            mujoco.mj_step(m, d)
+        heights.append(d.xpos[a, 2])
+        ups.append(d.xmat[a, 8])
+        eq.append(_eq_residual(m, d))
+    assert np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()
+    assert np.abs(np.array(heights) - h0).max() < HOLD_HEIGHT_TOL, f"{name}: anchor height moved"
+    assert _tilt_deg(ups).max() < HOLD_TILT_TOL, f"{name}: tilted {_tilt_deg(ups).max():.1f} deg"
+    assert np.abs(d.qpos[r.qpos_adr] - r.default_joint_pos).max() < 0.1
+    assert max(eq) < 1e-3, f"{name}: closed chains open by {max(eq) * 1e3:.2f} mm"  # m
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", MJX_HOLD)
+def test_pd_hold_stands_in_mjx(name):
+    """A jitted, vmapped PD hold (2 envs, lax.scan over 100 control steps x 4 substeps)."""
+    import jax
+    import jax.numpy as jnp
+    from mujoco import mjx
+
+    r = robots.load(name)
+    mx = mjx.put_model(_stiff(r.mj_model))
+    a = r.mj_model.body(r.anchor_body).id
+    target = jnp.asarray(r.default_joint_pos, jnp.float32)
+
+    def rollout(qpos):
+        d = mjx.make_data(mx).replace(qpos=qpos, ctrl=target)
+
+        def control_step(d, _):
+            d = jax.lax.fori_loop(0, r.physics.substeps, lambda _, d: mjx.step(mx, d), d)
+            return d, (d.xpos[a, 2], d.xmat[a, 2, 2])
+
+        d, (h, zz) = jax.lax.scan(control_step, d, None, length=N_CONTROL)
+        return h, zz, d.qpos, d.qvel
+
+    q0 = np.tile(r.default_qpos, (2, 1))
+    q0[1, r.qpos_adr] += 0.02  # the second env starts slightly off the pose
+    h, zz, q, v = jax.jit(jax.vmap(rollout))(jnp.asarray(q0, jnp.float32))
+    h, zz, q, v = map(np.asarray, (h, zz, q, v))
+    assert np.isfinite(q).all() and np.isfinite(v).all()
+    assert np.abs(h - h[:, :1]).max() < HOLD_HEIGHT_TOL
+    assert _tilt_deg(zz).max() < HOLD_TILT_TOL
+    assert np.abs(q[:, r.qpos_adr] - r.default_joint_pos).max() < 0.1
+
+
+# ----------------------------------------------------------------------------- upstream match
+
+
+@pytest.mark.parametrize("name", REAL_ONLY)
+def test_matches_upstream_mjcf(name):
+    r = robots.load(name)
+    up = robots.upstream_model(name)
+    m = r.mj_model
+    names_up = [up.joint(j).name for j in range(up.njnt)]
+    names_built = [m.joint(j).name for j in range(m.njnt)]
+    assert names_built == names_up  # same joints, same order
+    for j, jn in enumerate(names_up):
+        k = j  # same order, so the same index (the free joint has no name)
+        assert m.jnt_type[k] == up.jnt_type[j]
+        np.testing.assert_allclose(m.jnt_axis[k], up.jnt_axis[j], atol=1e-9, err_msg=jn)
+        assert m.jnt_limited[k] == up.jnt_limited[j], jn
+        np.testing.assert_allclose(m.jnt_range[k], up.jnt_range[j], atol=1e-9, err_msg=jn)
+    # policy order = the upstream actuator order
+    act_up = [up.joint(int(up.actuator_trnid[i, 0])).name for i in range(up.nu)]
+    assert list(r.mjcf_joint_names) == act_up
+    assert r.mass == pytest.approx(float(up.body_mass.sum()), rel=0.01)
+    np.testing.assert_allclose(sorted(m.body_mass[m.body_mass > 0]), sorted(up.body_mass[up.body_mass > 0]))
+    # and the paper's DoF split (l/a/w/h), where the paper lists the robot
+    s = r.dof_split()
+    if "dof" in r.paper:
+        assert r.paper["dof"] == f"{r.num_joints} ({s['leg']}/{s['arm']}/{s['waist']}/{s['head']})"
+
+
+@pytest.mark.parametrize("name", REAL_ONLY)
+def test_size_is_plausible_against_the_paper(name):
+    """Height and mass of the built model against the nominal values of the paper's Table 1."""
+    r = robots.load(name)
+    assert 0.55 < r.root_height < 1.1
+    if "height" in r.paper:
+        assert abs(r.height - r.paper["height"]) < 0.1, f"{name}: height {r.height:.2f} m"
+        assert abs(r.mass - r.paper["mass"]) / r.paper["mass"] < 0.15, f"{name}: mass {r.mass:.1f} kg"
+    # the sole touches the floor at the standing pose, no sphere below it
+    d = mujoco.MjData(r.mj_model)
+    d.qpos[:] = r.default_qpos
+    mujoco.mj_kinematics(r.mj_model, d)
+    z = [d.geom_xpos[g, 2] for g in range(r.mj_model.ngeom) if "_foot_contact" in r.mj_model.geom(g).name]
+    assert len(z) == 8 and min(z) == pytest.approx(r.physics.sphere_radius, abs=2e-3)
+
+
+@pytest.mark.parametrize("name, expected", [
+    pytest.param(n, x, marks=pytest.mark.shared, id=n) for n, x in (("g1", 0.0), ("h1", 0.0), ("t1", 0.0),
+                                                                    ("oli", 25.0), ("luna", 30.0))
+] + [pytest.param("toy_a", 0.0, id="toy_a"), pytest.param("toy_b", 20.0, id="toy_b")])
+def test_hip_inclination(name, expected):
+    r = robots.load(name)
+    assert r.hip_inclination_deg == pytest.approx(expected, abs=0.1)
+    for side in ("left", "right"):
+        a = r.hip_pitch_axis[side]
+        assert abs(a[0]) < 1e-6 and a[1] > 0  # in the y-z plane, pointing left
+
+
+# Semantic check of the canonical names: at the standing pose each joint turns about the world
+# axis its name says (inclined hips within 31 deg of y), shoulder yaw about the upper arm and
+# the elbow across it.
+_AXIS_OF = {"hip_pitch": 1, "hip_roll": 0, "hip_yaw": 2, "knee": 1, "ankle_pitch": 1, "ankle_roll": 0,
+            "waist_yaw": 2, "waist_roll": 0, "waist_pitch": 1, "head_yaw": 2, "head_pitch": 1,
+            "shoulder_pitch": 1, "shoulder_roll": 0}
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_canonical_names_match_the_joint_axes(name):
+    r = robots.load(name)
+    m = r.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = r.default_qpos
+    mujoco.mj_kinematics(m, d)
+    mjcf_of = dict(zip(r.joint_names, r.mjcf_joint_names))
+    for ch in r.closed_chains:
+        mjcf_of.update(zip(ch.serial, ch.serial_mjcf))
+    checked = 0
+    for canon, mj in mjcf_of.items():
+        key = re.sub(r"^(left|right)_", "", canon)
+        if key in _AXIS_OF:
+            axis = d.xaxis[m.joint(mj).id]
+            assert abs(axis[_AXIS_OF[key]]) > math.cos(math.radians(31)), f"{name}: {canon} ({mj}) turns about {axis}"
+            checked += 1
+    assert checked >= 8
+    for side in ("left", "right"):
+        if f"{side}_shoulder_yaw" not in mjcf_of:
+            continue
+        yaw, elbow = m.joint(mjcf_of[f"{side}_shoulder_yaw"]).id, m.joint(mjcf_of[f"{side}_elbow"]).id
+        arm = d.xanchor[elbow] - d.xanchor[yaw]
+        arm /= np.linalg.norm(arm)
+        assert abs(d.xaxis[yaw] @ arm) > 0.9, f"{name}: {side}_shoulder_yaw is not along the upper arm"
+        assert abs(d.xaxis[elbow] @ arm) < 0.3, f"{name}: {side}_elbow is not across the upper arm"
+
+
+# ----------------------------------------------------------------------------- closed chains
+
+
+@pytest.mark.shared
+def test_luna_closed_chains():
+    r = robots.load("luna")
+    m = r.mj_model
+    assert r.model_kind == "closed_chain" and m.neq == 6
+    chains = {c.name: c for c in r.closed_chains}
+    assert chains["left_ankle"].motors == ("left_ankle_motor_a", "left_ankle_motor_b")
+    assert chains["left_ankle"].serial == ("left_ankle_pitch", "left_ankle_roll")
+    assert chains["right_ankle"].serial == ("right_ankle_pitch", "right_ankle_roll")
+    assert chains["waist"].motors == ("waist_motor_a", "waist_motor_b")
+    assert chains["waist"].serial == ("waist_roll", "waist_pitch")
+    # the serial joints are passive: the policy acts on the motors only
+    for c in r.closed_chains:
+        assert not set(c.serial_mjcf) & set(r.mjcf_joint_names)
+        assert set(c.motor_mjcf) <= set(r.mjcf_joint_names)
+    # the standing pose is consistent: chains closed, serial ankle pitch as configured
+    d = mujoco.MjData(m)
+    d.qpos[:] = r.default_qpos
+    mujoco.mj_forward(m, d)
+    assert _eq_residual(m, d) < 1e-6
+    qadr = lambda j: m.jnt_qposadr[m.joint(j).id]  # noqa: E731
+    cfg = robots.read_config("luna")
+    assert d.qpos[qadr("left_ankle_pitch_joint")] == pytest.approx(cfg["default_pose"]["ankle_pitch"])
+    # which serial joint each motor pair moves: close the loops with the motors fixed
+    motors = {m.joint(j).id for c in r.closed_chains for j in c.motor_mjcf}
+    actuated = {int(m.actuator_trnid[i, 0]) for i in range(m.nu)}
+    serial = {c.name: [m.joint(j).id for j in c.serial_mjcf] for c in r.closed_chains}
+
+    def serial_after(chain, da, db):
+        q = r.default_qpos.copy()
+        a, b = chains[chain].motor_mjcf
+        q[qadr(a)] += da
+        q[qadr(b)] += db
+        q, res = robots._close_chains(m, q, actuated)  # all motors fixed, serial + rods free
+        assert res < 1e-8 and motors <= actuated
+        return np.array([q[m.jnt_qposadr[j]] - r.default_qpos[m.jnt_qposadr[j]] for j in serial[chain]])
+
+    pitch, roll = serial_after("left_ankle", 0.05, 0.05)  # A and B together: ankle pitch
+    assert abs(pitch) > 0.04 and abs(roll) < 0.01
+    pitch, roll = serial_after("left_ankle", 0.05, -0.05)  # A against B: ankle roll
+    assert abs(roll) > 0.05 and abs(pitch) < 0.01
+    w_roll, w_pitch = serial_after("waist", 0.05, 0.05)
+    assert abs(w_pitch) > 0.04 and abs(w_roll) < 0.01
+    w_roll, w_pitch = serial_after("waist", 0.05, -0.05)
+    assert abs(w_roll) > 0.04 and abs(w_pitch) < 0.01
+
+
+@pytest.mark.shared
+def test_oli_runs_its_serial_model():
+    r = robots.load("oli")
+    assert r.model_kind == "serial" and r.mj_model.neq == 0 and r.closed_chains == ()
+    assert r.source_file.endswith("HU_D04_01_serial.xml")
+    assert "J_r is not exercised" in r.model_note
+    assert r.dof_split() == {"leg": 12, "arm": 14, "waist": 3, "head": 2}
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+def _write_config(tmp_path, monkeypatch, src: str, new_name: str, *edits: tuple[str, str]) -> str:
+    """Copy robots/<src>.toml under a new robot name into tmp_path, apply text edits, use that dir."""
+    text = (paths.PROJECT_ROOT / "robots" / f"{src}.toml").read_text()
+    text = text.replace(f'name = "{src}"', f'name = "{new_name}"', 1)
+    for old, new in edits:
+        assert old in text, old
+        text = text.replace(old, new, 1)
+    (tmp_path / f"{new_name}.toml").write_text(text)
+    monkeypatch.setattr(paths, "ROBOT_CONFIG_DIR", tmp_path)
+    return str(tmp_path / f"{new_name}.toml")
+
+
+def test_unknown_robot_names_file_and_valid_robots():
+    with pytest.raises(robots.ConfigError, match=r"unknown robot 'nope'.*nope\.toml.*valid robots: .*toy_a"):
+        robots.load("nope")
+
+
+@pytest.mark.shared
+def test_missing_assets_dir_from_argument(tmp_path):
+    missing = tmp_path / "nowhere"
+    with pytest.raises(paths.AssetError, match=rf"--assets {re.escape(str(missing))}: no such directory"):
+        robots.load("g1", assets=missing)
+
+
+@pytest.mark.shared
+def test_missing_assets_dir_from_environment(tmp_path, monkeypatch):
+    missing = tmp_path / "nowhere"
+    monkeypatch.setenv("ANY2ANY_ASSETS", str(missing))
+    with pytest.raises(paths.AssetError, match=rf"ANY2ANY_ASSETS={re.escape(str(missing))}: no such directory"):
+        robots.load("h1")
+
+
+def test_missing_assets_dir_from_cli(tmp_path, monkeypatch, capsys):
+    with pytest.raises(paths.AssetError, match="--assets .*nowhere: no such directory"):
+        _cli(monkeypatch, capsys, ["robots", "--names", "g1", "--assets", str(tmp_path / "nowhere")])
+
+
+def test_config_joint_absent_from_mjcf(tmp_path, monkeypatch):
+    f = _write_config(tmp_path, monkeypatch, "toy_a", "bad_joint",
+                      ('left_knee = ["left_knee_joint", "leg"]', 'left_knee = ["left_knee_jnt", "leg"]'))
+    with pytest.raises(robots.ConfigError) as e:
+        robots.load("bad_joint")
+    assert f in str(e.value) and "joints.left_knee" in str(e.value) and "'left_knee_jnt'" in str(e.value)
+
+
+def test_mjcf_actuator_not_mapped(tmp_path, monkeypatch):
+    f = _write_config(tmp_path, monkeypatch, "toy_a", "bad_unmapped", ('waist_yaw = ["waist_yaw_joint", "waist"]\n', ""))
+    with pytest.raises(robots.ConfigError) as e:
+        robots.load("bad_unmapped")
+    assert f in str(e.value) and "waist_yaw_joint" in str(e.value) and "[joints]" in str(e.value)
+
+
+@pytest.mark.parametrize("edit, field", [
+    (('torso = "torso_link"', 'torso = "chest_link"'), "bodies.torso"),
+    (('feet = ["left_ankle_roll_link"', 'feet = ["left_foot"'), "feet"),
+    (('"knee" = 0.4', '"knee" = 3.0'), "default_pose"),
+    (('model = "serial"', 'model = "parallel"'), "'model'"),
+    (('gains = { mode = "armature"', 'gain_override = { "knee" = 50.0 }\ngains = { mode = "armature"'), "gain_override"),
+])
+def test_bad_field_names_file_and_field(tmp_path, monkeypatch, edit, field):
+    f = _write_config(tmp_path, monkeypatch, "toy_a", "bad_field", edit)
+    with pytest.raises(robots.ConfigError) as e:
+        robots.load("bad_field")
+    assert f in str(e.value) and field in str(e.value)
+
+
+@pytest.mark.shared
+@pytest.mark.parametrize("edit, field", [
+    (('serial = ["left_ankle_pitch_joint", "left_ankle_roll_joint"]', 'serial = ["left_ankle_pitch_joint", "left_ankle_yaw_joint"]'),
+     "left_ankle_yaw_joint"),
+    (('motors = ["waist_A_joint", "waist_B_joint"]', 'motors = ["waist_A_joint", "waist_roll_joint"]'), "waist_roll_joint"),
+    (('model = "closed_chain"', 'model = "serial"'), "model = 'serial'"),
+    (('left_hand = "left_wrist_yaw_link"', 'left_hand = "left_hand_link"'), "bodies.left_hand"),
+])
+def test_bad_closed_chain_config(tmp_path, monkeypatch, edit, field):
+    f = _write_config(tmp_path, monkeypatch, "luna", "bad_luna", edit)
+    with pytest.raises(robots.ConfigError) as e:
+        robots.load("bad_luna")
+    assert f in str(e.value) and field in str(e.value)
+
+
+@pytest.mark.shared
+def test_bad_frame_parent(tmp_path, monkeypatch):
+    f = _write_config(tmp_path, monkeypatch, "h1", "bad_frame", ('parent = "left_elbow_link"', 'parent = "left_forearm"'))
+    with pytest.raises(robots.ConfigError) as e:
+        robots.load("bad_frame")
+    assert f in str(e.value) and "frames.left_hand_point.parent" in str(e.value) and "left_forearm" in str(e.value)
+
+
+# ----------------------------------------------------------------------------- CLI, export
+
+
+def _cli(monkeypatch, capsys, argv):
+    from study import cli
+
+    # Only the robots command is under test; other command modules are tested on their own.
+    monkeypatch.setattr(cli, "COMMAND_MODULES", ("study.robots",))
+    assert cli.main(argv) == 0
+    return capsys.readouterr().out
+
+
+@pytest.mark.shared
+def test_cli_table_lists_every_robot(monkeypatch, capsys):
+    out = _cli(monkeypatch, capsys, ["robots"])
+    lines = out.strip().splitlines()
+    assert lines[0].split()[:2] == ["robot", "model"]
+    rows = {ln.split()[0]: ln for ln in lines[1:]}
+    assert set(rows) == set(robots.names()) >= set(REAL) | set(TOYS)
+    assert "closed_chain" in rows["luna"] and "left_ankle, right_ankle, waist" in rows["luna"]
+    assert "31 (12/14/3/2)" in rows["oli"] and "25.0" in rows["oli"] and "30.0" in rows["luna"]
+    assert "19 (10/8/1/0)" in rows["h1"]
+
+
+def test_cli_table_toys(monkeypatch, capsys):
+    out = _cli(monkeypatch, capsys, ["robots", "--names", "toy_a", "toy_b"])
+    assert [ln.split()[0] for ln in out.strip().splitlines()] == ["robot", "toy_a", "toy_b"]
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_export_round_trip(name, tmp_path, monkeypatch):
+    built = robots.load(name)
+    path = robots.export(name, tmp_path)
+    assert path == tmp_path / f"{name}.xml" and path.is_file()
+    robots._CACHE.clear()
+    monkeypatch.setenv("ANY2ANY_BUILT", str(tmp_path))
+    monkeypatch.setenv("ANY2ANY_ASSETS", str(tmp_path / "no_assets"))  # the export needs no upstream files
+    again = robots.load(name)
+    assert again is not built and again.source_file == str(path)
+    assert again.joint_names == built.joint_names and again.mjcf_joint_names == built.mjcf_joint_names
+    np.testing.assert_allclose(again.mj_model.body_mass, built.mj_model.body_mass)
+    assert again.mass == pytest.approx(built.mass)
+    np.testing.assert_allclose(again.default_qpos, built.default_qpos, atol=1e-9)
+    # MuJoCo's XML writer keeps 6 significant digits, so derived gains agree to ~1e-6 relative.
+    for field in ("default_joint_pos", "kp", "kd", "action_scale", "joint_limits", "tracked_body_ids"):
+        np.testing.assert_allclose(getattr(again, field), getattr(built, field), rtol=1e-5, atol=1e-9, err_msg=field)
+    assert again.closed_chains == built.closed_chains
+    assert again.hip_inclination_deg == pytest.approx(built.hip_inclination_deg)
+    assert again.height == pytest.approx(built.height)
