@@ -13,12 +13,17 @@ per set ``metrics.aggregate``.
 Two simulators step the same built model (``Robot.mj_model``) with the same substeps:
 
 - ``backend="mjx"``: batched MJX (``Env._physics``), one jitted chunk of control steps;
-- ``backend="mujoco"``: plain MuJoCo ``mj_step`` on the CPU (the paper's sim-to-sim check).
+  episodes start with ``Env.reset_at(bank, clip, 0, key)``;
+- ``backend="mujoco"``: plain MuJoCo ``mj_step`` on the CPU (the paper's sim-to-sim check),
+  one ``MjData`` per window, started at the same pose (``mj_forward`` for its kinematics).
 
 Both build observations with the environment's own jitted code (``Env._obs_now`` on an
-``mjx.Data`` that carries the MuJoCo fields the observation reads), so they differ only in
-the physics. A control step mirrors ``Env.step`` after the physics (frame advance,
-failure test, observation history) without rewards, pushes or the automatic reset.
+``mjx.Data`` that carries the MuJoCo fields the observation reads: qpos, qvel, xpos,
+xquat, cvel, subtree_com, geom_xpos, as they stand after the last substep, exactly as
+in MJX), so they differ only in the physics. A control step mirrors ``Env.step`` after
+the physics (frame advance, failure test, observation history) without rewards, pushes
+or the automatic reset. A diverged MuJoCo simulation (its bad-qpos/qvel/qacc warning)
+or a non-finite MJX state ends the window as failed ("nonfinite").
 
 Recorded per control step t (frame t + 1 of the window): the root (body 0 of the tracked
 bodies) position and quaternion, the world positions of the tracked bodies, and the
@@ -50,7 +55,6 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-
 from mujoco import mjx
 
 from study import checkpoint, metrics, motion as motion_mod, paths, peft, train
@@ -73,6 +77,7 @@ if not log.handlers and not logging.getLogger().handlers:
     _h.setFormatter(logging.Formatter("[eval] %(message)s"))
     log.addHandler(_h)
     log.setLevel(logging.INFO)
+    log.propagate = False  # a root handler configured later would print every line twice
 
 
 # ============================================================================ held-out windows
@@ -239,7 +244,10 @@ class Evaluator:
             return state, alive & ~stop & ~end, rec
 
         def mujoco_init(bank, template, fields, clips):
-            """The state reset_at builds, from MuJoCo's kinematics of the start pose (mj_forward)."""
+            """The state reset_at builds, from MuJoCo's kinematics of the start pose (mj_forward).
+
+            ``template``: one mjx.make_data (what reset_at starts from); ``fields`` (E, ...).
+            """
             def one(fields, clip):
                 data = template.replace(**{k: v.astype(getattr(template, k).dtype) for k, v in fields.items()})
                 frame = jnp.zeros((), jnp.int32)
@@ -358,8 +366,7 @@ class Evaluator:
             mujoco.mj_forward(model, d)
             datas.append(d)
         fields = {k: np.stack([np.array(getattr(d, k), np.float32) for d in datas]) for k in _DATA_FIELDS}
-        template = jax.tree.map(lambda x: jnp.broadcast_to(x, (E,) + x.shape), mjx.make_data(self.env.model))
-        state = self._mujoco_init(self.bank, template, fields, jnp.asarray(clips))
+        state = self._mujoco_init(self.bank, mjx.make_data(self.env.model), fields, jnp.asarray(clips))
         alive = np.asarray(alive)
         steps = []
         for _ in range(max_steps):
@@ -406,6 +413,8 @@ class Evaluator:
                 # the threshold: the rollout did end early, so the window failed there
                 m.update(success=False, failure_frame=k - 1, failure_reason="threshold")
         m["n_frames"] = expected
+        # failure_frame indexes the recorded steps; the window frame is one more (frame 0 is the start)
+        m["failure_s"] = round((m["failure_frame"] + 1) * DT_CONTROL, 6) if m["failure_frame"] >= 0 else math.nan
         return {"name": tr["name"], **m}
 
     def evaluate(self, sets, backend: str = "mjx", num_envs: int | None = None) -> list[dict]:
@@ -472,7 +481,10 @@ def format_table(results: list[dict]) -> str:
              f"{r['base_pos_err_cm']:.2f}", f"{r['base_ori_err_deg']:.2f}", f"{r['smoothness_mm_per_frame']:.2f}")
             for r in results]
     w = [max(len(x) for x in col) for col in zip(head, *rows)]
-    line = lambda cells: "  ".join(c.ljust(n) if i < 2 else c.rjust(n) for i, (c, n) in enumerate(zip(cells, w)))  # noqa: E731
+
+    def line(cells):
+        return "  ".join(c.ljust(n) if i < 2 else c.rjust(n) for i, (c, n) in enumerate(zip(cells, w)))
+
     return "\n".join([line(head), line(["-" * n for n in w])] + [line(r) for r in rows])
 
 

@@ -40,7 +40,11 @@ it with a ``Report`` of its quality. Four steps:
    (keeps the arm branch continuous through straight-elbow singularities),
    ``ConfigurationLimit`` for every joint range of the MJCF; the QP is solved by daqp,
    warm-started from the previous frame, ``iterations`` per frame (``first_iterations`` on the
-   first, from the standing pose), stopping early when the step falls below ``step_tol``.
+   first, from the standing pose), stopping early when the step falls below ``step_tol``. A
+   frame whose worst keypoint still misses by more than ``restart_error`` (an arm that went
+   through a straight elbow onto the wrong side of a joint limit) is solved again from the
+   standing joints, and that solution kept if it at least halves the weighted keypoint cost
+   (``Report.ik_restarts``; at most one try per ``RESTART_WAIT`` frames).
 
 3. **Closed chains** (Luna's ankles and waist). The IK runs on the full model with the loop
    closures (connect equalities) as *hard* equality constraints of the QP
@@ -107,10 +111,11 @@ DEFAULT_COSTS = (
 RELATIVE_COSTS = (("hand", "elbow", 0.3), ("elbow", "torso", 0.1))
 STANCE_LOCKS = ("follow", "fixed", "off")
 REACH_MARGIN = 1.0  # of the straight-leg hip-to-foot distance
+RESTART_WAIT = 10  # frames between two IK restarts
 QUALITY_FIELDS = ("file", "clip", "source_robot", "target_robot", "source", "frames", "seconds", "scale",
                   "kp_err_mean_m", "kp_err_max_m", "foot_slide_cm_s", "source_foot_slide_cm_s", "stance_height_cm",
                   "penetration_cm", "stance_fraction", "ground_shift_cm", "limit_violations", "chain_residual_m",
-                  "ik_seconds", "ik_fps")
+                  "ik_restarts", "ik_seconds", "ik_fps")
 
 
 # ----------------------------------------------------------------------------- settings, report
@@ -128,13 +133,14 @@ class Settings:
     limit_gain: float = 0.95  # mink ConfigurationLimit gain
     posture_cost: float = 0.05  # toward the standing pose, per joint
     smooth_cost: float = 0.3  # toward the previous frame's solution, per joint (picks the branch at singularities)
+    restart_error: float = 0.08  # m: a frame whose worst keypoint misses by more is also solved from standing
     costs: tuple = DEFAULT_COSTS  # (group, position cost, orientation cost)
     relative_costs: tuple = RELATIVE_COSTS  # (child group, parent group, orientation cost)
     stance_height: float = 0.03  # m above the clip's floor (source units)
-    stance_speed: float = 0.3  # m/s, horizontal foot speed (source units)
+    stance_speed: float = 0.3  # m/s, foot speed (source units)
     stance_min_frames: int = 3  # shorter stance runs (and shorter gaps) are removed
     stance_lock: str = "follow"  # follow | fixed | off (see scaled_keypoints)
-    ground: bool = True
+    ground: bool = True  # heights from the clip's floor, no sole below it, root shift to the floor
 
     def __post_init__(self):
         if self.solver not in qpsolvers.available_solvers:
@@ -176,14 +182,15 @@ class Report:
     ground_shift_cm: float  # mean |vertical root shift| applied by grounding
     limit_violations: int  # (frame, joint) pairs outside the joint ranges (clipped by from_qpos)
     chain_residual_m: float  # max loop-closure residual (0 for serial robots)
+    ik_restarts: int  # frames whose solution came from a restart at the standing joints
     ik_seconds: float
     ik_fps: float  # frames per second of the IK
 
     def row(self, file: str = "") -> dict:
+        """The flat fields (QUALITY_FIELDS order) for quality.csv, floats to 6 significant digits."""
         d = asdict(self)
-        d.pop("kp_err_by_body_m")
         d["file"] = file
-        return {k: d[k] for k in QUALITY_FIELDS}
+        return {k: float(f"{d[k]:.6g}") if isinstance(d[k], float) else d[k] for k in QUALITY_FIELDS}
 
     def line(self) -> str:
         return (f"{self.frames:5d} fr  kp err {100 * self.kp_err_mean_m:5.2f}/{100 * self.kp_err_max_m:5.2f} cm  "
@@ -237,8 +244,8 @@ _BODY_CACHE: dict = {}
 
 def _body(robot) -> _Body:
     key = id(robot.mj_model)
-    if key in _BODY_CACHE:
-        return _BODY_CACHE[key]
+    if key in _BODY_CACHE and _BODY_CACHE[key][0] is robot.mj_model:
+        return _BODY_CACHE[key][1]
     model = robot.mj_model
     d = mujoco.MjData(model)
     d.qpos[:] = robot.default_qpos
@@ -280,7 +287,7 @@ def _body(robot) -> _Body:
         lateral.append(float((k - (k @ u) * u) @ np.cross(u, _unit(fwd)[0])))
     out = _Body(P, Q, leg, thigh, shank, seg("shoulder", "elbow"), seg("elbow", "hand"),
                 soles, local, float(robot.physics.sphere_radius), tuple(lateral), reach)
-    _BODY_CACHE[key] = out
+    _BODY_CACHE[key] = (robot.mj_model, out)  # the model is held, so its id is not reused
     return out
 
 
@@ -337,9 +344,11 @@ def _clean_runs(mask: np.ndarray, min_len: int) -> np.ndarray:
 def stance(source, m: Motion, settings: Settings | None = None) -> tuple[np.ndarray, np.ndarray, float]:
     """Stance mask (F, 2) of the source clip's feet, their sole heights above its floor (F, 2), the floor (m).
 
-    The floor is the clip's 2nd percentile of the lower sole per frame (sources differ in
-    how they ground a clip); a foot is in stance within ``stance_height`` of it while its
-    horizontal speed is below ``stance_speed``.
+    Sources ground their clips differently (a few cm either way), so the floor is estimated:
+    first the 2nd percentile of the lower sole per frame, then twice the median sole height
+    over the stance frames. A foot is in stance within ``stance_height`` of the floor while its
+    speed is below ``stance_speed``; runs and gaps shorter than ``stance_min_frames`` go.
+    Closed-chain sources without a full qpos use the foot body heights instead of the soles.
     """
     settings = settings or Settings()
     source = _robot(source)
@@ -350,8 +359,8 @@ def stance(source, m: Motion, settings: Settings | None = None) -> tuple[np.ndar
     else:
         b = _body(source)
         h = m.body_pos[:, feet, 2] - np.array([b.pos["left_foot"][2], b.pos["right_foot"][2]])
-    xy = m.body_pos[:, feet, :2]
-    speed = np.linalg.norm(np.gradient(xy, 1.0 / m.fps, axis=0), axis=-1) if m.num_frames > 1 else np.zeros((1, 2))
+    p = m.body_pos[:, feet]
+    speed = np.linalg.norm(np.gradient(p, 1.0 / m.fps, axis=0), axis=-1) if m.num_frames > 1 else np.zeros((1, 2))
     # Two passes: a first floor from the lowest soles, then the median sole height in stance.
     floor = float(np.percentile(h.min(1), 2))
     for _ in range(2):
@@ -470,7 +479,8 @@ def scaled_keypoints(m: Motion, source, target, settings: Settings | None = None
             fr = np.concatenate(frames)
             dl = np.concatenate(deltas)
             out_p[k] = out_p[k] + np.stack([np.interp(allf, fr, dl[:, i]) for i in range(3)], 1)
-        out_p[k][:, 2] = np.maximum(out_p[k][:, 2], z_floor)
+        if settings.ground:
+            out_p[k][:, 2] = np.maximum(out_p[k][:, 2], z_floor)
     # Reach: where a foot target is farther from its hip than the straight leg reaches (a
     # straight-legged source whose foot was lowered onto the floor, or a target with relatively
     # shorter legs), everything but the feet comes down by the deficit (max over a few frames,
@@ -531,7 +541,7 @@ def _knee(hip_t, foot_t, hip_s, knee_s, foot_s, thigh, shank, fwd, lateral_s, la
     n = np.where(np.linalg.norm(n, axis=-1, keepdims=True) > 1e-3, n, fwd)  # straight leg: forward
     n, _ = _unit(_perp(n, u_t))
     m, _ = _unit(np.cross(u_t, n))
-    reach = math.sqrt(max((thigh + shank) ** 2 - 4 * lateral_t ** 2, 1e-12))
+    reach = math.sqrt(max(thigh ** 2 - lateral_t ** 2, 0.0)) + math.sqrt(max(shank ** 2 - lateral_t ** 2, 0.0))
     c = np.clip(c, abs(thigh - shank) + 1e-6, reach)
     x = (thigh ** 2 - shank ** 2 + c ** 2) / (2 * c)
     r = np.sqrt(np.maximum(thigh ** 2 - lateral_t ** 2 - x ** 2, 0.0))
@@ -563,6 +573,11 @@ def _ndof(model, j) -> int:
 
 def solve_ik(target, pos: np.ndarray, quat: np.ndarray, settings: Settings | None = None) -> np.ndarray:
     """qpos (F, nq) of ``target`` tracking keypoint targets (F, B, 3) / (F, B, 4) in BODY_KEYS order."""
+    return _solve_ik(target, pos, quat, settings)[0]
+
+
+def _solve_ik(target, pos, quat, settings=None) -> tuple[np.ndarray, int]:
+    """``solve_ik`` and the number of frames taken from a restart."""
     settings = settings or Settings()
     target = _robot(target)
     model = target.mj_model
@@ -605,31 +620,56 @@ def solve_ik(target, pos: np.ndarray, quat: np.ndarray, settings: Settings | Non
     ip = target.body_keys.index("pelvis")
     q0[:3] = pos[0, ip] - _rotate(yaw0, b.pos["pelvis"] - target.default_qpos[:3])
     cfg = mink.Configuration(model, q0)
-    out = np.empty((F, model.nq))
-    for f in range(F):
-        for i, task in enumerate(tasks):
-            task.set_target(mink.SE3.from_rotation_and_translation(mink.SO3(quat[f, i]), pos[f, i]))
-        for task, ci, pi in relative:
-            task.set_target(mink.SE3.from_rotation(mink.SO3(qmul(qconj(quat[f, pi]), quat[f, ci]))))
-        all_tasks = tasks + [task for task, _, _ in relative] + [posture]
-        if f > 0 and settings.smooth_cost > 0:
-            smooth.set_target(out[f - 1])
-            all_tasks.append(smooth)
-        for _ in range(settings.first_iterations if f == 0 else settings.iterations):
+    ids = np.asarray(target.tracked_body_ids)
+    wpos = np.array([costs[k.split("_")[-1]][0] for k in target.body_keys])
+
+    def iterate(n, task_list):
+        for _ in range(n):
             try:
-                v = mink.solve_ik(cfg, all_tasks, 1.0, settings.solver, settings.damping, limits=limits,
+                v = mink.solve_ik(cfg, task_list, 1.0, settings.solver, settings.damping, limits=limits,
                                   constraints=constraints)
             except mink.NoSolutionFound:
                 if constraints is None:
                     raise
-                # The linearized loop closure and the limits disagree (drift); re-close and go on.
+                # The linearized loop closure and the limits disagree (drift): re-close and go on.
                 cfg.update(motion_mod.solve_closed_chains(target, cfg.q[None], target.name)[0])
                 continue
             cfg.integrate_inplace(v, 1.0)
             if np.abs(v).max() < settings.step_tol:
                 break
+        e = np.linalg.norm(cfg.data.xpos[ids] - pos[f], axis=-1)
+        return float(e.max()), float(np.sum((wpos * e) ** 2))
+
+    out = np.empty((F, model.nq))
+    restarts, next_try = 0, 1
+    for f in range(F):
+        for i, task in enumerate(tasks):
+            task.set_target(mink.SE3.from_rotation_and_translation(mink.SO3(quat[f, i]), pos[f, i]))
+        for task, ci, pi in relative:
+            task.set_target(mink.SE3.from_rotation(mink.SO3(qmul(qconj(quat[f, pi]), quat[f, ci]))))
+        base = tasks + [task for task, _, _ in relative] + [posture]
+        warm = base
+        if f > 0 and settings.smooth_cost > 0:
+            smooth.set_target(out[f - 1])
+            warm = base + [smooth]
+        worst, cost = iterate(settings.first_iterations if f == 0 else settings.iterations, warm)
+        if f >= next_try and worst > settings.restart_error:
+            # Stuck (an arm that went through a straight elbow onto the wrong side of a joint
+            # limit, say): solve the frame again from the standing joints. The restart is kept
+            # only if it at least halves the weighted keypoint cost, so frames the target simply
+            # cannot reach do not flip between solutions; after a try, wait RESTART_WAIT frames.
+            kept = cfg.q.copy()
+            fresh = np.array(target.default_qpos, np.float64)
+            fresh[:7] = kept[:7]
+            cfg.update(fresh)
+            _, cost2 = iterate(settings.first_iterations, base)
+            if cost2 < 0.5 * cost:
+                restarts += 1
+            else:
+                cfg.update(kept)
+            next_try = f + RESTART_WAIT
         out[f] = cfg.q
-    return out
+    return out, restarts
 
 
 def ground(target, qpos: np.ndarray, stance_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -683,9 +723,9 @@ def retarget(m: Motion, target, settings: Settings | None = None, source=None,
     if abs(m.fps - FPS) > 1e-9:
         raise ValueError(f"retarget: motion {m.name!r} is at {m.fps} fps; expected {FPS} (use motion.from_qpos)")
     mask, _, floor = stance(source, m, settings)
-    pos, quat = scaled_keypoints(m, source, target, settings, mask, floor)
+    pos, quat = scaled_keypoints(m, source, target, settings, mask, floor if settings.ground else 0.0)
     t0 = time.perf_counter()
-    qpos = solve_ik(target, pos, quat, settings)
+    qpos, restarts = _solve_ik(target, pos, quat, settings)
     ik_s = time.perf_counter() - t0
     shift = np.zeros(m.num_frames)
     if settings.ground:
@@ -698,7 +738,7 @@ def retarget(m: Motion, target, settings: Settings | None = None, source=None,
     feet_s = [source.body_keys.index("left_foot"), source.body_keys.index("right_foot")]
     report = Report(
         clip=out.name, source_robot=source.name, target_robot=target.name, source=clip_src, frames=out.num_frames,
-        seconds=round(out.duration, 3), scale=round(_body(target).leg / _body(source).leg, 4),
+        seconds=float(out.duration), scale=float(_body(target).leg / _body(source).leg),
         kp_err_mean_m=float(err.mean()), kp_err_max_m=float(err.max()),
         kp_err_by_body_m={k: float(err[:, i].mean()) for i, k in enumerate(target.body_keys)},
         foot_slide_cm_s=foot_slide(out.body_pos[:, feet_t, :2], mask, FPS),
@@ -707,7 +747,7 @@ def retarget(m: Motion, target, settings: Settings | None = None, source=None,
         penetration_cm=float(100 * max(0.0, -soles.min())), stance_fraction=float(mask.mean()),
         ground_shift_cm=float(100 * np.abs(shift).mean()),
         limit_violations=int(sum(c.frames for c in out.clipped.joints)),
-        chain_residual_m=_chain_residual(target, out.qpos), ik_seconds=round(ik_s, 3),
+        chain_residual_m=_chain_residual(target, out.qpos), ik_restarts=restarts, ik_seconds=float(ik_s),
         ik_fps=float(m.num_frames / max(ik_s, 1e-9)))
     return out, report
 
@@ -715,13 +755,25 @@ def retarget(m: Motion, target, settings: Settings | None = None, source=None,
 _SAFE = re.compile(r"[^A-Za-z0-9._-]+")
 
 
+def _cached_source(path: Path) -> str | None:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return str(z["source"])
+    except Exception:
+        return None
+
+
 def cache_file(out_dir: Path, m: Motion, source_robot: str, used: set) -> Path:
-    """``<clip>__<source>.npz``; a clip name seen before in the same run gets a hash of its source."""
+    """``<clip>__<source robot>.npz``, or ``<clip>_<hash of its source>__<source robot>.npz`` when
+    another clip of that name came first in this run or already sits in the folder."""
     stem = _SAFE.sub("_", m.name).strip("_") or "clip"
-    if stem in used:
-        stem = f"{stem}_{hashlib.sha1(m.source.encode()).hexdigest()[:8]}"
+    path = Path(out_dir) / f"{stem}__{source_robot}.npz"
+    want = f"retarget:{source_robot}:{m.source or m.name}"
+    if stem in used or (path.is_file() and _cached_source(path) != want):
+        stem = f"{stem}_{hashlib.sha1((m.source or m.name).encode()).hexdigest()[:8]}"
+        path = Path(out_dir) / f"{stem}__{source_robot}.npz"
     used.add(stem)
-    return Path(out_dir) / f"{stem}__{source_robot}.npz"
+    return path
 
 
 def _is_heldout(src: str) -> bool:
@@ -795,7 +847,7 @@ def retarget_motions(motions, source_robot, target_robot, out_dir, split: str = 
             if echo:
                 echo(f"FAILED  {path.name}: {type(e).__name__}: {e}")
             continue
-        motion_mod.save(out, path)
+        motion_mod.save(out, path, target)
         rows[path.name] = dict(rep.row(path.name), kp_err_by_body_m=rep.kp_err_by_body_m)
         _write_quality(out_dir, rows)
         results.append(ClipResult(path, "ok", rep))

@@ -46,13 +46,16 @@ def clips(toy):
 
 @pytest.fixture(scope="module")
 def policy_path(tmp_path_factory, toy, clips):
-    """A policy checkpoint as train_group writes it: a fresh toy_a MLP (hidden 32, 32)."""
+    """A policy checkpoint as train_group writes it: a fresh toy_a MLP (hidden 32, 32), its output
+    layer scaled up so that the actions move the joints (about 0.1 rad) instead of holding the pose."""
     cell = train.Cell(source="toy_a", target="toy_a", backbone="mlp", num_envs=4, iterations=1,
                       ppo=ppo.PPOConfig(num_steps=4, minibatches=2), net=train.NetConfig(hidden=(32, 32)))
     prog = train.make_train(cell, motions=[clips["stand"]])
     masks = peft.masks(cell.peft_spec)
     shapes = jax.eval_shape(prog.init, jax.random.key(0), masks, jnp.ones(prog.n_clips))  # traced, not compiled
-    tree = {"net": nets.init(jax.random.key(1), prog.net_spec),
+    net = nets.init(jax.random.key(1), prog.net_spec)
+    net["actor"]["out"]["w"] = net["actor"]["out"]["w"] * 100.0
+    tree = {"net": net,
             "delta": peft.init(jax.random.key(2), prog.net_spec, cell.peft_spec), "masks": masks,
             "log_std": jnp.full((toy.num_joints,), math.log(0.6), jnp.float32),
             "norm": ppo.norm_init(shapes.norm["mean"])}
@@ -114,10 +117,14 @@ def test_mjx_and_mujoco_agree(ev):
         assert ta["steps"] == tb["steps"] == 9
         np.testing.assert_allclose(ta["qpos0"], tb["qpos0"], atol=1e-6)  # both start at the reference frame
         np.testing.assert_allclose(ta["qpos0"], ev.bank_np.qpos[ta["clip"], 0], atol=1e-6)
-        # float32 MJX vs float64 MuJoCo, same model and substeps: 0.18 s of closed-loop control
-        np.testing.assert_allclose(ta["body_pos"], tb["body_pos"], atol=2e-3)
-        np.testing.assert_allclose(ta["root_quat"], tb["root_quat"], atol=5e-3)
-        np.testing.assert_allclose(ta["target"], tb["target"], atol=5e-3)
+        # Same model, substeps and observation code; the physics differ in precision (float32 MJX,
+        # float64 MuJoCo) and in the constraint solver's implementation. While contacts persist the
+        # two agree to ~1e-7 m; a foot touching down inside a step (the solver stops after 3
+        # iterations) gives ~0.4 mm per impact, which the closed loop carries into the actions
+        # (seen: 1.2 mm, 7e-4 quaternion, 0.016 rad over these 9 steps). Tolerances: about 3x.
+        np.testing.assert_allclose(ta["body_pos"], tb["body_pos"], atol=3e-3)
+        np.testing.assert_allclose(ta["root_quat"], tb["root_quat"], atol=3e-3)
+        np.testing.assert_allclose(ta["target"], tb["target"], atol=5e-2)
         ma, mb = ev.window_metrics(ta), ev.window_metrics(tb)
         assert ma["success"] == mb["success"]
         assert abs(ma["mpjpe_mm"] - mb["mpjpe_mm"]) < 1.0 and abs(ma["base_pos_err_cm"] - mb["base_pos_err_cm"]) < 0.2
