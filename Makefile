@@ -19,8 +19,11 @@ install: $(BIN)/python
 test:
 	$(BIN)/python -m pytest -q
 
+# CPU-scale programs are tiny: compile time dominates, so compile without LLVM optimizations.
+CPU_XLA := --xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false
+
 smoke:
-	$(STUDY) sweep run sweeps/smoke.toml --scale cpu
+	XLA_FLAGS="$${XLA_FLAGS:-$(CPU_XLA)}" $(STUDY) sweep run sweeps/smoke.toml --scale cpu
 	$(STUDY) figures --sweep smoke
 
 figures:

@@ -238,32 +238,10 @@ class Env:
     # ------------------------------------------------------------------ API
     def reset(self, bank: Bank, key, clip_probs) -> EnvState:
         """A fresh episode at a random clip (drawn from clip_probs) and phase."""
-        k_clip, k_frame, k_noise, k_push, k_fric, k_mass, k_next = jax.random.split(key, 7)
-        r = self.robot
+        k_clip, k_frame, k_rest = jax.random.split(key, 3)
         clip = jax.random.choice(k_clip, clip_probs.shape[0], p=clip_probs)
         frame = jax.random.randint(k_frame, (), 0, jnp.maximum(bank.length[clip] - 1, 1))
-        qpos = bank.qpos[clip, frame]
-        qpos = qpos.at[jnp.asarray(r.qpos_adr)].add(
-            jax.random.uniform(k_noise, (self.n,), minval=-self.cfg.joint_noise, maxval=self.cfg.joint_noise))
-        lo, hi = jnp.asarray(r.joint_limits[:, 0]), jnp.asarray(r.joint_limits[:, 1])
-        qpos = qpos.at[jnp.asarray(r.qpos_adr)].set(jnp.clip(qpos[jnp.asarray(r.qpos_adr)], lo, hi))
-        data = mjx.make_data(self.model).replace(qpos=qpos, qvel=bank.qvel[clip, frame])
-        # Kinematics and com velocities are all the observation needs; the next mjx.step
-        # runs the full forward pass (collision, constraints) itself.
-        data = mjx.com_vel(self.model, mjx.com_pos(self.model, mjx.kinematics(self.model, data)))
-        last_action = jnp.zeros((self.n,), jnp.float32)
-        ref = self._ref(bank, clip, self._next_frame(bank, clip, frame))
-        now = self._obs_now(data, ref, last_action)
-        hist = {k: jnp.broadcast_to(v, (self.steps,) + v.shape) for k, v in now.items()}
-        nb = self.robot.mj_model.nbody
-        lo_m, hi_m = self.cfg.mass_scale_range
-        lo_f, hi_f = self.cfg.friction_range
-        return EnvState(
-            data=data, clip=clip.astype(jnp.int32), frame=frame.astype(jnp.int32), t=jnp.zeros((), jnp.int32),
-            last_action=last_action, hist=hist, push_timer=self._push_time(k_push), key=k_next,
-            friction=jax.random.uniform(k_fric, (), minval=lo_f, maxval=hi_f),
-            mass_scale=jax.random.uniform(k_mass, (nb,), minval=lo_m, maxval=hi_m).at[0].set(1.0),
-        )
+        return self.reset_at(bank, clip, frame, k_rest)
 
     def reset_at(self, bank: Bank, clip, frame, key) -> EnvState:
         """A fresh episode at a given clip and frame (evaluation starts every window at its first frame).
@@ -282,6 +260,8 @@ class Env:
         lo, hi = jnp.asarray(r.joint_limits[:, 0]), jnp.asarray(r.joint_limits[:, 1])
         qpos = qpos.at[jnp.asarray(r.qpos_adr)].set(jnp.clip(qpos[jnp.asarray(r.qpos_adr)], lo, hi))
         data = mjx.make_data(self.model).replace(qpos=qpos, qvel=bank.qvel[clip, frame])
+        # Kinematics and com velocities are all the observation needs; the next mjx.step
+        # runs the full forward pass (collision, constraints) itself.
         data = mjx.com_vel(self.model, mjx.com_pos(self.model, mjx.kinematics(self.model, data)))
         last_action = jnp.zeros((self.n,), jnp.float32)
         ref = self._ref(bank, clip, self._next_frame(bank, clip, frame))

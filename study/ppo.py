@@ -70,6 +70,9 @@ class PPOConfig:
     max_grad_norm: float = 1.0  # Any2Any uses 0.1
     lr: float = 1e-3  # initial (actor) learning rate
     critic_lr: float | None = None
+    # The learner sees reward * reward_scale: the control period (s), so returns are per
+    # second of motion as in Isaac Lab and mjlab, and values stay O(10) instead of O(100s).
+    reward_scale: float = 0.02
     schedule: str = "adaptive"  # adaptive | fixed
     kl_target: float = 0.01
     lr_min: float = 1e-5
@@ -137,6 +140,7 @@ def hparams(cfg: PPOConfig) -> dict[str, jax.Array]:
         "lr_factor": f(cfg.lr_factor),
         "adaptive": f(1.0 if cfg.schedule == "adaptive" else 0.0),
         "normalize_advantages": f(1.0 if cfg.normalize_advantages else 0.0),
+        "reward_scale": f(cfg.reward_scale),
     }
 
 

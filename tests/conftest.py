@@ -7,7 +7,15 @@ reason that says where the files were looked for; the built-in toy robots still 
 
 from __future__ import annotations
 
-import pytest
+import os
+
+# The tests run tiny programs whose cost is all compilation: compile them with LLVM's
+# optimizations and the CPU fusion emitters off (about 3x faster to compile on 2 cores).
+# Subprocesses started by tests inherit this. Set XLA_FLAGS yourself to override.
+os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false")
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import pytest  # noqa: E402
 
 from study import paths
 
