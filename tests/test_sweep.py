@@ -1,0 +1,591 @@
+"""Sweeps: grid files and their validation, the results store, a sweep killed and rerun,
+grouped vs one-by-one training, environment sharding over devices, and the smoke grid end to end.
+
+Compiling one training program on the CPU takes minutes cold, so the tests that train share
+programs: the smoke sweep runs once (module fixture: killed after its first group, then rerun
+to the end through submitit's local executor) and the other training tests reuse its cells,
+whose programs are then in the persistent compilation cache (JAX_COMPILATION_CACHE_DIR, the
+Makefile's .jax_cache by default).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from study import peft, robots, sweep
+
+ROOT = Path(__file__).resolve().parent.parent
+SWEEPS = ROOT / "sweeps"
+CACHE = os.environ.get("JAX_COMPILATION_CACHE_DIR") or str(ROOT / ".jax_cache")
+
+# Hand-written: (cells, runs = cells x seeds, groups, pretraining runs) per file and scale.
+EXPECTED = {
+    "smoke": {"cpu": (4, 8, 2, 1), "gpu": (4, 8, 2, 1)},
+    "transfer": {"cpu": (14, 14, 14, 2), "gpu": (14, 42, 14, 2)},
+    "scope": {"cpu": (20, 20, 4, 2), "gpu": (20, 60, 4, 2)},
+    "peft": {"cpu": (18, 18, 18, 2), "gpu": (18, 54, 18, 2)},
+    "data_fraction": {"cpu": (6, 6, 2, 1), "gpu": (6, 18, 6, 1)},
+    "gpu_budget": {"cpu": (6, 6, 6, 1), "gpu": (6, 18, 6, 1)},
+    "rank": {"cpu": (10, 10, 2, 2), "gpu": (10, 30, 2, 2)},
+}
+CURVE_METRICS = ("reward_total", *(f"reward_{t}" for t in sweep.TERMS), "episode_length", "kl", "lr",
+                 "value_loss", "policy_loss", "entropy")
+
+
+def _plan(name, scale="cpu", results="/tmp/unused-results", only=()):
+    return sweep.expand(sweep.load(SWEEPS / f"{name}.toml"), scale, results, only)
+
+
+def _keys(plan, *names):
+    return sorted(tuple(c.record[n] for n in names) for c in plan.cells)
+
+
+# ----------------------------------------------------------------------------- grid files
+
+
+def test_every_sweep_file_is_expected():
+    assert sorted(p.stem for p in SWEEPS.glob("*.toml")) == sorted(EXPECTED)
+
+
+@pytest.mark.parametrize("name", sorted(EXPECTED))
+@pytest.mark.parametrize("scale", ["cpu", "gpu"])
+def test_expansion_counts(name, scale):
+    plan = _plan(name, scale)
+    groups = sweep.group_cells(plan.cells, plan.max_group)
+    n_cells, n_runs, n_groups, n_pre = EXPECTED[name][scale]
+    assert len(plan.cells) == n_cells
+    assert sum(len(c.seeds) for c in plan.cells) == n_runs
+    assert len(groups) == n_groups
+    assert len(plan.pretrains) == n_pre
+    assert len({c.cell_id for c in plan.cells}) == n_cells
+    assert sorted(c.cell_id for g in groups for c in g.cells) == sorted(c.cell_id for c in plan.cells)
+    for g in groups:  # one program per group: equal static keys and iterations, within max_group
+        assert len({m.static_key() for m in g.members}) == 1
+        assert len({m.iterations for m in g.members}) == 1
+        assert plan.max_group is None or len(g.members) <= plan.max_group
+    for c in plan.cells:  # transfer cells point at their source policy
+        if c.cell.method == "scratch":
+            assert c.cell.source == c.cell.target and c.cell.source_ckpt == ""
+        else:
+            assert Path(c.cell.source_ckpt) == plan.pretrains[c.pretrain].ckpt
+    # the scale knob: sizes come from the scale section
+    assert {c.cell.num_envs for c in plan.cells} == {8 if scale == "cpu" else c.cell.num_envs for c in plan.cells}
+
+
+def test_expansion_keys():
+    t = _plan("transfer", "gpu")
+    pairs = ["g1->oli", "g1->luna", "g1->h1", "g1->t1", "oli->g1", "oli->h1", "oli->luna"]
+    assert _keys(t, "pair", "method") == sorted((p, m) for p in pairs for m in ("lora", "scratch"))
+    assert {(c.record["pair"].split("->")[0], c.record["backbone"]) for c in t.cells} == {("g1", "sonic"),
+                                                                                         ("oli", "transformer")}
+    assert all(c.record["scope"] == "S7" and c.record["rank"] == 16 and c.record["align"]
+               for c in t.cells if c.record["method"] == "lora")
+    assert {c.seeds for c in t.cells} == {(0, 1, 2)}
+    assert set(t.pretrains) == {"g1/sonic", "oli/transformer"}
+    assert t.pretrains["g1/sonic"].ckpt == Path("/tmp/unused-results/checkpoints/g1_sonic.npz")
+
+    s = _plan("scope", "gpu")
+    lora = [c for c in s.cells if c.record["method"] == "lora"]
+    assert _keys(s, "backbone", "method", "scope") == sorted(
+        [(b, "lora", f"S{i}") for b in ("mlp", "transformer") for i in range(1, 10)]
+        + [(b, "scratch", "-") for b in ("mlp", "transformer")])
+    assert {c.record["pair"] for c in s.cells} == {"oli->luna"}
+    assert {c.cell.source for c in lora} == {"oli"}
+    groups = sweep.group_cells(s.cells, s.max_group)
+    assert sorted(len(g.members) for g in groups) == [3, 3, 27, 27]  # S1..S9 x 3 seeds in one program
+
+    p = _plan("peft", "gpu")
+    assert _keys(p, "backbone", "method", "align") == sorted(
+        [(b, m, a) for b in ("mlp", "transformer") for m in ("lora", "adapter", "prefix", "full")
+         for a in (True, False)] + [(b, "scratch", True) for b in ("mlp", "transformer")])
+    assert {c.record["scope"] for c in p.cells if c.record["method"] in peft.PEFT_METHODS} == {"S7"}
+    assert {c.record["scope"] for c in p.cells if c.record["method"] in ("full", "scratch")} == {"-"}
+
+    d = _plan("data_fraction", "gpu")
+    assert _keys(d, "pair", "method", "data_fraction") == sorted(
+        ("g1->oli", m, f) for m in ("lora", "scratch") for f in (0.25, 0.5, 1.0))
+
+    g = _plan("gpu_budget", "gpu")
+    assert _keys(g, "method", "gpus") == sorted((m, n) for m in ("lora", "scratch") for n in (1, 2, 4))
+    assert {c.cell.num_envs for c in g.cells} == {4096}  # per GPU, fixed
+    assert sorted({c.cell.total_envs for c in g.cells}) == [4096, 8192, 16384]
+    assert {c.cell.iterations for c in g.cells} == {8000}
+
+    r = _plan("rank", "gpu")
+    assert _keys(r, "backbone", "rank") == sorted((b, k) for b in ("mlp", "transformer") for k in (4, 8, 16, 32, 64))
+    assert {c.cell.max_rank for c in r.cells} == {64}
+
+    sm = _plan("smoke", "cpu")
+    assert _keys(sm, "method", "scope", "data_fraction") == [("lora", "S1", 1.0), ("lora", "S7", 0.5),
+                                                              ("lora", "S7", 1.0), ("scratch", "-", 1.0)]
+    assert sm.collapsed == 1  # scratch x {S7, S1} is one cell
+    c = sm.cells[0].cell
+    assert (c.num_envs, c.iterations, c.ppo.num_steps, c.net.hidden) == (8, 6, 8, (64, 64))
+    assert sm.pretrains["toy_a/mlp"].cell.iterations == 6
+    assert [g.group_id.split("-")[0] for g in sweep.group_cells(sm.cells)] == ["scratch", "lora"]
+
+
+def test_cell_ids_are_stable_and_only_filters():
+    a, b = _plan("scope"), _plan("scope", results="/elsewhere")
+    assert [c.cell_id for c in a.cells] == [c.cell_id for c in b.cells]  # independent of the results folder
+    sub = _plan("scope", only=["scope=S1,S7", "backbone=mlp"])
+    assert sorted(c.record["scope"] for c in sub.selected) == ["S1", "S7"]
+    assert {c.cell_id for c in sub.selected} <= {c.cell_id for c in a.cells}
+    assert len(_plan("peft", only=["align=none"]).selected) == 8
+    with pytest.raises(sweep.SweepError, match="unknown key.*valid:.*backbone"):
+        _plan("scope", only=["colour=red"])
+    with pytest.raises(sweep.SweepError, match="selects no cell"):
+        _plan("scope", only=["scope=S12"])
+
+
+BASE = """
+name = "t"
+seeds = [0]
+[defaults]
+source = "toy_a"
+target = "toy_b"
+[grid]
+method = "lora"
+scope = ["S1", "S7"]
+[pretrain]
+robot = "toy_a"
+backbone = "mlp"
+[scale.cpu]
+num_envs = 8
+iterations = 2
+"""
+
+
+def _write(tmp_path, text):
+    p = tmp_path / "t.toml"
+    p.write_text(textwrap.dedent(text))
+    return p
+
+
+@pytest.mark.parametrize("edit, match", [
+    (("[grid]", "[grid]\nlearning_rate = 1e-3"), r"unknown key 'learning_rate'; valid: .*backbone.*method.*scope"),
+    (('method = "lora"', 'method = "qlora"'), r"method = 'qlora' is not valid; valid: scratch, full, lora, adapter, prefix"),
+    (('scope = ["S1", "S7"]', 'scope = ["S1", "S10"]'), r"scope = 'S10' is not valid; valid: S1, S2, S3, S4, S5, S6, S7, S8, S9"),
+    (('target = "toy_b"', 'target = "atlas"'), r"target = 'atlas' is not valid; valid: " + ", ".join(robots.names())),
+    (("[grid]", '[grid]\nbackbone = "cnn"'), r"backbone = 'cnn' is not valid; valid: mlp, transformer, sonic"),
+    (("[grid]", "[grid]\nppo.learning_rate = 1e-3"), r"unknown key 'ppo.learning_rate'; valid: .*clip.*num_steps"),
+    (("[grid]", "[grid]\nseed = 3"), r"'seed' is not a grid key"),
+    (("[grid]", "[grid]\nnum_envs = 16"), r"num_envs is also set in \[grid\]"),
+    (("[grid]", '[grid]\nrank = "big"'), r"rank must be an integer"),
+    (("[grid]", "[grid]\ndata_fraction = 1.5"), r"data_fraction must be in \(0, 1\]"),
+    (('robot = "toy_a"', 'robot = "toy_b"'), r"needs a pretrained toy_a/mlp policy: declare it in \[pretrain\]"),
+    (("[scale.cpu]", "[scale.cpu]\nspeed = 2"), r"unknown key 'speed'; valid: "),
+    (('name = "t"', 'name = "t"\ncolour = 1'), r"unknown top-level key\(s\) \['colour'\]; valid: name, description"),
+    (("[grid]", '[grid]\nnet.hidden = "wide"'), r"net.hidden must be a list"),
+])
+def test_validation_errors_list_valid_values(tmp_path, edit, match):
+    text = textwrap.dedent(BASE).replace(*edit, 1)
+    with pytest.raises(sweep.SweepError, match=match):
+        sweep.load(_write(tmp_path, text))
+
+
+def test_scale_and_axes(tmp_path):
+    sf = sweep.load(_write(tmp_path, BASE + "[scale.gpu]\nnum_envs = 64\niterations = 9\n"))
+    with pytest.raises(sweep.SweepError, match="no scale 'tpu'; defined: cpu, gpu"):
+        sweep.expand(sf, "tpu")
+    plan = sweep.expand(sf, "gpu", tmp_path)
+    assert [(c.cell.num_envs, c.cell.iterations) for c in plan.cells] == [(64, 9), (64, 9)]
+    # a list for a tuple-valued field is one value; a list of lists is an axis
+    one = sweep.load(_write(tmp_path, BASE.replace("[grid]", "[grid]\nenv.push_interval_s = [2.0, 4.0]")))
+    assert [c.cell.env.push_interval_s for c in sweep.expand(one, "cpu").cells] == [(2.0, 4.0)] * 2
+    two = sweep.load(_write(tmp_path, BASE.replace("[grid]", "[grid]\nenv.push_interval_s = [[2.0, 4.0], [1.0, 2.0]]")))
+    assert sorted(c.cell.env.push_interval_s for c in sweep.expand(two, "cpu").cells) == \
+        [(1.0, 2.0), (1.0, 2.0), (2.0, 4.0), (2.0, 4.0)]
+    # a transfer cell's network must match its source policy's
+    with pytest.raises(sweep.SweepError, match="net = .* differs from the pretrained source policy"):
+        sweep.load(_write(tmp_path, BASE.replace('backbone = "mlp"', 'backbone = "mlp"\nnet.hidden = [16, 16]')))
+
+
+def test_devices_for_emulates_missing_gpus():
+    import jax
+
+    from study import train
+
+    cpu = jax.devices()[0]
+    cell = train.Cell(source="toy_b", target="toy_b", num_envs=8, gpus=4)
+    devs, note = sweep.devices_for(cell, [cpu])
+    assert devs == [cpu] and "asked for 4 GPUs, 1 device(s) present: running 32 environments" in note
+    devs, note = sweep.devices_for(cell, [cpu] * 8)
+    assert len(devs) == 4 and note == ""
+    devs, _ = sweep.devices_for(dataclasses.replace(cell, num_envs=3, gpus=2, ppo=cell.ppo.replace(minibatches=1)),
+                                [cpu] * 4)
+    assert len(devs) == 2
+
+
+def test_result_store_replaces_rows_atomically(tmp_path):
+    store = sweep.ResultStore(tmp_path)
+    row = {c: None for c in sweep.CELL_COLUMNS}
+    row.update(sweep="t", cell_id="a", group_id="g", source="x", target="y", pair="x->y", backbone="mlp",
+               method="lora", align=True, rank=8, scope="S7", data_fraction=1.0, gpus=1, num_envs=8, iterations=2,
+               seeds="0", status="running", reason="", git_rev="r", config_json="{}")
+    curve = {c: 0.0 for c in sweep.CURVE_COLUMNS}
+    curve.update(sweep="t", cell_id="a", seed=0)
+    store.update([row], [dict(curve, iteration=1)])
+    store.update([dict(row, status="done", rank=None)], [dict(curve, iteration=i) for i in (1, 2)])
+    (tmp_path / ".cells.parquet.999.tmp").write_bytes(b"half a file")  # what a kill mid-write leaves
+    again = sweep.ResultStore(tmp_path)
+    cells = again.frames["cells"]
+    assert list(cells.columns) == list(sweep.CELL_COLUMNS) and len(cells) == 1
+    assert cells["status"].tolist() == ["done"] and pd.isna(cells["rank"].iloc[0])
+    assert again.frames["curves"]["iteration"].tolist() == [1, 2]
+    assert not list(tmp_path.glob("*.parquet.*.tmp")) or all(p.name.startswith(".cells.parquet.999")
+                                                             for p in tmp_path.glob(".*.tmp"))
+
+
+def test_schema_matches_contract():
+    from study import plots
+
+    assert sweep.CELL_COLUMNS == plots.REQUIRED["cells"]
+    assert sweep.CURVE_COLUMNS == plots.REQUIRED["curves"]
+    assert sweep.EVAL_COLUMNS == plots.REQUIRED["eval"]
+
+
+# ----------------------------------------------------------------------------- the driver, with a stand-in trainer
+
+
+def _fake_source(plan):
+    """A stand-in for the pretrained toy_a policy: the checkpoint config is all the driver reads."""
+    from study import checkpoint
+
+    for pre in plan.pretrains.values():
+        checkpoint.save(pre.ckpt, {"net": np.zeros(1, np.float32)}, {**pre.cell.to_dict(), "robot": pre.robot}, 6)
+
+
+def _fake_job(calls, stop_at=None, fail=()):
+    """run_group_job's stand-in: writes curves.jsonl like train_group and returns a result."""
+
+    def job(payload):
+        calls.append(payload["group_id"])
+        if payload["group_id"].split("-")[0] in fail:
+            return {"error": "RuntimeError: boom", "finished": False}
+        k = len(payload["members"])
+        it = payload["members"][0]["iterations"] if stop_at is None else stop_at
+        rows = [{"member": m, "seed": payload["members"][m]["seed"], "iteration": i, "env_steps": i * 64,
+                 "fps": 100.0, "iter_s": 0.1, **{c: 0.5 for c in CURVE_METRICS}}
+                for i in range(1, it + 1) for m in range(k)]
+        run_dir = Path(payload["run_dir"])
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "curves.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+        if stop_at is not None:
+            return {"finished": False, "iteration": it}
+        return {"finished": True, "iteration": it, "status": [0] * k, "gpus_used": 1, "compile_s": 1.0,
+                "wall_s": 2.0, "policies": [f"policy_{m}.npz" for m in range(k)], "eval": {}, "eval_note": "",
+                "params": [{"trainable": 10, "total": 100, "pct": 10.0}] * k}
+
+    return job
+
+
+def test_driver_time_budget_resume_and_failures(tmp_path, monkeypatch):
+    plan = _plan("smoke", results=tmp_path)
+    _fake_source(plan)
+    calls = []
+    monkeypatch.setattr(sweep, "run_group_job", _fake_job(calls, stop_at=3))
+    assert sweep.run(plan, progress=False, evaluate=False) == sweep.EXIT_INCOMPLETE
+    cells = pd.read_parquet(tmp_path / "smoke" / "cells.parquet")
+    assert (cells["status"] == "running").all()
+    assert cells["reason"].str.contains("stopped at iteration 3/6").all()
+    assert len(pd.read_parquet(tmp_path / "smoke" / "curves.parquet")) == 8 * 3  # partial curves, 8 runs
+    first = list(calls)
+    # the next invocation resumes the same groups (same run folders); one of them fails
+    monkeypatch.setattr(sweep, "run_group_job", _fake_job(calls, fail=("lora",)))
+    assert sweep.run(plan, progress=False, evaluate=False) == sweep.EXIT_FAILED
+    assert calls[len(first):] == first
+    cells = pd.read_parquet(tmp_path / "smoke" / "cells.parquet").set_index("cell_id")
+    assert sorted(cells["status"]) == ["done", "failed", "failed", "failed"]
+    assert (cells.loc[cells["status"] == "failed", "reason"] == "RuntimeError: boom").all()
+    curves = pd.read_parquet(tmp_path / "smoke" / "curves.parquet")
+    assert not curves.duplicated(["cell_id", "seed", "iteration"]).any()
+    # failed cells are skipped unless asked for; --retry-failed reruns exactly them
+    n = len(calls)
+    assert sweep.run(plan, progress=False, evaluate=False) == sweep.EXIT_FAILED and len(calls) == n
+    monkeypatch.setattr(sweep, "run_group_job", _fake_job(calls))
+    assert sweep.run(plan, retry_failed=True, progress=False, evaluate=False) == sweep.EXIT_OK
+    assert [g.split("-")[0] for g in calls[n:]] == ["lora"]
+    cells = pd.read_parquet(tmp_path / "smoke" / "cells.parquet")
+    assert (cells["status"] == "done").all() and len(cells) == 4
+    assert (cells["trainable_pct"] == 10.0).all() and (cells["fps"] == 100.0).all()
+    curves = pd.read_parquet(tmp_path / "smoke" / "curves.parquet")
+    assert len(curves) == 8 * 6 and curves[["collect_s", "learn_s"]].isna().all().all()  # not measured: NaN
+    # a budget too small to start anything: nothing runs, exit 3
+    plan2 = _plan("smoke", results=tmp_path / "other")
+    _fake_source(plan2)
+    n = len(calls)
+    assert sweep.run(plan2, time_budget=5, progress=False, evaluate=False) == sweep.EXIT_INCOMPLETE
+    assert len(calls) == n
+    assert any(e["event"] == "budget_stop" for e in sweep.events(tmp_path / "other" / "smoke"))
+
+
+def test_scale_mismatch_and_prune(tmp_path, monkeypatch):
+    gpu = _plan("smoke", "gpu", results=tmp_path)
+    _fake_source(gpu)
+    monkeypatch.setattr(sweep, "run_group_job", _fake_job([]))
+    assert sweep.run(gpu, progress=False, evaluate=False) == 0
+    cpu = _plan("smoke", "cpu", results=tmp_path)
+    _fake_source(cpu)
+    with pytest.raises(sweep.SweepError, match=r"holds cells of scale \['gpu'\], this run is scale 'cpu'"):
+        sweep.run(cpu, progress=False, evaluate=False)
+    assert sweep.run(cpu, progress=False, evaluate=False, prune=True) == 0
+    cells = pd.read_parquet(tmp_path / "smoke" / "cells.parquet")
+    assert sorted(cells["cell_id"]) == sorted(c.cell_id for c in cpu.cells)
+    assert {json.loads(c)["scale"] for c in cells["config_json"]} == {"cpu"}
+
+
+# ----------------------------------------------------------------------------- the smoke sweep, killed and rerun
+
+
+def _cli() -> list[str]:
+    """``python -m study sweep`` when every module the study CLI registers imports, else the same
+    commands through ``python -m study.sweep``."""
+    from study import cli
+
+    if all(importlib.util.find_spec(m) is not None for m in cli.COMMAND_MODULES):
+        return [sys.executable, "-m", "study", "sweep"]
+    return [sys.executable, "-m", "study.sweep"]
+
+
+def _env(tmp):
+    """Subprocesses inherit XLA_FLAGS (conftest's fast CPU compile flags, as `make smoke` sets them),
+    so they compile the same programs as this process and share the persistent cache."""
+    return dict(os.environ, JAX_COMPILATION_CACHE_DIR=CACHE, WANDB_MODE="offline", WANDB_DIR=str(tmp),
+                WANDB_SILENT="true", PYTHONUNBUFFERED="1")
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    """The smoke sweep: started, SIGKILLed once its first group is written, then rerun to the end."""
+    tmp = tmp_path_factory.mktemp("smoke")
+    res = tmp / "results"
+    folder = res / "smoke"
+    base = _cli() + ["run", str(SWEEPS / "smoke.toml"), "--scale", "cpu", "--results", str(res), "--no-progress"]
+    t0 = time.time()
+    with open(tmp / "run1.log", "w") as log1:
+        p = subprocess.Popen(base, cwd=ROOT, env=_env(tmp), stdout=log1, stderr=subprocess.STDOUT)
+        try:
+            while True:
+                if p.poll() is not None:
+                    pytest.fail(f"the sweep ended (rc {p.returncode}) before it was killed:\n"
+                                + (tmp / "run1.log").read_text()[-3000:])
+                ev = sweep.events(folder)
+                if any(e["event"] == "group_written" and e["finished"] for e in ev):
+                    break
+                if time.time() - t0 > 1500:
+                    pytest.fail("no group finished within 1500 s")
+                time.sleep(0.2)
+            p.send_signal(signal.SIGKILL)
+            p.wait(timeout=60)
+        finally:
+            if p.poll() is None:
+                p.kill()
+    t_kill = time.time() - t0
+    after_kill = {t: pd.read_parquet(folder / f"{t}.parquet") for t in ("cells", "curves")}
+    events_kill = sweep.events(folder)
+    t1 = time.time()
+    run2 = subprocess.run(base + ["--executor", "local", "--wandb"], cwd=ROOT, env=_env(tmp), capture_output=True,
+                          text=True, timeout=2400)
+    return {"results": res, "folder": folder, "tmp": tmp, "after_kill": after_kill, "events_kill": events_kill,
+            "run2": run2, "t_kill": t_kill, "t_rerun": time.time() - t1,
+            "log1": (tmp / "run1.log").read_text()}
+
+
+def test_kill_and_rerun(smoke):
+    run2, folder = smoke["run2"], smoke["folder"]
+    assert run2.returncode == 0, run2.stdout[-3000:] + run2.stderr[-5000:]
+    plan = _plan("smoke", results=smoke["results"])
+    groups = sweep.group_cells(plan.cells)
+    first = next(e["group_id"] for e in smoke["events_kill"] if e["event"] == "group_written")
+    # what the kill left: readable files, the first group done, nothing else done
+    cells_k = smoke["after_kill"]["cells"]
+    done_k = set(cells_k.loc[cells_k["status"] == "done", "cell_id"])
+    assert done_k == {c.cell_id for g in groups if g.group_id == first for c in g.cells}
+    assert not cells_k["cell_id"].duplicated().any()
+    # after the rerun: every cell done once, no duplicate rows, complete curves
+    cells = pd.read_parquet(folder / "cells.parquet")
+    curves = pd.read_parquet(folder / "curves.parquet")
+    assert sorted(cells["cell_id"]) == sorted(c.cell_id for c in plan.cells)
+    assert (cells["status"] == "done").all(), cells[["cell_id", "status", "reason"]]
+    assert not curves.duplicated(["cell_id", "seed", "iteration"]).any()
+    for c in plan.cells:
+        for s in c.seeds:
+            its = curves[(curves["cell_id"] == c.cell_id) & (curves["seed"] == s)]["iteration"].tolist()
+            assert its == list(range(1, c.cell.iterations + 1))
+    # the finished group was not trained again; the pretrained source was reused; the rest went
+    # through submitit's local executor
+    ev = sweep.events(folder)
+    starts = [e["group_id"] for e in ev if e["event"] == "group_start"]
+    assert starts.count(first) == 1
+    assert sum(1 for e in ev if e["event"] == "pretrain_start") == 1
+    rerun = ev[len(smoke["events_kill"]):]
+    assert {e["cell_id"] for e in rerun if e["event"] == "skip"} == done_k
+    assert any(e["event"] == "pretrain_reuse" for e in rerun)
+    assert len((folder / "runs" / first / "attempts.jsonl").read_text().splitlines()) == 1
+    assert list((folder / "runs" / "_submitit").rglob("*_log.err"))
+    assert "skipping 1 cell(s) already done" in run2.stderr
+    # each cell's resolved config, in the parquet and in its run folder
+    for r in cells.itertuples():
+        cfg = json.loads(r.config_json)
+        assert cfg["cell_id"] == r.cell_id and cfg["scale"] == "cpu"
+        assert json.loads((folder / "runs" / r.group_id / f"{r.cell_id}.json").read_text()) == cfg
+    # wandb: one offline run per cell and seed of the rerun
+    n_runs = sum(len(c.seeds) for c in plan.cells if c.cell_id not in done_k)
+    assert len(list((smoke["tmp"] / "wandb").glob("offline-run-*"))) == n_runs
+
+
+def test_smoke_end_to_end(smoke):
+    """`make smoke`: every stage on the CPU, the parquet files exactly as the contract says, figures."""
+    from study import plots
+
+    assert smoke["run2"].returncode == 0
+    folder = smoke["folder"]
+    for t, cols in plots.REQUIRED.items():
+        if t == "eval" and not (folder / "eval.parquet").exists():
+            continue
+        df = pd.read_parquet(folder / f"{t}.parquet")
+        assert tuple(df.columns) == cols
+    cells = pd.read_parquet(folder / "cells.parquet")
+    assert set(cells["pair"]) == {"toy_a->toy_b"} and set(cells["method"]) == {"lora", "scratch"}
+    lora = cells[cells["method"] == "lora"]
+    assert (lora["trainable_pct"] < 100).all() and (cells.loc[cells["method"] == "scratch", "trainable_pct"] == 100).all()
+    assert (cells["gpus_used"] == 1).all() and (cells["fps"] > 0).all() and (cells["compile_s"] > 0).all()
+    assert len(set(lora["trainable_params"])) == 2  # S1 and S7 train different sites
+    curves = pd.read_parquet(folder / "curves.parquet")
+    assert np.isfinite(curves[list(CURVE_METRICS)].to_numpy()).all()
+    assert (curves["env_steps"] == curves["iteration"] * 8 * 8).all()
+    ok, why = sweep.evaluator_status()
+    if ok:
+        ev = pd.read_parquet(folder / "eval.parquet")
+        assert len(ev) == len(cells) * 2  # seed 0 of every cell on static and lafan
+        assert set(ev["set"]) == {"static", "lafan"} and not ev.duplicated(["cell_id", "seed", "set"]).any()
+        assert ev["success_rate"].between(0, 1).all()
+    else:
+        assert "evaluation will be skipped" in smoke["log1"] and why in smoke["log1"]
+    out = plots.figures(smoke["results"], sweeps=["smoke"])
+    kinds = {a.kind for a in out.artifacts}
+    assert {"curves", "scope", "cost"} <= kinds, out.skipped
+    if ok:
+        assert {"radar", "data_fraction"} <= kinds, out.skipped
+    print(f"\nsmoke sweep: first run killed after {smoke['t_kill']:.0f} s, rerun {smoke['t_rerun']:.0f} s")
+
+
+# ----------------------------------------------------------------------------- grouped == one by one
+
+
+TIGHT_ITERATIONS = 4  # iterations compared at 1e-4; see test_group_matches_cells_run_alone
+
+
+def test_group_matches_cells_run_alone(smoke, tmp_path):
+    """The smoke scratch cell's two seeds trained as one vmapped group (by the sweep) and each alone.
+
+    The K=2 and K=1 programs compute the same thing but XLA tiles the batch differently, so they
+    round differently (measured: 1e-7 to 1e-5 relative over the first iterations). Contact events
+    and terminations in later rollouts amplify rounding (one seed reached 4e-3 in the sixth
+    iteration), so the first TIGHT_ITERATIONS iterations are compared within 1e-4 and the rest
+    within 2e-2."""
+    from study import train
+
+    plan = _plan("smoke", results=smoke["results"])
+    cell = next(c for c in plan.cells if c.record["method"] == "scratch")
+    grouped = pd.read_parquet(smoke["folder"] / "curves.parquet")
+    grouped = grouped[grouped["cell_id"] == cell.cell_id]
+    compile_s = []
+    for m in cell.members:
+        g = sweep.build_group([m])
+        out = train.train_group(g, tmp_path / f"seed{m.seed}", ckpt_every=100)
+        compile_s.append(out["compile_s"])
+        alone = pd.DataFrame(out["curves"]).sort_values("iteration")
+        mine = grouped[grouped["seed"] == m.seed].sort_values("iteration")
+        assert alone["iteration"].tolist() == mine["iteration"].tolist() == list(range(1, m.iterations + 1))
+        for col in CURVE_METRICS:
+            a, b = alone[col].to_numpy(), mine[col].to_numpy()
+            rel = np.abs(a - b) / np.maximum(np.abs(b), 1e-6)
+            msg = f"seed {m.seed}: {col}: relative differences per iteration {np.round(rel, 7).tolist()}"
+            np.testing.assert_allclose(a[:TIGHT_ITERATIONS], b[:TIGHT_ITERATIONS], rtol=1e-4, atol=1e-6, err_msg=msg)
+            np.testing.assert_allclose(a, b, rtol=2e-2, atol=1e-4, err_msg=msg)
+    assert compile_s[1] < compile_s[0]  # the second cell reused the first one's compiled program
+
+
+# ----------------------------------------------------------------------------- sharding over devices
+
+SHARD_SCRIPT = r"""
+import json, sys
+import jax
+import numpy as np
+from study import sweep, train
+
+def host(x):
+    return np.asarray(jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x)
+
+assert jax.device_count() == 4, jax.devices()
+members = [train.Cell.from_dict(d) for d in json.loads(sys.argv[1])]
+devices = jax.devices()
+group = train.make_group(members)
+state = group.init(group.keys, group.masks, group.clip_weight)
+placed = sweep.shard_state(state, devices)
+leaf = placed.env_state.data.qpos
+out = {"qpos_devices": len(leaf.sharding.device_set),
+       "qpos_shards": sorted({str(tuple((x.start, x.stop) for x in s.index)) for s in leaf.addressable_shards}),
+       "same_values": all(bool(np.array_equal(host(a), host(b)))
+                          for a, b in zip(jax.tree.leaves(placed), jax.tree.leaves(state)))}
+# one iteration (rollout and PPO update) unsharded and sharded, in this same 4-device process
+u = train.train_group(group, sys.argv[2] + "/u", iterations=1)
+sharded = sweep.shard_group(group, devices)
+s1 = train.train_group(sharded, sys.argv[2] + "/s", iterations=1)
+pairs = list(zip(jax.tree.leaves((u["state"].trainable, u["state"].norm)),
+                 jax.tree.leaves((s1["state"].trainable, s1["state"].norm))))
+out["param_max_abs_diff"] = max(float(np.max(np.abs(host(a) - host(b)), initial=0.0)) for a, b in pairs)
+out["param_max_abs"] = max(float(np.max(np.abs(host(a)), initial=0.0)) for a, _ in pairs)
+out["unsharded"], out["sharded"] = u["curves"], s1["curves"]
+# resume the sharded run from its checkpoint for two more iterations: the state stays sharded
+s3 = train.train_group(sharded, sys.argv[2] + "/s", iterations=3)
+st = s3["state"]
+out["resumed_iterations"] = sorted({r["iteration"] for r in s3["curves"]})
+out["resumed_finite"] = bool(np.all(np.isfinite([r["reward_total"] for r in s3["curves"]])))
+out["env_devices"] = len(st.env_state.data.qpos.sharding.device_set)
+out["params_replicated"] = all(x.sharding.is_fully_replicated for x in jax.tree.leaves(st.trainable))
+print("RESULT " + json.dumps(out))
+"""
+
+
+def test_shard_state_over_four_cpu_devices(smoke, tmp_path):
+    """The smoke scratch group (2 runs x 8 envs) with its environments sharded over 4 host devices.
+
+    One full iteration (rollout and PPO update) matches the unsharded program of the same process
+    within float tolerance, parameters included. Later iterations are not compared: the update's
+    reductions sum in another order across devices, and the next rollouts' discrete events
+    (terminations, resets) amplify that rounding, as they do between any two XLA builds."""
+    plan = _plan("smoke", results=smoke["results"])
+    cell = next(c for c in plan.cells if c.record["method"] == "scratch")
+    members = json.dumps([m.to_dict() for m in cell.members])
+    env = _env(tmp_path)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()
+    r = subprocess.run([sys.executable, "-c", SHARD_SCRIPT, members, str(tmp_path)], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=1800)
+    assert r.returncode == 0, r.stderr[-5000:]
+    got = json.loads(next(x for x in r.stdout.splitlines() if x.startswith("RESULT "))[7:])
+    assert got["qpos_devices"] == 4 and got["same_values"]
+    assert len(got["qpos_shards"]) == 4  # four slices of the env axis (2 envs each)
+    assert got["param_max_abs_diff"] <= 1e-5 * max(1.0, got["param_max_abs"])
+    a, b = pd.DataFrame(got["sharded"]), pd.DataFrame(got["unsharded"])
+    assert a["seed"].tolist() == b["seed"].tolist() == [m.seed for m in cell.members]
+    for col in CURVE_METRICS:
+        np.testing.assert_allclose(a[col].to_numpy(), b[col].to_numpy(), rtol=1e-4, atol=1e-6, err_msg=col)
+    assert got["resumed_iterations"] == [1, 2, 3] and got["resumed_finite"]
+    assert got["env_devices"] == 4 and got["params_replicated"]
