@@ -36,7 +36,6 @@ camera that follows the reference). CLI: ``study eval`` and ``study video``.
 
 from __future__ import annotations
 
-import argparse
 import copy
 import dataclasses
 import json
@@ -697,14 +696,9 @@ def register_cli(sub) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m study.evaluate eval|video ...`` (the same commands as ``study eval|video``)."""
-    parser = argparse.ArgumentParser(prog="study", description="held-out evaluation and rollout videos")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    register_cli(sub)
-    args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
-        parser.print_help()
-        return 2
-    return int(args.func(args) or 0)
+    from study import cli
+
+    return cli.main(argv, modules=("study.evaluate",))
 
 
 if __name__ == "__main__":

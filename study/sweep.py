@@ -1157,8 +1157,6 @@ def _lock(run_dir: Path):
 
 
 def _train_job(job: dict, members, run_dir: Path, folder: Path, t_job: float) -> dict:
-    import jax
-
     devices, note = devices_for(members[0])
     if note:
         log.info("group %s: %s", job["group_id"], note)
@@ -1194,7 +1192,7 @@ def _train_job(job: dict, members, run_dir: Path, folder: Path, t_job: float) ->
     finally:
         for bar in bars:
             bar.close()
-    out.pop("state", None)  # device arrays stay here; the program stays cached for later groups (build_group)
+    out.pop("state", None)  # the final state lives on in the checkpoint and the policy files
     attempt = {"t": time.time(), "host": socket.gethostname(), "from": first.get("it", out["iteration"]),
                "to": out["iteration"], "finished": bool(out["finished"]), "compile_s": out["compile_s"],
                "wall_s": out["wall_s"], "startup_s": first.get("startup_s"), "gpus_used": len(devices)}
