@@ -39,7 +39,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
-import logging
 import math
 import os
 import shutil
@@ -56,7 +55,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from study import checkpoint, metrics, motion as motion_mod, paths, peft, train
+from study import logs, checkpoint, metrics, motion as motion_mod, paths, peft, train
 from study.env import EnvState
 from study.robots import DT_CONTROL
 
@@ -70,13 +69,7 @@ _WARN_BAD = tuple(int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtW
                                      mujoco.mjtWarning.mjWARN_BADQACC))
 _DATA_FIELDS = ("qpos", "qvel", "xpos", "xquat", "cvel", "subtree_com", "geom_xpos")  # what observations read
 
-log = logging.getLogger("study.evaluate")
-if not log.handlers and not logging.getLogger().handlers:
-    _h = logging.StreamHandler(sys.stderr)
-    _h.setFormatter(logging.Formatter("[eval] %(message)s"))
-    log.addHandler(_h)
-    log.setLevel(logging.INFO)
-    log.propagate = False  # a root handler configured later would print every line twice
+log = logs.module_logger("study.evaluate", "eval")
 
 
 # ============================================================================ held-out windows

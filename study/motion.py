@@ -24,7 +24,6 @@ import copy
 import importlib
 import importlib.util
 import json
-import logging
 import math
 import os
 import struct
@@ -36,7 +35,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from study import motion_io, paths
+from study import logs, motion_io, paths
 from study.motion_io import MotionFormatError, WrongRobotError
 
 FPS = 50.0  # control rate (study.robots.DT_CONTROL = 0.02 s)
@@ -46,12 +45,7 @@ REAL_CLIP_ROBOTS = ("g1", "h1")  # robots the shared corpus has clips for
 LIMIT_TOL = 1e-6  # rad; excess below this is float rounding: clipped, not reported
 FORMAT = motion_io.STUDY_FORMAT
 
-log = logging.getLogger("study.motion")
-if not log.handlers and not logging.getLogger().handlers:
-    _h = logging.StreamHandler(sys.stderr)
-    _h.setFormatter(logging.Formatter("[motion] %(message)s"))
-    log.addHandler(_h)
-    log.setLevel(logging.INFO)
+log = logs.module_logger("study.motion", "motion", propagate=True)
 
 
 # ----------------------------------------------------------------------------- types

@@ -86,7 +86,6 @@ import importlib.util
 import inspect
 import itertools
 import json
-import logging
 import math
 import os
 import shutil
@@ -102,7 +101,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from study import paths, peft, train
+from study import logs, paths, peft, train
 
 __all__ = [
     "SweepError", "SweepFile", "CellPlan", "GroupPlan", "PretrainPlan", "Plan", "load", "expand",
@@ -110,13 +109,7 @@ __all__ = [
     "register_cli", "main", "CELL_COLUMNS", "CURVE_COLUMNS", "EVAL_COLUMNS",
 ]
 
-log = logging.getLogger("study.sweep")
-if not log.handlers and not logging.getLogger().handlers:
-    _h = logging.StreamHandler(sys.stderr)
-    _h.setFormatter(logging.Formatter("[sweep] %(message)s"))
-    log.addHandler(_h)
-    log.setLevel(logging.INFO)
-    log.propagate = False
+log = logs.module_logger("study.sweep", "sweep")
 
 # ----------------------------------------------------------------------------- schema
 
