@@ -7,7 +7,7 @@ SCALE   ?= gpu
 export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.jax_cache
 
 .PHONY: install test smoke figures bench bench-physics export-robots \
-        sweep-scope sweep-transfer sweep-peft sweep-data sweep-gpu sweep-rank clean
+        sweep-sources sweep-scope sweep-transfer sweep-peft sweep-data sweep-gpu sweep-rank clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -27,7 +27,7 @@ smoke:
 	$(STUDY) figures --sweep smoke
 
 figures:
-	$(STUDY) figures
+	$(STUDY) figures --readme README.md
 
 bench:
 	$(STUDY) bench train
@@ -38,6 +38,8 @@ bench-physics:
 export-robots:
 	$(STUDY) robots export build/robots
 
+sweep-sources:
+	$(STUDY) sweep run sweeps/sources.toml --scale $(SCALE)
 sweep-scope:
 	$(STUDY) sweep run sweeps/scope.toml --scale $(SCALE)
 sweep-transfer:

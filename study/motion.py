@@ -600,13 +600,15 @@ def stack(motions, weights=None) -> MotionBank:
 # ----------------------------------------------------------------------------- files
 
 
-def save(motion: Motion, path, robot=None) -> Path:
+def save(motion: Motion, path, robot=None, derived: bool = True) -> Path:
     """Write a Motion in the harness's NPZ layout (atomic: temp file, then rename).
 
     Keys: ``format`` (``study.motion/1``), robot, name, source, fps, the Motion arrays,
     ``qpos``, ``joint_names`` and ``body_names`` (to detect a changed robot config on load)
     and ``clipped`` (the limit report as JSON). Strings are 0-d unicode arrays, so the file
-    loads with ``allow_pickle=False``.
+    loads with ``allow_pickle=False``. ``derived=False`` stores qpos alone (about a tenth of
+    the size): ``load_npz`` rebuilds the other arrays with ``from_qpos`` (forward kinematics
+    and finite differences of the 50 Hz qpos, so the same arrays to float rounding).
     """
     path = Path(path)
     if path.suffix != ".npz":
@@ -621,9 +623,12 @@ def save(motion: Motion, path, robot=None) -> Path:
         "joint_names": np.array(robot.joint_names), "body_names": np.array(robot.tracked_bodies),
         "clipped": np.array(motion.clipped.to_json()),
     }
-    for k in ARRAY_FIELDS:
-        data[k] = np.asarray(getattr(motion, k), np.float64 if k in ("root_pos", "root_quat", "joint_pos")
-                             else np.float32)
+    if derived:
+        for k in ARRAY_FIELDS:
+            data[k] = np.asarray(getattr(motion, k), np.float64 if k in ("root_pos", "root_quat", "joint_pos")
+                                 else np.float32)
+    elif abs(motion.fps - FPS) > 1e-9:
+        raise ValueError(f"save: a qpos-only file needs a {FPS:g} fps motion, {motion.name!r} is at {motion.fps}")
     qpos = motion.qpos
     if qpos is None:
         qpos = np.tile(robot.default_qpos, (motion.num_frames, 1))
@@ -659,19 +664,22 @@ def load_npz(path, robot=None) -> Motion:
         raise MotionFormatError(f"{path}: not a readable NPZ ({e})") from None
     if str(d.get("format", "")) != FORMAT:
         raise MotionFormatError(f"{path}: not a study motion NPZ (format key {d.get('format')!r}, expected {FORMAT!r})")
-    need = set(ARRAY_FIELDS) | {"robot", "name", "source", "fps", "joint_names", "body_names", "qpos"}
-    if need - set(d):
-        raise MotionFormatError(f"{path}: study motion NPZ lacks key(s) {sorted(need - set(d))}")
-    arrs = {k: np.asarray(d[k], np.float64) for k in ARRAY_FIELDS + ("qpos",)}
-    F = arrs["joint_pos"].shape[0]
+    base = {"robot", "name", "source", "fps", "joint_names", "body_names", "qpos"}
+    have = set(ARRAY_FIELDS) & set(d)
+    if base - set(d) or have and have != set(ARRAY_FIELDS):
+        lack = (base | (set(ARRAY_FIELDS) if have else set())) - set(d)
+        raise MotionFormatError(f"{path}: study motion NPZ lacks key(s) {sorted(lack)}")
+    derived = bool(have)  # False: a qpos-only file (save(..., derived=False))
+    arrs = {k: np.asarray(d[k], np.float64) for k in (ARRAY_FIELDS if derived else ()) + ("qpos",)}
+    F = arrs["qpos"].shape[0]
     for k, v in arrs.items():
         if v.shape[0] != F:
-            raise MotionFormatError(f"{path}: {k} has {v.shape[0]} frames, joint_pos {F}")
+            raise MotionFormatError(f"{path}: {k} has {v.shape[0]} frames, qpos {F}")
         if not np.all(np.isfinite(v)):
             raise MotionFormatError(f"{path}: NaN/inf in {k}")
     name = str(d["robot"])
-    if robot is not None:
-        robot = _robot(robot)
+    if robot is not None or not derived:
+        robot = _robot(robot if robot is not None else name)
         if name != robot.name:
             raise WrongRobotError(f"{path}: motion is for robot {name!r}, not {robot.name!r}")
         jn, bn = tuple(map(str, d["joint_names"])), tuple(map(str, d["body_names"]))
@@ -679,6 +687,11 @@ def load_npz(path, robot=None) -> Motion:
             raise MotionFormatError(f"{path}: saved for another version of robot {name!r} (joints, tracked bodies or "
                                     "nq differ from robots/" f"{name}.toml); rebuild it")
     clipped = LimitReport.from_json(str(d["clipped"])) if "clipped" in d else LimitReport()
+    if not derived:
+        if abs(float(d["fps"]) - FPS) > 1e-9:
+            raise MotionFormatError(f"{path}: a qpos-only motion must be at {FPS:g} fps, fps is {float(d['fps'])}")
+        m = from_qpos(robot, arrs["qpos"], FPS, str(d["name"]), str(d["source"]))
+        return replace(m, clipped=clipped)
     return Motion(robot=name, name=str(d["name"]), source=str(d["source"]), fps=float(d["fps"]),
                   clipped=clipped, **arrs)
 

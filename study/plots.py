@@ -1040,6 +1040,13 @@ def _cli(args: argparse.Namespace) -> int:
     for s in out.skipped:
         print(f"skipped       {s}")
     print(f"README        {out[-1]}")
+    if args.readme:
+        from study import claims
+
+        if not claims.update_readme(args.readme, claims.claims_markdown(results)):
+            print(f"{args.readme}: no {claims.BEGIN} ... {claims.END} markers to fill", file=sys.stderr)
+            return 2
+        print(f"claims        {args.readme} (Results section)")
     return 0
 
 
@@ -1050,4 +1057,7 @@ def register_cli(subparsers) -> None:
     p.add_argument("--out", default=None, help="output folder (default: <results>/figures)")
     p.add_argument("--sweep", action="append", default=None, metavar="NAME",
                    help="sweep to render (repeatable; default: every sweep found)")
+    p.add_argument("--readme", default=None, metavar="PATH",
+                   help="also write the paper's claims beside the measurements (study.claims) between "
+                        "the results markers of this file (make figures: README.md)")
     p.set_defaults(func=_cli)

@@ -847,7 +847,7 @@ def retarget_motions(motions, source_robot, target_robot, out_dir, split: str = 
             if echo:
                 echo(f"FAILED  {path.name}: {type(e).__name__}: {e}")
             continue
-        motion_mod.save(out, path, target)
+        motion_mod.save(out, path, target, derived=False)  # qpos only: load_npz rebuilds the rest
         rows[path.name] = dict(rep.row(path.name), kp_err_by_body_m=rep.kp_err_by_body_m)
         _write_quality(out_dir, rows)
         results.append(ClipResult(path, "ok", rep))

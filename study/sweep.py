@@ -7,6 +7,10 @@ Sweep file (TOML, validated on load; every file in ``sweeps/`` documents its own
     seeds = [0, 1, 2]              # the seeds of every cell (a scale section may override)
     max_group = 27                 # optional: most runs (cell x seed) in one vmapped program
     ckpt_every = 50                # optional: iterations between checkpoints
+    export = "checkpoints/{scale}/{target}_{backbone}.npz"   # optional: where a done cell's
+                                   # first-seed policy is copied (fields: scale, source, target,
+                                   # backbone, method); sources.toml publishes source policies so
+                                   # the transfer sweeps' [pretrain] finds them
 
     [defaults]                     # fixed settings every cell starts from (no axes here)
     source = "oli"
@@ -24,7 +28,7 @@ Sweep file (TOML, validated on load; every file in ``sweeps/`` documents its own
     [pretrain]                     # or [[pretrain]]: source policies the transfer cells need
     robot = "oli"
     backbone = ["mlp", "transformer"]
-    # ckpt = "checkpoints/{robot}_{backbone}.npz"   (the default; relative to the results folder)
+    # ckpt = "checkpoints/{scale}/{robot}_{backbone}.npz"   (the default; relative to results)
 
     [eval]                         # held-out evaluation after training (study.evaluate.evaluate_policy)
     sets = ["static", "lafan"]     # other keys are evaluate_policy keywords (window_s, max_clips, ...)
@@ -137,11 +141,13 @@ _FLOAT_COLS = {"data_fraction", "trainable_pct", "compile_s", "wall_s", "fps", "
 
 STATUSES = ("done", "failed", "running")
 EXECUTORS = ("inline", "local", "slurm")
-TOP_KEYS = ("name", "description", "seeds", "max_group", "ckpt_every", "defaults", "grid", "include", "pretrain",
+TOP_KEYS = ("name", "description", "seeds", "max_group", "ckpt_every", "export", "defaults", "grid", "include",
+            "pretrain",
             "eval", "scale", "slurm")
 SCALE_SPECIAL = ("seeds", "max_group", "ckpt_every", "pretrain", "eval", "slurm")
 PRETRAIN_KEYS = ("robot", "backbone", "ckpt", "seed")
-DEFAULT_CKPT = "checkpoints/{robot}_{backbone}.npz"
+EXPORT_FIELDS = ("scale", "source", "target", "backbone", "method")  # what an `export` path may use
+DEFAULT_CKPT = "checkpoints/{scale}/{robot}_{backbone}.npz"  # per scale: a CPU-scale source never shadows a GPU one
 RECORD_KEYS = ("source", "target", "pair", "backbone", "method", "align", "rank", "scope", "data_fraction", "gpus",
                "num_envs", "iterations")
 EXIT_OK, EXIT_FAILED, EXIT_INCOMPLETE = 0, 1, 3
@@ -310,6 +316,7 @@ class SweepFile:
     eval: dict
     slurm: dict
     scales: dict  # name -> {"cell": flat, "seeds", "max_group", "ckpt_every", "pretrain": flat, "eval", "slurm"}
+    export: str = ""  # path template: a done cell's first-seed policy is copied there (source policies)
 
 
 def _int_list(v, where: str, what: str) -> tuple:
@@ -349,6 +356,7 @@ def load(path) -> SweepFile:
     if max_group is not None:
         max_group = _pos_int(max_group, where, "max_group")
     ckpt_every = _pos_int(raw.get("ckpt_every", 50), where, "ckpt_every")
+    export = _check_export(raw.get("export", ""), where)
 
     def table(v, what):
         if not isinstance(v, dict):
@@ -403,10 +411,28 @@ def load(path) -> SweepFile:
         scales[sname] = s
     sf = SweepFile(path=path, name=name, description=str(raw.get("description", "")), seeds=seeds,
                    max_group=max_group, ckpt_every=ckpt_every, defaults=defaults, grids=tuple(grids),
-                   pretrain=tuple(pretrain), eval=ev, slurm=slurm, scales=scales)
+                   pretrain=tuple(pretrain), eval=ev, slurm=slurm, scales=scales, export=export)
     for sname in scales:  # every scale must expand to valid cells
         expand(sf, sname, results=Path("/nonexistent-results"))
     return sf
+
+
+def _check_export(v, where: str) -> str:
+    """`export = "checkpoints/{scale}/{target}_{backbone}.npz"`: a path template of EXPORT_FIELDS."""
+    import string
+
+    if v == "":
+        return ""
+    if not isinstance(v, str) or not v.endswith(".npz"):
+        raise SweepError(f"{where}: export must be a .npz path template, got {v!r}")
+    try:
+        fields = {f for _, f, _, _ in string.Formatter().parse(v) if f is not None}
+    except ValueError as e:
+        raise SweepError(f"{where}: export {v!r}: {e}") from None
+    bad = sorted(fields - set(EXPORT_FIELDS))
+    if bad:
+        raise SweepError(f"{where}: export {v!r} uses unknown field(s) {bad}; valid: {', '.join(EXPORT_FIELDS)}")
+    return v
 
 
 def _check_pretrain(t: dict, where: str, choices: dict) -> dict:
@@ -472,6 +498,7 @@ class CellPlan:
     seeds: tuple
     settings: dict  # the declared settings (flat), for logs and wandb config
     pretrain: str | None  # key of the PretrainPlan it needs
+    export: Path | None = None  # where its first-seed policy is copied once done (SweepFile.export)
 
     @property
     def members(self) -> tuple:
@@ -663,6 +690,17 @@ def expand(sf: SweepFile, scale: str, results=None, only: Sequence[str] = ()) ->
                               pretrain=pre_key))
     # readable ids from the cell alone (adding cells to a grid never renames the others), then the hash
     cells = [dataclasses.replace(c, cell_id=_slug(c.record) + "-" + c.cell_id) for c in cells]
+    if sf.export:
+        owner: dict[Path, str] = {}
+        for i, c in enumerate(cells):
+            r = c.record
+            dst = _resolve_path(sf.export, results, scale, source=r["source"], target=r["target"],
+                                backbone=r["backbone"], method=r["method"])
+            if dst in owner:
+                raise SweepError(f"{sf.path}: export {sf.export!r} sends cells {owner[dst]} and {c.cell_id} to one "
+                                 f"file {dst}; add fields ({', '.join(EXPORT_FIELDS)}) to tell them apart")
+            owner[dst] = c.cell_id
+            cells[i] = dataclasses.replace(c, export=dst)
     selected = _select(cells, only)
     return Plan(sweep=sf, scale=scale, results=results, folder=folder, cells=tuple(cells), selected=tuple(selected),
                 pretrains=pretrains, max_group=sc["max_group"], ckpt_every=sc["ckpt_every"],
@@ -1713,6 +1751,10 @@ def _ingest(plan: Plan, store: ResultStore, gp: GroupPlan, res: dict, rev: str, 
         for seed, k in zip(c.seeds, idx):
             for r in res.get("eval", {}).get(str(k), []):
                 eval_rows.append({"sweep": plan.name, "cell_id": c.cell_id, "seed": seed, **r})
+        if status == "done" and c.export is not None:
+            _atomic_copy(gp.run_dir / f"policy_{idx[0]}.npz", c.export)
+            log.info("cell %s: policy (seed %d) exported to %s", c.cell_id, c.seeds[0], c.export)
+            _event(plan.folder, "export", cell_id=c.cell_id, seed=c.seeds[0], path=str(c.export))
         row = _cell_row(plan, c, gp.group_id, status, reason, rev, res, idx, mine)
         cell_rows.append(row)
         log.info("cell %s: %s%s", c.cell_id, status, f" ({reason})" if reason else "")

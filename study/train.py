@@ -535,7 +535,9 @@ def train_group(group: Group, run_dir, iterations: int | None = None, ckpt_every
     finished = it >= total or bool(np.all(np.asarray(jax.device_get(state.status)) != 0))
     status = np.asarray(jax.device_get(state.status)).tolist()
     policies = []
-    if finished:
+    # A run stopped by its time budget still leaves usable policies (as of iteration `it`, which
+    # their checkpoint records); the same call again resumes and overwrites them at the end.
+    if finished or it > start_it:
         for k, c in enumerate(cells):
             p = run_dir / f"policy_{k}.npz"
             checkpoint.save(p, jax.device_get(policy_tree(group.program, _index(state, k))), policy_config(c),
@@ -643,6 +645,8 @@ def _single_run(cell: Cell, run_dir: Path, out: Path, args, label: str) -> int:
     if not res["finished"]:
         print(f"stopped at iteration {res['iteration']}/{cell.iterations} (time budget); run the same command "
               f"again to resume from {run_dir}", flush=True)
+        if res["policies"]:
+            print(f"policy as of iteration {res['iteration']}: {res['policies'][0]}", flush=True)
         return 3
     if res["status"][0] != 0:
         print(f"training stopped: non-finite loss or parameters (checkpoints in {run_dir})", file=sys.stderr)

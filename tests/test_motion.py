@@ -10,6 +10,7 @@ import pickle
 import subprocess
 import sys
 import zlib
+from dataclasses import replace
 from pathlib import Path
 
 import mujoco
@@ -591,6 +592,29 @@ def test_save_load_roundtrip(tmp_path, toy_a, stand):
         np.testing.assert_allclose(getattr(back, k), getattr(m, k), atol=1e-6)
     with pytest.raises(WrongRobotError, match="not 'toy_b'"):
         motion.load(p, robots.load("toy_b"))
+
+
+def test_qpos_only_npz_rebuilds_the_derived_arrays(tmp_path, toy_a):
+    """save(derived=False) keeps qpos alone; load_npz rebuilds every array and keeps the limit report."""
+    q = synthetic.synthesize(toy_a, "walk", 2.0, 0).qpos.copy()
+    q[10:12, toy_a.qpos_adr[3]] = 9.0
+    m = motion.from_qpos(toy_a, q, 50.0, "walk", "test:w")
+    full, small = motion.save(m, tmp_path / "full.npz"), motion.save(m, tmp_path / "small.npz", derived=False)
+    assert small.stat().st_size < 0.5 * full.stat().st_size
+    with np.load(small) as z:
+        assert "body_pos" not in z.files and "qpos" in z.files
+    back = motion.load_npz(small, toy_a)
+    assert back.clipped == m.clipped and back.clipped.joints[0].frames == 2
+    for k in motion.ARRAY_FIELDS + ("qpos",):
+        np.testing.assert_allclose(getattr(back, k), getattr(m, k), atol=1e-6, err_msg=k)
+    assert motion.load_npz(small).robot == "toy_a"  # the robot comes from the file when not given
+    with pytest.raises(ValueError, match="50 fps"):
+        motion.save(replace(m, fps=30.0), tmp_path / "x.npz", derived=False)
+    with np.load(full) as z:
+        d = {k: z[k] for k in z.files if k != "body_quat"}
+    np.savez(tmp_path / "partial.npz", **d)
+    with pytest.raises(MotionFormatError, match="body_quat"):
+        motion.load_npz(tmp_path / "partial.npz")
 
 
 def test_corpus_rule(tmp_path, monkeypatch, caplog, toy_a, stand):

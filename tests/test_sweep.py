@@ -40,6 +40,7 @@ EXPECTED = {
     "data_fraction": {"cpu": (6, 6, 2, 1), "gpu": (6, 18, 6, 1)},
     "gpu_budget": {"cpu": (6, 6, 6, 1), "gpu": (6, 18, 6, 1)},
     "rank": {"cpu": (10, 10, 2, 2), "gpu": (10, 30, 2, 2)},
+    "sources": {"cpu": (5, 5, 5, 0), "gpu": (5, 5, 5, 0)},
 }
 CURVE_METRICS = ("reward_total", *(f"reward_{t}" for t in sweep.TERMS), "episode_length", "kl", "lr",
                  "value_loss", "policy_loss", "entropy")
@@ -95,7 +96,7 @@ def test_expansion_keys():
                for c in t.cells if c.record["method"] == "lora")
     assert {c.seeds for c in t.cells} == {(0, 1, 2)}
     assert set(t.pretrains) == {"g1/sonic", "oli/transformer"}
-    assert t.pretrains["g1/sonic"].ckpt == Path("/tmp/unused-results/checkpoints/g1_sonic.npz")
+    assert t.pretrains["g1/sonic"].ckpt == Path("/tmp/unused-results/checkpoints/gpu/g1_sonic.npz")
 
     s = _plan("scope", "gpu")
     lora = [c for c in s.cells if c.record["method"] == "lora"]
@@ -190,6 +191,9 @@ def _write(tmp_path, text):
     (("[scale.cpu]", "[scale.cpu]\nspeed = 2"), r"unknown key 'speed'; valid: "),
     (('name = "t"', 'name = "t"\ncolour = 1'), r"unknown top-level key\(s\) \['colour'\]; valid: name, description"),
     (("[grid]", '[grid]\nnet.hidden = "wide"'), r"net.hidden must be a list"),
+    (('name = "t"', 'name = "t"\nexport = "c/{robot}.npz"'), r"unknown field\(s\) \['robot'\]; valid: scale, source"),
+    (('name = "t"', 'name = "t"\nexport = "c/{target}.pt"'), r"export must be a .npz path template"),
+    (('name = "t"', 'name = "t"\nexport = "c/{target}.npz"'), r"sends cells .* to one file"),
 ])
 def test_validation_errors_list_valid_values(tmp_path, edit, match):
     text = textwrap.dedent(BASE).replace(*edit, 1)
@@ -331,6 +335,30 @@ def test_driver_time_budget_resume_and_failures(tmp_path, monkeypatch):
     assert sweep.run(plan2, time_budget=5, progress=False, evaluate=False) == sweep.EXIT_INCOMPLETE
     assert len(calls) == n
     assert any(e["event"] == "budget_stop" for e in sweep.events(tmp_path / "other" / "smoke"))
+
+
+def test_export_copies_the_first_seed_policy_of_done_cells(tmp_path, monkeypatch):
+    """sources.toml's `export`: done cells publish their seed-0 policy where [pretrain] looks first."""
+    plan = _plan("sources", results=tmp_path, only=["backbone=mlp"])
+    assert {c.cell_id: c.export for c in plan.selected} == {
+        c.cell_id: tmp_path / "checkpoints" / "cpu" / f"{c.record['target']}_mlp.npz" for c in plan.selected}
+    transfer = _plan("transfer", results=tmp_path)
+    assert transfer.pretrains["g1/sonic"].ckpt == _plan("sources", results=tmp_path).cells[0].export
+
+    def job(payload):
+        k = len(payload["members"])
+        stop = payload["group_id"].startswith("scratch-oli")  # this one stops at its time budget
+        out = _fake_job([], stop_at=2 if stop else None)(payload)
+        for m in range(k):
+            (Path(payload["run_dir"]) / f"policy_{m}.npz").write_bytes(payload["group_id"].encode())
+        return out
+
+    monkeypatch.setattr(sweep, "run_group_job", job)
+    assert sweep.run(plan, progress=False, evaluate=False) == sweep.EXIT_INCOMPLETE
+    g1 = tmp_path / "checkpoints" / "cpu" / "g1_mlp.npz"
+    assert g1.read_bytes().startswith(b"scratch-g1-mlp")
+    assert not (tmp_path / "checkpoints" / "cpu" / "oli_mlp.npz").exists()  # not done: nothing published
+    assert [e["path"] for e in sweep.events(tmp_path / "sources") if e["event"] == "export"] == [str(g1)]
 
 
 def test_scale_mismatch_and_prune(tmp_path, monkeypatch):

@@ -1,0 +1,244 @@
+"""The paper's claims beside what this harness measured, as markdown from the parquet files.
+
+``claims_markdown(results_dir)`` reads the sweeps under ``results_dir`` (done cells only, as
+``study.plots`` does) and writes one table per claim: each row a comparison the claim is about
+(a transfer pair, a PEFT method), the measured values, the budget they used (iterations,
+environments, seeds, environment steps per run) and whether the measurement agrees with the
+claim. A claim whose sweep has no done cells is listed as not measured, with the sweep that
+would measure it. ``study figures --readme README.md`` puts the result between the README's
+``<!-- results:begin -->`` and ``<!-- results:end -->`` markers, so no number there is typed.
+
+Conventions: "final" is each seed's mean over its last 10 % of iterations, then the mean over
+seeds (the 10 % window smooths the iteration-to-iteration noise of a single PPO curve);
+"early" is the same over the first 25 % of iterations (the convergence-speed claim); held-out
+metrics are means over seeds per set; stability is the reward's standard deviation over each
+seed's last 25 % of iterations (a curve that collapses or oscillates has a large one).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from study import plots
+
+BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
+FINAL_FRAC, EARLY_FRAC = 0.10, 0.25
+
+
+# ----------------------------------------------------------------------------- measurements
+
+
+def _window(curves: pd.DataFrame, col: str, frac: float, last: bool) -> pd.Series:
+    """Per cell: mean over seeds of each seed's mean of ``col`` over its first (or last)
+    ``frac`` of logged iterations (at least one)."""
+    out = {}
+    for cid, g in curves.groupby("cell_id"):
+        per_seed = []
+        for _, s in g.groupby("seed"):
+            s = s.sort_values("iteration")
+            m = max(1, math.ceil(frac * len(s)))
+            per_seed.append(float((s.tail(m) if last else s.head(m))[col].mean()))
+        out[cid] = float(np.mean(per_seed))
+    return pd.Series(out, dtype=float)
+
+
+def _seeds(curves: pd.DataFrame) -> pd.Series:
+    return curves.groupby("cell_id")["seed"].nunique()
+
+
+def _steps(curves: pd.DataFrame) -> pd.Series:
+    return curves.groupby(["cell_id", "seed"])["env_steps"].max().groupby("cell_id").mean()
+
+
+def _fmt(v, digits: int | None = 3) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "n/a"
+    if abs(v) >= 1e6:
+        return f"{v / 1e6:.1f}M"
+    if digits is None:
+        return f"{v:,.0f}"
+    return f"{v:.{digits}f}"
+
+
+def _table(head: list[str], rows: list[list[str]]) -> list[str]:
+    return ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] + ["| " + " | ".join(r) + " |" for r in rows]
+
+
+def _verdict(ok: bool | None, tie: bool = False) -> str:
+    if tie:
+        return "tie"
+    return "n/a" if ok is None else ("agrees" if ok else "disagrees")
+
+
+def _budget(cells: pd.DataFrame, curves: pd.DataFrame, cid: str) -> str:
+    c = cells.set_index("cell_id").loc[cid]
+    return (f"{int(c['iterations'])} it x {int(c['num_envs'])} envs x {int(_seeds(curves).get(cid, 0))} seed(s) "
+            f"({_fmt(float(_steps(curves).get(cid, float('nan'))), None)} env-steps per run)")
+
+
+def _eval_means(sw: plots.Sweep) -> pd.DataFrame | None:
+    if sw.eval is None:
+        return None
+    return sw.eval.groupby(["cell_id", "set"])[["success_rate", "mpjpe_mm"]].mean()
+
+
+# ----------------------------------------------------------------------------- sections
+
+
+def sources_section(sw: plots.Sweep) -> list[str]:
+    """Source policies: budget, final reward and episode length, held-out metrics."""
+    cells, curves = sw.cells, sw.curves
+    final = _window(curves, "reward_total", FINAL_FRAC, last=True)
+    ep = _window(curves, "episode_length", FINAL_FRAC, last=True)
+    first = curves[curves["iteration"] == 1].groupby("cell_id")["reward_total"].mean()
+    ev = _eval_means(sw)
+    rows = []
+    for _, c in cells.iterrows():
+        cid = c["cell_id"]
+        held = []
+        for s in plots.HELDOUT:
+            if ev is not None and (cid, s) in ev.index:
+                e = ev.loc[(cid, s)]
+                held.append(f"{100 * e['success_rate']:.1f} % / {e['mpjpe_mm']:.0f} mm")
+            else:
+                held.append("not evaluated")
+        rows.append([c["target"], c["backbone"], _budget(cells, curves, cid), _fmt(first.get(cid)),
+                     _fmt(final.get(cid)), _fmt(ep.get(cid), 0), f"{c['wall_s']:.0f} s", *held])
+    head = ["robot", "backbone", "budget", "reward it 1", "reward final", "episode len (steps)", "wall",
+            *(f"{plots.SET_NAMES[s]} success / MPJPE" for s in plots.HELDOUT)]
+    return ["### Source policies (sweep `sources`)", "",
+            "Trained from scratch on the robot's train clips; reward is the weighted per-step tracking "
+            "reward (`reward_total`); episodes end at the paper's termination thresholds.", "",
+            *_table(head, rows), ""]
+
+
+def _pairs(cells: pd.DataFrame, a: str, b: str) -> list[tuple[str, str, str]]:
+    """(pair, cell_id of label a, cell_id of label b) for pairs that have both (main context)."""
+    out = []
+    for ctx, g in plots._contexts(cells):
+        la = g[g["base_label"] == a]
+        lb = g[g["base_label"] == b]
+        if len(la) and len(lb):
+            out.append((ctx["pair"], la["cell_id"].iloc[0], lb["cell_id"].iloc[0]))
+    return out
+
+
+def transfer_section(sw: plots.Sweep) -> list[str]:
+    """Claims Q1: Any2Any vs Scratch at equal budgets, in training and on held-out clips."""
+    cells, curves = sw.cells, sw.curves
+    pairs = _pairs(cells, plots.ANY2ANY, plots.SCRATCH)
+    if not pairs:
+        return ["### Any2Any vs Scratch (sweep `%s`)" % sw.name, "", "No pair has both methods done.", ""]
+    early = _window(curves, "reward_total", EARLY_FRAC, last=False)
+    final = _window(curves, "reward_total", FINAL_FRAC, last=True)
+    rows = []
+    for pair, a, s in pairs:
+        rows.append([pair, _budget(cells, curves, a),
+                     f"{_fmt(early[a])} vs {_fmt(early[s])}", _verdict(early[a] > early[s]),
+                     f"{_fmt(final[a])} vs {_fmt(final[s])}", _verdict(final[a] > final[s])])
+    out = [f"### Any2Any vs Scratch (sweep `{sw.name}`)", "",
+           "Paper: Any2Any's reward rises faster and converges higher than Scratch on every transfer, "
+           "and its held-out success is higher with lower MPJPE. Here: Any2Any vs Scratch at the same "
+           "iterations, environments and seeds.", "",
+           *_table(["pair", "budget (each method)", "early reward (first 25 %)", "faster", "final reward",
+                    "higher"], rows), ""]
+    ev = _eval_means(sw)
+    if ev is None:
+        return out + ["Held-out evaluation: not run for these cells.", ""]
+    rows = []
+    for pair, a, s in pairs:
+        for st in plots.HELDOUT:
+            if (a, st) not in ev.index or (s, st) not in ev.index:
+                continue
+            ea, es = ev.loc[(a, st)], ev.loc[(s, st)]
+            rows.append([pair, plots.SET_NAMES[st],
+                         f"{100 * ea['success_rate']:.1f} % vs {100 * es['success_rate']:.1f} %",
+                         _verdict(ea["success_rate"] > es["success_rate"], ea["success_rate"] == es["success_rate"]),
+                         f"{ea['mpjpe_mm']:.1f} vs {es['mpjpe_mm']:.1f}", _verdict(ea["mpjpe_mm"] < es["mpjpe_mm"])])
+    return out + _table(["pair", "held-out set", "success (Any2Any vs Scratch)", "higher",
+                         "MPJPE mm (Any2Any vs Scratch)", "lower"], rows) + [""]
+
+
+def peft_section(sw: plots.Sweep) -> list[str]:
+    """Claims Q2/Q3: LoRA vs aligned full FT, Prefix stability, alignment necessary."""
+    cells, curves = sw.cells, sw.curves
+    final = _window(curves, "reward_total", FINAL_FRAC, last=True)
+    per_seed_sd = {}  # instability: s.d. of the reward over each seed's last 25 % of iterations
+    for cid, g in curves.groupby("cell_id"):
+        sds = []
+        for _, s in g.groupby("seed"):
+            s = s.sort_values("iteration")
+            sds.append(float(s.tail(max(2, math.ceil(EARLY_FRAC * len(s))))["reward_total"].std(ddof=1)))
+        per_seed_sd[cid] = float(np.mean(sds))
+    out = [f"### PEFT, alignment (sweep `{sw.name}`)", ""]
+    for ctx, g in plots._contexts(cells):
+        by = {r["base_label"]: r for _, r in g.iterrows()}
+        rows = [[lab, f"{r['trainable_pct']:.2f} %", _fmt(final[r["cell_id"]]), _fmt(per_seed_sd[r["cell_id"]])]
+                for lab, r in sorted(by.items(), key=lambda kv: plots.METHOD_ORDER.index(kv[0])
+                                     if kv[0] in plots.METHOD_ORDER else 99)]
+        out += [f"{ctx['pair']}, {ctx['backbone']}: {_budget(cells, curves, g['cell_id'].iloc[0])}", "",
+                *_table(["method", "trainable", "final reward", "late s.d. (last 25 %)"], rows), ""]
+        checks = []
+        lora, full = by.get(plots.ANY2ANY), by.get("Full FT (align)")
+        if lora is not None and full is not None:
+            ok = final[lora["cell_id"]] >= 0.95 * final[full["cell_id"]]
+            checks.append(f"LoRA matches aligned full FT (final reward within 5 %) with "
+                          f"{lora['trainable_pct']:.1f} % of the parameters: {_verdict(ok)}")
+        pre = by.get("Prefix")
+        others = [r for lab, r in by.items() if lab not in ("Prefix", plots.SCRATCH)]
+        if pre is not None and others:
+            a, b = per_seed_sd[pre["cell_id"]], max(per_seed_sd[r["cell_id"]] for r in others)
+            checks.append(f"Prefix is the least stable (largest s.d. over its last 25 % of iterations): "
+                          f"{_verdict(a > b, math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-12))}")
+        na = by.get("Full FT (no align)")
+        if full is not None and na is not None:
+            ok = final[full["cell_id"]] > final[na["cell_id"]]
+            checks.append(f"alignment is necessary (aligned full FT above unaligned): {_verdict(ok)}")
+        out += [f"- {c}" for c in checks] + [""]
+    return out
+
+
+SECTIONS = {"sources": sources_section, "transfer": transfer_section, "peft": peft_section}
+NOT_MEASURED = {
+    "sources": "source policies (G1 Sonic/MLP/Transformer, Oli MLP/Transformer)",
+    "transfer": "Any2Any vs Scratch: faster convergence, higher reward, held-out success and MPJPE",
+    "peft": "LoRA vs aligned full FT at ~5 % of the parameters; Prefix least stable; alignment necessary",
+    "scope": "injection scope S1-S9 (best scope on the dynamics-sensitive modules)",
+    "rank": "LoRA rank",
+    "data_fraction": "data efficiency (25-100 % of the clips)",
+    "gpu_budget": "compute budget on 1/2/4 GPUs",
+}
+
+
+def claims_markdown(results_dir: str | Path) -> str:
+    """The Results section body: one block per measured claim, then what was not measured."""
+    loaded = plots.load_sweeps(results_dir)
+    out, missing = [], []
+    for name, what in NOT_MEASURED.items():
+        sw = loaded.get(name)
+        if sw is None or sw.cells.empty or sw.curves is None:
+            missing.append(f"- {what}: not measured (no done cells in `results/{name}/`)")
+            continue
+        if name in SECTIONS:
+            out += SECTIONS[name](sw)
+        else:
+            out += [f"### {name}", "", f"{len(sw.cells)} done cell(s); figures in `results/figures/{name}/`.", ""]
+    if missing:
+        out += ["### Not measured yet", "", *missing, ""]
+    return "\n".join(out).rstrip() + "\n"
+
+
+def update_readme(readme: str | Path, body: str) -> bool:
+    """Replace the text between the README's markers with ``body``; False when the markers are absent."""
+    readme = Path(readme)
+    text = readme.read_text()
+    pat = re.compile(re.escape(BEGIN) + r".*?" + re.escape(END), re.S)
+    if not pat.search(text):
+        return False
+    readme.write_text(pat.sub(lambda _: f"{BEGIN}\n{body}{END}", text, count=1))
+    return True

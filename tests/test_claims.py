@@ -1,0 +1,35 @@
+"""The README's Results block: claims beside measurements, values worked out by hand from the
+synthetic results of test_plots (reward = 2 + 0.3 k + 0.1 it + 0.05 seed, 10 iterations, seeds 0, 1)."""
+
+from study import claims
+from test_plots import make_results
+
+
+def test_claims_values_by_hand(tmp_path):
+    md = claims.claims_markdown(make_results(tmp_path / "results"))
+    # g1->oli: LoRA is cell k=0, Scratch k=1 (+0.3). Early: first 3 iterations (0, 1, 2) -> 2.1 + 0.025;
+    # final: the last iteration (9) -> 2.9 + 0.025. Scratch is higher on both: the claim disagrees.
+    assert "| g1->oli | 10 it x 64 envs x 2 seed(s) (15,360 env-steps per run) | 2.125 vs 2.425 | disagrees " \
+           "| 2.925 vs 3.225 | disagrees |" in md
+    # held-out static: success 0.5 + 0.05 seed (+0.05 k), MPJPE 80 + seed (-5 k)
+    assert "| g1->oli | OMOMO (static) | 52.5 % vs 57.5 % | disagrees | 80.5 vs 75.5 | disagrees |" in md
+    # peft: lora k=0 (6150 of 100000 params trainable), full align k=3, full no-align k=4; every curve
+    # has slope 0.1, so every late s.d. is equal: Prefix is not *more* unstable, a tie.
+    assert "| Any2Any (LoRA) | 6.15 % | 2.925 | 0.100 |" in md
+    assert "with 6.2 % of the parameters: disagrees" in md  # 2.925 < 0.95 x 3.825
+    assert "Prefix is the least stable (largest s.d. over its last 25 % of iterations): tie" in md
+    assert "alignment is necessary (aligned full FT above unaligned): disagrees" in md  # 3.825 < 4.125
+    assert "source policies (G1 Sonic/MLP/Transformer, Oli MLP/Transformer): not measured" in md
+    assert "injection scope" not in md.split("### Not measured yet")[-1]  # scope has done cells
+
+
+def test_readme_block_is_replaced_only_between_markers(tmp_path):
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# T\n\nbefore\n{claims.BEGIN}\nold numbers\n{claims.END}\nafter\n")
+    assert claims.update_readme(readme, "new\n")
+    assert readme.read_text() == f"# T\n\nbefore\n{claims.BEGIN}\nnew\n{claims.END}\nafter\n"
+    plain = tmp_path / "plain.md"
+    plain.write_text("no markers\n")
+    assert not claims.update_readme(plain, "x\n") and plain.read_text() == "no markers\n"
+    md = claims.claims_markdown(tmp_path / "empty")
+    assert md.startswith("### Not measured yet") and md.count("not measured (no done cells") == 7
