@@ -45,7 +45,7 @@ REAL_CLIP_ROBOTS = ("g1", "h1")  # robots the shared corpus has clips for
 LIMIT_TOL = 1e-6  # rad; excess below this is float rounding: clipped, not reported
 FORMAT = motion_io.STUDY_FORMAT
 
-log = logs.module_logger("study.motion", "motion", propagate=True)
+log = logs.module_logger("study.motion", "motion")
 
 
 # ----------------------------------------------------------------------------- types

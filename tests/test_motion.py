@@ -617,7 +617,15 @@ def test_qpos_only_npz_rebuilds_the_derived_arrays(tmp_path, toy_a):
         motion.load_npz(tmp_path / "partial.npz")
 
 
-def test_corpus_rule(tmp_path, monkeypatch, caplog, toy_a, stand):
+@pytest.fixture
+def motion_log(monkeypatch, caplog):
+    """caplog for study.motion, whose records do not propagate to the root logger by default."""
+    monkeypatch.setattr(motion.log, "propagate", True)
+    return caplog
+
+
+def test_corpus_rule(tmp_path, monkeypatch, motion_log, toy_a, stand):
+    caplog = motion_log
     monkeypatch.setattr(paths, "RESULTS_DIR", tmp_path / "results")
     with pytest.raises(ValueError, match="valid: train, static, lafan"):
         motion.corpus(toy_a, "test")
@@ -640,7 +648,8 @@ def test_corpus_rule(tmp_path, monkeypatch, caplog, toy_a, stand):
 
 
 @needs_motions
-def test_corpus_real_clips(g1, caplog):
+def test_corpus_real_clips(g1, motion_log):
+    caplog = motion_log
     with caplog.at_level(logging.INFO, logger="study.motion"):
         clips = motion.corpus(g1, "static")
     assert sorted(c.name for c in clips) == sorted(["B_Fence1", "B_Fence2", "B_HandsChop", "B_HandsUp", "B_HandsUp",
