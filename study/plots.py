@@ -1033,6 +1033,8 @@ def _cli(args: argparse.Namespace) -> int:
             return 2
     elif not names:
         print(f"no sweep results under {results} (expected <sweep>/cells.parquet)", file=sys.stderr)
+        if args.readme:
+            return _fill_readme(args.readme, results)
         return 1
     out = figures(results, args.out, args.sweep or None)
     for a in out.artifacts:
@@ -1040,13 +1042,17 @@ def _cli(args: argparse.Namespace) -> int:
     for s in out.skipped:
         print(f"skipped       {s}")
     print(f"README        {out[-1]}")
-    if args.readme:
-        from study import claims
+    return _fill_readme(args.readme, results) if args.readme else 0
 
-        if not claims.update_readme(args.readme, claims.claims_markdown(results)):
-            print(f"{args.readme}: no {claims.BEGIN} ... {claims.END} markers to fill", file=sys.stderr)
-            return 2
-        print(f"claims        {args.readme} (Results section)")
+
+def _fill_readme(readme, results) -> int:
+    """Write the claims block (study.claims) into ``readme``; 2 when it has no markers."""
+    from study import claims
+
+    if not claims.update_readme(readme, claims.claims_markdown(results)):
+        print(f"{readme}: no {claims.BEGIN} ... {claims.END} markers to fill", file=sys.stderr)
+        return 2
+    print(f"claims        {readme} (Results section)")
     return 0
 
 

@@ -33,3 +33,14 @@ def test_readme_block_is_replaced_only_between_markers(tmp_path):
     assert not claims.update_readme(plain, "x\n") and plain.read_text() == "no markers\n"
     md = claims.claims_markdown(tmp_path / "empty")
     assert md.startswith("### Not measured yet") and md.count("not measured (no done cells") == 7
+    # `study figures --readme` with no results at all still fills the block (everything not measured)
+    import argparse
+
+    from study import plots
+
+    parser = argparse.ArgumentParser()
+    plots.register_cli(parser.add_subparsers())
+    args = parser.parse_args(["figures", "--results", str(tmp_path / "empty"), "--readme", str(readme)])
+    assert args.func(args) == 0 and "### Not measured yet" in readme.read_text()
+    args = parser.parse_args(["figures", "--results", str(tmp_path / "empty"), "--readme", str(plain)])
+    assert args.func(args) == 2
