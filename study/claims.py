@@ -33,26 +33,19 @@ FINAL_FRAC, EARLY_FRAC = 0.10, 0.25
 # ----------------------------------------------------------------------------- measurements
 
 
-def _window(curves: pd.DataFrame, col: str, frac: float, last: bool) -> pd.Series:
-    """Per cell: mean over seeds of each seed's mean of ``col`` over its first (or last)
-    ``frac`` of logged iterations (at least one)."""
+def _per_seed(curves: pd.DataFrame, col: str, frac: float, last: bool, stat: str = "mean",
+              min_rows: int = 1) -> pd.Series:
+    """Per cell: mean over seeds of ``stat`` of ``col`` over each seed's first (or last) ``frac``
+    of logged iterations (at least ``min_rows``)."""
     out = {}
     for cid, g in curves.groupby("cell_id"):
         per_seed = []
         for _, s in g.groupby("seed"):
             s = s.sort_values("iteration")
-            m = max(1, math.ceil(frac * len(s)))
-            per_seed.append(float((s.tail(m) if last else s.head(m))[col].mean()))
+            m = max(min_rows, math.ceil(frac * len(s)))
+            per_seed.append(float(getattr((s.tail(m) if last else s.head(m))[col], stat)()))
         out[cid] = float(np.mean(per_seed))
     return pd.Series(out, dtype=float)
-
-
-def _seeds(curves: pd.DataFrame) -> pd.Series:
-    return curves.groupby("cell_id")["seed"].nunique()
-
-
-def _steps(curves: pd.DataFrame) -> pd.Series:
-    return curves.groupby(["cell_id", "seed"])["env_steps"].max().groupby("cell_id").mean()
 
 
 def _fmt(v, digits: int | None = 3) -> str:
@@ -75,10 +68,14 @@ def _verdict(ok: bool | None, tie: bool = False) -> str:
     return "n/a" if ok is None else ("agrees" if ok else "disagrees")
 
 
-def _budget(cells: pd.DataFrame, curves: pd.DataFrame, cid: str) -> str:
-    c = cells.set_index("cell_id").loc[cid]
-    return (f"{int(c['iterations'])} it x {int(c['num_envs'])} envs x {int(_seeds(curves).get(cid, 0))} seed(s) "
-            f"({_fmt(float(_steps(curves).get(cid, float('nan'))), None)} env-steps per run)")
+def _budgets(cells: pd.DataFrame, curves: pd.DataFrame) -> dict[str, str]:
+    """cell_id -> "iterations x envs x seeds (env-steps per run)", from cells and curves."""
+    seeds = curves.groupby("cell_id")["seed"].nunique()
+    steps = curves.groupby(["cell_id", "seed"])["env_steps"].max().groupby("cell_id").mean()
+    return {c["cell_id"]: f"{int(c['iterations'])} it x {int(c['num_envs'])} envs x "
+                          f"{int(seeds.get(c['cell_id'], 0))} seed(s) "
+                          f"({_fmt(float(steps.get(c['cell_id'], float('nan'))), None)} env-steps per run)"
+            for _, c in cells.iterrows()}
 
 
 def _eval_means(sw: plots.Sweep) -> pd.DataFrame | None:
@@ -93,8 +90,9 @@ def _eval_means(sw: plots.Sweep) -> pd.DataFrame | None:
 def sources_section(sw: plots.Sweep) -> list[str]:
     """Source policies: budget, final reward and episode length, held-out metrics."""
     cells, curves = sw.cells, sw.curves
-    final = _window(curves, "reward_total", FINAL_FRAC, last=True)
-    ep = _window(curves, "episode_length", FINAL_FRAC, last=True)
+    final = _per_seed(curves, "reward_total", FINAL_FRAC, last=True)
+    ep = _per_seed(curves, "episode_length", FINAL_FRAC, last=True)
+    budget = _budgets(cells, curves)
     first = curves[curves["iteration"] == 1].groupby("cell_id")["reward_total"].mean()
     ev = _eval_means(sw)
     rows = []
@@ -107,7 +105,7 @@ def sources_section(sw: plots.Sweep) -> list[str]:
                 held.append(f"{100 * e['success_rate']:.1f} % / {e['mpjpe_mm']:.0f} mm")
             else:
                 held.append("not evaluated")
-        rows.append([c["target"], c["backbone"], _budget(cells, curves, cid), _fmt(first.get(cid)),
+        rows.append([c["target"], c["backbone"], budget[cid], _fmt(first.get(cid)),
                      _fmt(final.get(cid)), _fmt(ep.get(cid), 0), f"{c['wall_s']:.0f} s", *held])
     head = ["robot", "backbone", "budget", "reward it 1", "reward final", "episode len (steps)", "wall",
             *(f"{plots.SET_NAMES[s]} success / MPJPE" for s in plots.HELDOUT)]
@@ -133,12 +131,13 @@ def transfer_section(sw: plots.Sweep) -> list[str]:
     cells, curves = sw.cells, sw.curves
     pairs = _pairs(cells, plots.ANY2ANY, plots.SCRATCH)
     if not pairs:
-        return ["### Any2Any vs Scratch (sweep `%s`)" % sw.name, "", "No pair has both methods done.", ""]
-    early = _window(curves, "reward_total", EARLY_FRAC, last=False)
-    final = _window(curves, "reward_total", FINAL_FRAC, last=True)
+        return [f"### Any2Any vs Scratch (sweep `{sw.name}`)", "", "No pair has both methods done.", ""]
+    early = _per_seed(curves, "reward_total", EARLY_FRAC, last=False)
+    final = _per_seed(curves, "reward_total", FINAL_FRAC, last=True)
+    budget = _budgets(cells, curves)
     rows = []
     for pair, a, s in pairs:
-        rows.append([pair, _budget(cells, curves, a),
+        rows.append([pair, budget[a],
                      f"{_fmt(early[a])} vs {_fmt(early[s])}", _verdict(early[a] > early[s]),
                      f"{_fmt(final[a])} vs {_fmt(final[s])}", _verdict(final[a] > final[s])])
     out = [f"### Any2Any vs Scratch (sweep `{sw.name}`)", "",
@@ -167,21 +166,17 @@ def transfer_section(sw: plots.Sweep) -> list[str]:
 def peft_section(sw: plots.Sweep) -> list[str]:
     """Claims Q2/Q3: LoRA vs aligned full FT, Prefix stability, alignment necessary."""
     cells, curves = sw.cells, sw.curves
-    final = _window(curves, "reward_total", FINAL_FRAC, last=True)
-    per_seed_sd = {}  # instability: s.d. of the reward over each seed's last 25 % of iterations
-    for cid, g in curves.groupby("cell_id"):
-        sds = []
-        for _, s in g.groupby("seed"):
-            s = s.sort_values("iteration")
-            sds.append(float(s.tail(max(2, math.ceil(EARLY_FRAC * len(s))))["reward_total"].std(ddof=1)))
-        per_seed_sd[cid] = float(np.mean(sds))
+    final = _per_seed(curves, "reward_total", FINAL_FRAC, last=True)
+    # instability: s.d. of the reward over each seed's last 25 % of iterations (two rows at least)
+    per_seed_sd = _per_seed(curves, "reward_total", EARLY_FRAC, last=True, stat="std", min_rows=2)
+    budget = _budgets(cells, curves)
     out = [f"### PEFT, alignment (sweep `{sw.name}`)", ""]
     for ctx, g in plots._contexts(cells):
         by = {r["base_label"]: r for _, r in g.iterrows()}
         rows = [[lab, f"{r['trainable_pct']:.2f} %", _fmt(final[r["cell_id"]]), _fmt(per_seed_sd[r["cell_id"]])]
                 for lab, r in sorted(by.items(), key=lambda kv: plots.METHOD_ORDER.index(kv[0])
                                      if kv[0] in plots.METHOD_ORDER else 99)]
-        out += [f"{ctx['pair']}, {ctx['backbone']}: {_budget(cells, curves, g['cell_id'].iloc[0])}", "",
+        out += [f"{ctx['pair']}, {ctx['backbone']}: {budget[g['cell_id'].iloc[0]]}", "",
                 *_table(["method", "trainable", "final reward", "late s.d. (last 25 %)"], rows), ""]
         checks = []
         lora, full = by.get(plots.ANY2ANY), by.get("Full FT (align)")

@@ -94,6 +94,7 @@ import math
 import os
 import shutil
 import socket
+import string
 import subprocess
 import sys
 import time
@@ -419,8 +420,6 @@ def load(path) -> SweepFile:
 
 def _check_export(v, where: str) -> str:
     """`export = "checkpoints/{scale}/{target}_{backbone}.npz"`: a path template of EXPORT_FIELDS."""
-    import string
-
     if v == "":
         return ""
     if not isinstance(v, str) or not v.endswith(".npz"):
