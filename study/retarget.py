@@ -112,10 +112,12 @@ RELATIVE_COSTS = (("hand", "elbow", 0.3), ("elbow", "torso", 0.1))
 STANCE_LOCKS = ("follow", "fixed", "off")
 REACH_MARGIN = 1.0  # of the straight-leg hip-to-foot distance
 RESTART_WAIT = 10  # frames between two IK restarts
+POOR_ERROR_M = 0.25  # a frame whose worst keypoint misses by more than this is a poor frame
+RANGE_TOL = 0.01  # rad (or m): a joint this close to an end of its range is at its limit
 QUALITY_FIELDS = ("file", "clip", "source_robot", "target_robot", "source", "frames", "seconds", "scale",
                   "kp_err_mean_m", "kp_err_max_m", "foot_slide_cm_s", "source_foot_slide_cm_s", "stance_height_cm",
                   "penetration_cm", "stance_fraction", "ground_shift_cm", "limit_violations", "chain_residual_m",
-                  "ik_restarts", "ik_seconds", "ik_fps")
+                  "ik_restarts", "ik_seconds", "ik_fps", "poor_frames", "range_bound")
 
 
 # ----------------------------------------------------------------------------- settings, report
@@ -185,6 +187,13 @@ class Report:
     ik_restarts: int  # frames whose solution came from a restart at the standing joints
     ik_seconds: float
     ik_fps: float  # frames per second of the IK
+    poor_frames: int = 0  # frames whose worst keypoint misses its target by more than POOR_ERROR_M
+    range_bound: str = ""  # joints at an end of their range in most poor frames ("a,b"): the likely cause
+
+    @property
+    def poor(self) -> bool:
+        """The target cannot follow the clip somewhere (e.g. a pose beyond its joint ranges)."""
+        return self.poor_frames > 0
 
     def row(self, file: str = "") -> dict:
         """The flat fields (QUALITY_FIELDS order) for quality.csv, floats to 6 significant digits."""
@@ -196,7 +205,9 @@ class Report:
         return (f"{self.frames:5d} fr  kp err {100 * self.kp_err_mean_m:5.2f}/{100 * self.kp_err_max_m:5.2f} cm  "
                 f"slide {self.foot_slide_cm_s:5.2f} cm/s (src {self.source_foot_slide_cm_s:5.2f})  "
                 f"stance h {self.stance_height_cm:4.2f} cm  limits {self.limit_violations}  "
-                f"chain {self.chain_residual_m:.1e} m  IK {self.ik_fps:5.1f} fr/s")
+                f"chain {self.chain_residual_m:.1e} m  IK {self.ik_fps:5.1f} fr/s"
+                + (f"  POOR: {self.poor_frames} frame(s) miss by > {100 * POOR_ERROR_M:.0f} cm"
+                   + (f", at the range limit of {self.range_bound}" if self.range_bound else "") if self.poor else ""))
 
 
 # ----------------------------------------------------------------------------- geometry helpers
@@ -736,6 +747,7 @@ def retarget(m: Motion, target, settings: Settings | None = None, source=None,
     err = np.linalg.norm(out.body_pos - pos, axis=-1)  # (F, B)
     feet_t = [target.body_keys.index("left_foot"), target.body_keys.index("right_foot")]
     feet_s = [source.body_keys.index("left_foot"), source.body_keys.index("right_foot")]
+    poor = err.max(axis=1) > POOR_ERROR_M
     report = Report(
         clip=out.name, source_robot=source.name, target_robot=target.name, source=clip_src, frames=out.num_frames,
         seconds=float(out.duration), scale=float(_body(target).leg / _body(source).leg),
@@ -748,8 +760,28 @@ def retarget(m: Motion, target, settings: Settings | None = None, source=None,
         ground_shift_cm=float(100 * np.abs(shift).mean()),
         limit_violations=int(sum(c.frames for c in out.clipped.joints)),
         chain_residual_m=_chain_residual(target, out.qpos), ik_restarts=restarts, ik_seconds=float(ik_s),
-        ik_fps=float(m.num_frames / max(ik_s, 1e-9)))
+        ik_fps=float(m.num_frames / max(ik_s, 1e-9)), poor_frames=int(poor.sum()),
+        range_bound=",".join(range_bound(target, out.qpos[poor])))
     return out, report
+
+
+def range_bound(robot, qpos: np.ndarray) -> list[str]:
+    """Hinge and slide joints within RANGE_TOL of an end of their range in more than half of the
+    frames ``qpos`` (F, nq), most often first: where a retarget misses, the pose it could not reach."""
+    mj = robot.mj_model
+    if qpos.shape[0] == 0:
+        return []
+    counts = {}
+    for j in range(mj.njnt):
+        if int(mj.jnt_type[j]) not in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)) \
+                or not mj.jnt_limited[j]:
+            continue
+        lo, hi = mj.jnt_range[j]
+        q = qpos[:, mj.jnt_qposadr[j]]
+        n = int(np.sum((q - lo < RANGE_TOL) | (hi - q < RANGE_TOL)))
+        if 2 * n > qpos.shape[0]:
+            counts[mujoco.mj_id2name(mj, mujoco.mjtObj.mjOBJ_JOINT, j)] = n
+    return sorted(counts, key=lambda k: -counts[k])
 
 
 _SAFE = re.compile(r"[^A-Za-z0-9._-]+")
@@ -852,7 +884,7 @@ def retarget_motions(motions, source_robot, target_robot, out_dir, split: str = 
         _write_quality(out_dir, rows)
         results.append(ClipResult(path, "ok", rep))
         if echo:
-            echo(f"ok      {path.name}: {rep.line()}")
+            echo(f"{'poor' if rep.poor else 'ok':8s}{path.name}: {rep.line()}")
     return results
 
 
@@ -887,6 +919,9 @@ def _summary(results: list[ClipResult], t0: float) -> str:
     cached = sum(r.status == "cached" for r in results)
     failed = sum(r.status == "failed" for r in results)
     head = f"{len(reps)} retargeted, {cached} cached, {failed} failed"
+    poor = [r.clip for r in reps if r.poor]
+    if poor:
+        head += f" ({len(poor)} poor: {', '.join(poor)})"
     if not reps:
         return f"{head} ({time.perf_counter() - t0:.1f} s)"
     frames = sum(r.frames for r in reps)

@@ -308,3 +308,44 @@ def test_cache_names_keep_same_named_clips_apart(tmp_path, toy_walk):
     assert b.path.name.startswith("walk_0_") and b.path.name.endswith("__toy_a.npz")
     again = rt.retarget_motions([toy_walk, other], "toy_a", "toy_b", tmp_path, "static")
     assert [r.status for r in again] == ["cached", "cached"] and [r.path for r in again] == [a.path, b.path]
+
+
+def test_range_bound_names_the_joints_at_their_limits():
+    """Joints within RANGE_TOL of a range end in more than half of the frames, most often first."""
+    toy = robots.load("toy_b")
+    mj = toy.mj_model
+    jid = {n: mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_JOINT, n) for n in
+           ("left_hip_pitch_joint", "left_knee_joint", "right_knee_joint")}
+    adr = {n: mj.jnt_qposadr[j] for n, j in jid.items()}
+    rng = {n: mj.jnt_range[j] for n, j in jid.items()}
+    q = np.tile(np.asarray(toy.default_qpos, dtype=float), (4, 1))
+    q[:, adr["left_hip_pitch_joint"]] = rng["left_hip_pitch_joint"][0]           # 4 of 4 frames, lower end
+    q[:3, adr["right_knee_joint"]] = rng["right_knee_joint"][1] - rt.RANGE_TOL / 2  # 3 of 4, within the tolerance
+    q[:2, adr["left_knee_joint"]] = rng["left_knee_joint"][1]                     # 2 of 4: not more than half
+    assert rt.range_bound(toy, q) == ["left_hip_pitch_joint", "right_knee_joint"]
+    assert rt.range_bound(toy, q[:0]) == []
+
+
+def test_report_line_flags_poor_clips():
+    base = dict(clip="c", source_robot="g1", target_robot="h1", source="s", frames=10, seconds=0.2, scale=1.0,
+                kp_err_mean_m=0.01, kp_err_max_m=0.3, kp_err_by_body_m={}, foot_slide_cm_s=0.0,
+                source_foot_slide_cm_s=0.0, stance_height_cm=0.0, penetration_cm=0.0, stance_fraction=1.0,
+                ground_shift_cm=0.0, limit_violations=0, chain_residual_m=0.0, ik_restarts=0, ik_seconds=0.1,
+                ik_fps=100.0)
+    assert not rt.Report(**base).poor and "POOR" not in rt.Report(**base).line()
+    rep = rt.Report(**base, poor_frames=3, range_bound="left_hip_pitch,right_hip_pitch")
+    assert rep.poor and "POOR: 3 frame(s) miss by > 25 cm, at the range limit of left_hip_pitch" in rep.line()
+    assert rep.row()["poor_frames"] == 3 and rep.row()["range_bound"] == "left_hip_pitch,right_hip_pitch"
+
+
+@pytest.mark.shared
+def test_h1_cannot_reach_the_deep_box_lift():
+    """The held-out G1 box lift bends the hips past 2 rad with the waist pitched to its limit: H1's
+    hips stop at 1.57 rad and it has no waist pitch, so the clip is poor and the report says why."""
+    path = MOTIONS / "heldout/static/holosoma/sub3_largebox_003_mj.npz"
+    if not path.is_file():
+        pytest.skip(f"{path} not present")
+    m = motion.load(path, "g1")
+    _, rep = rt.retarget(m.frames(0, 60), "h1")
+    assert rep.poor and rep.poor_frames > 5
+    assert {"left_hip_pitch", "right_hip_pitch"} <= set(rep.range_bound.split(","))
