@@ -187,8 +187,10 @@ def test_untrained_modules_leave_the_network_unchanged(backbone, method):
     base, delta = base_params(s), delta_params(s, ps)
     o = obs(s)
     (a, v), (a0, v0), _ = forwards(s, ps.static())(base, delta, peft.masks(ps), *o)
-    np.testing.assert_array_equal(a, a0)
-    np.testing.assert_array_equal(v, v0)
+    # Equal up to float rounding: XLA may fuse ``x @ W + x @ A @ B`` (B = 0) in another order than
+    # ``x @ W``; a module that acted at init would move the outputs by orders of magnitude more.
+    np.testing.assert_allclose(a, a0, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(v, v0, rtol=1e-5, atol=1e-6)
     # and the modules do act once trained (a perturbed delta moves the outputs)
     (a1, v1), _, _ = forwards(s, ps.static())(base, perturb(delta), peft.masks(ps), *o)
     assert not np.allclose(a1, a0) and not np.allclose(v1, v0)
