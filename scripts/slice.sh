@@ -1,0 +1,58 @@
+#!/usr/bin/env bash
+# Run sweep steps on a GPU machine inside one time slice, then pack what they wrote for the trip back.
+#
+#   scripts/slice.sh OUTDIR DEADLINE_S "STEP" ["STEP" ...]
+#
+# STEP is "SWEEP KEY=VAL ..." (study sweep run sweeps/SWEEP.toml --scale $SCALE --only KEY=VAL ...,
+# with --time-budget set to what is left of DEADLINE_S, training only) or "bench ARGS" (study
+# bench train ARGS). Every sweep checkpoints and resumes, so a step cut short continues the next
+# time. Afterwards only the newest learner checkpoint of each run folder is kept, and OUTDIR gets
+# meta.tgz (parquet, logs, configs: everything but .npz) and npz.tar.part-* (the .npz files,
+# split into 15 MB parts). Unpack with scripts/unslice.sh.
+#
+# Environment: SCALE (default slice), RESULTS (default results), PY (default python3),
+# WHEELS (a folder of wheels to install into /tmp/site first, for a machine without mujoco),
+# STAGE (default build/stage: <robot>/ folders of retargeted clips copied into the cache),
+# CARRY (default build/carry: folders copied into RESULTS before the steps, e.g. a run to resume).
+set -u
+OUTDIR=$1; DEADLINE=$2; shift 2
+T0=$(date +%s)
+SCALE=${SCALE:-slice}; R=${RESULTS:-results}; PY=${PY:-python3}
+STAGE=${STAGE:-build/stage}; CARRY=${CARRY:-build/carry}
+mkdir -p "$OUTDIR" "$R/cache/retarget"
+export ANY2ANY_RESULTS; ANY2ANY_RESULTS=$(cd "$R" && pwd)  # the retarget cache lives under the results folder
+if [ -n "${WHEELS:-}" ]; then
+  $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site "$WHEELS"/*.whl \
+    || { echo "slice: could not install the wheels in $WHEELS" >&2; exit 1; }
+  export PYTHONPATH=/tmp/site:$PWD${PYTHONPATH:+:$PYTHONPATH}
+fi
+export PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jaxcache}
+for d in "$STAGE"/*/; do [ -d "$d" ] && mkdir -p "$R/cache/retarget/$(basename "$d")" && cp -r "$d". "$R/cache/retarget/$(basename "$d")/"; done
+for d in "$CARRY"/*; do [ -e "$d" ] && cp -r "$d" "$R/"; done
+command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
+for step in "$@"; do
+  LEFT=$(( DEADLINE - ($(date +%s) - T0) - 25 ))  # 25 s for packing
+  if [ $LEFT -lt 60 ]; then echo "== skip '$step' ($LEFT s left)"; continue; fi
+  read -r what args <<<"$step"
+  echo "== $(date +%T) '$step' with $LEFT s"
+  if [ "$what" = bench ]; then
+    # shellcheck disable=SC2086
+    timeout "$LEFT" $PY -m study bench train $args 2>&1 | tee -a "$OUTDIR/log.txt"
+  else
+    only=(); for kv in $args; do only+=(--only "$kv"); done
+    $PY -m study sweep run "sweeps/$what.toml" --scale "$SCALE" --results "$R" "${only[@]}" \
+      --time-budget "$LEFT" --no-eval --no-progress 2>&1 | tee -a "$OUTDIR/log.txt"
+  fi
+  echo "== $(date +%T) '$step' exit ${PIPESTATUS[0]}"
+done
+command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=memory.used --format=csv,noheader
+find "$R" -name 'ckpt_*.npz' -not -path '*/cache/*' -printf '%h\n' | sort -u | while read -r d; do
+  ls -1 "$d"/ckpt_*.npz | sort -V | head -n -1 | xargs -r rm -f
+done
+dirs=$(cd "$R" && ls -d sources transfer scope peft rank data_fraction gpu_budget checkpoints bench 2>/dev/null)
+[ -n "$dirs" ] || { echo "slice: nothing under $R to pack"; exit 0; }
+# shellcheck disable=SC2086
+tar czf "$OUTDIR/meta.tgz" --exclude='*.npz' --exclude=cache -C "$R" $dirs
+# shellcheck disable=SC2086
+(cd "$R" && find $dirs -name '*.npz' -not -path '*/cache/*' | tar cf - -T -) | split -b 15M - "$OUTDIR/npz.tar.part-"
+ls -la "$OUTDIR"
