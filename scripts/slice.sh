@@ -6,7 +6,7 @@
 # STEP is "SWEEP KEY=VAL ..." (study sweep run sweeps/SWEEP.toml --scale $SCALE --only KEY=VAL ...,
 # with --time-budget set to what is left of DEADLINE_S, training only) or "bench ARGS" (study
 # bench train ARGS). Every sweep checkpoints and resumes, so a step cut short continues the next
-# time. Afterwards only the newest learner checkpoint of each run folder is kept, and OUTDIR gets
+# time. After every step only the newest learner checkpoint of each run folder is kept, and OUTDIR gets
 # meta.tgz (parquet, logs, configs: everything but .npz) and npz.tar.part-* (the .npz files,
 # split into 15 MB parts). Unpack with scripts/unslice.sh.
 #
@@ -29,6 +29,20 @@ fi
 export PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jaxcache}
 for d in "$STAGE"/*/; do [ -d "$d" ] && mkdir -p "$R/cache/retarget/$(basename "$d")" && cp -r "$d". "$R/cache/retarget/$(basename "$d")/"; done
 for d in "$CARRY"/*; do [ -e "$d" ] && cp -r "$d" "$R/"; done
+pack() {  # what the steps so far wrote -> OUTDIR (after every step, so a killed call still returns them)
+  find "$R" -name 'ckpt_*.npz' -not -path '*/cache/*' -printf '%h\n' | sort -u | while read -r d; do
+    ls -1 "$d"/ckpt_*.npz | sort -V | head -n -1 | xargs -r rm -f
+  done
+  local dirs
+  dirs=$(cd "$R" && ls -d sources transfer scope peft rank data_fraction gpu_budget checkpoints bench 2>/dev/null)
+  [ -n "$dirs" ] || return 0
+  rm -f "$OUTDIR"/meta.tgz "$OUTDIR"/npz.tar.part-*
+  # shellcheck disable=SC2086
+  tar czf "$OUTDIR/meta.tgz" --exclude='*.npz' --exclude=cache -C "$R" $dirs
+  # shellcheck disable=SC2086
+  (cd "$R" && find $dirs -name '*.npz' -not -path '*/cache/*' | tar cf - -T -) | split -b 15M - "$OUTDIR/npz.tar.part-"
+}
+
 command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 for step in "$@"; do
   LEFT=$(( DEADLINE - ($(date +%s) - T0) - 25 ))  # 25 s for packing
@@ -44,15 +58,7 @@ for step in "$@"; do
       --time-budget "$LEFT" --no-eval --no-progress 2>&1 | tee -a "$OUTDIR/log.txt"
   fi
   echo "== $(date +%T) '$step' exit ${PIPESTATUS[0]}"
+  pack
 done
 command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=memory.used --format=csv,noheader
-find "$R" -name 'ckpt_*.npz' -not -path '*/cache/*' -printf '%h\n' | sort -u | while read -r d; do
-  ls -1 "$d"/ckpt_*.npz | sort -V | head -n -1 | xargs -r rm -f
-done
-dirs=$(cd "$R" && ls -d sources transfer scope peft rank data_fraction gpu_budget checkpoints bench 2>/dev/null)
-[ -n "$dirs" ] || { echo "slice: nothing under $R to pack"; exit 0; }
-# shellcheck disable=SC2086
-tar czf "$OUTDIR/meta.tgz" --exclude='*.npz' --exclude=cache -C "$R" $dirs
-# shellcheck disable=SC2086
-(cd "$R" && find $dirs -name '*.npz' -not -path '*/cache/*' | tar cf - -T -) | split -b 15M - "$OUTDIR/npz.tar.part-"
 ls -la "$OUTDIR"
