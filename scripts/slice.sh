@@ -16,7 +16,7 @@
 # CARRY (default build/carry: folders copied into RESULTS before the steps, e.g. a run to resume).
 set -u
 OUTDIR=$1; DEADLINE=$2; shift 2
-T0=$(date +%s)
+T0=$(date +%s); ROOT=$PWD  # the repository root (sweeps/ lives here)
 SCALE=${SCALE:-slice}; R=${RESULTS:-results}; PY=${PY:-python3}
 STAGE=${STAGE:-build/stage}; CARRY=${CARRY:-build/carry}
 mkdir -p "$OUTDIR" "$R/cache/retarget"
@@ -34,7 +34,9 @@ pack() {  # what the steps so far wrote -> OUTDIR (after every step, so a killed
     ls -1 "$d"/ckpt_*.npz | sort -V | head -n -1 | xargs -r rm -f
   done
   local dirs
-  dirs=$(cd "$R" && ls -d sources transfer scope peft rank data_fraction gpu_budget checkpoints bench 2>/dev/null)
+  # every sweep's results folder (its name = "..." in sweeps/*.toml), the exported policies, the benchmarks
+  # shellcheck disable=SC2046
+  dirs=$(cd "$R" && ls -d $(sed -n 's/^name *= *"\(.*\)"/\1/p' "$ROOT"/sweeps/*.toml) checkpoints bench 2>/dev/null)
   [ -n "$dirs" ] || return 0
   rm -f "$OUTDIR"/meta.tgz "$OUTDIR"/npz.tar.part-*
   # shellcheck disable=SC2086

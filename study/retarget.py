@@ -202,12 +202,15 @@ class Report:
         return {k: float(f"{d[k]:.6g}") if isinstance(d[k], float) else d[k] for k in QUALITY_FIELDS}
 
     def line(self) -> str:
+        poor = ""
+        if self.poor:
+            poor = f"  POOR: {self.poor_frames} frame(s) miss by > {100 * POOR_ERROR_M:.0f} cm"
+            if self.range_bound:
+                poor += f", at the range limit of {self.range_bound}"
         return (f"{self.frames:5d} fr  kp err {100 * self.kp_err_mean_m:5.2f}/{100 * self.kp_err_max_m:5.2f} cm  "
                 f"slide {self.foot_slide_cm_s:5.2f} cm/s (src {self.source_foot_slide_cm_s:5.2f})  "
                 f"stance h {self.stance_height_cm:4.2f} cm  limits {self.limit_violations}  "
-                f"chain {self.chain_residual_m:.1e} m  IK {self.ik_fps:5.1f} fr/s"
-                + (f"  POOR: {self.poor_frames} frame(s) miss by > {100 * POOR_ERROR_M:.0f} cm"
-                   + (f", at the range limit of {self.range_bound}" if self.range_bound else "") if self.poor else ""))
+                f"chain {self.chain_residual_m:.1e} m  IK {self.ik_fps:5.1f} fr/s{poor}")
 
 
 # ----------------------------------------------------------------------------- geometry helpers
@@ -772,9 +775,8 @@ def range_bound(robot, qpos: np.ndarray) -> list[str]:
     if qpos.shape[0] == 0:
         return []
     counts = {}
-    for j in range(mj.njnt):
-        if int(mj.jnt_type[j]) not in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)) \
-                or not mj.jnt_limited[j]:
+    for j in motion_mod._scalar_joints(mj):
+        if not mj.jnt_limited[j]:
             continue
         lo, hi = mj.jnt_range[j]
         q = qpos[:, mj.jnt_qposadr[j]]
