@@ -59,6 +59,9 @@ def _from_dict(cls, d: dict, what: str):
     return cls(**kw)
 
 
+_PEFT_DEFAULTS = {f.name: f.default for f in dataclasses.fields(peft.PeftSpec) if f.name != "method"}
+
+
 @dataclass(frozen=True)
 class Cell:
     """One grid point of the study. ``source == target`` and method scratch is pretraining."""
@@ -68,13 +71,14 @@ class Cell:
     backbone: str = "mlp"
     method: str = "scratch"  # scratch | full | lora | adapter | prefix
     align: str = "aligned"  # aligned | none
-    rank: int = 16
-    max_rank: int = 64
-    alpha: float = 32.0
-    rslora: bool = False
-    adapter_dim: int = 32
-    prefix_len: int = 4
-    scope: str = "S7"
+    # PEFT settings, flattened into the cell; their defaults are peft.PeftSpec's (one source)
+    rank: int = _PEFT_DEFAULTS["rank"]
+    max_rank: int = _PEFT_DEFAULTS["max_rank"]
+    alpha: float = _PEFT_DEFAULTS["alpha"]
+    rslora: bool = _PEFT_DEFAULTS["rslora"]
+    adapter_dim: int = _PEFT_DEFAULTS["adapter_dim"]
+    prefix_len: int = _PEFT_DEFAULTS["prefix_len"]
+    scope: str = _PEFT_DEFAULTS["scope"]
     data_fraction: float = 1.0
     num_envs: int = 4096  # environments per GPU (the gpu_budget sweep keeps this fixed)
     iterations: int = 100
