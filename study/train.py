@@ -106,10 +106,9 @@ class Cell:
 
     @property
     def peft_spec(self) -> peft.PeftSpec:
-        scope = self.scope if self.method in peft.PEFT_METHODS else "-"
-        return peft.PeftSpec(method=self.method, rank=self.rank, max_rank=self.max_rank, alpha=self.alpha,
-                             rslora=self.rslora, adapter_dim=self.adapter_dim, prefix_len=self.prefix_len,
-                             scope=scope)
+        kw = {k: getattr(self, k) for k in _PEFT_DEFAULTS}  # the flattened PeftSpec fields
+        kw["scope"] = self.scope if self.method in peft.PEFT_METHODS else peft.NO_SCOPE
+        return peft.PeftSpec(method=self.method, **kw)
 
     @property
     def total_envs(self) -> int:
