@@ -118,7 +118,7 @@ def sources_section(sw: plots.Sweep) -> list[str]:
 def _pairs(cells: pd.DataFrame, a: str, b: str) -> list[tuple[str, str, str]]:
     """(pair, cell_id of label a, cell_id of label b) for pairs that have both (main context)."""
     out = []
-    for ctx, g in plots._contexts(cells):
+    for ctx, g in plots.contexts(cells):
         la = g[g["base_label"] == a]
         lb = g[g["base_label"] == b]
         if len(la) and len(lb):
@@ -171,7 +171,7 @@ def peft_section(sw: plots.Sweep) -> list[str]:
     per_seed_sd = _per_seed(curves, "reward_total", EARLY_FRAC, last=True, stat="std", min_rows=2)
     budget = _budgets(cells, curves)
     out = [f"### PEFT, alignment (sweep `{sw.name}`)", ""]
-    for ctx, g in plots._contexts(cells):
+    for ctx, g in plots.contexts(cells):
         by = {r["base_label"]: r for _, r in g.iterrows()}
         rows = [[lab, f"{r['trainable_pct']:.2f} %", _fmt(final[r["cell_id"]]), _fmt(per_seed_sd[r["cell_id"]])]
                 for lab, r in sorted(by.items(), key=lambda kv: plots.METHOD_ORDER.index(kv[0])

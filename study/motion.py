@@ -273,7 +273,8 @@ def _quat_adrs(model) -> list[int]:
     return out
 
 
-def _scalar_joints(model) -> list[int]:
+def scalar_joints(model) -> list[int]:
+    """Hinge and slide joint ids in model order: the joints a joint-angle clip stores (free and ball excluded)."""
     return [j for j in range(model.njnt)
             if int(model.jnt_type[j]) in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))]
 
@@ -309,7 +310,7 @@ def clip_limits(robot, qpos: np.ndarray, tol: float = LIMIT_TOL) -> tuple[np.nda
     canon = dict(zip(robot.mjcf_joint_names, robot.joint_names))
     qpos = np.array(qpos, np.float64)
     entries, any_bad = [], np.zeros(qpos.shape[0], bool)
-    for j in _scalar_joints(model):
+    for j in scalar_joints(model):
         if not model.jnt_limited[j]:
             continue
         lo, hi = model.jnt_range[j]

@@ -212,7 +212,7 @@ def _join(df: pd.DataFrame, cells: pd.DataFrame) -> pd.DataFrame:
     return df.merge(cells[cols], on="cell_id", how="inner")
 
 
-def _contexts(cells: pd.DataFrame, vary: Sequence[str] = (), main: bool = True):
+def contexts(cells: pd.DataFrame, vary: Sequence[str] = (), main: bool = True):
     """(context dict, cells) per comparison setting; ``vary`` keys are left free."""
     keys = [k for k in CONTEXT if k not in vary]
     sub = cells
@@ -374,7 +374,7 @@ def radar(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
         return
     ev = _join(sw.eval, sw.cells)
     made = 0
-    for ctx, cells in _contexts(sw.cells):
+    for ctx, cells in contexts(sw.cells):
         cmp_cells = cells[cells["base_label"].isin([ANY2ANY, SCRATCH])]
         if not {ANY2ANY, SCRATCH} <= set(cmp_cells["base_label"]):
             continue
@@ -457,7 +457,7 @@ def curves(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
         return
     cv = _join(sw.curves, sw.cells)
     cols = ["reward_total"] + [f"reward_{t}" for t in TERMS if cv[f"reward_{t}"].notna().any()]
-    for ctx, cells in _contexts(sw.cells):
+    for ctx, cells in contexts(sw.cells):
         sub = cv[cv["cell_id"].isin(cells["cell_id"])]
         if sub.empty:
             continue
@@ -500,7 +500,7 @@ def data_fraction(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
         rendered.skipped.append(f"data_fraction [{sw.name}]: no eval.parquet")
         return
     ev = _join(sw.eval, sw.cells)
-    for ctx, cells in _contexts(sw.cells, vary=("data_fraction",)):
+    for ctx, cells in contexts(sw.cells, vary=("data_fraction",)):
         sub = ev[ev["cell_id"].isin(cells["cell_id"])]
         sets = [s for s in HELDOUT if s in set(sub["set"])] or sorted(set(sub["set"]))
         if sub.empty or sub["data_fraction"].nunique() < 2:
@@ -547,7 +547,7 @@ def gpu_budget(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
         return
     cv = _join(sw.curves, sw.cells)
     styles = ["-", "--", ":", "-."]
-    for ctx, cells in _contexts(sw.cells, vary=("gpus",)):
+    for ctx, cells in contexts(sw.cells, vary=("gpus",)):
         sub = cv[cv["cell_id"].isin(cells["cell_id"])]
         if sub.empty:
             continue
@@ -621,7 +621,7 @@ def scope(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
         return
     cv = _join(sw.curves, sw.cells)
     cols = ("reward_joint_pos", "reward_total")
-    for ctx, cells in _contexts(sw.cells):
+    for ctx, cells in contexts(sw.cells):
         sc = cells[cells["scope"].astype(str).str.fullmatch(r"S\d+")]
         if sc["scope"].nunique() < 2:
             continue
@@ -684,7 +684,7 @@ def peft(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
         return
     cv = _join(sw.curves, sw.cells)
     made = 0
-    for ctx, cells in _contexts(sw.cells):
+    for ctx, cells in contexts(sw.cells):
         bases = set(cells["base_label"]) - {SCRATCH}
         if len(bases) < 2:
             continue
@@ -722,7 +722,7 @@ def rank(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
         rendered.skipped.append(f"rank [{sw.name}]: no curves.parquet")
         return
     cv = _join(sw.curves, sw.cells)
-    for ctx, cells in _contexts(sw.cells):
+    for ctx, cells in contexts(sw.cells):
         lc = cells[cells["method"] == "lora"]
         if lc["rank"].nunique() < 2:
             continue
@@ -848,7 +848,7 @@ def cost(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
         rendered.skipped.append(f"cost [{sw.name}]: no curves.parquet")
         return
     made = 0
-    for ctx, cells in _contexts(sw.cells):
+    for ctx, cells in contexts(sw.cells):
         if cells["label"].nunique() < 2:
             continue
         tab = cost_table(cells, sw.curves)
@@ -877,14 +877,14 @@ def _is_scope(c: pd.DataFrame) -> pd.Series:
 
 
 APPLIES = {  # does the sweep's grid call for this figure (cells only)
-    "radar": lambda c: any({ANY2ANY, SCRATCH} <= set(g["base_label"]) for _, g in _contexts(c)),
+    "radar": lambda c: any({ANY2ANY, SCRATCH} <= set(g["base_label"]) for _, g in contexts(c)),
     "curves": lambda c: len(c) > 0,
     "data_fraction": lambda c: c["data_fraction"].nunique() > 1,
     "gpu_budget": lambda c: c["gpus"].nunique() > 1,
     "scope": lambda c: c.loc[_is_scope(c), "scope"].nunique() > 1,
-    "peft": lambda c: any(len(set(g["base_label"]) - {SCRATCH}) > 1 for _, g in _contexts(c)),
+    "peft": lambda c: any(len(set(g["base_label"]) - {SCRATCH}) > 1 for _, g in contexts(c)),
     "rank": lambda c: c.loc[c["method"] == "lora", "rank"].nunique() > 1,
-    "cost": lambda c: any(g["label"].nunique() > 1 for _, g in _contexts(c)),
+    "cost": lambda c: any(g["label"].nunique() > 1 for _, g in contexts(c)),
 }
 NEEDS = {
     "radar": f"done {ANY2ANY} and Scratch cells of one setting with eval on static/lafan",

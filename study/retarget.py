@@ -775,7 +775,7 @@ def range_bound(robot, qpos: np.ndarray) -> list[str]:
     if qpos.shape[0] == 0:
         return []
     counts = {}
-    for j in motion_mod._scalar_joints(mj):
+    for j in motion_mod.scalar_joints(mj):
         if not mj.jnt_limited[j]:
             continue
         lo, hi = mj.jnt_range[j]
