@@ -345,8 +345,8 @@ def make_train(cell: Cell, motions=None, robots_override=None) -> Program:
             grads, gnorm = ppo.clip_by_global_norm(grads, state.hp["max_grad_norm"])
             updates, opt_state = opt.update(grads, opt_state)
             trainable = _apply_updates(trainable, updates, lr, state.hp["critic_lr"], separate_critic)
-            lr = ppo.adapt_lr(lr, m["approx_kl"], state.hp)
-            return (trainable, opt_state, lr), dict(m, loss=loss, grad_norm=gnorm)
+            new_lr = ppo.adapt_lr(lr, m["approx_kl"], state.hp)
+            return (trainable, opt_state, new_lr), dict(m, loss=loss, grad_norm=gnorm, lr_used=lr)
 
         (trainable, opt_state, lr), metrics = ppo.minibatch_epochs(
             key, batch, cfg_ppo.epochs, cfg_ppo.minibatches, upd, (state.trainable, state.opt_state, state.lr))
@@ -382,7 +382,9 @@ def make_train(cell: Cell, motions=None, robots_override=None) -> Program:
             "done_frac": dn.mean(),
             "fail_frac": jnp.sum(traj["failed"] * dn) / jnp.maximum(dn.sum(), 1.0),
             "value_loss": m["value_loss"], "policy_loss": m["policy_loss"], "entropy": m["entropy"],
-            "kl": m["approx_kl"], "lr": lr, "grad_norm": m["grad_norm"], "action_std": jnp.exp(
+            # the adaptive rate moves every minibatch: "lr" is the mean of the rates this iteration's
+            # steps were taken at, "lr_last" the one the next iteration starts from
+            "kl": m["approx_kl"], "lr": m["lr_used"], "lr_last": lr, "grad_norm": m["grad_norm"], "action_std": jnp.exp(
                 trainable["log_std"]).mean(), "status": new.status,
         }
         return new, metrics

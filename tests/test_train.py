@@ -124,6 +124,11 @@ def test_step_shapes_and_one_compilation(group2):
             assert np.isfinite(v).all(), k
     # The jitted step compiled once: dtypes and weak types of the state are stable across iterations.
     assert group2.step._cache_size() == 1
+    # "lr" is the mean rate the minibatch steps used (inside the adaptive bounds); "lr_last" is the carried one.
+    np.testing.assert_array_equal(ms[-1]["lr_last"], np.asarray(state.lr))
+    lo, hi = np.asarray(state.hp["lr_min"]), np.asarray(state.hp["lr_max"])
+    for m in ms:
+        assert np.all((m["lr"] >= lo * (1 - 1e-6)) & (m["lr"] <= hi * (1 + 1e-6)))
 
 
 def test_same_seed_same_metrics(group2):
