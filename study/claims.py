@@ -198,10 +198,12 @@ def peft_section(sw: plots.Sweep) -> list[str]:
     return out
 
 
-SECTIONS = {"sources": sources_section, "transfer": transfer_section, "peft": peft_section}
+SECTIONS = {"sources": sources_section, "transfer": transfer_section, "transfer_mlp": transfer_section,
+            "peft": peft_section}
 NOT_MEASURED = {
     "sources": "source policies (G1 Sonic/MLP/Transformer, Oli MLP/Transformer)",
     "transfer": "Any2Any vs Scratch: faster convergence, higher reward, held-out success and MPJPE",
+    "transfer_mlp": "the same on G1 -> H1 with the MLP backbone (sized for two CPU cores at scale cpu_long)",
     "peft": "LoRA vs aligned full FT at ~5 % of the parameters; Prefix least stable; alignment necessary",
     "scope": "injection scope S1-S9 (best scope on the dynamics-sensitive modules)",
     "rank": "LoRA rank",

@@ -1884,7 +1884,8 @@ def register_cli(subparsers) -> None:
     sp = p.add_subparsers(dest="sweep_command", metavar="{run,show}")
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("file", help="sweep file (sweeps/<name>.toml)")
-    common.add_argument("--scale", required=True, help="scale section of the file: cpu (tiny) or gpu (full)")
+    common.add_argument("--scale", required=True,
+                        help="scale section of the file: cpu (tiny), gpu (the paper's budget) or another it defines")
     common.add_argument("--results", default=str(paths.RESULTS_DIR), help="results folder (default: %(default)s)")
     common.add_argument("--only", action="append", metavar="KEY=VAL[,VAL]",
                         help="run/show only cells with these values (repeatable; e.g. scope=S1,S7 backbone=mlp)")

@@ -32,7 +32,7 @@ def test_readme_block_is_replaced_only_between_markers(tmp_path):
     plain.write_text("no markers\n")
     assert not claims.update_readme(plain, "x\n") and plain.read_text() == "no markers\n"
     md = claims.claims_markdown(tmp_path / "empty")
-    assert md.startswith("### Not measured yet") and md.count("not measured (no done cells") == 7
+    assert md.startswith("### Not measured yet") and md.count("not measured (no done cells") == 8
     # `study figures --readme` with no results at all still fills the block (everything not measured)
     import argparse
 

@@ -41,6 +41,7 @@ EXPECTED = {
     "gpu_budget": {"cpu": (6, 6, 6, 1), "gpu": (6, 18, 6, 1)},
     "rank": {"cpu": (10, 10, 2, 2), "gpu": (10, 30, 2, 2)},
     "sources": {"cpu": (5, 5, 5, 0), "gpu": (5, 5, 5, 0)},
+    "transfer_mlp": {"cpu": (2, 2, 2, 1), "cpu_long": (2, 4, 2, 1), "gpu": (2, 6, 2, 1)},
 }
 CURVE_METRICS = ("reward_total", *(f"reward_{t}" for t in sweep.TERMS), "episode_length", "kl", "lr",
                  "value_loss", "policy_loss", "entropy")
@@ -61,8 +62,7 @@ def test_every_sweep_file_is_expected():
     assert sorted(p.stem for p in SWEEPS.glob("*.toml")) == sorted(EXPECTED)
 
 
-@pytest.mark.parametrize("name", sorted(EXPECTED))
-@pytest.mark.parametrize("scale", ["cpu", "gpu"])
+@pytest.mark.parametrize("name,scale", [(n, s) for n in sorted(EXPECTED) for s in EXPECTED[n]])
 def test_expansion_counts(name, scale):
     plan = _plan(name, scale)
     groups = sweep.group_cells(plan.cells, plan.max_group)
