@@ -11,7 +11,8 @@
 # split into 15 MB parts). Unpack with scripts/unslice.sh.
 #
 # Environment: SCALE (default slice), RESULTS (default results), PY (default python3),
-# WHEELS (a folder of wheels to install into /tmp/site first, for a machine without mujoco),
+# WHEELS (a folder of wheels to install into /tmp/site first, for a machine without mujoco: mujoco,
+# mujoco-mjx, absl-py, etils and trimesh suffice; the viewer's glfw, pyopengl and websockets are not imported),
 # STAGE (default build/stage: <robot>/ folders of retargeted clips copied into the cache),
 # CARRY (default build/carry: folders copied into RESULTS before the steps, e.g. a run to resume).
 set -u

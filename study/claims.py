@@ -81,7 +81,7 @@ def _budgets(cells: pd.DataFrame, curves: pd.DataFrame) -> dict[str, str]:
 def _eval_means(sw: plots.Sweep) -> pd.DataFrame | None:
     if sw.eval is None:
         return None
-    return sw.eval.groupby(["cell_id", "set"])[["success_rate", "mpjpe_mm"]].mean()
+    return sw.eval.groupby(["cell_id", "set"])[["success_rate", "tracked_frac", "mpjpe_mm"]].mean()
 
 
 # ----------------------------------------------------------------------------- sections
@@ -158,9 +158,14 @@ def transfer_section(sw: plots.Sweep) -> list[str]:
             rows.append([pair, plots.SET_NAMES[st],
                          f"{100 * ea['success_rate']:.1f} % vs {100 * es['success_rate']:.1f} %",
                          _verdict(ea["success_rate"] > es["success_rate"], ea["success_rate"] == es["success_rate"]),
+                         f"{100 * ea['tracked_frac']:.1f} % vs {100 * es['tracked_frac']:.1f} %",
+                         _verdict(ea["tracked_frac"] > es["tracked_frac"], ea["tracked_frac"] == es["tracked_frac"]),
                          f"{ea['mpjpe_mm']:.1f} vs {es['mpjpe_mm']:.1f}", _verdict(ea["mpjpe_mm"] < es["mpjpe_mm"])])
     return out + _table(["pair", "held-out set", "success (Any2Any vs Scratch)", "higher",
-                         "MPJPE mm (Any2Any vs Scratch)", "lower"], rows) + [""]
+                         "window tracked before failure", "longer", "MPJPE mm (Any2Any vs Scratch)", "lower"],
+                        rows) + [
+        "", "MPJPE covers each window up to its failure, so where both fail early it compares "
+        "different spans: the tracked share says which policy stays up longer.", ""]
 
 
 def peft_section(sw: plots.Sweep) -> list[str]:

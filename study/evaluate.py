@@ -61,7 +61,7 @@ from study.robots import DT_CONTROL
 
 SETS = ("static", "lafan")
 BACKENDS = ("mjx", "mujoco")
-EVAL_COLUMNS = ("set", "n_clips", "success_rate", "mpjpe_mm", "base_pos_err_cm", "base_ori_err_deg",
+EVAL_COLUMNS = ("set", "n_clips", "success_rate", "tracked_frac", "mpjpe_mm", "base_pos_err_cm", "base_ori_err_deg",
                 "smoothness_mm_per_frame")
 CHUNK = 50  # control steps per compiled MJX chunk (1 s)
 DEFAULT_MAX_ENVS = 1024  # windows rolled out at once when num_envs is not given
@@ -445,7 +445,7 @@ def evaluate_policy(policy_path, robot: str | None = None, sets=SETS, window_s: 
                     motions_dir=None, motions: dict | None = None) -> list[dict]:
     """Evaluate a policy checkpoint on the held-out sets of its target robot; one dict per set.
 
-    Keys: ``set, n_clips, success_rate, mpjpe_mm, base_pos_err_cm, base_ori_err_deg,
+    Keys: ``set, n_clips, success_rate, tracked_frac, mpjpe_mm, base_pos_err_cm, base_ori_err_deg,
     smoothness_mm_per_frame`` (eval.parquet), ``source`` (real | retargeted | synthetic),
     ``robot, backend, n_motions, seed, iteration, policy`` and ``clips`` (per-window
     metrics). ``motions`` (set -> list of Motion) replaces the corpus for the sets it names.
@@ -468,8 +468,9 @@ def evaluate_policy(policy_path, robot: str | None = None, sets=SETS, window_s: 
 
 def format_table(results: list[dict]) -> str:
     """A plain-text table of evaluate_policy's result (one row per set)."""
-    head = ("set", "source", "n_clips", "success", "mpjpe_mm", "pos_cm", "ori_deg", "smooth")
-    rows = [(r["set"], r["source"], str(r["n_clips"]), f"{r['success_rate']:.3f}", f"{r['mpjpe_mm']:.1f}",
+    head = ("set", "source", "n_clips", "success", "tracked", "mpjpe_mm", "pos_cm", "ori_deg", "smooth")
+    rows = [(r["set"], r["source"], str(r["n_clips"]), f"{r['success_rate']:.3f}", f"{r['tracked_frac']:.3f}",
+             f"{r['mpjpe_mm']:.1f}",
              f"{r['base_pos_err_cm']:.2f}", f"{r['base_ori_err_deg']:.2f}", f"{r['smoothness_mm_per_frame']:.2f}")
             for r in results]
     w = [max(len(x) for x in col) for col in zip(head, *rows)]

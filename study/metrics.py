@@ -197,7 +197,8 @@ def rollout_metrics(
 
 
 def aggregate(clips: Iterable[Mapping]) -> dict:
-    """Per-set summary of per-clip dicts: n_clips, success_rate (0..1), and clip means.
+    """Per-set summary of per-clip dicts: n_clips, success_rate (0..1), tracked_frac (0..1: mean
+    n_eval_frames / n_frames) and clip means.
 
     Error means run over all clips (each measured up to its failure frame); NaN entries
     (a one-frame clip has no smoothness) are left out of their mean.
@@ -208,6 +209,9 @@ def aggregate(clips: Iterable[Mapping]) -> dict:
     out = {
         "n_clips": len(clips),
         "success_rate": float(np.mean([bool(c["success"]) for c in clips])),
+        # share of each window tracked before its failure (1 for a success): what separates
+        # policies that all fail, where the error means cover different spans
+        "tracked_frac": float(np.mean([c["n_eval_frames"] / max(c["n_frames"], 1) for c in clips])),
     }
     for k in METRIC_KEYS[1:]:
         v = np.asarray([c[k] for c in clips], dtype=np.float64)

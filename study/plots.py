@@ -67,7 +67,7 @@ REQUIRED = {
         "kl", "lr", "value_loss", "policy_loss", "entropy",
     ),
     "eval": (
-        "sweep", "cell_id", "seed", "set", "n_clips", "success_rate", "mpjpe_mm",
+        "sweep", "cell_id", "seed", "set", "n_clips", "success_rate", "tracked_frac", "mpjpe_mm",
         "base_pos_err_cm", "base_ori_err_deg", "smoothness_mm_per_frame",
     ),
 }

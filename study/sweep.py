@@ -130,14 +130,14 @@ CURVE_COLUMNS = (
     "episode_length", "fps", "collect_s", "learn_s", "kl", "lr", "value_loss", "policy_loss", "entropy",
 )
 EVAL_COLUMNS = (
-    "sweep", "cell_id", "seed", "set", "n_clips", "success_rate", "mpjpe_mm", "base_pos_err_cm",
+    "sweep", "cell_id", "seed", "set", "n_clips", "success_rate", "tracked_frac", "mpjpe_mm", "base_pos_err_cm",
     "base_ori_err_deg", "smoothness_mm_per_frame",
 )
 _INT_COLS = {"rank", "gpus", "gpus_used", "num_envs", "iterations", "trainable_params", "total_params", "seed",
              "iteration", "n_clips"}
 _FLOAT_COLS = {"data_fraction", "trainable_pct", "compile_s", "wall_s", "fps", "env_steps", "reward_total",
                "episode_length", "collect_s", "learn_s", "kl", "lr", "value_loss", "policy_loss", "entropy",
-               "success_rate", "mpjpe_mm", "base_pos_err_cm", "base_ori_err_deg", "smoothness_mm_per_frame",
+               "success_rate", "tracked_frac", "mpjpe_mm", "base_pos_err_cm", "base_ori_err_deg", "smoothness_mm_per_frame",
                *(f"reward_{t}" for t in TERMS)}
 
 STATUSES = ("done", "failed", "running")
@@ -1263,8 +1263,12 @@ def evaluator_status() -> tuple[bool, str]:
 
 def _eval_job(job: dict, result: dict, run_dir: Path, folder: Path, t_job: float) -> dict:
     ev = job["eval"]
-    todo = [k for k in job.get("eval_members", []) if str(k) not in result.get("eval", {})
-            and result["status"][k] == 0]
+    want = [c for c in EVAL_COLUMNS if c not in ("sweep", "cell_id", "seed")]
+    stored = result.get("eval", {})
+    # a member is evaluated again when its stored rows lack a column of today's schema
+    todo = [k for k in job.get("eval_members", [])
+            if result["status"][k] == 0 and not (str(k) in stored and stored[str(k)]
+                                                 and all(c in r for r in stored[str(k)] for c in want))]
     if not todo:
         return result
     ok, why = evaluator_status()
@@ -1294,8 +1298,7 @@ def _eval_job(job: dict, result: dict, run_dir: Path, folder: Path, t_job: float
             log.error("group %s: evaluation of %s failed: %s", job["group_id"], policy.name, e)
             _event(folder, "eval_error", group_id=job["group_id"], member=k, error=errors[str(k)])
             continue
-        keep = [c for c in EVAL_COLUMNS if c not in ("sweep", "cell_id", "seed")]
-        result["eval"][str(k)] = [{c: r.get(c) for c in keep} for r in rows]
+        result["eval"][str(k)] = [{c: r.get(c) for c in want} for r in rows]
         _event(folder, "eval_done", group_id=job["group_id"], member=k, seconds=round(time.time() - t0, 2))
         _atomic_write_text(run_dir / "result.json", json.dumps({**result, "eval_errors": errors}, indent=1))
     result["eval_errors"] = errors

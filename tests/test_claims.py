@@ -11,8 +11,9 @@ def test_claims_values_by_hand(tmp_path):
     # final: the last iteration (9) -> 2.9 + 0.025. Scratch is higher on both: the claim disagrees.
     assert "| g1->oli | 10 it x 64 envs x 2 seed(s) (15,360 env-steps per run) | 2.125 vs 2.425 | disagrees " \
            "| 2.925 vs 3.225 | disagrees |" in md
-    # held-out static: success 0.5 + 0.05 seed (+0.05 k), MPJPE 80 + seed (-5 k)
-    assert "| g1->oli | OMOMO (static) | 52.5 % vs 57.5 % | disagrees | 80.5 vs 75.5 | disagrees |" in md
+    # held-out static: success 0.5 + 0.05 seed (+0.05 k), tracked 0.7 (+0.05 k), MPJPE 80 + seed (-5 k)
+    assert ("| g1->oli | OMOMO (static) | 52.5 % vs 57.5 % | disagrees | 70.0 % vs 75.0 % | disagrees "
+            "| 80.5 vs 75.5 | disagrees |") in md
     # peft: lora k=0 (6150 of 100000 params trainable), full align k=3, full no-align k=4; every curve
     # has slope 0.1, so every late s.d. is equal: Prefix is not *more* unstable, a tie.
     assert "| Any2Any (LoRA) | 6.15 % | 2.925 | 0.100 |" in md

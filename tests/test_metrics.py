@@ -127,6 +127,7 @@ def test_one_frame_clip_and_aggregate():
     m1 = run(ref_root, ref_root, ref_quat, ref_quat, ref_bodies, ref_bodies, np.arange(6.0).reshape(3, 2) * 1e-3)
     agg = metrics.aggregate([m0, m1])
     assert agg["n_clips"] == 2 and agg["success_rate"] == 0.5
+    assert agg["tracked_frac"] == pytest.approx((1 / 3 + 1) / 2)  # 1 of 3 frames, then all 3
     assert agg["base_pos_err_cm"] == pytest.approx(25.0)  # (50 + 0) / 2
     assert agg["smoothness_mm_per_frame"] == pytest.approx(m1["smoothness_mm_per_frame"])
     assert set(metrics.METRIC_KEYS) <= set(agg)

@@ -56,6 +56,7 @@ def _eval(cell, k, sets=("static", "lafan", "train")):
         for j, s in enumerate(sets):
             rows.append({"sweep": cell["sweep"], "cell_id": cell["cell_id"], "seed": seed, "set": s, "n_clips": 20,
                          "success_rate": min(1.0, 0.5 + 0.05 * k + 0.05 * seed - 0.1 * j),
+                         "tracked_frac": min(1.0, 0.7 + 0.05 * k - 0.1 * j),
                          "mpjpe_mm": 80.0 - 5 * k + seed + j, "base_pos_err_cm": 12.0 - k + 0.5 * seed,
                          "base_ori_err_deg": 8.0 - 0.5 * k, "smoothness_mm_per_frame": 30.0 - k})
     return rows

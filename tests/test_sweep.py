@@ -616,3 +616,28 @@ def test_shard_state_over_four_cpu_devices(smoke, tmp_path):
         np.testing.assert_allclose(a[col].to_numpy(), b[col].to_numpy(), rtol=1e-4, atol=1e-6, err_msg=col)
     assert got["resumed_iterations"] == [1, 2, 3] and got["resumed_finite"]
     assert got["env_devices"] == 4 and got["params_replicated"]
+
+
+def test_eval_job_reevaluates_rows_missing_a_column(tmp_path, monkeypatch):
+    """Stored evaluation rows written before a column joined the schema are evaluated again;
+    complete rows are kept."""
+    from study import evaluate
+
+    calls = []
+
+    def fake(policy, sets, **kw):
+        calls.append(Path(policy).name)
+        return [{**{c: 0.5 for c in sweep.EVAL_COLUMNS}, "set": s} for s in sets]
+
+    monkeypatch.setattr(evaluate, "evaluate_policy", fake)
+    want = [c for c in sweep.EVAL_COLUMNS if c not in ("sweep", "cell_id", "seed")]
+    full = {c: 1.0 for c in want}
+    old = {c: 1.0 for c in want if c != "tracked_frac"}
+    result = {"status": [0, 0, 1], "policies": ["policy_0.npz", "policy_1.npz", "policy_2.npz"],
+              "eval": {"0": [old], "1": [full]}}
+    job = {"eval": {"sets": ["static"]}, "eval_members": [0, 1, 2], "group_id": "g"}
+    out = sweep._eval_job(job, result, tmp_path, tmp_path, time.time())
+    assert calls == ["policy_0.npz"]  # member 1 is complete, member 2 failed in training
+    assert out["eval"]["0"] == [{**{c: 0.5 for c in want}, "set": "static"}]
+    assert out["eval"]["1"] == [full]
+    assert json.loads((tmp_path / "result.json").read_text())["eval"]["0"] == out["eval"]["0"]
