@@ -44,7 +44,7 @@ sweep-scope:
 	$(STUDY) sweep run sweeps/scope.toml --scale $(SCALE)
 sweep-transfer:
 	$(STUDY) sweep run sweeps/transfer.toml --scale $(SCALE)
-sweep-transfer-mlp:  # make sweep-transfer-mlp SCALE=cpu_long: the transfer check on two CPU cores (~80 min)
+sweep-transfer-mlp:  # make sweep-transfer-mlp SCALE=cpu_long: the transfer check on two CPU cores (~40 min)
 	$(STUDY) sweep run sweeps/transfer_mlp.toml --scale $(SCALE)
 sweep-peft:
 	$(STUDY) sweep run sweeps/peft.toml --scale $(SCALE)

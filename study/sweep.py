@@ -1265,10 +1265,12 @@ def _eval_job(job: dict, result: dict, run_dir: Path, folder: Path, t_job: float
     ev = job["eval"]
     want = [c for c in EVAL_COLUMNS if c not in ("sweep", "cell_id", "seed")]
     stored = result.get("eval", {})
-    # a member is evaluated again when its stored rows lack a column of today's schema
-    todo = [k for k in job.get("eval_members", [])
-            if result["status"][k] == 0 and not (str(k) in stored and stored[str(k)]
-                                                 and all(c in r for r in stored[str(k)] for c in want))]
+
+    def complete(k) -> bool:  # rows written before a column joined the schema are evaluated again
+        rows = stored.get(str(k))
+        return bool(rows) and all(c in r for r in rows for c in want)
+
+    todo = [k for k in job.get("eval_members", []) if result["status"][k] == 0 and not complete(k)]
     if not todo:
         return result
     ok, why = evaluator_status()

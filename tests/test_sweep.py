@@ -260,6 +260,10 @@ def test_schema_matches_contract():
     assert sweep.CELL_COLUMNS == plots.REQUIRED["cells"]
     assert sweep.CURVE_COLUMNS == plots.REQUIRED["curves"]
     assert sweep.EVAL_COLUMNS == plots.REQUIRED["eval"]
+    # the evaluator's per-set rows are eval.parquet rows without the identity columns
+    from study import evaluate
+
+    assert sweep.EVAL_COLUMNS == ("sweep", "cell_id", "seed", *evaluate.EVAL_COLUMNS)
 
 
 # ----------------------------------------------------------------------------- the driver, with a stand-in trainer
