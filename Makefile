@@ -7,7 +7,7 @@ SCALE   ?= gpu
 export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.jax_cache
 
 .PHONY: install test smoke figures bench bench-physics export-robots \
-        sweep-sources sweep-scope sweep-transfer sweep-transfer-mlp sweep-peft sweep-data sweep-gpu sweep-rank clean
+        sweep-sources sweep-scope sweep-transfer sweep-transfer-mlp sweep-scope-mlp sweep-peft sweep-data sweep-gpu sweep-rank clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -46,6 +46,8 @@ sweep-transfer:
 	$(STUDY) sweep run sweeps/transfer.toml --scale $(SCALE)
 sweep-transfer-mlp:  # make sweep-transfer-mlp SCALE=cpu_long: the transfer check on two CPU cores (~40 min)
 	$(STUDY) sweep run sweeps/transfer_mlp.toml --scale $(SCALE)
+sweep-scope-mlp:  # make sweep-scope-mlp SCALE=cpu_long: the scope ablation on two CPU cores (~75 min)
+	$(STUDY) sweep run sweeps/scope_mlp.toml --scale $(SCALE)
 sweep-peft:
 	$(STUDY) sweep run sweeps/peft.toml --scale $(SCALE)
 sweep-data:

@@ -203,14 +203,82 @@ def peft_section(sw: plots.Sweep) -> list[str]:
     return out
 
 
+def _sites(scope: str) -> str:
+    """"actor: backbone, prop_in, out; critic: backbone" for an injection scope S1..S9."""
+    from study.peft import SCOPES  # lazily: the figures need no jax until a scope table is drawn
+
+    sites = SCOPES.get(scope)
+    if sites is None:
+        return "-"
+    return "; ".join(f"{net}: {', '.join(s) if s else 'none'}" for net, s in sites.items())
+
+
+def scope_section(sw: plots.Sweep) -> list[str]:
+    """Claim of the scope ablation: S7 (actor backbone, proprioception input, action output and
+    critic backbone) is the best injection scope, better than adapting the whole policy (S9)."""
+    cells, curves = sw.cells, sw.curves
+    early = _per_seed(curves, "reward_total", EARLY_FRAC, last=False)
+    final = _per_seed(curves, "reward_total", FINAL_FRAC, last=True)
+    budget = _budgets(cells, curves)
+    ev = _eval_means(sw)
+
+    def held(cid: str) -> list[str]:  # per held-out set: "tracked % / MPJPE"
+        return [f"{100 * ev.loc[(cid, st)]['tracked_frac']:.1f} % / {ev.loc[(cid, st)]['mpjpe_mm']:.1f}"
+                if ev is not None and (cid, st) in ev.index else "not evaluated" for st in plots.HELDOUT]
+
+    out = [f"### LoRA injection scope (sweep `{sw.name}`)", "",
+           "Paper: S7 (LoRA on the actor backbone, proprioception input, action output and critic "
+           "backbone) performs best; the best scope is on the dynamics-sensitive modules rather than "
+           "the entire policy (S9). Here: every scope at the same budget, Scratch as the reference line.", ""]
+    for ctx, g in plots.contexts(cells):
+        sc = g[g["scope"].astype(str).str.fullmatch(r"S\d+") & (g["method"] == "lora")]
+        if sc["scope"].nunique() < 2:
+            continue
+        sc = sc.assign(_n=sc["scope"].map(plots._scope_num)).sort_values("_n")
+        ranked = sorted(sc["cell_id"], key=lambda c: -final[c])
+        rows = []
+        for _, r in sc.iterrows():
+            cid = r["cell_id"]
+            rows.append([r["scope"], _sites(r["scope"]), f"{r['trainable_pct']:.2f} %", _fmt(early[cid]),
+                         _fmt(final[cid]), str(ranked.index(cid) + 1), *held(cid)])
+        scratch = g[g["base_label"] == plots.SCRATCH]
+        if len(scratch):
+            cid = scratch["cell_id"].iloc[0]
+            rows.append([plots.SCRATCH, "all (trained from scratch)", f"{scratch['trainable_pct'].iloc[0]:.2f} %",
+                         _fmt(early[cid]),
+                         _fmt(final[cid]), "-", *held(cid)])
+        out += [f"{ctx['pair']}, {ctx['backbone']}: {budget[sc['cell_id'].iloc[0]]}", "",
+                *_table(["scope", "LoRA sites", "trainable", "early reward (first 25 %)", "final reward",
+                         "rank (final)", *(f"{plots.SET_NAMES[st]} tracked / MPJPE mm" for st in plots.HELDOUT)],
+                        rows), ""]
+        by = dict(zip(sc["scope"], sc["cell_id"]))
+        checks = []
+        if "S7" in by:
+            best = ranked[0]
+            best_scope = sc.loc[sc["cell_id"] == best, "scope"].iloc[0]
+            checks.append(f"S7 has the highest final reward of the {len(ranked)} scopes: "
+                          f"{_verdict(best == by['S7'])} (S7 ranks {ranked.index(by['S7']) + 1}; "
+                          f"best is {best_scope} at {_fmt(final[best])})")
+            if "S9" in by:
+                checks.append(f"S7 above S9, the whole policy (final reward {_fmt(final[by['S7']])} vs "
+                              f"{_fmt(final[by['S9']])}): {_verdict(final[by['S7']] > final[by['S9']])}")
+            if len(scratch):
+                cid = scratch["cell_id"].iloc[0]
+                checks.append(f"S7 above Scratch (final reward {_fmt(final[by['S7']])} vs {_fmt(final[cid])}): "
+                              f"{_verdict(final[by['S7']] > final[cid])}")
+        out += [f"- {c}" for c in checks] + [""]
+    return out
+
+
 SECTIONS = {"sources": sources_section, "transfer": transfer_section, "transfer_mlp": transfer_section,
-            "peft": peft_section}
+            "peft": peft_section, "scope": scope_section, "scope_mlp": scope_section}
 NOT_MEASURED = {
     "sources": "source policies (G1 Sonic/MLP/Transformer, Oli MLP/Transformer)",
     "transfer": "Any2Any vs Scratch: faster convergence, higher reward, held-out success and MPJPE",
     "transfer_mlp": "the same on G1 -> H1 with the MLP backbone (sized for two CPU cores at scale cpu_long)",
     "peft": "LoRA vs aligned full FT at ~5 % of the parameters; Prefix least stable; alignment necessary",
     "scope": "injection scope S1-S9 (best scope on the dynamics-sensitive modules)",
+    "scope_mlp": "injection scope S1-S9 on G1 -> H1 with the MLP backbone (sized for two CPU cores at scale cpu_long)",
     "rank": "LoRA rank",
     "data_fraction": "data efficiency (25-100 % of the clips)",
     "gpu_budget": "compute budget on 1/2/4 GPUs",

@@ -38,6 +38,7 @@ Sweep file (TOML, validated on load; every file in ``sweeps/`` documents its own
     iterations = 300
     ppo.num_steps = 24
     pretrain.iterations = 20000    # pretrain.* only for the pretraining runs, eval.* for [eval]
+    # pretrain.ckpt = "checkpoints/cpu_long/{robot}_{backbone}.npz"   (this scale's sources, if not [pretrain]'s)
     [scale.cpu]
     num_envs = 8
     iterations = 4
@@ -396,6 +397,11 @@ def load(path) -> SweepFile:
         w = f"{where} [scale.{sname}]"
         st = table(st, f"scale.{sname}")
         special = {k: st[k] for k in SCALE_SPECIAL if k in st}
+        pre_t = dict(table(special.get("pretrain", {}), f"scale.{sname}.pretrain"))
+        pre_ckpt = pre_t.pop("ckpt", None)  # where this scale's sources live, e.g. another scale's exports
+        if pre_ckpt is not None and (not isinstance(pre_ckpt, str) or not pre_ckpt.endswith(".npz")):
+            raise SweepError(f"{w}: pretrain.ckpt must be a .npz path (may use {{robot}}, {{backbone}}, {{scale}}), "
+                             f"got {pre_ckpt!r}")
         cell = _check_table(_flatten({k: v for k, v in st.items() if k not in SCALE_SPECIAL}, w), w, choices, False)
         for k in cell:
             for tw, t in [(f"{where} [defaults]", defaults)] + list(grids) + [(f"{where} [pretrain]", p) for p in pretrain]:
@@ -405,8 +411,8 @@ def load(path) -> SweepFile:
         s = {"cell": cell, "seeds": _int_list(special["seeds"], w, "seeds") if "seeds" in special else seeds,
              "max_group": _pos_int(special["max_group"], w, "max_group") if "max_group" in special else max_group,
              "ckpt_every": _pos_int(special["ckpt_every"], w, "ckpt_every") if "ckpt_every" in special else ckpt_every,
-             "pretrain": _check_table(_flatten(table(special.get("pretrain", {}), f"scale.{sname}.pretrain"),
-                                               w + " pretrain."), w + " pretrain.", choices, False),
+             "pretrain": _check_table(_flatten(pre_t, w + " pretrain."), w + " pretrain.", choices, False),
+             "pretrain_ckpt": pre_ckpt,
              "eval": _check_eval(table(special.get("eval", {}), f"scale.{sname}.eval"), w + " eval."),
              "slurm": table(special.get("slurm", {}), f"scale.{sname}.slurm")}
         scales[sname] = s
@@ -619,7 +625,8 @@ def expand(sf: SweepFile, scale: str, results=None, only: Sequence[str] = ()) ->
             if key in pretrains:
                 raise SweepError(f"{w}: declared twice")
             cell = _cell_from(d, w)
-            ckpt = _resolve_path(entry["ckpt"], results, scale, robot=entry["robot"], backbone=bb)
+            ckpt = _resolve_path(sc.get("pretrain_ckpt") or entry["ckpt"], results, scale, robot=entry["robot"],
+                                 backbone=bb)
             h = _hash({k: v for k, v in cell.to_dict().items() if k != "source_ckpt"})
             pretrains[key] = PretrainPlan(key=key, robot=entry["robot"], backbone=bb, ckpt=ckpt, cell=cell,
                                           run_dir=results / "checkpoints" / "runs" / f"{entry['robot']}_{bb}-{h}")

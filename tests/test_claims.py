@@ -20,8 +20,17 @@ def test_claims_values_by_hand(tmp_path):
     assert "with 6.2 % of the parameters: disagrees" in md  # 2.925 < 0.95 x 3.825
     assert "Prefix is the least stable (largest s.d. over its last 25 % of iterations): tie" in md
     assert "alignment is necessary (aligned full FT above unaligned): disagrees" in md  # 3.825 < 4.125
+    # scope: within the sweep, oli->luna mlp S1, S5, S7 are k=0, 1, 2, transformer k=3, 4, 5, scratch
+    # (mlp) k=6. Final 2.925 + 0.3 k, early 2.125 + 0.3 k; held-out tracked 0.7 + 0.05 k (static).
+    assert ("| S7 | actor: backbone, prop_in, out; critic: backbone | 6.15 % | 2.725 | 3.525 | 1 "
+            "| 80.0 % / 70.5 |") in md
+    assert "| S1 | actor: backbone; critic: none | 5.85 % | 2.125 | 2.925 | 3 |" in md
+    assert "| Scratch | all (trained from scratch) | 100.00 % | 3.925 | 4.725 | - |" in md
+    assert "S7 has the highest final reward of the 3 scopes: agrees (S7 ranks 1; best is S7 at 3.525)" in md
+    assert "S7 above Scratch (final reward 3.525 vs 4.725): disagrees" in md
+    assert "S7 above S9" not in md  # no S9 cell: the check is not made
     assert "source policies (G1 Sonic/MLP/Transformer, Oli MLP/Transformer): not measured" in md
-    assert "injection scope" not in md.split("### Not measured yet")[-1]  # scope has done cells
+    assert "results/scope/" not in md.split("### Not measured yet")[-1]  # scope has done cells
 
 
 def test_readme_block_is_replaced_only_between_markers(tmp_path):
@@ -33,7 +42,7 @@ def test_readme_block_is_replaced_only_between_markers(tmp_path):
     plain.write_text("no markers\n")
     assert not claims.update_readme(plain, "x\n") and plain.read_text() == "no markers\n"
     md = claims.claims_markdown(tmp_path / "empty")
-    assert md.startswith("### Not measured yet") and md.count("not measured (no done cells") == 8
+    assert md.startswith("### Not measured yet") and md.count("not measured (no done cells") == len(claims.NOT_MEASURED) == 9
     # `study figures --readme` with no results at all still fills the block (everything not measured)
     import argparse
 

@@ -41,7 +41,8 @@ EXPECTED = {
     "gpu_budget": {"cpu": (6, 6, 6, 1), "gpu": (6, 18, 6, 1)},
     "rank": {"cpu": (10, 10, 2, 2), "gpu": (10, 30, 2, 2)},
     "sources": {"cpu": (5, 5, 5, 0), "gpu": (5, 5, 5, 0)},
-    "transfer_mlp": {"cpu": (2, 2, 2, 1), "cpu_long": (2, 4, 2, 1), "gpu": (2, 6, 2, 1)},
+    "transfer_mlp": {"cpu": (2, 2, 2, 1), "cpu_long": (2, 4, 2, 1), "slice": (2, 4, 2, 1), "gpu": (2, 6, 2, 1)},
+    "scope_mlp": {"cpu": (10, 10, 2, 1), "cpu_long": (10, 20, 2, 1), "gpu": (10, 30, 2, 1)},
 }
 CURVE_METRICS = ("reward_total", *(f"reward_{t}" for t in sweep.TERMS), "episode_length", "kl", "lr",
                  "value_loss", "policy_loss", "entropy")
@@ -645,3 +646,19 @@ def test_eval_job_reevaluates_rows_missing_a_column(tmp_path, monkeypatch):
     assert out["eval"]["0"] == [{**{c: 0.5 for c in want}, "set": "static"}]
     assert out["eval"]["1"] == [full]
     assert json.loads((tmp_path / "result.json").read_text())["eval"]["0"] == out["eval"]["0"]
+
+
+def test_scale_pretrain_ckpt_points_at_another_scales_source(tmp_path):
+    """transfer_mlp at scale slice transfers from the shipped cpu_long source instead of retraining one."""
+    res = tmp_path / "results"
+    sl, cl = _plan("transfer_mlp", "slice", res), _plan("transfer_mlp", "cpu_long", res)
+    want = res / "checkpoints" / "cpu_long" / "g1_mlp.npz"
+    assert sl.pretrains["g1/mlp"].ckpt == cl.pretrains["g1/mlp"].ckpt == want
+    lora = [c for c in sl.cells if c.record["method"] == "lora"]
+    assert [c.cell.source_ckpt for c in lora] == [str(want)]
+    assert _plan("transfer_mlp", "cpu", res).pretrains["g1/mlp"].ckpt == res / "checkpoints" / "cpu" / "g1_mlp.npz"
+    bad = (SWEEPS / "transfer_mlp.toml").read_text().replace(
+        'pretrain.ckpt = "checkpoints/cpu_long/{robot}_{backbone}.npz"', "pretrain.ckpt = 3")
+    (tmp_path / "bad.toml").write_text(bad)
+    with pytest.raises(sweep.SweepError, match=r"scale.slice.*pretrain.ckpt must be a .npz path"):
+        sweep.load(tmp_path / "bad.toml")
