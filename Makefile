@@ -46,7 +46,7 @@ sweep-transfer:
 	$(STUDY) sweep run sweeps/transfer.toml --scale $(SCALE)
 sweep-transfer-mlp:  # make sweep-transfer-mlp SCALE=cpu_long: the transfer check on two CPU cores (~40 min)
 	$(STUDY) sweep run sweeps/transfer_mlp.toml --scale $(SCALE)
-sweep-scope-mlp:  # make sweep-scope-mlp SCALE=cpu_long: the scope ablation on two CPU cores (~75 min)
+sweep-scope-mlp:  # make sweep-scope-mlp SCALE=cpu_long: the scope ablation on two CPU cores (~95 min)
 	$(STUDY) sweep run sweeps/scope_mlp.toml --scale $(SCALE)
 sweep-peft:
 	$(STUDY) sweep run sweeps/peft.toml --scale $(SCALE)

@@ -27,16 +27,16 @@ import pandas as pd
 from study import plots
 
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
-FINAL_FRAC, EARLY_FRAC = 0.10, 0.25
+FINAL_FRAC, EARLY_FRAC = plots.FINAL_FRAC, 0.25  # the figures' final window is the tables'
 
 
 # ----------------------------------------------------------------------------- measurements
 
 
 def _per_seed(curves: pd.DataFrame, col: str, frac: float, last: bool, stat: str = "mean",
-              min_rows: int = 1) -> pd.Series:
-    """Per cell: mean over seeds of ``stat`` of ``col`` over each seed's first (or last) ``frac``
-    of logged iterations (at least ``min_rows``)."""
+              min_rows: int = 1, across: str = "mean") -> pd.Series:
+    """Per cell: ``across`` seeds (mean, or std: their sample s.d., NaN for one seed) of ``stat`` of
+    ``col`` over each seed's first (or last) ``frac`` of logged iterations (at least ``min_rows``)."""
     out = {}
     for cid, g in curves.groupby("cell_id"):
         per_seed = []
@@ -44,7 +44,8 @@ def _per_seed(curves: pd.DataFrame, col: str, frac: float, last: bool, stat: str
             s = s.sort_values("iteration")
             m = max(min_rows, math.ceil(frac * len(s)))
             per_seed.append(float(getattr((s.tail(m) if last else s.head(m))[col], stat)()))
-        out[cid] = float(np.mean(per_seed))
+        out[cid] = float(np.mean(per_seed)) if across == "mean" else \
+            (float(np.std(per_seed, ddof=1)) if len(per_seed) > 1 else float("nan"))
     return pd.Series(out, dtype=float)
 
 
@@ -219,6 +220,7 @@ def scope_section(sw: plots.Sweep) -> list[str]:
     cells, curves = sw.cells, sw.curves
     early = _per_seed(curves, "reward_total", EARLY_FRAC, last=False)
     final = _per_seed(curves, "reward_total", FINAL_FRAC, last=True)
+    final_sd = _per_seed(curves, "reward_total", FINAL_FRAC, last=True, across="std")
     budget = _budgets(cells, curves)
     ev = _eval_means(sw)
 
@@ -240,25 +242,31 @@ def scope_section(sw: plots.Sweep) -> list[str]:
         for _, r in sc.iterrows():
             cid = r["cell_id"]
             rows.append([r["scope"], _sites(r["scope"]), f"{r['trainable_pct']:.2f} %", _fmt(early[cid]),
-                         _fmt(final[cid]), str(ranked.index(cid) + 1), *held(cid)])
+                         _fmt(final[cid]), _fmt(final_sd[cid]), str(ranked.index(cid) + 1), *held(cid)])
         scratch = g[g["base_label"] == plots.SCRATCH]
         if len(scratch):
             cid = scratch["cell_id"].iloc[0]
             rows.append([plots.SCRATCH, "all (trained from scratch)", f"{scratch['trainable_pct'].iloc[0]:.2f} %",
                          _fmt(early[cid]),
-                         _fmt(final[cid]), "-", *held(cid)])
+                         _fmt(final[cid]), _fmt(final_sd[cid]), "-", *held(cid)])
         out += [f"{ctx['pair']}, {ctx['backbone']}: {budget[sc['cell_id'].iloc[0]]}", "",
                 *_table(["scope", "LoRA sites", "trainable", "early reward (first 25 %)", "final reward",
-                         "rank (final)", *(f"{plots.SET_NAMES[st]} tracked / MPJPE mm" for st in plots.HELDOUT)],
+                         "s.d. over seeds", "rank (final)", *(f"{plots.SET_NAMES[st]} tracked / MPJPE mm" for st in plots.HELDOUT)],
                         rows), ""]
         by = dict(zip(sc["scope"], sc["cell_id"]))
         checks = []
         if "S7" in by:
-            best = ranked[0]
-            best_scope = sc.loc[sc["cell_id"] == best, "scope"].iloc[0]
-            checks.append(f"S7 has the highest final reward of the {len(ranked)} scopes: "
-                          f"{_verdict(best == by['S7'])} (S7 ranks {ranked.index(by['S7']) + 1}; "
-                          f"best is {best_scope} at {_fmt(final[best])})")
+            for name, m in (("final", final), ("early", early)):
+                order = sorted(sc["cell_id"], key=lambda c, m=m: -m[c])
+                best_scope = sc.loc[sc["cell_id"] == order[0], "scope"].iloc[0]
+                checks.append(f"S7 has the highest {name} reward of the {len(order)} scopes: "
+                              f"{_verdict(order[0] == by['S7'])} (S7 ranks {order.index(by['S7']) + 1}; "
+                              f"best is {best_scope} at {_fmt(m[order[0]])})")
+            sds = [final_sd[c] for c in sc["cell_id"] if not math.isnan(final_sd[c])]
+            if sds:
+                checks.append(f"noise: the best final reward is {_fmt(final[ranked[0]] - final[by['S7']])} above "
+                              f"S7's; a scope's final reward varies by {_fmt(float(np.mean(sds)))} over seeds "
+                              f"(mean s.d.)")
             if "S9" in by:
                 checks.append(f"S7 above S9, the whole policy (final reward {_fmt(final[by['S7']])} vs "
                               f"{_fmt(final[by['S9']])}): {_verdict(final[by['S7']] > final[by['S9']])}")

@@ -13,7 +13,9 @@ Conventions:
   training-curve and cost-table figures are drawn at the sweep's largest data fraction
   and smallest GPU count; the data-fraction and GPU-budget panels vary those keys.
 - Seed bands: mean +/- standard deviation over seeds (and cells sharing a label).
-- "Final" rewards are the value at each seed's last logged iteration, averaged over seeds.
+- "Final" values are each seed's mean over its last ``FINAL_FRAC`` (10 %) of logged iterations,
+  then the mean (bar) and s.d. (error bar) over seeds: the same numbers as the claims tables
+  (``study.claims``), so a figure and its table cannot rank cells differently.
 - Radar axes are ratios to the best compared method on that axis (success: v / max v;
   errors and smoothness: min v / v), so the best method reaches the outer ring and
   outward is better; raw values are printed under each axis label.
@@ -73,6 +75,7 @@ REQUIRED = {
 }
 CONTEXT = ("pair", "backbone", "data_fraction", "gpus")
 HELDOUT = ("static", "lafan")
+FINAL_FRAC = 0.10  # the "final" window: each seed's last 10 % of logged iterations (at least one)
 SET_NAMES = {"static": "OMOMO (static)", "lafan": "LAFAN", "train": "train"}
 ANY2ANY = "Any2Any (LoRA)"
 SCRATCH = "Scratch"
@@ -271,8 +274,9 @@ def _band(curves: pd.DataFrame, col: str) -> pd.DataFrame:
 
 
 def _final(curves: pd.DataFrame, col: str) -> tuple[float, float, int]:
-    last = curves.sort_values("iteration").groupby(["cell_id", "seed"]).tail(1)
-    v = last[col].to_numpy(dtype=np.float64)
+    """(mean, s.d., n) over the (cell, seed) runs of each run's mean over its last FINAL_FRAC."""
+    v = np.array([float(g[col].tail(max(1, math.ceil(FINAL_FRAC * len(g)))).mean())
+                  for _, g in curves.sort_values("iteration").groupby(["cell_id", "seed"])], dtype=np.float64)
     return float(np.mean(v)), float(np.std(v, ddof=1)) if len(v) > 1 else 0.0, len(v)
 
 
@@ -490,7 +494,8 @@ def curves(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
         paths_ = _save(fig, out_dir / sw.name, stem)
         last = int(sub["iteration"].max())
         cap = (f"Total and per-term rewards vs iteration on {_title(ctx, sw.cells)} ({_seed_count(sub)} seeds); "
-               "final total reward " + ", ".join(f"{l} {finals[l]:.3g}" for l in order) + f" (iteration {last}).")
+               "final total reward " + ", ".join(f"{l} {finals[l]:.3g}" for l in order) +
+               f" (mean of each seed's last {FINAL_FRAC:.0%} of {last} iterations).")
         rendered.artifacts.append(Artifact("curves", sw.name, stem, paths_, cap))
 
 

@@ -22,10 +22,14 @@ def test_claims_values_by_hand(tmp_path):
     assert "alignment is necessary (aligned full FT above unaligned): disagrees" in md  # 3.825 < 4.125
     # scope: within the sweep, oli->luna mlp S1, S5, S7 are k=0, 1, 2, transformer k=3, 4, 5, scratch
     # (mlp) k=6. Final 2.925 + 0.3 k, early 2.125 + 0.3 k; held-out tracked 0.7 + 0.05 k (static).
-    assert ("| S7 | actor: backbone, prop_in, out; critic: backbone | 6.15 % | 2.725 | 3.525 | 1 "
+    # The two seeds' finals differ by 0.05: sample s.d. 0.05 / sqrt(2) = 0.035.
+    assert ("| S7 | actor: backbone, prop_in, out; critic: backbone | 6.15 % | 2.725 | 3.525 | 0.035 | 1 "
             "| 80.0 % / 70.5 |") in md
-    assert "| S1 | actor: backbone; critic: none | 5.85 % | 2.125 | 2.925 | 3 |" in md
-    assert "| Scratch | all (trained from scratch) | 100.00 % | 3.925 | 4.725 | - |" in md
+    assert "| S1 | actor: backbone; critic: none | 5.85 % | 2.125 | 2.925 | 0.035 | 3 |" in md
+    assert "| Scratch | all (trained from scratch) | 100.00 % | 3.925 | 4.725 | 0.035 | - |" in md
+    assert "S7 has the highest early reward of the 3 scopes: agrees (S7 ranks 1; best is S7 at 2.725)" in md
+    assert ("noise: the best final reward is 0.000 above S7's; a scope's final reward varies by 0.035 "
+            "over seeds (mean s.d.)") in md
     assert "S7 has the highest final reward of the 3 scopes: agrees (S7 ranks 1; best is S7 at 3.525)" in md
     assert "S7 above Scratch (final reward 3.525 vs 4.725): disagrees" in md
     assert "S7 above S9" not in md  # no S9 cell: the check is not made
