@@ -37,16 +37,8 @@ def _per_seed(curves: pd.DataFrame, col: str, frac: float, last: bool, stat: str
               min_rows: int = 1, across: str = "mean") -> pd.Series:
     """Per cell: ``across`` seeds (mean, or std: their sample s.d., NaN for one seed) of ``stat`` of
     ``col`` over each seed's first (or last) ``frac`` of logged iterations (at least ``min_rows``)."""
-    out = {}
-    for cid, g in curves.groupby("cell_id"):
-        per_seed = []
-        for _, s in g.groupby("seed"):
-            s = s.sort_values("iteration")
-            m = max(min_rows, math.ceil(frac * len(s)))
-            per_seed.append(float(getattr((s.tail(m) if last else s.head(m))[col], stat)()))
-        out[cid] = float(np.mean(per_seed)) if across == "mean" else \
-            (float(np.std(per_seed, ddof=1)) if len(per_seed) > 1 else float("nan"))
-    return pd.Series(out, dtype=float)
+    by_cell = plots.run_windows(curves, col, frac, last, stat, min_rows).groupby(level="cell_id")
+    return by_cell.mean() if across == "mean" else by_cell.std(ddof=1)
 
 
 def _fmt(v, digits: int | None = 3) -> str:
@@ -85,6 +77,12 @@ def _eval_means(sw: plots.Sweep) -> pd.DataFrame | None:
     return sw.eval.groupby(["cell_id", "set"])[["success_rate", "tracked_frac", "mpjpe_mm"]].mean()
 
 
+def _held(ev: pd.DataFrame | None, cid: str, fmt) -> list[str]:
+    """Per held-out set: ``fmt`` of the cell's mean row (``_eval_means``), or "not evaluated"."""
+    return [fmt(ev.loc[(cid, st)]) if ev is not None and (cid, st) in ev.index else "not evaluated"
+            for st in plots.HELDOUT]
+
+
 # ----------------------------------------------------------------------------- sections
 
 
@@ -99,13 +97,7 @@ def sources_section(sw: plots.Sweep) -> list[str]:
     rows = []
     for _, c in cells.iterrows():
         cid = c["cell_id"]
-        held = []
-        for s in plots.HELDOUT:
-            if ev is not None and (cid, s) in ev.index:
-                e = ev.loc[(cid, s)]
-                held.append(f"{100 * e['success_rate']:.1f} % / {e['mpjpe_mm']:.0f} mm")
-            else:
-                held.append("not evaluated")
+        held = _held(ev, cid, lambda e: f"{100 * e['success_rate']:.1f} % / {e['mpjpe_mm']:.0f} mm")
         rows.append([c["target"], c["backbone"], budget[cid], _fmt(first.get(cid)),
                      _fmt(final.get(cid)), _fmt(ep.get(cid), 0), f"{c['wall_s']:.0f} s", *held])
     head = ["robot", "backbone", "budget", "reward it 1", "reward final", "episode len (steps)", "wall",
@@ -225,8 +217,7 @@ def scope_section(sw: plots.Sweep) -> list[str]:
     ev = _eval_means(sw)
 
     def held(cid: str) -> list[str]:  # per held-out set: "tracked % / MPJPE"
-        return [f"{100 * ev.loc[(cid, st)]['tracked_frac']:.1f} % / {ev.loc[(cid, st)]['mpjpe_mm']:.1f}"
-                if ev is not None and (cid, st) in ev.index else "not evaluated" for st in plots.HELDOUT]
+        return _held(ev, cid, lambda e: f"{100 * e['tracked_frac']:.1f} % / {e['mpjpe_mm']:.1f}")
 
     out = [f"### LoRA injection scope (sweep `{sw.name}`)", "",
            "Paper: S7 (LoRA on the actor backbone, proprioception input, action output and critic "
@@ -247,8 +238,7 @@ def scope_section(sw: plots.Sweep) -> list[str]:
         if len(scratch):
             cid = scratch["cell_id"].iloc[0]
             rows.append([plots.SCRATCH, "all (trained from scratch)", f"{scratch['trainable_pct'].iloc[0]:.2f} %",
-                         _fmt(early[cid]),
-                         _fmt(final[cid]), _fmt(final_sd[cid]), "-", *held(cid)])
+                         _fmt(early[cid]), _fmt(final[cid]), _fmt(final_sd[cid]), "-", *held(cid)])
         out += [f"{ctx['pair']}, {ctx['backbone']}: {budget[sc['cell_id'].iloc[0]]}", "",
                 *_table(["scope", "LoRA sites", "trainable", "early reward (first 25 %)", "final reward",
                          "s.d. over seeds", "rank (final)", *(f"{plots.SET_NAMES[st]} tracked / MPJPE mm" for st in plots.HELDOUT)],
@@ -256,8 +246,8 @@ def scope_section(sw: plots.Sweep) -> list[str]:
         by = dict(zip(sc["scope"], sc["cell_id"]))
         checks = []
         if "S7" in by:
-            for name, m in (("final", final), ("early", early)):
-                order = sorted(sc["cell_id"], key=lambda c, m=m: -m[c])
+            for name, m, order in (("final", final, ranked),
+                                   ("early", early, sorted(sc["cell_id"], key=lambda c: -early[c]))):
                 best_scope = sc.loc[sc["cell_id"] == order[0], "scope"].iloc[0]
                 checks.append(f"S7 has the highest {name} reward of the {len(order)} scopes: "
                               f"{_verdict(order[0] == by['S7'])} (S7 ranks {order.index(by['S7']) + 1}; "

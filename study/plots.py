@@ -273,10 +273,21 @@ def _band(curves: pd.DataFrame, col: str) -> pd.DataFrame:
     return out.reset_index()
 
 
+def run_windows(curves: pd.DataFrame, col: str, frac: float, last: bool = True, stat: str = "mean",
+                min_rows: int = 1) -> pd.Series:
+    """Per (cell_id, seed) run: ``stat`` of ``col`` over its first (or last) ``frac`` of logged
+    iterations (at least ``min_rows``). The one window rule of the figures and the claims tables."""
+    out = {}
+    for key, g in curves.sort_values("iteration").groupby(["cell_id", "seed"]):
+        m = max(min_rows, math.ceil(frac * len(g)))
+        out[key] = float(getattr((g.tail(m) if last else g.head(m))[col], stat)())
+    return pd.Series(list(out.values()), dtype=float,
+                     index=pd.MultiIndex.from_tuples(list(out), names=["cell_id", "seed"]))
+
+
 def _final(curves: pd.DataFrame, col: str) -> tuple[float, float, int]:
     """(mean, s.d., n) over the (cell, seed) runs of each run's mean over its last FINAL_FRAC."""
-    v = np.array([float(g[col].tail(max(1, math.ceil(FINAL_FRAC * len(g)))).mean())
-                  for _, g in curves.sort_values("iteration").groupby(["cell_id", "seed"])], dtype=np.float64)
+    v = run_windows(curves, col, FINAL_FRAC).to_numpy(dtype=np.float64)
     return float(np.mean(v)), float(np.std(v, ddof=1)) if len(v) > 1 else 0.0, len(v)
 
 

@@ -627,6 +627,10 @@ def expand(sf: SweepFile, scale: str, results=None, only: Sequence[str] = ()) ->
             cell = _cell_from(d, w)
             ckpt = _resolve_path(sc.get("pretrain_ckpt") or entry["ckpt"], results, scale, robot=entry["robot"],
                                  backbone=bb)
+            same = [k for k, pre in pretrains.items() if pre.ckpt == ckpt]
+            if same:  # e.g. a scale's pretrain.ckpt without {robot} or {backbone}
+                raise SweepError(f"{w}: its checkpoint {ckpt} is also {same[0]}'s; give each source its own "
+                                 f"path (use {{robot}} and {{backbone}} in ckpt)")
             h = _hash({k: v for k, v in cell.to_dict().items() if k != "source_ckpt"})
             pretrains[key] = PretrainPlan(key=key, robot=entry["robot"], backbone=bb, ckpt=ckpt, cell=cell,
                                           run_dir=results / "checkpoints" / "runs" / f"{entry['robot']}_{bb}-{h}")

@@ -662,3 +662,10 @@ def test_scale_pretrain_ckpt_points_at_another_scales_source(tmp_path):
     (tmp_path / "bad.toml").write_text(bad)
     with pytest.raises(sweep.SweepError, match=r"scale.slice.*pretrain.ckpt must be a .npz path"):
         sweep.load(tmp_path / "bad.toml")
+    # two sources may not share one checkpoint path (the scale's template must name the backbone)
+    two = (SWEEPS / "scope.toml").read_text().replace(
+        "pretrain.iterations = 10000", 'pretrain.iterations = 10000\npretrain.ckpt = "checkpoints/oli.npz"', 1)
+    (tmp_path / "two.toml").write_text(two)
+    with pytest.raises(sweep.SweepError, match=r"\[pretrain\] oli/transformer: its checkpoint .*oli.npz is also "
+                                               r"oli/mlp's"):
+        sweep.load(tmp_path / "two.toml")
