@@ -7,7 +7,7 @@ SCALE   ?= gpu
 export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.jax_cache
 
 .PHONY: install test smoke figures bench bench-physics export-robots \
-        sweep-sources sweep-scope sweep-transfer sweep-transfer-mlp sweep-scope-mlp sweep-peft sweep-data sweep-gpu sweep-rank clean
+        sweep-sources sweep-scope sweep-transfer sweep-transfer-mlp sweep-scope-mlp sweep-peft-mlp sweep-peft sweep-data sweep-gpu sweep-rank clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -26,8 +26,9 @@ smoke:
 	XLA_FLAGS="$${XLA_FLAGS:-$(CPU_XLA)}" $(STUDY) sweep run sweeps/smoke.toml --scale cpu
 	$(STUDY) figures --sweep smoke
 
-figures:
+figures:  # results/ -> the README's Results block; results/gpu (GPU slices) -> its GPU block
 	$(STUDY) figures --readme README.md
+	$(STUDY) figures --results results/gpu --readme README.md --block gpu
 
 bench:
 	$(STUDY) bench train
@@ -48,6 +49,8 @@ sweep-transfer-mlp:  # make sweep-transfer-mlp SCALE=cpu_long: the transfer chec
 	$(STUDY) sweep run sweeps/transfer_mlp.toml --scale $(SCALE)
 sweep-scope-mlp:  # make sweep-scope-mlp SCALE=cpu_long: the scope ablation on two CPU cores (~95 min)
 	$(STUDY) sweep run sweeps/scope_mlp.toml --scale $(SCALE)
+sweep-peft-mlp:  # make sweep-peft-mlp SCALE=cpu_long: the PEFT and alignment ablation on two CPU cores (~65 min)
+	$(STUDY) sweep run sweeps/peft_mlp.toml --scale $(SCALE)
 sweep-peft:
 	$(STUDY) sweep run sweeps/peft.toml --scale $(SCALE)
 sweep-data:

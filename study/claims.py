@@ -26,7 +26,16 @@ import pandas as pd
 
 from study import plots
 
-BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
+
+
+def markers(block: str | None = None) -> tuple[str, str]:
+    """The README markers around a Results block: ``results:begin``/``end`` for ``results/``, or
+    ``results:<block>:begin``/``end`` for another results root (``gpu`` for ``results/gpu``)."""
+    tag = f"results:{block}" if block else "results"
+    return f"<!-- {tag}:begin -->", f"<!-- {tag}:end -->"
+
+
+BEGIN, END = markers()
 FINAL_FRAC, EARLY_FRAC = plots.FINAL_FRAC, 0.25  # the figures' final window is the tables'
 
 
@@ -164,34 +173,51 @@ def transfer_section(sw: plots.Sweep) -> list[str]:
 def peft_section(sw: plots.Sweep) -> list[str]:
     """Claims Q2/Q3: LoRA vs aligned full FT, Prefix stability, alignment necessary."""
     cells, curves = sw.cells, sw.curves
+    early = _per_seed(curves, "reward_total", EARLY_FRAC, last=False)
     final = _per_seed(curves, "reward_total", FINAL_FRAC, last=True)
+    final_sd = _per_seed(curves, "reward_total", FINAL_FRAC, last=True, across="std")
     # instability: s.d. of the reward over each seed's last 25 % of iterations (two rows at least)
     per_seed_sd = _per_seed(curves, "reward_total", EARLY_FRAC, last=True, stat="std", min_rows=2)
     budget = _budgets(cells, curves)
-    out = [f"### PEFT, alignment (sweep `{sw.name}`)", ""]
+    ev = _eval_means(sw)
+    out = [f"### PEFT, alignment (sweep `{sw.name}`)", "",
+           "Paper: LoRA matches aligned full fine-tuning with about 5 % of the parameters, Prefix is the "
+           "least stable mechanism, and transfer without the joint-space alignment falls behind.", ""]
     for ctx, g in plots.contexts(cells):
         by = {r["base_label"]: r for _, r in g.iterrows()}
-        rows = [[lab, f"{r['trainable_pct']:.2f} %", _fmt(final[r["cell_id"]]), _fmt(per_seed_sd[r["cell_id"]])]
-                for lab, r in sorted(by.items(), key=lambda kv: plots.METHOD_ORDER.index(kv[0])
-                                     if kv[0] in plots.METHOD_ORDER else 99)]
+        rows = []
+        for lab, r in sorted(by.items(), key=lambda kv: plots.METHOD_ORDER.index(kv[0])
+                             if kv[0] in plots.METHOD_ORDER else 99):
+            cid = r["cell_id"]
+            rows.append([lab, f"{r['trainable_pct']:.2f} %", _fmt(early[cid]), _fmt(final[cid]), _fmt(final_sd[cid]),
+                         _fmt(per_seed_sd[cid]),
+                         *_held(ev, cid, lambda e: f"{100 * e['tracked_frac']:.1f} % / {e['mpjpe_mm']:.1f}")])
         out += [f"{ctx['pair']}, {ctx['backbone']}: {budget[g['cell_id'].iloc[0]]}", "",
-                *_table(["method", "trainable", "final reward", "late s.d. (last 25 %)"], rows), ""]
+                *_table(["method", "trainable", "early reward (first 25 %)", "final reward", "s.d. over seeds",
+                         "late s.d. (last 25 %)",
+                         *(f"{plots.SET_NAMES[st]} tracked / MPJPE mm" for st in plots.HELDOUT)], rows), ""]
         checks = []
         lora, full = by.get(plots.ANY2ANY), by.get("Full FT (align)")
         if lora is not None and full is not None:
-            ok = final[lora["cell_id"]] >= 0.95 * final[full["cell_id"]]
-            checks.append(f"LoRA matches aligned full FT (final reward within 5 %) with "
-                          f"{lora['trainable_pct']:.1f} % of the parameters: {_verdict(ok)}")
+            a, b = final[lora["cell_id"]], final[full["cell_id"]]
+            checks.append(f"LoRA matches aligned full FT (final reward within 5 %: {_fmt(a)} vs {_fmt(b)}) with "
+                          f"{lora['trainable_pct']:.1f} % of the parameters: {_verdict(a >= 0.95 * b)}")
         pre = by.get("Prefix")
         others = [r for lab, r in by.items() if lab not in ("Prefix", plots.SCRATCH)]
         if pre is not None and others:
             a, b = per_seed_sd[pre["cell_id"]], max(per_seed_sd[r["cell_id"]] for r in others)
             checks.append(f"Prefix is the least stable (largest s.d. over its last 25 % of iterations): "
                           f"{_verdict(a > b, math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-12))}")
-        na = by.get("Full FT (no align)")
-        if full is not None and na is not None:
-            ok = final[full["cell_id"]] > final[na["cell_id"]]
-            checks.append(f"alignment is necessary (aligned full FT above unaligned): {_verdict(ok)}")
+        for what, lab_a, lab_n in (("full FT", "Full FT (align)", "Full FT (no align)"),
+                                   ("LoRA", plots.ANY2ANY, "LoRA (no align)")):
+            ra, rn = by.get(lab_a), by.get(lab_n)
+            if ra is not None and rn is not None:
+                a, n = final[ra["cell_id"]], final[rn["cell_id"]]
+                checks.append(f"alignment is necessary (aligned {what} above unaligned, final reward "
+                              f"{_fmt(a)} vs {_fmt(n)}): {_verdict(a > n)}")
+        sds = [final_sd[r["cell_id"]] for r in by.values() if not math.isnan(final_sd[r["cell_id"]])]
+        if sds:
+            checks.append(f"noise: a method's final reward varies by {_fmt(float(np.mean(sds)))} over seeds (mean s.d.)")
         out += [f"- {c}" for c in checks] + [""]
     return out
 
@@ -269,44 +295,48 @@ def scope_section(sw: plots.Sweep) -> list[str]:
 
 
 SECTIONS = {"sources": sources_section, "transfer": transfer_section, "transfer_mlp": transfer_section,
-            "peft": peft_section, "scope": scope_section, "scope_mlp": scope_section}
+            "peft": peft_section, "peft_mlp": peft_section, "scope": scope_section, "scope_mlp": scope_section}
 NOT_MEASURED = {
     "sources": "source policies (G1 Sonic/MLP/Transformer, Oli MLP/Transformer)",
     "transfer": "Any2Any vs Scratch: faster convergence, higher reward, held-out success and MPJPE",
-    "transfer_mlp": "the same on G1 -> H1 with the MLP backbone (sized for two CPU cores at scale cpu_long)",
+    "transfer_mlp": "the same on G1 -> H1 with the MLP backbone",
     "peft": "LoRA vs aligned full FT at ~5 % of the parameters; Prefix least stable; alignment necessary",
+    "peft_mlp": "the same on G1 -> H1 with the MLP backbone",
     "scope": "injection scope S1-S9 (best scope on the dynamics-sensitive modules)",
-    "scope_mlp": "injection scope S1-S9 on G1 -> H1 with the MLP backbone (sized for two CPU cores at scale cpu_long)",
+    "scope_mlp": "injection scope S1-S9 on G1 -> H1 with the MLP backbone",
     "rank": "LoRA rank",
     "data_fraction": "data efficiency (25-100 % of the clips)",
     "gpu_budget": "compute budget on 1/2/4 GPUs",
 }
 
 
-def claims_markdown(results_dir: str | Path) -> str:
-    """The Results section body: one block per measured claim, then what was not measured."""
+def claims_markdown(results_dir: str | Path, shown: str = "results") -> str:
+    """The Results section body: one block per measured claim, then what was not measured.
+    ``shown`` is how the text names ``results_dir`` (its path from the README)."""
     loaded = plots.load_sweeps(results_dir)
     out, missing = [], []
     for name, what in NOT_MEASURED.items():
         sw = loaded.get(name)
         if sw is None or sw.cells.empty or sw.curves is None:
-            missing.append(f"- {what}: not measured (no done cells in `results/{name}/`)")
+            missing.append(f"- {what}: not measured (no done cells in `{shown}/{name}/`)")
             continue
         if name in SECTIONS:
             out += SECTIONS[name](sw)
         else:
-            out += [f"### {name}", "", f"{len(sw.cells)} done cell(s); figures in `results/figures/{name}/`.", ""]
+            out += [f"### {name}", "", f"{len(sw.cells)} done cell(s); figures in `{shown}/figures/{name}/`.", ""]
     if missing:
         out += ["### Not measured yet", "", *missing, ""]
     return "\n".join(out).rstrip() + "\n"
 
 
-def update_readme(readme: str | Path, body: str) -> bool:
-    """Replace the text between the README's markers with ``body``; False when the markers are absent."""
+def update_readme(readme: str | Path, body: str, block: str | None = None) -> bool:
+    """Replace the text between the README's markers of ``block`` (``markers``) with ``body``;
+    False when the markers are absent."""
     readme = Path(readme)
     text = readme.read_text()
-    pat = re.compile(re.escape(BEGIN) + r".*?" + re.escape(END), re.S)
+    begin, end = markers(block)
+    pat = re.compile(re.escape(begin) + r".*?" + re.escape(end), re.S)
     if not pat.search(text):
         return False
-    readme.write_text(pat.sub(lambda _: f"{BEGIN}\n{body}{END}", text, count=1))
+    readme.write_text(pat.sub(lambda _: f"{begin}\n{body}{end}", text, count=1))
     return True

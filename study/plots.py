@@ -1050,7 +1050,7 @@ def _cli(args: argparse.Namespace) -> int:
     elif not names:
         print(f"no sweep results under {results} (expected <sweep>/cells.parquet)", file=sys.stderr)
         if args.readme:
-            return _fill_readme(args.readme, results)
+            return _fill_readme(args.readme, results, args.block)
         return 1
     out = figures(results, args.out, args.sweep or None)
     for a in out.artifacts:
@@ -1058,17 +1058,20 @@ def _cli(args: argparse.Namespace) -> int:
     for s in out.skipped:
         print(f"skipped       {s}")
     print(f"README        {out[-1]}")
-    return _fill_readme(args.readme, results) if args.readme else 0
+    return _fill_readme(args.readme, results, args.block) if args.readme else 0
 
 
-def _fill_readme(readme, results) -> int:
-    """Write the claims block (study.claims) into ``readme``; 2 when it has no markers."""
+def _fill_readme(readme, results, block=None) -> int:
+    """Write the claims block (study.claims) of ``results`` between the ``block`` markers of
+    ``readme``; 2 when it has none."""
     from study import claims
 
-    if not claims.update_readme(readme, claims.claims_markdown(results)):
-        print(f"{readme}: no {claims.BEGIN} ... {claims.END} markers to fill", file=sys.stderr)
+    shown = Path(os.path.relpath(Path(results).resolve(), Path(readme).resolve().parent)).as_posix()
+    if not claims.update_readme(readme, claims.claims_markdown(results, shown), block):
+        begin, end = claims.markers(block)
+        print(f"{readme}: no {begin} ... {end} markers to fill", file=sys.stderr)
         return 2
-    print(f"claims        {readme} (Results section)")
+    print(f"claims        {readme} (Results block {block or 'results'}: {shown})")
     return 0
 
 
@@ -1082,4 +1085,7 @@ def register_cli(subparsers) -> None:
     p.add_argument("--readme", default=None, metavar="PATH",
                    help="also write the paper's claims beside the measurements (study.claims) between "
                         "the results markers of this file (make figures: README.md)")
+    p.add_argument("--block", default=None, metavar="NAME",
+                   help="with --readme: fill the results:NAME:begin/end markers instead, the block of a "
+                        "second results root (make figures: --results results/gpu --block gpu)")
     p.set_defaults(func=_cli)

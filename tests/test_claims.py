@@ -2,7 +2,7 @@
 synthetic results of test_plots (reward = 2 + 0.3 k + 0.1 it + 0.05 seed, 10 iterations, seeds 0, 1)."""
 
 from study import claims
-from test_plots import make_results
+from test_plots import _cell, _write, make_results
 
 
 def test_claims_values_by_hand(tmp_path):
@@ -16,10 +16,12 @@ def test_claims_values_by_hand(tmp_path):
             "| 80.5 vs 75.5 | disagrees |") in md
     # peft: lora k=0 (6150 of 100000 params trainable), full align k=3, full no-align k=4; every curve
     # has slope 0.1, so every late s.d. is equal: Prefix is not *more* unstable, a tie.
-    assert "| Any2Any (LoRA) | 6.15 % | 2.925 | 0.100 |" in md
-    assert "with 6.2 % of the parameters: disagrees" in md  # 2.925 < 0.95 x 3.825
+    # columns: trainable, early, final, s.d. over seeds (0.05 / sqrt 2), late s.d.; peft has no eval.parquet
+    assert ("| Any2Any (LoRA) | 6.15 % | 2.125 | 2.925 | 0.035 | 0.100 | not evaluated | not evaluated |") in md
+    assert "(final reward within 5 %: 2.925 vs 3.825) with 6.2 % of the parameters: disagrees" in md
     assert "Prefix is the least stable (largest s.d. over its last 25 % of iterations): tie" in md
-    assert "alignment is necessary (aligned full FT above unaligned): disagrees" in md  # 3.825 < 4.125
+    assert "alignment is necessary (aligned full FT above unaligned, final reward 3.825 vs 4.125): disagrees" in md
+    assert "aligned LoRA above unaligned" not in md  # the peft sweep here has no unaligned LoRA
     # scope: within the sweep, oli->luna mlp S1, S5, S7 are k=0, 1, 2, transformer k=3, 4, 5, scratch
     # (mlp) k=6. Final 2.925 + 0.3 k, early 2.125 + 0.3 k; held-out tracked 0.7 + 0.05 k (static).
     # The two seeds' finals differ by 0.05: sample s.d. 0.05 / sqrt(2) = 0.035.
@@ -46,7 +48,7 @@ def test_readme_block_is_replaced_only_between_markers(tmp_path):
     plain.write_text("no markers\n")
     assert not claims.update_readme(plain, "x\n") and plain.read_text() == "no markers\n"
     md = claims.claims_markdown(tmp_path / "empty")
-    assert md.startswith("### Not measured yet") and md.count("not measured (no done cells") == len(claims.NOT_MEASURED) == 9
+    assert md.startswith("### Not measured yet") and md.count("not measured (no done cells") == len(claims.NOT_MEASURED) == 10
     # `study figures --readme` with no results at all still fills the block (everything not measured)
     import argparse
 
@@ -58,3 +60,31 @@ def test_readme_block_is_replaced_only_between_markers(tmp_path):
     assert args.func(args) == 0 and "### Not measured yet" in readme.read_text()
     args = parser.parse_args(["figures", "--results", str(tmp_path / "empty"), "--readme", str(plain)])
     assert args.func(args) == 2
+    # a second results root fills its own block and names its own folder; the first block stays
+    b, e = claims.markers("gpu")
+    assert (b, e) == ("<!-- results:gpu:begin -->", "<!-- results:gpu:end -->")
+    readme.write_text(readme.read_text() + f"{b}\n{e}\n")
+    before = readme.read_text().split(b)[0]
+    (tmp_path / "gpu").mkdir()
+    args = parser.parse_args(["figures", "--results", str(tmp_path / "gpu"), "--readme", str(readme), "--block", "gpu"])
+    assert args.func(args) == 0
+    text = readme.read_text()
+    assert text.split(b)[0] == before and "(no done cells in `gpu/transfer/`)" in text.split(b)[1]
+    args = parser.parse_args(["figures", "--results", str(tmp_path / "gpu"), "--readme", str(plain), "--block", "gpu"])
+    assert args.func(args) == 2
+
+
+def test_peft_table_checks_lora_alignment_and_held_out(tmp_path):
+    """peft_mlp (same table as peft): an unaligned LoRA cell adds its alignment check; held-out columns
+    come from eval.parquet. Cells k = 0 (LoRA no align), 1 (LoRA), 2 (scratch)."""
+    cells = [_cell("peft_mlp", 0, method="lora", align=False), _cell("peft_mlp", 1, method="lora"),
+             _cell("peft_mlp", 2, method="scratch", align=False, rank=0, scope="-")]
+    _write(tmp_path, "peft_mlp", cells)
+    md, missing = claims.claims_markdown(tmp_path).split("### Not measured yet")
+    # LoRA k=1: final 2.9 + 0.3 + 0.025; static tracked 0.75, MPJPE 80 - 5 + 0.5; lafan (j=1) 0.65, 76.5
+    assert "| Any2Any (LoRA) | 6.15 % | 2.425 | 3.225 | 0.035 | 0.100 | 75.0 % / 75.5 | 65.0 % / 76.5 |" in md
+    assert "| LoRA (no align) | 6.15 % | 2.125 | 2.925 | 0.035 | 0.100 | 70.0 % / 80.5 | 60.0 % / 81.5 |" in md
+    assert "alignment is necessary (aligned LoRA above unaligned, final reward 3.225 vs 2.925): agrees" in md
+    assert "aligned full FT" not in md and "Prefix is the least stable (" not in md  # no such cells
+    assert "noise: a method's final reward varies by 0.035 over seeds (mean s.d.)" in md
+    assert "results/peft_mlp/" not in missing and "results/peft/" in missing

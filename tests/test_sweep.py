@@ -42,7 +42,8 @@ EXPECTED = {
     "rank": {"cpu": (10, 10, 2, 2), "gpu": (10, 30, 2, 2)},
     "sources": {"cpu": (5, 5, 5, 0), "gpu": (5, 5, 5, 0)},
     "transfer_mlp": {"cpu": (2, 2, 2, 1), "cpu_long": (2, 4, 2, 1), "slice": (2, 4, 2, 1), "gpu": (2, 6, 2, 1)},
-    "scope_mlp": {"cpu": (10, 10, 2, 1), "cpu_long": (10, 20, 2, 1), "gpu": (10, 30, 2, 1)},
+    "peft_mlp": {"cpu": (7, 7, 7, 1), "cpu_long": (7, 14, 7, 1), "gpu": (7, 21, 7, 1)},
+    "scope_mlp": {"cpu": (10, 10, 2, 1), "cpu_long": (10, 20, 2, 1), "slice": (10, 20, 2, 1), "gpu": (10, 30, 2, 1)},
 }
 CURVE_METRICS = ("reward_total", *(f"reward_{t}" for t in sweep.TERMS), "episode_length", "kl", "lr",
                  "value_loss", "policy_loss", "entropy")
@@ -115,6 +116,12 @@ def test_expansion_keys():
          for a in (True, False)] + [(b, "scratch", True) for b in ("mlp", "transformer")])
     assert {c.record["scope"] for c in p.cells if c.record["method"] in peft.PEFT_METHODS} == {"S7"}
     assert {c.record["scope"] for c in p.cells if c.record["method"] in ("full", "scratch")} == {"-"}
+
+    pm = _plan("peft_mlp", "cpu_long")
+    assert _keys(pm, "method", "align") == sorted(
+        [(m, True) for m in ("lora", "adapter", "prefix", "full", "scratch")] + [("lora", False), ("full", False)])
+    assert {c.record["pair"] for c in pm.cells} == {"g1->h1"} and set(pm.pretrains) == {"g1/mlp"}
+    assert [len(g.members) for g in sweep.group_cells(pm.cells, pm.max_group)] == [2] * 7  # a cell's 2 seeds
 
     d = _plan("data_fraction", "gpu")
     assert _keys(d, "pair", "method", "data_fraction") == sorted(
