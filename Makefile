@@ -7,7 +7,7 @@ SCALE   ?= gpu
 export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.jax_cache
 
 .PHONY: install test smoke figures bench bench-physics export-robots \
-        sweep-sources sweep-scope sweep-transfer sweep-transfer-mlp sweep-scope-mlp sweep-peft-mlp sweep-peft sweep-data sweep-gpu sweep-rank clean
+        sweep-sources sweep-scope sweep-transfer sweep-transfer-mlp sweep-scope-mlp sweep-peft-mlp sweep-peft sweep-data sweep-data-mlp sweep-gpu sweep-rank clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -55,6 +55,8 @@ sweep-peft:
 	$(STUDY) sweep run sweeps/peft.toml --scale $(SCALE)
 sweep-data:
 	$(STUDY) sweep run sweeps/data_fraction.toml --scale $(SCALE)
+sweep-data-mlp:  # make sweep-data-mlp SCALE=cpu_long: the data-efficiency study on two CPU cores (~50 min)
+	$(STUDY) sweep run sweeps/data_fraction_mlp.toml --scale $(SCALE)
 sweep-gpu:
 	$(STUDY) sweep run sweeps/gpu_budget.toml --scale $(SCALE)
 sweep-rank:

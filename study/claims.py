@@ -222,6 +222,72 @@ def peft_section(sw: plots.Sweep) -> list[str]:
     return out
 
 
+def data_section(sw: plots.Sweep) -> list[str]:
+    """Claim Q2 (data efficiency): Any2Any above Scratch at every data fraction, on held-out
+    success and MPJPE; on LAFAN (dynamic motions) Any2Any improves as data is added."""
+    cells, curves = sw.cells, sw.curves
+    final = _per_seed(curves, "reward_total", FINAL_FRAC, last=True)
+    budget = _budgets(cells, curves)
+    ev = _eval_means(sw)
+    out = [f"### Data efficiency (sweep `{sw.name}`)", "",
+           "Paper: at 25, 50 and 100 % of the adaptation data (same iterations), Any2Any has a higher "
+           "held-out success rate and lower MPJPE than Scratch at every data scale, and on LAFAN it "
+           "improves as data is added. Here: both methods at each fraction of the target's train clips.", ""]
+    for ctx, g in plots.contexts(cells, vary=("data_fraction",)):
+        fr = {}  # data fraction -> {label: cell_id}
+        for _, r in g.iterrows():
+            fr.setdefault(float(r["data_fraction"]), {})[r["base_label"]] = r["cell_id"]
+        fr = {f: m for f, m in sorted(fr.items()) if plots.ANY2ANY in m and plots.SCRATCH in m}
+        if not fr:
+            continue
+
+        def held(cid, st, col):
+            return ev.loc[(cid, st), col] if ev is not None and (cid, st) in ev.index else float("nan")
+
+        rows = []
+        for f, m in fr.items():
+            a, s = m[plots.ANY2ANY], m[plots.SCRATCH]
+            row = [f"{100 * f:.0f} %", f"{_fmt(final[a])} vs {_fmt(final[s])}"]
+            for st in plots.HELDOUT:
+                row += [f"{100 * held(a, st, 'success_rate'):.1f} % vs {100 * held(s, st, 'success_rate'):.1f} %",
+                        f"{100 * held(a, st, 'tracked_frac'):.1f} % vs {100 * held(s, st, 'tracked_frac'):.1f} %",
+                        f"{held(a, st, 'mpjpe_mm'):.1f} vs {held(s, st, 'mpjpe_mm'):.1f}"]
+            rows.append(row)
+        head = ["data", "final reward (Any2Any vs Scratch)"]
+        for st in plots.HELDOUT:
+            head += [f"{plots.SET_NAMES[st]} success", "tracked", "MPJPE mm"]
+        first = next(iter(fr.values()))[plots.ANY2ANY]
+        out += [f"{ctx['pair']}, {ctx['backbone']}: {budget[first]} at each fraction", "", *_table(head, rows), ""]
+
+        def every(what: str, col: str, higher: bool, on) -> str:
+            """Verdict of "Any2Any better than Scratch on ``col`` at every fraction" (tie: all equal)."""
+            pairs = [(on(m[plots.ANY2ANY], col), on(m[plots.SCRATCH], col)) for m in fr.values()]
+            if any(math.isnan(x) or math.isnan(y) for x, y in pairs):
+                return f"Any2Any {what} than Scratch at every fraction: n/a (not evaluated)"
+            wins = sum((x > y) if higher else (x < y) for x, y in pairs)
+            tie = all(math.isclose(x, y, abs_tol=1e-12) for x, y in pairs)
+            return (f"Any2Any {what} than Scratch at every fraction: {_verdict(wins == len(pairs), tie)} "
+                    f"({wins} of {len(pairs)})")
+
+        checks = [every("has a higher final reward", "reward", True, lambda c, _: final[c])]
+        for st in plots.HELDOUT:
+            name = plots.SET_NAMES[st]
+            checks += [every(f"has a higher {name} success rate", "success_rate", True, lambda c, k: held(c, st, k)),
+                       every(f"tracks a longer share of the {name} windows", "tracked_frac", True,
+                             lambda c, k: held(c, st, k)),
+                       every(f"has a lower {name} MPJPE", "mpjpe_mm", False, lambda c, k: held(c, st, k))]
+        lo, hi = min(fr), max(fr)
+        if lo < hi:
+            a_lo, a_hi = fr[lo][plots.ANY2ANY], fr[hi][plots.ANY2ANY]
+            for col, what in (("success_rate", "success rate"), ("tracked_frac", "tracked share")):
+                x, y = held(a_lo, "lafan", col), held(a_hi, "lafan", col)
+                if not (math.isnan(x) or math.isnan(y)):
+                    checks.append(f"on LAFAN, Any2Any's {what} rises with data ({100 * lo:.0f} % -> {100 * hi:.0f} %: "
+                                  f"{100 * x:.1f} % -> {100 * y:.1f} %): {_verdict(y > x, math.isclose(x, y, abs_tol=1e-12))}")
+        out += [f"- {c}" for c in checks] + [""]
+    return out
+
+
 def _sites(scope: str) -> str:
     """"actor: backbone, prop_in, out; critic: backbone" for an injection scope S1..S9."""
     from study.peft import SCOPES  # lazily: the figures need no jax until a scope table is drawn
@@ -295,17 +361,19 @@ def scope_section(sw: plots.Sweep) -> list[str]:
 
 
 SECTIONS = {"sources": sources_section, "transfer": transfer_section, "transfer_mlp": transfer_section,
-            "peft": peft_section, "peft_mlp": peft_section, "scope": scope_section, "scope_mlp": scope_section}
+            "peft": peft_section, "peft_mlp": peft_section, "scope": scope_section, "scope_mlp": scope_section,
+            "data_fraction": data_section, "data_fraction_mlp": data_section}
 NOT_MEASURED = {
     "sources": "source policies (G1 Sonic/MLP/Transformer, Oli MLP/Transformer)",
     "transfer": "Any2Any vs Scratch: faster convergence, higher reward, held-out success and MPJPE",
-    "transfer_mlp": "the same on G1 -> H1 with the MLP backbone",
+    "transfer_mlp": "Any2Any vs Scratch on G1 -> H1 with the MLP backbone",
     "peft": "LoRA vs aligned full FT at ~5 % of the parameters; Prefix least stable; alignment necessary",
-    "peft_mlp": "the same on G1 -> H1 with the MLP backbone",
+    "peft_mlp": "PEFT mechanisms and alignment on G1 -> H1 with the MLP backbone",
     "scope": "injection scope S1-S9 (best scope on the dynamics-sensitive modules)",
     "scope_mlp": "injection scope S1-S9 on G1 -> H1 with the MLP backbone",
     "rank": "LoRA rank",
     "data_fraction": "data efficiency (25-100 % of the clips)",
+    "data_fraction_mlp": "data efficiency on G1 -> H1 with the MLP backbone",
     "gpu_budget": "compute budget on 1/2/4 GPUs",
 }
 

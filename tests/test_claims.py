@@ -35,6 +35,12 @@ def test_claims_values_by_hand(tmp_path):
     assert "S7 has the highest final reward of the 3 scopes: agrees (S7 ranks 1; best is S7 at 3.525)" in md
     assert "S7 above Scratch (final reward 3.525 vs 4.725): disagrees" in md
     assert "S7 above S9" not in md  # no S9 cell: the check is not made
+    # data_fraction: LoRA at 25/50/100 % is k=0, 1, 2, Scratch k=3, 4, 5; success 0.525 + 0.05 k - 0.1 j
+    # (static j=0, lafan j=1), tracked 0.7 + 0.05 k - 0.1 j, MPJPE 80.5 - 5 k + j
+    assert ("| 25 % | 2.925 vs 3.825 | 52.5 % vs 67.5 % | 70.0 % vs 85.0 % | 80.5 vs 65.5 | 42.5 % vs 57.5 % "
+            "| 60.0 % vs 75.0 % | 81.5 vs 66.5 |") in md
+    assert "Any2Any has a lower LAFAN MPJPE than Scratch at every fraction: disagrees (0 of 3)" in md
+    assert "on LAFAN, Any2Any's success rate rises with data (25 % -> 100 %: 42.5 % -> 52.5 %): agrees" in md
     assert "source policies (G1 Sonic/MLP/Transformer, Oli MLP/Transformer): not measured" in md
     assert "results/scope/" not in md.split("### Not measured yet")[-1]  # scope has done cells
 
@@ -48,7 +54,7 @@ def test_readme_block_is_replaced_only_between_markers(tmp_path):
     plain.write_text("no markers\n")
     assert not claims.update_readme(plain, "x\n") and plain.read_text() == "no markers\n"
     md = claims.claims_markdown(tmp_path / "empty")
-    assert md.startswith("### Not measured yet") and md.count("not measured (no done cells") == len(claims.NOT_MEASURED) == 10
+    assert md.startswith("### Not measured yet") and md.count("not measured (no done cells") == len(claims.NOT_MEASURED) == 11
     # `study figures --readme` with no results at all still fills the block (everything not measured)
     import argparse
 
@@ -88,3 +94,22 @@ def test_peft_table_checks_lora_alignment_and_held_out(tmp_path):
     assert "aligned full FT" not in md and "Prefix is the least stable (" not in md  # no such cells
     assert "noise: a method's final reward varies by 0.035 over seeds (mean s.d.)" in md
     assert "results/peft_mlp/" not in missing and "results/peft/" in missing
+
+
+def test_data_table_ties_when_no_method_succeeds(tmp_path):
+    """data_fraction_mlp (the data table): all success rates 0 -> a tie, not a win; k = 0, 1 LoRA at
+    50 / 100 %, k = 2, 3 Scratch."""
+    import pandas as pd
+
+    cells = [_cell("data_fraction_mlp", k, method=m, align=m == "lora", rank=8 if m == "lora" else 0,
+                   scope="S7" if m == "lora" else "-", data_fraction=f)
+             for k, (m, f) in enumerate((("lora", 0.5), ("lora", 1.0), ("scratch", 0.5), ("scratch", 1.0)))]
+    _write(tmp_path, "data_fraction_mlp", cells)
+    ev = pd.read_parquet(tmp_path / "data_fraction_mlp" / "eval.parquet").assign(success_rate=0.0)
+    ev.to_parquet(tmp_path / "data_fraction_mlp" / "eval.parquet")
+    md = claims.claims_markdown(tmp_path)
+    assert "Any2Any has a higher LAFAN success rate than Scratch at every fraction: tie (0 of 2)" in md
+    assert "on LAFAN, Any2Any's success rate rises with data (50 % -> 100 %: 0.0 % -> 0.0 %): tie" in md
+    # tracked (lafan) 0.6 + 0.05 k: LoRA 60 -> 65 %, below Scratch's 70 / 75 %
+    assert "| 50 % | 2.925 vs 3.525 | 0.0 % vs 0.0 % | 70.0 % vs 80.0 % | 80.5 vs 70.5 |" in md
+    assert "on LAFAN, Any2Any's tracked share rises with data (50 % -> 100 %: 60.0 % -> 65.0 %): agrees" in md

@@ -42,6 +42,7 @@ EXPECTED = {
     "rank": {"cpu": (10, 10, 2, 2), "gpu": (10, 30, 2, 2)},
     "sources": {"cpu": (5, 5, 5, 0), "gpu": (5, 5, 5, 0)},
     "transfer_mlp": {"cpu": (2, 2, 2, 1), "cpu_long": (2, 4, 2, 1), "slice": (2, 4, 2, 1), "gpu": (2, 6, 2, 1)},
+    "data_fraction_mlp": {"cpu": (6, 6, 2, 1), "cpu_long": (6, 12, 2, 1), "gpu": (6, 18, 6, 1)},
     "peft_mlp": {"cpu": (7, 7, 7, 1), "cpu_long": (7, 14, 7, 1), "gpu": (7, 21, 7, 1)},
     "scope_mlp": {"cpu": (10, 10, 2, 1), "cpu_long": (10, 20, 2, 1), "slice": (10, 20, 2, 1), "gpu": (10, 30, 2, 1)},
 }
