@@ -341,7 +341,10 @@ def _save(fig: Figure, out: Path, stem: str, tight: bool = False) -> list[Path]:
     written = []
     for ext in ("png", "pdf"):
         p = out / f"{stem}.{ext}"
-        fig.savefig(p, dpi=120 if ext == "png" else None, bbox_inches="tight" if tight else None)
+        # no creation date in the PDF: the same parquet renders the same bytes (committed figures
+        # change only when their data does)
+        fig.savefig(p, dpi=120 if ext == "png" else None, bbox_inches="tight" if tight else None,
+                    metadata={"CreationDate": None} if ext == "pdf" else None)
         written.append(p)
     return written
 

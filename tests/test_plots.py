@@ -231,3 +231,19 @@ def test_notebooks_execute(results, tmp_path):
     # With no parquet at all they still run, and say what is missing.
     plots.run_notebooks(nbs, results_dir=tmp_path / "empty", out_dir=tmp_path / "nbfig2", timeout=120)
     assert not (tmp_path / "nbfig2").exists()
+
+
+def test_saved_figures_are_byte_identical_across_runs(tmp_path):
+    """No creation date in the PDFs: rendering the same data twice writes the same bytes."""
+    import time
+
+    import matplotlib.pyplot as plt
+
+    digests = []
+    for run in range(2):
+        fig, ax = plt.subplots()
+        ax.plot([1.0, 2.0, 4.0])
+        digests.append([p.read_bytes() for p in plots._save(fig, tmp_path / str(run), "curve")])
+        plt.close(fig)
+        time.sleep(1.1)  # a date with one-second resolution would differ
+    assert digests[0] == digests[1]
