@@ -513,8 +513,15 @@ def curves(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
         rendered.artifacts.append(Artifact("curves", sw.name, stem, paths_, cap))
 
 
+DATA_METRICS = (  # rows of the data-efficiency figure: column, axis label, scale to the axis unit
+    ("success_rate", "success rate (%)", 100.0),
+    ("tracked_frac", "window tracked (%)", 100.0),  # separates methods where none succeeds yet
+    ("mpjpe_mm", "MPJPE (mm)", 1.0),
+)
+
+
 def data_fraction(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
-    """Success rate vs adaptation-data fraction per method and set, MPJPE annotated."""
+    """Held-out success rate, tracked share and MPJPE vs adaptation-data fraction, per method and set."""
     if sw.eval is None:
         rendered.skipped.append(f"data_fraction [{sw.name}]: no eval.parquet")
         return
@@ -526,37 +533,38 @@ def data_fraction(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
             continue
         order = [l for l in _label_order(cells) if l in set(sub["label"])]
         pal = _palette(cells)
-        fig = Figure(figsize=(4.2 * len(sets), 3.4))
-        axes = fig.subplots(1, len(sets), squeeze=False).ravel()
+        fig = Figure(figsize=(4.2 * len(sets), 2.6 * len(DATA_METRICS)))
+        axes = fig.subplots(len(DATA_METRICS), len(sets), squeeze=False)
         bits = []
-        for ax, s in zip(axes, sets):
+        for j, s in enumerate(sets):
             rows = sub[sub["set"] == s]
-            for l in order:
-                d = rows[rows["label"] == l]
-                if d.empty:
-                    continue
-                g = d.groupby("data_fraction")
-                x = np.array([_pct(f) for f in g.groups])
-                sr = 100 * g["success_rate"].mean().to_numpy()
-                sd = 100 * g["success_rate"].std(ddof=1).fillna(0.0).to_numpy()
-                mp = g["mpjpe_mm"].mean().to_numpy()
-                ax.errorbar(x, sr, yerr=sd, color=pal[l], marker="o", capsize=3, label=l)
-                for xi, yi, mi in zip(x, sr, mp):
-                    ax.annotate(f"{mi:.0f} mm", (xi, yi), textcoords="offset points", xytext=(6, 4),
-                                ha="left", fontsize=6, color=pal[l])
-                bits.append(f"{l} on {SET_NAMES.get(s, s)}: " + ", ".join(f"{xi:g}% {yi:.1f}%" for xi, yi in zip(x, sr)))
-            ax.set_xlabel("adaptation data (%)", fontsize=8)
-            ax.set_ylabel("success rate (%)", fontsize=8)
-            ax.set_title(SET_NAMES.get(s, s), fontsize=9)
-            ax.set_xticks(sorted({_pct(f) for f in rows["data_fraction"]}))
-            ax.tick_params(labelsize=7)
-        axes[0].legend(fontsize=7)
-        fig.suptitle(f"Data efficiency, {_title(ctx, sw.cells)} (MPJPE annotated)", fontsize=10)
+            for i, (col, ylabel, scale) in enumerate(DATA_METRICS):
+                ax = axes[i, j]
+                for l in order:
+                    d = rows[rows["label"] == l]
+                    if d.empty:
+                        continue
+                    g = d.groupby("data_fraction")[col]
+                    x = np.array([_pct(f) for f in g.groups])
+                    y = scale * g.mean().to_numpy()
+                    sd = scale * g.std(ddof=1).fillna(0.0).to_numpy()
+                    ax.errorbar(x, y, yerr=sd, color=pal[l], marker="o", capsize=3, label=l)
+                    bits.append(f"{l} {ylabel.split(' (')[0]} on {SET_NAMES.get(s, s)}: "
+                                + ", ".join(f"{xi:g}% {yi:.1f}" for xi, yi in zip(x, y)))
+                ax.set_ylabel(ylabel, fontsize=8)
+                ax.set_xticks(sorted({_pct(f) for f in rows["data_fraction"]}))
+                ax.tick_params(labelsize=7)
+                if i == 0:
+                    ax.set_title(SET_NAMES.get(s, s), fontsize=9)
+                if i == len(DATA_METRICS) - 1:
+                    ax.set_xlabel("adaptation data (%)", fontsize=8)
+        axes[0, 0].legend(fontsize=7)
+        fig.suptitle(f"Data efficiency, {_title(ctx, sw.cells)} (held-out, mean +/- std over seeds)", fontsize=10)
         fig.tight_layout()
         stem = f"data_fraction_{_slug(ctx, sw.cells)}"
         paths_ = _save(fig, out_dir / sw.name, stem)
         rendered.artifacts.append(Artifact("data_fraction", sw.name, stem, paths_,
-                                           "Success rate vs data fraction: " + "; ".join(bits) + "."))
+                                           "Held-out metrics vs data fraction: " + "; ".join(bits) + "."))
 
 
 def gpu_budget(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
