@@ -17,6 +17,7 @@ seed's last 25 % of iterations (a curve that collapses or oscillates has a large
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 from pathlib import Path
@@ -25,7 +26,6 @@ import numpy as np
 import pandas as pd
 
 from study import plots
-
 
 
 def markers(block: str | None = None) -> tuple[str, str]:
@@ -90,6 +90,22 @@ def _held(ev: pd.DataFrame | None, cid: str, fmt) -> list[str]:
     """Per held-out set: ``fmt`` of the cell's mean row (``_eval_means``), or "not evaluated"."""
     return [fmt(ev.loc[(cid, st)]) if ev is not None and (cid, st) in ev.index else "not evaluated"
             for st in plots.HELDOUT]
+
+
+def _held_value(ev: pd.DataFrame | None, cid: str, st: str, col: str) -> float:
+    """One held-out mean (``_eval_means``) of a cell on set ``st``; NaN where not evaluated."""
+    return float(ev.loc[(cid, st), col]) if ev is not None and (cid, st) in ev.index else float("nan")
+
+
+def _tracked_mpjpe(e) -> str:
+    """A held-out cell of the PEFT and scope tables: "tracked % / MPJPE"."""
+    return f"{100 * e['tracked_frac']:.1f} % / {e['mpjpe_mm']:.1f}"
+
+
+def _seed_noise(final_sd: pd.Series, cids) -> float | None:
+    """Mean over ``cids`` of the final reward's s.d. over seeds (cells with one seed left out)."""
+    sds = [final_sd[c] for c in cids if not math.isnan(final_sd[c])]
+    return float(np.mean(sds)) if sds else None
 
 
 # ----------------------------------------------------------------------------- sections
@@ -191,7 +207,7 @@ def peft_section(sw: plots.Sweep) -> list[str]:
             cid = r["cell_id"]
             rows.append([lab, f"{r['trainable_pct']:.2f} %", _fmt(early[cid]), _fmt(final[cid]), _fmt(final_sd[cid]),
                          _fmt(per_seed_sd[cid]),
-                         *_held(ev, cid, lambda e: f"{100 * e['tracked_frac']:.1f} % / {e['mpjpe_mm']:.1f}")])
+                         *_held(ev, cid, _tracked_mpjpe)])
         out += [f"{ctx['pair']}, {ctx['backbone']}: {budget[g['cell_id'].iloc[0]]}", "",
                 *_table(["method", "trainable", "early reward (first 25 %)", "final reward", "s.d. over seeds",
                          "late s.d. (last 25 %)",
@@ -215,9 +231,9 @@ def peft_section(sw: plots.Sweep) -> list[str]:
                 a, n = final[ra["cell_id"]], final[rn["cell_id"]]
                 checks.append(f"alignment is necessary (aligned {what} above unaligned, final reward "
                               f"{_fmt(a)} vs {_fmt(n)}): {_verdict(a > n)}")
-        sds = [final_sd[r["cell_id"]] for r in by.values() if not math.isnan(final_sd[r["cell_id"]])]
-        if sds:
-            checks.append(f"noise: a method's final reward varies by {_fmt(float(np.mean(sds)))} over seeds (mean s.d.)")
+        noise = _seed_noise(final_sd, [r["cell_id"] for r in by.values()])
+        if noise is not None:
+            checks.append(f"noise: a method's final reward varies by {_fmt(noise)} over seeds (mean s.d.)")
         out += [f"- {c}" for c in checks] + [""]
     return out
 
@@ -228,7 +244,7 @@ def data_section(sw: plots.Sweep) -> list[str]:
     cells, curves = sw.cells, sw.curves
     final = _per_seed(curves, "reward_total", FINAL_FRAC, last=True)
     budget = _budgets(cells, curves)
-    ev = _eval_means(sw)
+    held = functools.partial(_held_value, _eval_means(sw))  # (cell_id, set, column) -> mean
     out = [f"### Data efficiency (sweep `{sw.name}`)", "",
            "Paper: at 25, 50 and 100 % of the adaptation data (same iterations), Any2Any has a higher "
            "held-out success rate and lower MPJPE than Scratch at every data scale, and on LAFAN it "
@@ -240,10 +256,6 @@ def data_section(sw: plots.Sweep) -> list[str]:
         fr = {f: m for f, m in sorted(fr.items()) if plots.ANY2ANY in m and plots.SCRATCH in m}
         if not fr:
             continue
-
-        def held(cid, st, col):
-            return ev.loc[(cid, st), col] if ev is not None and (cid, st) in ev.index else float("nan")
-
         rows = []
         for f, m in fr.items():
             a, s = m[plots.ANY2ANY], m[plots.SCRATCH]
@@ -259,9 +271,9 @@ def data_section(sw: plots.Sweep) -> list[str]:
         first = next(iter(fr.values()))[plots.ANY2ANY]
         out += [f"{ctx['pair']}, {ctx['backbone']}: {budget[first]} at each fraction", "", *_table(head, rows), ""]
 
-        def every(what: str, col: str, higher: bool, on) -> str:
-            """Verdict of "Any2Any better than Scratch on ``col`` at every fraction" (tie: all equal)."""
-            pairs = [(on(m[plots.ANY2ANY], col), on(m[plots.SCRATCH], col)) for m in fr.values()]
+        def every(what: str, higher: bool, value) -> str:
+            """Verdict of "Any2Any better than Scratch at every fraction" on ``value(cell_id)`` (tie: all equal)."""
+            pairs = [(value(m[plots.ANY2ANY]), value(m[plots.SCRATCH])) for m in fr.values()]
             if any(math.isnan(x) or math.isnan(y) for x, y in pairs):
                 return f"Any2Any {what} than Scratch at every fraction: n/a (not evaluated)"
             wins = sum((x > y) if higher else (x < y) for x, y in pairs)
@@ -269,13 +281,13 @@ def data_section(sw: plots.Sweep) -> list[str]:
             return (f"Any2Any {what} than Scratch at every fraction: {_verdict(wins == len(pairs), tie)} "
                     f"({wins} of {len(pairs)})")
 
-        checks = [every("has a higher final reward", "reward", True, lambda c, _: final[c])]
+        checks = [every("has a higher final reward", True, final.__getitem__)]
         for st in plots.HELDOUT:
             name = plots.SET_NAMES[st]
-            checks += [every(f"has a higher {name} success rate", "success_rate", True, lambda c, k: held(c, st, k)),
-                       every(f"tracks a longer share of the {name} windows", "tracked_frac", True,
-                             lambda c, k: held(c, st, k)),
-                       every(f"has a lower {name} MPJPE", "mpjpe_mm", False, lambda c, k: held(c, st, k))]
+            for what, col, higher in ((f"has a higher {name} success rate", "success_rate", True),
+                                      (f"tracks a longer share of the {name} windows", "tracked_frac", True),
+                                      (f"has a lower {name} MPJPE", "mpjpe_mm", False)):
+                checks.append(every(what, higher, lambda c, st=st, col=col: held(c, st, col)))
         lo, hi = min(fr), max(fr)
         if lo < hi:
             a_lo, a_hi = fr[lo][plots.ANY2ANY], fr[hi][plots.ANY2ANY]
@@ -309,7 +321,7 @@ def scope_section(sw: plots.Sweep) -> list[str]:
     ev = _eval_means(sw)
 
     def held(cid: str) -> list[str]:  # per held-out set: "tracked % / MPJPE"
-        return _held(ev, cid, lambda e: f"{100 * e['tracked_frac']:.1f} % / {e['mpjpe_mm']:.1f}")
+        return _held(ev, cid, _tracked_mpjpe)
 
     out = [f"### LoRA injection scope (sweep `{sw.name}`)", "",
            "Paper: S7 (LoRA on the actor backbone, proprioception input, action output and critic "
@@ -344,10 +356,10 @@ def scope_section(sw: plots.Sweep) -> list[str]:
                 checks.append(f"S7 has the highest {name} reward of the {len(order)} scopes: "
                               f"{_verdict(order[0] == by['S7'])} (S7 ranks {order.index(by['S7']) + 1}; "
                               f"best is {best_scope} at {_fmt(m[order[0]])})")
-            sds = [final_sd[c] for c in sc["cell_id"] if not math.isnan(final_sd[c])]
-            if sds:
+            noise = _seed_noise(final_sd, sc["cell_id"])
+            if noise is not None:
                 checks.append(f"noise: the best final reward is {_fmt(final[ranked[0]] - final[by['S7']])} above "
-                              f"S7's; a scope's final reward varies by {_fmt(float(np.mean(sds)))} over seeds "
+                              f"S7's; a scope's final reward varies by {_fmt(noise)} over seeds "
                               f"(mean s.d.)")
             if "S9" in by:
                 checks.append(f"S7 above S9, the whole policy (final reward {_fmt(final[by['S7']])} vs "
