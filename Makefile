@@ -22,9 +22,11 @@ test:
 # CPU-scale programs are tiny: compile time dominates, so compile without LLVM optimizations.
 CPU_XLA := --xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false
 
+# The smoke figures and their index go to build/smoke (ignored): results/README.md is the index of the
+# shipped results (make figures), which a smoke-only index would replace.
 smoke:
 	XLA_FLAGS="$${XLA_FLAGS:-$(CPU_XLA)}" $(STUDY) sweep run sweeps/smoke.toml --scale cpu
-	$(STUDY) figures --sweep smoke
+	$(STUDY) figures --sweep smoke --out build/smoke
 
 figures:  # results/ -> the README's Results block; results/gpu (GPU slices) -> its GPU block
 	$(STUDY) figures --readme README.md

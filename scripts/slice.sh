@@ -4,11 +4,13 @@
 #   scripts/slice.sh OUTDIR DEADLINE_S "STEP" ["STEP" ...]
 #
 # STEP is "SWEEP KEY=VAL ..." (study sweep run sweeps/SWEEP.toml --scale $SCALE --only KEY=VAL ...,
-# with --time-budget set to what is left of DEADLINE_S, training only) or "bench ARGS" (study
-# bench train ARGS). Every sweep checkpoints and resumes, so a step cut short continues the next
+# with --time-budget set to what is left of DEADLINE_S, training only), "bench ARGS" (study
+# bench train ARGS) or "bench-physics ARGS" (study bench physics ARGS); a bench writes its JSON
+# under RESULTS/bench unless ARGS give --out. Every sweep checkpoints and resumes, so a step cut short continues the next
 # time. After every step only the newest learner checkpoint of each run folder is kept, and OUTDIR gets
-# meta.tgz (parquet, logs, configs: everything but .npz) and npz.tar.part-* (the .npz files,
-# split into 15 MB parts). Unpack with scripts/unslice.sh.
+# meta.tgz (parquet, logs, configs: everything but .npz), npz.tar.part-* (the .npz files,
+# split into 15 MB parts) and SCALE (the scale the steps ran at). Unpack with scripts/unslice.sh,
+# into results/gpu by default: it checks SCALE against the cells already there.
 #
 # Environment: SCALE (default slice), RESULTS (default results), PY (default python3),
 # WHEELS (a folder of wheels to install into /tmp/site first, for a machine without mujoco: mujoco,
@@ -21,6 +23,7 @@ T0=$(date +%s); ROOT=$PWD  # the repository root (sweeps/ lives here)
 SCALE=${SCALE:-slice}; R=${RESULTS:-results}; PY=${PY:-python3}
 STAGE=${STAGE:-build/stage}; CARRY=${CARRY:-build/carry}
 mkdir -p "$OUTDIR" "$R/cache/retarget"
+echo "$SCALE" >"$OUTDIR/SCALE"  # what unslice.sh checks the cells of the folder it unpacks into against
 export ANY2ANY_RESULTS; ANY2ANY_RESULTS=$(cd "$R" && pwd)  # the retarget cache lives under the results folder
 if [ -n "${WHEELS:-}" ]; then
   $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site "$WHEELS"/*.whl \
@@ -52,9 +55,10 @@ for step in "$@"; do
   if [ $LEFT -lt 60 ]; then echo "== skip '$step' ($LEFT s left)"; continue; fi
   read -r what args <<<"$step"
   echo "== $(date +%T) '$step' with $LEFT s"
-  if [ "$what" = bench ]; then
+  if [ "$what" = bench ] || [ "$what" = bench-physics ]; then
+    kind=train; [ "$what" = bench-physics ] && kind=physics
     # shellcheck disable=SC2086
-    timeout "$LEFT" $PY -m study bench train $args 2>&1 | tee -a "$OUTDIR/log.txt"
+    timeout "$LEFT" $PY -m study bench $kind $args 2>&1 | tee -a "$OUTDIR/log.txt"
   else
     only=(); for kv in $args; do only+=(--only "$kv"); done
     $PY -m study sweep run "sweeps/$what.toml" --scale "$SCALE" --results "$R" "${only[@]}" \

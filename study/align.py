@@ -1,7 +1,8 @@
 """Kinematic alignment of a target robot to a source policy (paper Sec. 3.3.1).
 
-Level 1 (observation layout): the target's observation terms, each with a history
-axis, are rearranged into the source policy's layout, term by term and step by step.
+Level 1 (observation layout): the target's observation terms (``study.obs``, each with a
+time axis) are placed into the source policy's layout by ``obs.to_source``, term by term
+and step by step, with the joint terms mapped as below.
 
 Level 2 (joint space): a target joint vector ``x`` (N_r) goes to the source layout (T)
 through ``Phi_r = J_r D_r^-1 S_r`` and a source-layout vector comes back through
@@ -60,10 +61,17 @@ Joint positions are mapped as offsets from each robot's default pose (``q - q_de
 what policies observe); velocities, action history and actions are linear and map as
 they are. For absolute positions use ``to_source_joint_pos`` / ``to_target_joint_pos``
 (``q_src = q0_src + Phi (q - q0_tgt)``; dropped target joints come back at their default).
-Actions are in each robot's own normalized action units (the paper's ``a_r = Phi_r+ a~``).
+Actions are joint-position offsets in each robot's own action units (``action_scale`` rad per
+unit, which differ between robots: G1's ankle 0.44 rad, Oli's 0.11), so they are mapped in
+radians: ``a_r = diag(1/scale_r) Phi_r+ diag(scale_s) a~`` (``Phi_action_plus``), and the
+observed last action back with ``Phi_action = diag(1/scale_s) Phi_r diag(scale_r)``. The
+aligned source policy then commands the same joint-target offsets in radians on the target
+as on the source, where the paper's ``a_r = Phi_r+ a~`` on normalized actions would shrink
+or grow them by the ratio of the scales.
 
 ``mode="none"`` is the "no alignment" baseline: target vectors are zero-padded or
-truncated in the target's own order to length T, ``Phi = eye(T, N_r)``.
+truncated in the target's own order to length T, ``Phi = eye(T, N_r)``, and actions stay in
+the target's action units (``Phi_action = Phi``): nothing of the alignment is used.
 """
 
 from __future__ import annotations
@@ -91,42 +99,6 @@ PAIRS = (
     ("g1", "t1"),
 )
 
-# ----------------------------------------------------------------------------- observation terms
-
-PROPRIO_TERMS = ("base_ang_vel", "projected_gravity", "joint_pos", "joint_vel", "last_action")
-REFERENCE_TERMS = ("ref_joint_pos", "ref_joint_vel", "ref_anchor_ori", "ref_anchor_pos")
-PRIVILEGED_TERMS = ("base_lin_vel", "body_pos", "body_pos_err", "foot_contact")
-OBS_TERMS = PROPRIO_TERMS + REFERENCE_TERMS  # the actor's layout, in this order
-JOINT_TERMS = ("joint_pos", "joint_vel", "last_action", "ref_joint_pos", "ref_joint_vel")
-ALL_TERMS = OBS_TERMS + PRIVILEGED_TERMS
-
-
-def term_size(term: str, robot) -> int:
-    """Per-step size of an observation term for ``robot`` (joint terms: its N)."""
-    if term in JOINT_TERMS:
-        return robot.num_joints
-    fixed = {"base_ang_vel": 3, "projected_gravity": 3, "ref_anchor_ori": 6, "ref_anchor_pos": 3,
-             "base_lin_vel": 3, "foot_contact": 2}
-    if term in fixed:
-        return fixed[term]
-    if term in ("body_pos", "body_pos_err"):
-        return 3 * len(robot.tracked_bodies)
-    raise ValueError(f"unknown observation term {term!r}; valid: {', '.join(ALL_TERMS)}")
-
-
-def obs_layout(robot, terms: Sequence[str] | None = None) -> list[tuple[str, int]]:
-    """The robot's per-step observation layout: ``[(term, size), ...]`` in order.
-
-    ``terms`` defaults to ``OBS_TERMS`` (proprioception, then reference). A robot whose
-    policy was trained with another order passes it here; Level 1 then places each
-    target term where that order expects it.
-    """
-    terms = tuple(OBS_TERMS if terms is None else terms)
-    if len(set(terms)) != len(terms):
-        raise ValueError(f"observation layout repeats a term: {terms}")
-    return [(t, term_size(t, robot)) for t in terms]
-
-
 # ----------------------------------------------------------------------------- matrix builders
 
 
@@ -147,7 +119,7 @@ def _side_sign(side: str) -> int:
 
 
 def signed_inclination(axis, side: str) -> float:
-    """Signed inclination (rad) of a hip-pitch axis read from the MJCF: ``u = (0, cos a, -/+ sin a)``.
+    """Signed inclination (rad) of a hip-pitch axis in the pelvis frame at the standing pose: ``u = (0, cos a, -/+ sin a)``.
 
     The x component (none on the robots here) is ignored; mirrored axes give equal
     left and right angles.
@@ -200,7 +172,7 @@ def hip_decoupling(source_names: Sequence[str], alpha_source: Mapping[str, float
     for side in ("left", "right"):
         a_s = alpha_source[side] if isinstance(alpha_source, Mapping) else float(alpha_source)
         a_t = alpha_target[side] if isinstance(alpha_target, Mapping) else float(alpha_target)
-        if a_s == a_t:  # same hip (both orthogonal, or equally inclined): identity
+        if math.isclose(a_s, a_t, abs_tol=1e-9):  # same hip (both orthogonal, or equally inclined): identity
             continue
         p, y = f"{side}_hip_pitch", f"{side}_hip_yaw"
         if p not in idx:
@@ -432,15 +404,16 @@ class AlignmentArrays:
 
     Phi: jax.Array  # (T, N)
     Phi_plus: jax.Array  # (N, T)
+    Phi_action: jax.Array  # (T, N)
+    Phi_action_plus: jax.Array  # (N, T)
     q_default_source: jax.Array  # (T,)
     q_default_target: jax.Array  # (N,)
-    source_layout: tuple = ()
-    target_layout: tuple = ()
 
 
 jax.tree_util.register_dataclass(AlignmentArrays,
-                                 data_fields=["Phi", "Phi_plus", "q_default_source", "q_default_target"],
-                                 meta_fields=["source_layout", "target_layout"])
+                                 data_fields=["Phi", "Phi_plus", "Phi_action", "Phi_action_plus",
+                                              "q_default_source", "q_default_target"],
+                                 meta_fields=[])
 
 
 @dataclass(frozen=True, eq=False)
@@ -460,13 +433,13 @@ class Alignment:
     J: np.ndarray  # (T, T); motor increments -> serial increments
     Phi: np.ndarray  # (T, N) = J D^-1 S
     Phi_plus: np.ndarray  # (N, T) = S^T D J^-1
-    hip_inclination_deg: tuple[float, float]  # (source, target), as read from the MJCF
+    Phi_action: np.ndarray  # (T, N) = diag(1/scale_s) Phi diag(scale_t): target action units -> source's
+    Phi_action_plus: np.ndarray  # (N, T) = diag(1/scale_t) Phi+ diag(scale_s): source action units -> target's
+    hip_inclination_deg: tuple[float, float]  # (source, target), pelvis frame, standing pose
     hip_blocks: tuple  # ((side, (i_pitch, i_yaw), D block), ...) non-identity blocks of D
     chain_blocks: tuple  # ((chain name, source indices, J block), ...) non-identity blocks of J
     q_default_source: np.ndarray  # (T,)
     q_default_target: np.ndarray  # (N,)
-    source_layout: tuple  # ((term, size), ...) the source policy's per-step observation layout
-    target_layout: tuple
 
     @property
     def T(self) -> int:
@@ -490,19 +463,23 @@ class Alignment:
         return float(np.abs(self.Phi_plus @ self.Phi - np.diag(self.matched.astype(float))).max())
 
     def jax(self) -> AlignmentArrays:
-        return AlignmentArrays(Phi=jnp.asarray(self.Phi, jnp.float32), Phi_plus=jnp.asarray(self.Phi_plus, jnp.float32),
-                               q_default_source=jnp.asarray(self.q_default_source, jnp.float32),
-                               q_default_target=jnp.asarray(self.q_default_target, jnp.float32),
-                               source_layout=self.source_layout, target_layout=self.target_layout)
+        f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+        return AlignmentArrays(Phi=f(self.Phi), Phi_plus=f(self.Phi_plus), Phi_action=f(self.Phi_action),
+                               Phi_action_plus=f(self.Phi_action_plus), q_default_source=f(self.q_default_source),
+                               q_default_target=f(self.q_default_target))
 
 
-def make(source, target, mode: str = "aligned", source_terms: Sequence[str] | None = None,
-         target_terms: Sequence[str] | None = None) -> Alignment:
-    """Alignment of ``target`` to a policy of ``source`` (Robot objects or robot names).
+def _action_maps(source, target, phi, phi_plus, mode: str):
+    """(Phi_action, Phi_action_plus): the joint maps in radians, between each robot's action units."""
+    if mode == "none":
+        return phi.copy(), phi_plus.copy()
+    s_s = np.asarray(source.action_scale, float)
+    s_t = np.asarray(target.action_scale, float)
+    return (phi * s_t[None, :]) / s_s[:, None], (phi_plus * s_s[None, :]) / s_t[:, None]
 
-    ``source_terms`` / ``target_terms``: per-step observation term order of each side
-    (default ``OBS_TERMS``).
-    """
+
+def make(source, target, mode: str = "aligned") -> Alignment:
+    """Alignment of ``target`` to a policy of ``source`` (Robot objects or robot names)."""
     if mode not in MODES:
         raise ValueError(f"alignment mode {mode!r}; valid: {', '.join(MODES)}")
     if isinstance(source, str) or isinstance(target, str):
@@ -511,19 +488,18 @@ def make(source, target, mode: str = "aligned", source_terms: Sequence[str] | No
         source = robots.load(source) if isinstance(source, str) else source
         target = robots.load(target) if isinstance(target, str) else target
     t, n = source.num_joints, target.num_joints
-    layouts = dict(source_layout=tuple(obs_layout(source, source_terms)),
-                   target_layout=tuple(obs_layout(target, target_terms)))
     common = dict(source=source.name, target=target.name, mode=mode, source_joints=tuple(source.joint_names),
                   target_joints=tuple(target.joint_names),
                   hip_inclination_deg=(float(source.hip_inclination_deg), float(target.hip_inclination_deg)),
                   q_default_source=np.array(source.default_joint_pos, float),
-                  q_default_target=np.array(target.default_joint_pos, float), **layouts)
+                  q_default_target=np.array(target.default_joint_pos, float))
     if mode == "none":
         pi = np.array([j if j < t else -1 for j in range(n)], dtype=np.int64)
         s = np.eye(t, n)
+        pa, pap = _action_maps(source, target, s, s.T, mode)
         return Alignment(pi=pi, padded=tuple(source.joint_names[n:]), dropped=tuple(target.joint_names[t:]),
-                         S=s, D=np.eye(t), J=np.eye(t), Phi=s.copy(), Phi_plus=s.T.copy(), hip_blocks=(),
-                         chain_blocks=(), **common)
+                         S=s, D=np.eye(t), J=np.eye(t), Phi=s.copy(), Phi_plus=s.T.copy(), Phi_action=pa,
+                         Phi_action_plus=pap, hip_blocks=(), chain_blocks=(), **common)
 
     src_sem, tgt_sem = semantic_names(source), list(semantic_names(target))
     src_idx = {nm: i for i, nm in enumerate(src_sem)}
@@ -553,9 +529,10 @@ def make(source, target, mode: str = "aligned", source_terms: Sequence[str] | No
     hit = {int(x) for x in pi if x >= 0}
     padded = tuple(source.joint_names[i] for i in range(t) if i not in hit)
     dropped = tuple(target.joint_names[j] for j in range(n) if pi[j] < 0)
+    pa, pap = _action_maps(source, target, mats["Phi"], mats["Phi_plus"], mode)
     return Alignment(pi=pi, padded=padded, dropped=dropped, S=mats["S"], D=mats["D"], J=mats["J"], Phi=mats["Phi"],
-                     Phi_plus=mats["Phi_plus"], hip_blocks=mats["hip_blocks"], chain_blocks=tuple(chain_report),
-                     **common)
+                     Phi_plus=mats["Phi_plus"], Phi_action=pa, Phi_action_plus=pap, hip_blocks=mats["hip_blocks"],
+                     chain_blocks=tuple(chain_report), **common)
 
 
 # ----------------------------------------------------------------------------- jit-able maps
@@ -566,25 +543,33 @@ def _check_last(x, size, what):
         raise ValueError(f"{what}: last axis is {x.shape[-1]}, expected {size}")
 
 
-def to_source_joints(al, x):
-    """Target joint vectors (..., N) -> source layout (..., T): ``Phi x`` (offsets, velocities, actions)."""
+def _map(matrix, x, what: str):
+    """``x (..., n) @ matrix.T`` for one of an alignment's maps (m, n), checked and in float32 or wider."""
     x = jnp.asarray(x)
-    phi = jnp.asarray(al.Phi, jnp.result_type(x, jnp.float32))
-    _check_last(x, phi.shape[1], "to_source_joints")
-    return x @ phi.T
+    m = jnp.asarray(matrix, jnp.result_type(x, jnp.float32))
+    _check_last(x, m.shape[1], what)
+    return x @ m.T
+
+
+def to_source_joints(al, x):
+    """Target joint vectors (..., N) -> source layout (..., T): ``Phi x`` (offsets, velocities)."""
+    return _map(al.Phi, x, "to_source_joints")
 
 
 def to_target_joints(al, y):
     """Source-layout joint vectors (..., T) -> target (..., N): ``Phi+ y``."""
-    y = jnp.asarray(y)
-    phi_plus = jnp.asarray(al.Phi_plus, jnp.result_type(y, jnp.float32))
-    _check_last(y, phi_plus.shape[1], "to_target_joints")
-    return y @ phi_plus.T
+    return _map(al.Phi_plus, y, "to_target_joints")
 
 
 def action_to_target(al, a_src):
-    """Source-convention policy action (..., T) -> target action (..., N): ``a_r = Phi+ a~``."""
-    return to_target_joints(al, a_src)
+    """Source policy action (..., T, source action units) -> target action (..., N, target units):
+    ``a_r = diag(1/scale_r) Phi+ diag(scale_s) a~`` (the same offsets in radians)."""
+    return _map(al.Phi_action_plus, a_src, "action_to_target")
+
+
+def action_to_source(al, a_tgt):
+    """Target action (..., N) -> the source policy's action units (..., T): ``diag(1/scale_s) Phi diag(scale_r)``."""
+    return _map(al.Phi_action, a_tgt, "action_to_source")
 
 
 def to_source_joint_pos(al, q):
@@ -599,67 +584,6 @@ def to_target_joint_pos(al, q_src):
     return jnp.asarray(al.q_default_target) + to_target_joints(al, jnp.asarray(q_src) - q0s)
 
 
-def _as_steps(v, size, term):
-    v = jnp.asarray(v)
-    if v.ndim == 1:
-        v = v[None]
-    if v.shape[-1] != size:
-        raise ValueError(f"observation term {term!r}: per-step size {v.shape[-1]}, expected {size}")
-    return v
-
-
-def to_source_terms(al, obs: Mapping[str, jax.Array]) -> dict:
-    """Target observation terms ``{term: (..., H, size_t)}`` -> source terms ``{term: (..., H, size_s)}``.
-
-    The result is ordered as the source layout; joint terms go through ``Phi`` at every
-    history step, the others are copied. Terms the source layout does not use are left out.
-    """
-    n_target = al.Phi.shape[1]
-    unknown = [k for k in obs if k not in ALL_TERMS]
-    if unknown:
-        raise ValueError(f"unknown observation term(s) {unknown}; valid: {', '.join(ALL_TERMS)}")
-    missing = [k for k, _ in al.source_layout if k not in obs]
-    if missing:
-        raise ValueError(f"observation lacks term(s) {missing} of the source layout "
-                         f"{[k for k, _ in al.source_layout]}")
-    out = {}
-    for term, size in al.source_layout:
-        v = _as_steps(obs[term], n_target if term in JOINT_TERMS else size, term)
-        out[term] = to_source_joints(al, v) if term in JOINT_TERMS else v
-    return out
-
-
-def flatten_obs(layout, terms: Mapping[str, jax.Array]):
-    """``{term: (..., H, size)}`` -> flat (..., sum H*size), term by term in ``layout`` order.
-
-    Each term's history is flattened step-major inside its slot (IsaacLab's layout).
-    """
-    parts = []
-    for term, size in layout:
-        v = _as_steps(terms[term], size, term)
-        parts.append(v.reshape(*v.shape[:-2], v.shape[-2] * size))
-    return jnp.concatenate(parts, -1)
-
-
-def split_obs(layout, flat, history: int | Mapping[str, int]):
-    """Inverse of ``flatten_obs``: flat (..., D) -> ``{term: (..., H, size)}``."""
-    flat = jnp.asarray(flat)
-    hist = (lambda t: history[t]) if isinstance(history, Mapping) else (lambda t: int(history))
-    total = sum(hist(t) * s for t, s in layout)
-    _check_last(flat, total, "split_obs")
-    out, o = {}, 0
-    for term, size in layout:
-        h = hist(term)
-        out[term] = flat[..., o:o + h * size].reshape(*flat.shape[:-1], h, size)
-        o += h * size
-    return out
-
-
-def to_source_obs(al, obs: Mapping[str, jax.Array]):
-    """Target observation terms (each (..., H, size)) -> the source policy's flat observation."""
-    return flatten_obs(al.source_layout, to_source_terms(al, obs))
-
-
 # ----------------------------------------------------------------------------- report and CLI
 
 
@@ -670,7 +594,7 @@ def _fmt_block(b: np.ndarray) -> str:
 def describe(al: Alignment) -> str:
     """Human-readable report: correspondence, padded/dropped joints, D and J blocks, round trip."""
     lines = [f"alignment {al.pair} (mode {al.mode}): T = {al.T} source joints, N = {al.N} target joints",
-             f"hip inclination (deg, from the MJCF): source {al.hip_inclination_deg[0]:.2f}, "
+             f"hip inclination (deg, pelvis frame, standing pose): source {al.hip_inclination_deg[0]:.2f}, "
              f"target {al.hip_inclination_deg[1]:.2f}", ""]
     w = max(len(n) for n in al.target_joints)
     lines.append(f"{'#':>3}  {'target joint':<{w}}  ->  source joint (index)")

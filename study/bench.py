@@ -43,8 +43,9 @@ def _peak_gib() -> float | None:
     return None if v is None else v / 2 ** 30
 
 
-def physics_throughput(robot, batch: int, steps: int = 100) -> dict:
-    """Physics steps per second of a jitted scan of vmapped mjx.step (standing pose, PD hold)."""
+def _physics_scan(robot, batch: int, steps: int):
+    """A compiled scan of ``steps`` vmapped mjx.step over ``batch`` copies of the standing pose (PD
+    hold), and its input: (compiled, data, compile_s)."""
     model = mjx.put_model(robot.mj_model)
     d0 = mjx.make_data(model).replace(qpos=jnp.asarray(robot.default_qpos, jnp.float32),
                                       ctrl=jnp.asarray(robot.default_joint_pos, jnp.float32))
@@ -63,37 +64,82 @@ def physics_throughput(robot, batch: int, steps: int = 100) -> dict:
     t0 = time.time()
     compiled = run.lower(data).compile()
     compile_s = time.time() - t0
+    data = compiled(data)
+    data.qpos.block_until_ready()
+    return compiled, data, compile_s
+
+
+def _time_scan(compiled, data):
+    t0 = time.time()
     out = compiled(data)
     out.qpos.block_until_ready()
-    t0 = time.time()
-    out = compiled(out)
-    out.qpos.block_until_ready()
-    dt = time.time() - t0
+    return time.time() - t0, out
+
+
+def _row(robot, batch, steps, dt, compile_s, out) -> dict:
     sps = batch * steps / dt
     return {"robot": robot.name, "batch": batch, "physics_steps_per_s": sps,
             "control_steps_per_s": sps / robot.physics.substeps, "compile_s": compile_s,
             "finite": bool(np.isfinite(np.asarray(out.qpos)).all())}
 
 
-def bench_physics(robot_names, batches, steps=100, out=None) -> dict:
+def physics_throughput(robot, batch: int, steps: int = 100, reps: int = 3) -> dict:
+    """Physics steps per second of a jitted scan of vmapped mjx.step (standing pose, PD hold): the
+    fastest of ``reps`` timed scans (other load only ever slows one down)."""
+    compiled, data, compile_s = _physics_scan(robot, batch, steps)
+    times = []
+    for _ in range(reps):
+        dt, data = _time_scan(compiled, data)
+        times.append(dt)
+    return _row(robot, batch, steps, min(times), compile_s, data)
+
+
+CONTACTS = ("default", "feet", "both")  # bench physics --contacts: the built model, feet only, or both side by side
+
+
+def bench_physics(robot_names, batches, steps=100, out=None, contacts: str = "default", reps: int = 5) -> dict:
+    """Physics steps/s per robot and batch; ``contacts="both"`` also times the feet-only model
+    (``Physics(body_contacts=())``) and prints the ratio, to choose the default by it."""
     from study import robots
 
+    if contacts not in CONTACTS:
+        raise ValueError(f"contacts {contacts!r}; valid: {', '.join(CONTACTS)}")
+    variants = {"default": [("body+feet", None)], "feet": [("feet", robots.Physics(body_contacts=()))],
+                "both": [("body+feet", None), ("feet", robots.Physics(body_contacts=()))]}[contacts]
     res = {"env": _env_info(), "rows": []}
     for name in robot_names:
-        r = robots.load(name)
-        res.setdefault("physics", dataclasses.asdict(r.physics))
         for b in batches:
-            row = physics_throughput(r, b, steps)
-            print(f"{name:6s} batch {b:6d}: {row['physics_steps_per_s'] / 1e3:8.1f}k physics steps/s "
-                  f"({row['control_steps_per_s'] / 1e3:6.1f}k control steps/s), compile {row['compile_s']:.1f} s",
-                  flush=True)
-            res["rows"].append(row)
-            _write(res, out or paths.RESULTS_DIR / "bench" / "physics.json")
+            runs = []
+            for label, phys in variants:
+                r = robots.load(name, physics=phys)
+                res.setdefault("physics", dataclasses.asdict(r.physics))
+                runs.append([label, r, *_physics_scan(r, b, steps), []])
+            for _ in range(reps):  # interleaved, so a slow spell of the machine hits every variant alike
+                for run in runs:
+                    dt, run[3] = _time_scan(run[2], run[3])
+                    run[5].append(dt)
+            for label, r, _, final, compile_s, times in runs:
+                row = {**_row(r, b, steps, min(times), compile_s, final), "contacts": label,
+                       "n_pairs": int(r.mj_model.npair)}
+                print(f"{name:6s} {label:9s} ({row['n_pairs']:2d} floor pairs) batch {b:6d}: "
+                      f"{row['physics_steps_per_s'] / 1e3:8.1f}k physics steps/s "
+                      f"({row['control_steps_per_s'] / 1e3:6.1f}k control steps/s), compile {row['compile_s']:.1f} s",
+                      flush=True)
+                res["rows"].append(row)
+                _write(res, out or paths.RESULTS_DIR / "bench" / "physics.json")
+    if contacts == "both":
+        for name in robot_names:
+            for b in batches:
+                sel = {x["contacts"]: x for x in res["rows"] if x["robot"] == name and x["batch"] == b}
+                ratio = sel["body+feet"]["physics_steps_per_s"] / sel["feet"]["physics_steps_per_s"]
+                res.setdefault("ratios", []).append({"robot": name, "batch": b, "body_over_feet": ratio})
+                print(f"{name:6s} batch {b:6d}: body+feet contacts run at {ratio:.2f}x the feet-only speed", flush=True)
+        _write(res, out or paths.RESULTS_DIR / "bench" / "physics.json")
     return res
 
 
 def _time_group(group, iters: int):
-    state = group.init(group.keys, group.masks, group.clip_weight)
+    state = group.initial_state()
     t0 = time.time()
     compiled = group.step.lower(state).compile()
     compile_s = time.time() - t0
@@ -136,23 +182,19 @@ def bench_train(robot_name="g1", backbone="mlp", batches=(4096, 16384), iters=5,
         E = batches[0]
         base = train.Cell(source=robot_name, target=robot_name, backbone=backbone, num_envs=E,
                           ppo=ppo.PPOConfig(num_steps=num_steps))
-        prog = train.make_train(base, motions=motions)
-        from study import peft
-
-        st = jax.jit(prog.init)(jax.random.key(0), peft.masks(base.peft_spec), jnp.ones(prog.n_clips))
-        ck = paths.RESULTS_DIR / "bench" / f"_source_{robot_name}_{backbone}.npz"
-        checkpoint.save(ck, jax.device_get(train.policy_tree(prog, st)), train.policy_config(base), 0)
+        src = train.make_group([base], motions=motions)
+        st = src.initial_state()
+        policy = jax.device_get(train.policy_tree(src.program, train._index(st, 0)))
         scopes = ["S1", "S7", "S9", "S2", "S3", "S4", "S5", "S6", "S8"][:k_cells]
-        cells = [dataclasses.replace(base, method="lora", scope=s, source_ckpt=str(ck)) for s in scopes]
-        t_vmap, c_vmap, _ = _time_group(train.make_group(cells, motions=motions), iters)
-        t_one, c_one, _ = _time_group(train.make_group(cells[:1], motions=motions), iters)
+        cells = [dataclasses.replace(base, method="lora", scope=s, source_ckpt="(in memory)") for s in scopes]
+        t_vmap, c_vmap, _ = _time_group(train.make_group(cells, motions=motions, source_policy=policy), iters)
+        t_one, c_one, _ = _time_group(train.make_group(cells[:1], motions=motions, source_policy=policy), iters)
         row = {"k_cells": k_cells, "batch": E, "vmapped_iteration_s": t_vmap, "single_iteration_s": t_one,
                "speedup_vs_sequential": k_cells * t_one / t_vmap, "compile_vmapped_s": c_vmap,
                "compile_single_s": c_one, "peak_gib": _peak_gib()}
         print(f"{k_cells} LoRA cells vmapped: {t_vmap:.3f} s/iter vs {t_one:.3f} s single -> "
               f"{row['speedup_vs_sequential']:.2f}x over sequential", flush=True)
         res["vmap"] = row
-        ck.unlink(missing_ok=True)
     _write(res, target)
     return res
 
@@ -172,7 +214,7 @@ def _cli(args) -> int:
         from study import robots
 
         names = args.robots.split(",") if args.robots else list(robots.real_names())
-        bench_physics(names, batches, args.steps, args.out)
+        bench_physics(names, batches, args.steps, args.out, args.contacts)
     else:
         bench_train(args.robot, args.backbone, batches, args.iters, args.k_cells, args.out, args.num_steps)
     return 0
@@ -186,6 +228,8 @@ def register_cli(sub) -> None:
     p.add_argument("--backbone", default="mlp")
     p.add_argument("--batches", default="4096,16384,32768")
     p.add_argument("--steps", type=int, default=100, help="physics steps per timed scan")
+    p.add_argument("--contacts", choices=CONTACTS, default="default",
+                   help="physics: the built model (feet and body floor contacts), feet only, or both with their ratio")
     p.add_argument("--iters", type=int, default=5, help="timed training iterations")
     p.add_argument("--num-steps", type=int, default=24, help="rollout length per iteration")
     p.add_argument("--k-cells", type=int, default=3, help="cells vmapped together for the speedup figure")

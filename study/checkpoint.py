@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["CheckpointError", "save", "load", "latest", "prune", "ckpt_path", "iteration_of"]
+__all__ = ["CheckpointError", "save", "load", "header", "latest", "prune", "ckpt_path", "iteration_of"]
 
 FORMAT = "study-checkpoint"
 VERSION = 1
@@ -187,6 +187,34 @@ def _read_leaf(z, name: str, info: dict, path: Path):
     return a
 
 
+def _read_meta(z, path) -> dict:
+    """The ``__meta__`` header of an open checkpoint archive, checked."""
+    if META_KEY not in z.files:
+        raise CheckpointError(f"checkpoint {path} has no {META_KEY} entry (not a study checkpoint)")
+    meta = json.loads(z[META_KEY].tobytes().decode("utf-8"))
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise CheckpointError(f"checkpoint {path}: {META_KEY} is not a {FORMAT} header")
+    return meta
+
+
+_UNREADABLE = (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError, UnicodeDecodeError)
+
+
+def header(path) -> tuple[dict, int, dict]:
+    """(config, iteration, extra) of a checkpoint, without reading its arrays."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = _read_meta(z, path)
+    except CheckpointError:
+        raise
+    except _UNREADABLE as e:
+        raise CheckpointError(f"checkpoint {path} is corrupt or unreadable: {type(e).__name__}: {e}") from e
+    return meta.get("config", {}), int(meta.get("iteration", 0)), meta.get("extra", {})
+
+
 def load(path, like=None):
     """Read a checkpoint -> (tree, config, iteration, extra).
 
@@ -199,18 +227,14 @@ def load(path, like=None):
         raise CheckpointError(f"checkpoint {path} does not exist")
     try:
         with np.load(path, allow_pickle=False) as z:
-            if META_KEY not in z.files:
-                raise CheckpointError(f"checkpoint {path} has no {META_KEY} entry (not a study checkpoint)")
-            meta = json.loads(z[META_KEY].tobytes().decode("utf-8"))
-            if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-                raise CheckpointError(f"checkpoint {path}: {META_KEY} is not a {FORMAT} header")
+            meta = _read_meta(z, path)
             for field in ("iteration", "config", "extra", "structure", "leaves"):
                 if field not in meta:
                     raise CheckpointError(f"checkpoint {path}: field {field!r} is missing from {META_KEY}")
             arrays = {name: _read_leaf(z, name, info, path) for name, info in meta["leaves"].items()}
     except CheckpointError:
         raise
-    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError, UnicodeDecodeError) as e:
+    except _UNREADABLE as e:
         raise CheckpointError(f"checkpoint {path} is corrupt or unreadable: {type(e).__name__}: {e}") from e
     try:
         tree = _decode(meta["structure"], arrays, path)

@@ -81,9 +81,16 @@ def _budgets(cells: pd.DataFrame, curves: pd.DataFrame) -> dict[str, str]:
 
 
 def _eval_means(sw: plots.Sweep) -> pd.DataFrame | None:
+    """Held-out means per (cell, set); sets built from synthetic clips are no benchmark and are left out."""
     if sw.eval is None:
         return None
-    return sw.eval.groupby(["cell_id", "set"])[["success_rate", "tracked_frac", "mpjpe_mm"]].mean()
+    ev = sw.eval
+    if "source" in ev.columns:
+        ev = ev[ev["source"].fillna("") != "synthetic"]
+    if not len(ev):
+        return None
+    return ev.groupby(["cell_id", "set"])[["success_rate", "window_success_rate", "window_tracked_frac",
+                                                    "mpjpe_mm"]].mean()
 
 
 def _held(ev: pd.DataFrame | None, cid: str, fmt) -> list[str]:
@@ -98,8 +105,8 @@ def _held_value(ev: pd.DataFrame | None, cid: str, st: str, col: str) -> float:
 
 
 def _tracked_mpjpe(e) -> str:
-    """A held-out cell of the PEFT and scope tables: "tracked % / MPJPE"."""
-    return f"{100 * e['tracked_frac']:.1f} % / {e['mpjpe_mm']:.1f}"
+    """A held-out cell of the PEFT and scope tables: "window tracked % / MPJPE"."""
+    return f"{100 * e['window_tracked_frac']:.1f} % / {e['mpjpe_mm']:.1f}"
 
 
 def _seed_noise(final_sd: pd.Series, cids) -> float | None:
@@ -122,11 +129,12 @@ def sources_section(sw: plots.Sweep) -> list[str]:
     rows = []
     for _, c in cells.iterrows():
         cid = c["cell_id"]
-        held = _held(ev, cid, lambda e: f"{100 * e['success_rate']:.1f} % / {e['mpjpe_mm']:.0f} mm")
+        held = _held(ev, cid, lambda e: f"{100 * e['success_rate']:.1f} % / {100 * e['window_success_rate']:.1f} % / "
+                                        f"{e['mpjpe_mm']:.0f} mm")
         rows.append([c["target"], c["backbone"], budget[cid], _fmt(first.get(cid)),
                      _fmt(final.get(cid)), _fmt(ep.get(cid), 0), f"{c['wall_s']:.0f} s", *held])
     head = ["robot", "backbone", "budget", "reward it 1", "reward final", "episode len (steps)", "wall",
-            *(f"{plots.SET_NAMES[s]} success / MPJPE" for s in plots.HELDOUT)]
+            *(f"{plots.SET_NAMES[s]} success / window success / MPJPE" for s in plots.HELDOUT)]
     return ["### Source policies (sweep `sources`)", "",
             "Trained from scratch on the robot's train clips; reward is the weighted per-step tracking "
             "reward (`reward_total`); episodes end at the paper's termination thresholds.", "",
@@ -176,14 +184,20 @@ def transfer_section(sw: plots.Sweep) -> list[str]:
             rows.append([pair, plots.SET_NAMES[st],
                          f"{100 * ea['success_rate']:.1f} % vs {100 * es['success_rate']:.1f} %",
                          _verdict(ea["success_rate"] > es["success_rate"], ea["success_rate"] == es["success_rate"]),
-                         f"{100 * ea['tracked_frac']:.1f} % vs {100 * es['tracked_frac']:.1f} %",
-                         _verdict(ea["tracked_frac"] > es["tracked_frac"], ea["tracked_frac"] == es["tracked_frac"]),
+                         f"{100 * ea['window_success_rate']:.1f} % vs {100 * es['window_success_rate']:.1f} %",
+                         _verdict(ea["window_success_rate"] > es["window_success_rate"],
+                                  ea["window_success_rate"] == es["window_success_rate"]),
+                         f"{100 * ea['window_tracked_frac']:.1f} % vs {100 * es['window_tracked_frac']:.1f} %",
+                         _verdict(ea["window_tracked_frac"] > es["window_tracked_frac"],
+                                  ea["window_tracked_frac"] == es["window_tracked_frac"]),
                          f"{ea['mpjpe_mm']:.1f} vs {es['mpjpe_mm']:.1f}", _verdict(ea["mpjpe_mm"] < es["mpjpe_mm"])])
-    return out + _table(["pair", "held-out set", "success (Any2Any vs Scratch)", "higher",
-                         "window tracked before failure", "longer", "MPJPE mm (Any2Any vs Scratch)", "lower"],
-                        rows) + [
-        "", "MPJPE covers each window up to its failure, so where both fail early it compares "
-        "different spans: the tracked share says which policy stays up longer.", ""]
+    return out + _table(["pair", "held-out set", "success: whole clips (Any2Any vs Scratch)", "higher",
+                         "window success (10 s)", "higher", "window tracked before failure", "longer",
+                         "MPJPE mm (Any2Any vs Scratch)", "lower"], rows) + [
+        "", "Success is the paper's: a whole held-out clip tracked to its end. Window success is the "
+        "share of 10 s windows, each started from the reference, tracked to their end. MPJPE covers each "
+        "clip up to its failure, so where both fail early it compares different spans: the tracked share "
+        "says which policy stays up longer.", ""]
 
 
 def peft_section(sw: plots.Sweep) -> list[str]:
@@ -211,7 +225,7 @@ def peft_section(sw: plots.Sweep) -> list[str]:
         out += [f"{ctx['pair']}, {ctx['backbone']}: {budget[g['cell_id'].iloc[0]]}", "",
                 *_table(["method", "trainable", "early reward (first 25 %)", "final reward", "s.d. over seeds",
                          "late s.d. (last 25 %)",
-                         *(f"{plots.SET_NAMES[st]} tracked / MPJPE mm" for st in plots.HELDOUT)], rows), ""]
+                         *(f"{plots.SET_NAMES[st]} window tracked / MPJPE mm" for st in plots.HELDOUT)], rows), ""]
         checks = []
         lora, full = by.get(plots.ANY2ANY), by.get("Full FT (align)")
         if lora is not None and full is not None:
@@ -262,12 +276,12 @@ def data_section(sw: plots.Sweep) -> list[str]:
             row = [f"{100 * f:.0f} %", f"{_fmt(final[a])} vs {_fmt(final[s])}"]
             for st in plots.HELDOUT:
                 row += [f"{100 * held(a, st, 'success_rate'):.1f} % vs {100 * held(s, st, 'success_rate'):.1f} %",
-                        f"{100 * held(a, st, 'tracked_frac'):.1f} % vs {100 * held(s, st, 'tracked_frac'):.1f} %",
+                        f"{100 * held(a, st, 'window_tracked_frac'):.1f} % vs {100 * held(s, st, 'window_tracked_frac'):.1f} %",
                         f"{held(a, st, 'mpjpe_mm'):.1f} vs {held(s, st, 'mpjpe_mm'):.1f}"]
             rows.append(row)
         head = ["data", "final reward (Any2Any vs Scratch)"]
         for st in plots.HELDOUT:
-            head += [f"{plots.SET_NAMES[st]} success", "tracked", "MPJPE mm"]
+            head += [f"{plots.SET_NAMES[st]} success", "window tracked", "MPJPE mm"]
         first = next(iter(fr.values()))[plots.ANY2ANY]
         out += [f"{ctx['pair']}, {ctx['backbone']}: {budget[first]} at each fraction", "", *_table(head, rows), ""]
 
@@ -285,13 +299,13 @@ def data_section(sw: plots.Sweep) -> list[str]:
         for st in plots.HELDOUT:
             name = plots.SET_NAMES[st]
             for what, col, higher in ((f"has a higher {name} success rate", "success_rate", True),
-                                      (f"tracks a longer share of the {name} windows", "tracked_frac", True),
+                                      (f"tracks a longer share of the {name} windows", "window_tracked_frac", True),
                                       (f"has a lower {name} MPJPE", "mpjpe_mm", False)):
                 checks.append(every(what, higher, lambda c, st=st, col=col: held(c, st, col)))
         lo, hi = min(fr), max(fr)
         if lo < hi:
             a_lo, a_hi = fr[lo][plots.ANY2ANY], fr[hi][plots.ANY2ANY]
-            for col, what in (("success_rate", "success rate"), ("tracked_frac", "tracked share")):
+            for col, what in (("success_rate", "success rate"), ("window_tracked_frac", "window tracked share")):
                 x, y = held(a_lo, "lafan", col), held(a_hi, "lafan", col)
                 if not (math.isnan(x) or math.isnan(y)):
                     checks.append(f"on LAFAN, Any2Any's {what} rises with data ({100 * lo:.0f} % -> {100 * hi:.0f} %: "
@@ -345,7 +359,7 @@ def scope_section(sw: plots.Sweep) -> list[str]:
                          _fmt(early[cid]), _fmt(final[cid]), _fmt(final_sd[cid]), "-", *held(cid)])
         out += [f"{ctx['pair']}, {ctx['backbone']}: {budget[sc['cell_id'].iloc[0]]}", "",
                 *_table(["scope", "LoRA sites", "trainable", "early reward (first 25 %)", "final reward",
-                         "s.d. over seeds", "rank (final)", *(f"{plots.SET_NAMES[st]} tracked / MPJPE mm" for st in plots.HELDOUT)],
+                         "s.d. over seeds", "rank (final)", *(f"{plots.SET_NAMES[st]} window tracked / MPJPE mm" for st in plots.HELDOUT)],
                         rows), ""]
         by = dict(zip(sc["scope"], sc["cell_id"]))
         checks = []

@@ -2,6 +2,11 @@
 
 A module in ``COMMAND_MODULES`` defines ``register_cli(subparsers)`` which adds its
 subparser(s) and sets ``func`` on them; ``func(args) -> int`` runs the command.
+
+Expected errors (``EXPECTED_ERRORS``: a bad robot config, a missing asset, an unreadable motion
+or checkpoint, an invalid sweep, and the ``ValueError`` a config check raises) end a command
+with one line ``error: <message>`` on stderr and exit code 2; ``study --debug COMMAND ...``
+shows their traceback instead. Other exceptions keep their traceback.
 """
 
 from __future__ import annotations
@@ -23,8 +28,35 @@ COMMAND_MODULES = (
 )
 
 
+# (module, class) of the project's expected errors; all but AssetError (a FileNotFoundError) are
+# ValueErrors, and ValueError itself is what the config dataclasses raise on a bad value.
+EXPECTED_ERRORS = (
+    ("study.robots", "ConfigError"),
+    ("study.paths", "AssetError"),
+    ("study.motion_io", "MotionFormatError"),
+    ("study.checkpoint", "CheckpointError"),
+    ("study.sweep", "SweepError"),
+)
+EXIT_ERROR = 2
+
+
+def expected_errors() -> tuple[type[BaseException], ...]:
+    """The exception classes reported as one line (those of modules imported so far: an error
+    can only come from a module that is loaded, and nothing is imported just to catch it)."""
+    out = [getattr(sys.modules[m], n) for m, n in EXPECTED_ERRORS if m in sys.modules]
+    return tuple(c for c in out if isinstance(c, type)) + (ValueError,)
+
+
+def one_line(e: BaseException) -> str:
+    """An error's message on one line (a multi-line message's lines joined with '; ')."""
+    lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+    return "; ".join(lines) or type(e).__name__
+
+
 def build_parser(modules=COMMAND_MODULES) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="study", description=__doc__.splitlines()[0])
+    parser.add_argument("--debug", action="store_true",
+                        help="show the traceback of an expected error (bad config, file, sweep) instead of one line")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in modules:
         mod = importlib.import_module(name)
@@ -39,7 +71,13 @@ def main(argv: list[str] | None = None, modules=COMMAND_MODULES) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except expected_errors() as e:  # evaluated when something is raised, after the command's imports
+        if args.debug:
+            raise
+        print(f"error: {one_line(e)}", file=sys.stderr)
+        return EXIT_ERROR
 
 
 if __name__ == "__main__":

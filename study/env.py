@@ -1,11 +1,18 @@
 """The MJX whole-body tracking environment (one instance; the trainer vmaps it).
 
 Control at 50 Hz over ``Physics.substeps`` MJX steps. The policy's action is a joint
-position offset: ctrl = default_pose + action_scale * action. Observations are a dict
-of named terms with an (H+1)-step history on the leading axis, so the alignment can
-map each joint term into the source robot's layout (Level 1 and 2 of the paper).
+position offset: ctrl = default_pose + action_scale * action. The observation is a dict
+of named terms (``study.obs``): proprioception and privileged state over the last
+``history`` control steps, and the reference at ``future_frames`` frames of the clip
+``future_dt`` apart, starting at the frame the robot should reach next (clamped at the
+clip's last frame). The alignment maps each joint term into the source robot's layout
+(Level 1 and 2 of the paper).
 
-State is an explicit pytree (``EnvState``); ``reset`` and ``step`` are pure.
+Termination (``metrics.Termination``, the paper's criterion by default) ends an episode
+as failed; the time limit and the clip's end truncate it.
+
+State is an explicit pytree (``EnvState``); ``reset``, ``step`` and the pieces a deployment
+evaluation reuses (``reset_at``, ``start_at``, ``ctrl``, ``physics``, ``advance``) are pure.
 Domain randomization (pair friction, link masses) lives in a per-environment copy of
 the few model fields it changes, vmapped by the trainer; pushes are velocity kicks.
 """
@@ -22,13 +29,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from study import metrics, quat, rewards
+from study import metrics, obs as obs_mod, quat, rewards
 from study.robots import DT_CONTROL, Robot
-
-PROP_TERMS = ("base_ang_vel", "projected_gravity", "joint_pos", "joint_vel", "last_action")
-REF_TERMS = ("ref_joint_pos", "ref_joint_vel", "ref_anchor_ori", "ref_anchor_pos")
-PRIV_TERMS = ("base_lin_vel", "body_pos", "body_pos_err", "foot_contact")
-JOINT_TERMS = ("joint_pos", "joint_vel", "last_action", "ref_joint_pos", "ref_joint_vel")
 
 
 def pytree_dataclass(cls):
@@ -40,9 +42,19 @@ def pytree_dataclass(cls):
     return cls
 
 
+def _pos_int(v, name):
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+        raise ValueError(f"env.{name} must be a positive integer, got {v!r}")
+
+
 @dataclass(frozen=True)
 class EnvConfig:
-    history: int = 4  # H: the window holds H+1 steps
+    """The tracking task. Defaults are the paper's released settings (10 steps of history,
+    10 future reference frames 0.1 s apart, the paper's termination)."""
+
+    history: int = 10  # control steps of proprioception the policy sees, the current one included
+    future_frames: int = 10  # reference frames the policy sees, the next one first
+    future_dt: float = 0.1  # s between them (a multiple of the 20 ms control period)
     episode_s: float = 10.0  # time limit (truncation)
     joint_noise: float = 0.05  # rad, reset noise on joint positions
     push_interval_s: tuple = (1.0, 3.0)
@@ -51,6 +63,24 @@ class EnvConfig:
     mass_scale_range: tuple = (0.9, 1.1)
     randomize: bool = True
     rewards: rewards.RewardConfig = field(default_factory=rewards.RewardConfig)
+    termination: metrics.Termination = field(default_factory=metrics.Termination)
+
+    def __post_init__(self):
+        _pos_int(self.history, "history")
+        _pos_int(self.future_frames, "future_frames")
+        if isinstance(self.future_dt, bool) or not isinstance(self.future_dt, (int, float)) or self.future_dt <= 0:
+            raise ValueError(f"env.future_dt must be a positive number of seconds, got {self.future_dt!r}")
+        k = self.future_dt / DT_CONTROL
+        if abs(k - round(k)) > 1e-6:
+            raise ValueError(f"env.future_dt = {self.future_dt} s is not a multiple of the control period "
+                             f"{DT_CONTROL} s")
+        if not self.episode_s > 0:
+            raise ValueError(f"env.episode_s must be > 0, got {self.episode_s!r}")
+
+    @property
+    def future_stride(self) -> int:
+        """Control steps between two future reference frames."""
+        return int(round(self.future_dt / DT_CONTROL))
 
     @classmethod
     def from_dict(cls, d: dict) -> "EnvConfig":
@@ -59,8 +89,10 @@ class EnvConfig:
         if unknown:
             raise ValueError(f"env: unknown field(s) {sorted(unknown)}; valid: {sorted(valid)}")
         d = dict(d)
-        if "rewards" in d:
+        if "rewards" in d and isinstance(d["rewards"], dict):
             d["rewards"] = rewards.RewardConfig.from_dict(d["rewards"])
+        if "termination" in d and isinstance(d["termination"], dict):
+            d["termination"] = metrics.Termination.from_dict(d["termination"])
         for k in ("push_interval_s", "friction_range", "mass_scale_range"):
             if k in d:
                 d[k] = tuple(d[k])
@@ -123,7 +155,8 @@ class EnvState:
     frame: jax.Array  # () int32, index of the reference frame the robot should match now
     t: jax.Array  # () int32, control steps since reset
     last_action: jax.Array  # (N,)
-    hist: dict  # term -> (H+1, size)
+    hist: dict  # history term -> (H, size), oldest first
+    ref: dict  # reference term -> (F, size), the next frame first
     push_timer: jax.Array  # () int32
     key: jax.Array
     friction: jax.Array  # () pair friction scale
@@ -148,14 +181,17 @@ class Env:
         return len(self.robot.tracked_bodies)
 
     def term_sizes(self) -> dict:
-        n, b = self.n, self.n_bodies
-        return {"base_ang_vel": 3, "projected_gravity": 3, "joint_pos": n, "joint_vel": n, "last_action": n,
-                "ref_joint_pos": n, "ref_joint_vel": n, "ref_anchor_ori": 6, "ref_anchor_pos": 3,
-                "base_lin_vel": 3, "body_pos": 3 * b, "body_pos_err": 3 * b, "foot_contact": 2}
+        return obs_mod.term_sizes(self.n, self.n_bodies)
 
     @property
     def steps(self) -> int:
-        return self.cfg.history + 1
+        """History length H (control steps of proprioception and privileged state)."""
+        return self.cfg.history
+
+    @property
+    def future(self) -> int:
+        """Reference frames F in each observation."""
+        return self.cfg.future_frames
 
     @property
     def max_episode_steps(self) -> int:
@@ -168,7 +204,14 @@ class Env:
                          body_mass=m.body_mass * state.mass_scale,
                          body_inertia=m.body_inertia * state.mass_scale[:, None])
 
-    def _physics(self, state: EnvState, ctrl):
+    def ctrl(self, action):
+        """Joint-position targets (rad) of a policy action (N,) in the robot's action units."""
+        r = self.robot
+        action = jnp.clip(action, -100.0, 100.0)
+        return jnp.asarray(r.default_joint_pos, jnp.float32) + jnp.asarray(r.action_scale, jnp.float32) * action
+
+    def physics(self, state: EnvState, ctrl):
+        """One control period: ``substeps`` MJX steps with ``ctrl`` held (randomized model if enabled)."""
         model = self._model_for(state) if self.cfg.randomize else self.model
         data = state.data.replace(ctrl=ctrl)
 
@@ -179,7 +222,9 @@ class Env:
         return data
 
     # ------------------------------------------------------------------ observations
-    def _bodies(self, data):
+    def bodies(self, data):
+        """World pose and velocity of the tracked bodies: body_pos (B, 3), body_quat (B, 4), body_lin_vel,
+        body_ang_vel (B, 3)."""
         ids = jnp.asarray(self.robot.tracked_body_ids)
         # cvel is (rot, lin) at the subtree com, in world orientation; convert to body-origin velocity.
         cvel = data.cvel[ids]
@@ -188,9 +233,15 @@ class Env:
         lin = cvel[:, 3:] + jnp.cross(ang, offset)
         return {"body_pos": data.xpos[ids], "body_quat": data.xquat[ids], "body_lin_vel": lin, "body_ang_vel": ang}
 
-    def _ref(self, bank: Bank, clip, frame):
+    def ref_at(self, bank: Bank, clip, frame):
+        """The reference at one frame (for rewards and the failure test)."""
         return {k: getattr(bank, k)[clip, frame] for k in
                 ("joint_pos", "joint_vel", "body_pos", "body_quat", "body_lin_vel", "body_ang_vel", "qpos")}
+
+    def future_frames(self, bank: Bank, clip, frame):
+        """(F,) frames the observation shows at ``frame``: frame + 1 + k * stride, clamped at the clip's end."""
+        k = jnp.arange(self.future, dtype=jnp.int32)
+        return jnp.minimum(frame + 1 + k * self.cfg.future_stride, bank.length[clip] - 1)
 
     def _foot_contact(self, data):
         r = self.robot.physics.sphere_radius
@@ -203,34 +254,45 @@ class Env:
         return [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{s}_foot_contact{i}")
                 for s in ("left", "right") for i in range(4)]
 
-    def _obs_now(self, data, ref, last_action):
+    def observe_now(self, data, bank: Bank, clip, frame, last_action):
+        """The current step's history terms {term: (size,)} and reference terms {term: (F, size)}."""
         r = self.robot
         q_root = data.qpos[3:7]
         a = r.anchor_index
-        bodies = self._bodies(data)
+        bodies = self.bodies(data)
         anchor_p, anchor_q = bodies["body_pos"][a], bodies["body_quat"][a]
-        ref_anchor_p, ref_anchor_q = ref["body_pos"][a], ref["body_quat"][a]
+        idx = self.future_frames(bank, clip, frame)  # (F,)
         default = jnp.asarray(r.default_joint_pos, jnp.float32)
-        rel_q = quat.mul(quat.conj(anchor_q), ref_anchor_q)
+        ref_anchor_p, ref_anchor_q = bank.body_pos[clip, idx, a], bank.body_quat[clip, idx, a]  # (F, 3), (F, 4)
+        rel_q = quat.mul(jnp.broadcast_to(quat.conj(anchor_q), ref_anchor_q.shape), ref_anchor_q)
+        nxt = idx[0]
         body_rel = quat.rotate_inv(anchor_q[None], bodies["body_pos"] - anchor_p)
-        ref_rel, _ = rewards.relative_ref_bodies(ref["body_pos"], ref["body_quat"], ref_anchor_p, ref_anchor_q,
+        ref_rel, _ = rewards.relative_ref_bodies(bank.body_pos[clip, nxt], bank.body_quat[clip, nxt],
+                                                 bank.body_pos[clip, nxt, a], bank.body_quat[clip, nxt, a],
                                                  anchor_p, anchor_q)
         err = quat.rotate_inv(anchor_q[None], ref_rel - bodies["body_pos"])
-        return {
+        hist = {
             "base_ang_vel": data.qvel[3:6],
             "projected_gravity": quat.projected_gravity(q_root),
             "joint_pos": data.qpos[jnp.asarray(r.qpos_adr)] - default,
             "joint_vel": data.qvel[jnp.asarray(r.qvel_adr)],
             "last_action": last_action,
-            "ref_joint_pos": ref["joint_pos"] - default,
-            "ref_joint_vel": ref["joint_vel"],
-            "ref_anchor_ori": quat.tan_norm(rel_q),
-            "ref_anchor_pos": quat.rotate_inv(anchor_q, ref_anchor_p - anchor_p),
             "base_lin_vel": quat.rotate_inv(q_root, data.qvel[0:3]),
             "body_pos": body_rel.reshape(-1),
             "body_pos_err": err.reshape(-1),
             "foot_contact": self._foot_contact(data),
         }
+        ref = {
+            "ref_joint_pos": bank.joint_pos[clip, idx] - default,
+            "ref_joint_vel": bank.joint_vel[clip, idx],
+            "ref_anchor_ori": quat.tan_norm(rel_q),
+            "ref_anchor_pos": quat.rotate_inv(jnp.broadcast_to(anchor_q, ref_anchor_q.shape), ref_anchor_p - anchor_p),
+        }
+        return hist, ref
+
+    def observe(self, state: EnvState) -> dict:
+        """The policy's observation: {term: (H, size)} history terms and {term: (F, size)} reference terms."""
+        return {**state.hist, **state.ref}
 
     def _next_frame(self, bank, clip, frame):
         return jnp.minimum(frame + 1, bank.length[clip] - 1)
@@ -244,13 +306,13 @@ class Env:
         return self.reset_at(bank, clip, frame, k_rest)
 
     def reset_at(self, bank: Bank, clip, frame, key) -> EnvState:
-        """A fresh episode at a given clip and frame (evaluation starts every window at its first frame).
+        """A fresh episode at a given clip and frame (evaluation starts every clip at its first frame).
 
         The state ``reset`` builds when it draws this clip and phase: the same joint noise
         (``cfg.joint_noise``; 0 starts exactly at the reference frame), push timer and
         friction / mass draws from ``key``.
         """
-        k_noise, k_push, k_fric, k_mass, k_next = jax.random.split(key, 5)
+        k_noise, k_rest = jax.random.split(key)
         r = self.robot
         clip = jnp.asarray(clip, jnp.int32)
         frame = jnp.clip(jnp.asarray(frame, jnp.int32), 0, bank.length[clip] - 1)
@@ -263,16 +325,23 @@ class Env:
         # Kinematics and com velocities are all the observation needs; the next mjx.step
         # runs the full forward pass (collision, constraints) itself.
         data = mjx.com_vel(self.model, mjx.com_pos(self.model, mjx.kinematics(self.model, data)))
+        return self.start_at(bank, clip, frame, data, k_rest)
+
+    def start_at(self, bank: Bank, clip, frame, data, key) -> EnvState:
+        """An episode that starts from ``data`` (kinematics done) at ``frame`` of ``clip``: zero last
+        action, the history filled with the first observation, push timer and randomization from ``key``."""
+        k_push, k_fric, k_mass, k_next = jax.random.split(key, 4)
+        clip = jnp.asarray(clip, jnp.int32)
+        frame = jnp.asarray(frame, jnp.int32)
         last_action = jnp.zeros((self.n,), jnp.float32)
-        ref = self._ref(bank, clip, self._next_frame(bank, clip, frame))
-        now = self._obs_now(data, ref, last_action)
+        now, ref = self.observe_now(data, bank, clip, frame, last_action)
         hist = {k: jnp.broadcast_to(v, (self.steps,) + v.shape) for k, v in now.items()}
         nb = self.robot.mj_model.nbody
         lo_m, hi_m = self.cfg.mass_scale_range
         lo_f, hi_f = self.cfg.friction_range
         return EnvState(
             data=data, clip=clip, frame=frame, t=jnp.zeros((), jnp.int32), last_action=last_action, hist=hist,
-            push_timer=self._push_time(k_push), key=k_next,
+            ref=ref, push_timer=self._push_time(k_push), key=k_next,
             friction=jax.random.uniform(k_fric, (), minval=lo_f, maxval=hi_f),
             mass_scale=jax.random.uniform(k_mass, (nb,), minval=lo_m, maxval=hi_m).at[0].set(1.0),
         )
@@ -281,59 +350,62 @@ class Env:
         lo, hi = self.cfg.push_interval_s
         return jax.random.randint(key, (), int(lo / DT_CONTROL), int(hi / DT_CONTROL) + 1)
 
-    def observe(self, state: EnvState) -> dict:
-        return state.hist
+    def advance(self, bank: Bank, state: EnvState, data, action):
+        """Everything of a step after the physics but rewards, pushes and the reset: the frame
+        advances, the failure test runs on the reference of the new frame, and the observation
+        history moves on. Returns (state, info) with info's ref, bodies, failed, nonfinite, clip_end."""
+        frame = self._next_frame(bank, state.clip, state.frame)
+        ref = self.ref_at(bank, state.clip, frame)
+        bodies = self.bodies(data)
+        failed = self.failure(ref, bodies)
+        nonfinite = ~jnp.all(jnp.isfinite(data.qpos)) | ~jnp.all(jnp.isfinite(data.qvel))
+        now, ref_obs = self.observe_now(data, bank, state.clip, frame, action)
+        hist = {k: jnp.concatenate([state.hist[k][1:], now[k][None]], 0) for k in now}
+        new = state.replace(data=data, frame=frame, t=state.t + 1, last_action=action, hist=hist, ref=ref_obs)
+        info = {"ref": ref, "bodies": bodies, "failed": failed, "nonfinite": nonfinite,
+                "clip_end": frame >= bank.length[state.clip] - 1}
+        return new, info
 
     def step(self, bank: Bank, state: EnvState, action, clip_probs):
-        """One 50 Hz step. action (N,) in the robot's own joint order.
+        """One 50 Hz step. action (N,) in the robot's own joint order and action units.
 
         Returns (state, reward, done, truncated, info); an ended episode is reset in
-        place (its final observation is in info['final_hist'] for bootstrapping).
+        place (its final observation is in info['final_obs'] for bootstrapping).
         """
         r = self.robot
         key, k_push, k_reset = jax.random.split(state.key, 3)
         action = jnp.clip(action, -100.0, 100.0)
-        ctrl = jnp.asarray(r.default_joint_pos, jnp.float32) + jnp.asarray(r.action_scale, jnp.float32) * action
         # Push: a random horizontal velocity kick when the timer runs out.
         push = state.push_timer <= 0
         kick = jax.random.uniform(k_push, (2,), minval=-self.cfg.push_vel, maxval=self.cfg.push_vel)
         qvel = state.data.qvel.at[0:2].add(jnp.where(push & self.cfg.randomize, kick, 0.0))
-        data = self._physics(state.replace(data=state.data.replace(qvel=qvel)), ctrl)
-        frame = self._next_frame(bank, state.clip, state.frame)
-        ref = self._ref(bank, state.clip, frame)
-        bodies = self._bodies(data)
-        a = r.anchor_index
+        data = self.physics(state.replace(data=state.data.replace(qvel=qvel)), self.ctrl(action))
+        stepped, info = self.advance(bank, state, data, action)
         joint_abs = data.qpos[jnp.asarray(r.qpos_adr)]
-        terms = rewards.compute(self.cfg.rewards, ref=ref, robot_bodies=bodies, anchor_index=a,
-                                joint_pos=joint_abs, ref_joint_pos=ref["joint_pos"], action=action,
+        terms = rewards.compute(self.cfg.rewards, ref=info["ref"], robot_bodies=info["bodies"],
+                                anchor_index=r.anchor_index, joint_pos=joint_abs,
+                                ref_joint_pos=info["ref"]["joint_pos"], action=action,
                                 last_action=state.last_action, joint_pos_abs=joint_abs,
                                 limits=jnp.asarray(r.joint_limits, jnp.float32))
         reward = rewards.total(self.cfg.rewards, terms)
-        failed = self.failure(ref, bodies)
-        nonfinite = ~jnp.all(jnp.isfinite(data.qpos)) | ~jnp.all(jnp.isfinite(data.qvel))
-        t = state.t + 1
-        clip_end = frame >= bank.length[state.clip] - 1
-        timeout = (t >= self.max_episode_steps) | clip_end
-        terminated = failed | nonfinite
+        timeout = (stepped.t >= self.max_episode_steps) | info["clip_end"]
+        terminated = info["failed"] | info["nonfinite"]
         done = terminated | timeout
         truncated = timeout & ~terminated
-        reward = jnp.where(nonfinite, 0.0, reward)
-        next_ref = self._ref(bank, state.clip, self._next_frame(bank, state.clip, frame))
-        now = self._obs_now(data, next_ref, action)
-        hist = {k: jnp.concatenate([state.hist[k][1:], now[k][None]], 0) for k in now}
-        stepped = state.replace(data=data, frame=frame, t=t, last_action=action, hist=hist, key=key,
-                                push_timer=jnp.where(push, self._push_time(k_push), state.push_timer - 1))
+        reward = jnp.where(info["nonfinite"], 0.0, reward)
+        stepped = stepped.replace(key=key, push_timer=jnp.where(push, self._push_time(k_push), state.push_timer - 1))
         fresh = self.reset(bank, k_reset, clip_probs)
         new_state = jax.tree.map(lambda f, s: jnp.where(done, f, s), fresh, stepped)
-        info = {"terms": terms, "final_hist": hist, "clip": state.clip, "failed": terminated,
-                "episode_length": t}
-        return new_state, reward, done, truncated, info
+        out = {"terms": terms, "final_obs": self.observe(stepped), "clip": state.clip, "failed": terminated,
+               "episode_length": stepped.t}
+        return new_state, reward, done, truncated, out
 
     def failure(self, ref, bodies):
-        """The paper's termination criteria, defined once in study.metrics (strict '>')."""
+        """The termination criterion (``cfg.termination``, study.metrics; strict '>')."""
         root = 0  # BODY_KEYS[0] is the pelvis / floating base
         return metrics.failure(ref["body_pos"][root], bodies["body_pos"][root], ref["body_quat"][root],
-                               bodies["body_quat"][root], ref["body_pos"][:, 2], bodies["body_pos"][:, 2])
+                               bodies["body_quat"][root], ref["body_pos"][:, 2], bodies["body_pos"][:, 2],
+                               self.cfg.termination)
 
 
 def make_env(robot: Robot, cfg: EnvConfig | None = None) -> Env:

@@ -1,34 +1,43 @@
-"""Deployment evaluation of a trained policy on the held-out sets, and rollout videos.
+"""Deployment evaluation of a trained policy on the held-out sets (the paper's protocol), and videos.
 
 ``evaluate_policy`` loads a policy checkpoint (``policy_<k>.npz`` of ``train.train_group``),
-rebuilds its program with ``train.make_train`` on the target robot's held-out motions
-(``motion.corpus(robot, split="static" | "lafan")``: real clips for G1/H1, else the
-retargeted cache, else the synthetic held-out corpus), cuts them into fixed windows
-(``motion.windows``) and rolls out the deterministic policy from each window's first
-frame, one window per environment, with domain randomization, pushes and reset noise
-off. An episode ends at the window's last frame or when the paper's failure criterion
-(``Env.failure`` = ``metrics.failure``) fires; per window ``metrics.rollout_metrics``,
-per set ``metrics.aggregate``.
+takes the target robot's held-out clips (``motion.corpus(robot, split="static" | "lafan")``:
+real clips for G1/H1, else the retargeted cache; synthetic clips only for the built-in toy
+robots or on request, in sets named ``<set>_synthetic``), leaves out the clips the paper's
+rule removes (``study.heldout``: near-ground / crawling, retargeting-corrupted, duplicates;
+each listed with its reason) and rolls out the deterministic policy, with domain
+randomization, pushes and reset noise off:
+
+- every kept clip whole, from its first frame: ``success_rate`` is the share of clips
+  tracked to completion without a failure (the paper's success), and MPJPE (tracked
+  bodies, root excluded), base position / orientation errors and smoothness are measured
+  up to each clip's failure;
+- the same clips cut into fixed windows of ``window_s`` (10 s), each from its own first
+  frame: ``window_success_rate``, ``window_tracked_frac`` (share of each window tracked
+  before its failure) and ``window_mpjpe_mm``, a second, named metric that separates
+  policies that fail somewhere in a long clip.
+
+A rollout ends at its last frame or when the training's failure criterion
+(``Env.failure`` = ``metrics.failure`` with the cell's ``Termination``) fires.
 
 Two simulators step the same built model (``Robot.mj_model``) with the same substeps:
 
-- ``backend="mjx"``: batched MJX (``Env._physics``), one jitted chunk of control steps;
-  episodes start with ``Env.reset_at(bank, clip, 0, key)``;
-- ``backend="mujoco"``: plain MuJoCo ``mj_step`` on the CPU (the paper's sim-to-sim check),
-  one ``MjData`` per window, started at the same pose (``mj_forward`` for its kinematics).
+- ``backend="mujoco"`` (default): plain MuJoCo ``mj_step`` on the CPU, the paper's
+  sim-to-sim check, one ``MjData`` per rollout started at the reference pose
+  (``mj_forward`` for its kinematics, then ``Env.start_at``);
+- ``backend="mjx"``: batched MJX (``Env.physics``), one jitted chunk of control steps;
+  episodes start with ``Env.reset_at(bank, clip, 0, key)``.
 
-Both build observations with the environment's own jitted code (``Env._obs_now`` on an
-``mjx.Data`` that carries the MuJoCo fields the observation reads: qpos, qvel, xpos,
-xquat, cvel, subtree_com, geom_xpos, as they stand after the last substep, exactly as
-in MJX), so they differ only in the physics. A control step mirrors ``Env.step`` after
-the physics (frame advance, failure test, observation history) without rewards, pushes
-or the automatic reset. A diverged MuJoCo simulation (its bad-qpos/qvel/qacc warning)
-or a non-finite MJX state ends the window as failed ("nonfinite").
+Both build observations with the environment's own code (``Env.advance`` on an ``mjx.Data``
+that carries the MuJoCo fields the observation reads: qpos, qvel, xpos, xquat, cvel,
+subtree_com, geom_xpos, as they stand after the last substep, exactly as in MJX), so they
+differ only in the physics. A diverged MuJoCo simulation (its bad-qpos/qvel/qacc warning)
+or a non-finite MJX state ends the rollout as failed ("nonfinite").
 
-Recorded per control step t (frame t + 1 of the window): the root (body 0 of the tracked
+Recorded per control step t (frame t + 1 of the clip): the root (body 0 of the tracked
 bodies) position and quaternion, the world positions of the tracked bodies, and the
-joint-position target sent to the actuators (rad). The window's first frame is the
-reference itself (the robot starts there), so metrics run over frames 1..L-1.
+joint-position target sent to the actuators (rad). The first frame is the reference
+itself (the robot starts there), so metrics run over frames 1..L-1.
 
 ``render_video`` writes a GIF or MP4 of one rollout beside its reference (two tiles, one
 camera that follows the reference). CLI: ``study eval`` and ``study video``.
@@ -44,7 +53,6 @@ import os
 import shutil
 import subprocess
 import sys
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -55,14 +63,13 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from study import logs, checkpoint, metrics, motion as motion_mod, paths, peft, train
-from study.env import EnvState
+from study import checkpoint, heldout, logs, metrics, motion as motion_mod, paths, peft, train
 from study.robots import DT_CONTROL
 
 SETS = ("static", "lafan")
-BACKENDS = ("mjx", "mujoco")
-EVAL_COLUMNS = ("set", "n_clips", "success_rate", "tracked_frac", "mpjpe_mm", "base_pos_err_cm", "base_ori_err_deg",
-                "smoothness_mm_per_frame")
+BACKENDS = ("mujoco", "mjx")
+DEFAULT_BACKEND = "mujoco"  # the paper's sim-to-sim deployment check; MJX is the option
+EVAL_COLUMNS = metrics.EVAL_COLUMNS
 CHUNK = 50  # control steps per compiled MJX chunk (1 s)
 DEFAULT_MAX_ENVS = 1024  # windows rolled out at once when num_envs is not given
 _WARN_BAD = tuple(int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
@@ -72,7 +79,7 @@ _DATA_FIELDS = ("qpos", "qvel", "xpos", "xquat", "cvel", "subtree_com", "geom_xp
 log = logs.module_logger("study.evaluate", "eval")
 
 
-# ============================================================================ held-out windows
+# ============================================================================ held-out sets
 
 
 def source_kind(robot, m: motion_mod.Motion, motions_dir=None) -> str:
@@ -89,39 +96,59 @@ def source_kind(robot, m: motion_mod.Motion, motions_dir=None) -> str:
 
 @dataclass(frozen=True)
 class EvalSet:
-    """The windows of one held-out set."""
+    """One held-out set: its whole clips (success), their fixed windows (window success), and the
+    clips the selection rule left out (``study.heldout``)."""
 
-    name: str
-    windows: tuple  # Motion windows (each at least 2 frames)
+    name: str  # the set ("static", "lafan"); "<set>_synthetic" when built from synthetic clips
+    clips: tuple  # Motion clips evaluated whole (each at least 2 frames)
+    windows: tuple  # Motion windows of window_s cut from those clips
     source: str  # real | retargeted | synthetic (joined with '+' if mixed)
-    n_motions: int  # clips the windows were cut from
+    left_out: tuple = ()  # heldout.LeftOut
+
+    @property
+    def n_motions(self) -> int:
+        return len(self.clips)
+
+
+def _is_builtin(robot) -> bool:
+    from study import robots as robots_mod
+
+    return robot.name not in robots_mod.real_names()
 
 
 def make_set(robot, name: str, motions, window_s: float = 10.0, max_clips: int | None = None,
-             motions_dir=None) -> EvalSet:
-    """Cut clips into fixed windows of ``window_s`` (motion.windows); keep at most ``max_clips``
-    windows, evenly spaced over the set so that they come from as many clips as possible."""
+             motions_dir=None, rule: heldout.Rule = heldout.RULE, split: str | None = None) -> EvalSet:
+    """A held-out set from clips: the selection rule (``study.heldout``), then fixed windows of
+    ``window_s``; at most ``max_clips`` windows, evenly spaced over the set so that they come
+    from as many clips as possible."""
     motions = list(motions)
     if not motions:
         raise ValueError(f"held-out set {name!r} of {robot.name}: no motions")
-    wins = [w for m in motions for w in motion_mod.windows(m, window_s) if w.num_frames >= 2]
-    if not wins:
-        raise ValueError(f"held-out set {name!r} of {robot.name}: every clip is shorter than 2 frames")
+    kinds = sorted({source_kind(robot, m, motions_dir) for m in motions})
+    kept, left = heldout.select(robot, split or name, motions, rule, retargeted=kinds == ["retargeted"])
+    kept = [m for m in kept if m.num_frames >= 2]
+    if not kept:
+        raise ValueError(f"held-out set {name!r} of {robot.name}: no clip of at least 2 frames is left "
+                         f"({len(left)} left out: " + ", ".join(f"{x.clip} {x.reason}" for x in left) + ")")
+    wins = [w for m in kept for w in motion_mod.windows(m, window_s) if w.num_frames >= 2]
     if max_clips is not None:
         if max_clips < 1:
             raise ValueError(f"max_clips must be >= 1, got {max_clips}")
         if len(wins) > max_clips:
             idx = np.unique(np.linspace(0, len(wins) - 1, max_clips).round().astype(int))
             wins = [wins[i] for i in idx]
-    kinds = sorted({source_kind(robot, m, motions_dir) for m in motions})
-    return EvalSet(name=name, windows=tuple(wins), source="+".join(kinds), n_motions=len(motions))
+    label = f"{name}_synthetic" if kinds == ["synthetic"] else name
+    return EvalSet(name=label, clips=tuple(kept), windows=tuple(wins), source="+".join(kinds), left_out=tuple(left))
 
 
 def heldout_sets(robot, sets=SETS, window_s: float = 10.0, max_clips: int | None = None, motions_dir=None,
-                 motions: dict | None = None) -> list[EvalSet]:
-    """The evaluation sets of a robot: ``motion.corpus(robot, split=set)`` cut into windows.
+                 motions: dict | None = None, synthetic: bool = False) -> list[EvalSet]:
+    """The evaluation sets of a robot: ``motion.corpus(robot, split=set)``, filtered and cut into windows.
 
-    ``motions`` (set name -> list of Motion) replaces the corpus for the sets it names.
+    ``motions`` (set name -> list of Motion) replaces the corpus for the sets it names. A real
+    robot's set that would come from synthetic clips (no real or retargeted held-out clips) is
+    an error naming the command that builds it, unless ``synthetic`` asks for them; the built-in
+    toy robots always use synthetic sets. Synthetic sets are named ``<set>_synthetic``.
     """
     out = []
     for s in sets:
@@ -131,9 +158,16 @@ def heldout_sets(robot, sets=SETS, window_s: float = 10.0, max_clips: int | None
             if s not in motion_mod.SPLITS:
                 raise ValueError(f"unknown set {s!r}; valid: {', '.join(motion_mod.SPLITS)}")
             clips = motion_mod.corpus(robot, split=s, motions_dir=motions_dir)
-        es = make_set(robot, s, clips, window_s, max_clips, motions_dir)
-        log.info("%s/%s: %d %s clip(s) -> %d window(s) of <= %.1f s", robot.name, s, es.n_motions, es.source,
-                 len(es.windows), window_s)
+            if clips and all(m.source.startswith("synthetic:") for m in clips) and not synthetic \
+                    and not _is_builtin(robot):
+                raise ValueError(
+                    f"{robot.name}: no real or retargeted held-out '{s}' clips (looked in the motion corpus and "
+                    f"{motion_mod.cache_dir(robot.name, s)}); build them with `study motions retarget --source g1 "
+                    f"--target {robot.name} --split {s}`, or evaluate on synthetic clips with --synthetic")
+        es = make_set(robot, s, clips, window_s, max_clips, motions_dir, split=s)
+        log.info("%s/%s: %d %s clip(s) evaluated whole, %d window(s) of <= %.1f s; %d left out%s", robot.name,
+                 es.name, len(es.clips), es.source, len(es.windows), window_s, len(es.left_out),
+                 "".join(f"\n  left out {x.clip}: {x.reason} ({x.detail})" for x in es.left_out))
         out.append(es)
     return out
 
@@ -141,31 +175,19 @@ def heldout_sets(robot, sets=SETS, window_s: float = 10.0, max_clips: int | None
 # ============================================================================ the policy
 
 
-def _cell_for_eval(config: dict, tree: dict, tmp: Path) -> train.Cell:
-    """The training cell with randomization, pushes and reset noise off.
-
-    A transfer cell's ``make_train`` reads its source checkpoint (for ``init`` only, which
-    evaluation never calls); the policy file holds every weight ``act`` uses, so a stand-in
-    source checkpoint with the policy's base network is written to ``tmp`` instead: the
-    evaluation does not depend on the source file still being there.
-    """
-    cfg = {k: v for k, v in config.items() if k != "robot"}
+def _cell_for_eval(config: dict) -> train.Cell:
+    """The training cell with randomization, pushes and reset noise off (the failure criterion kept)."""
+    cfg = {k: v for k, v in config.items() if k not in ("robot", "task_version")}
     cell = train.Cell.from_dict(cfg)
     env = dataclasses.replace(cell.env, randomize=False, joint_noise=0.0)
-    kw: dict[str, Any] = {"env": env}
-    if cell.method != "scratch":
-        stand_in = tmp / "source_policy.npz"
-        checkpoint.save(stand_in, {"net": tree["net"], "log_std": tree["log_std"], "norm": tree["norm"]},
-                        {"target": cell.source, "backbone": cell.backbone}, 0)
-        kw["source_ckpt"] = str(stand_in)
-    return dataclasses.replace(cell, **kw)
+    return dataclasses.replace(cell, env=env)
 
 
 class Evaluator:
-    """A policy rebuilt on a bank of evaluation windows, with the compiled rollout functions.
+    """A policy rebuilt on a bank of evaluation clips, with the compiled rollout functions.
 
-    ``clip_ids`` index ``windows`` (the bank). Compiled functions are kept, so several
-    rollouts of one Evaluator compile once per backend and batch size.
+    ``clip_ids`` index ``windows`` (the bank: whole clips or windows). Compiled functions
+    are kept, so several rollouts of one Evaluator compile once per backend and batch size.
     """
 
     def __init__(self, policy_path, windows, robot: str | None = None):
@@ -176,6 +198,10 @@ class Evaluator:
                 raise ValueError(f"{self.path}: not a policy checkpoint (no {k!r}; write it with train.train_group)")
         if "target" not in config:
             raise ValueError(f"{self.path}: checkpoint config has no cell (target robot unknown)")
+        if config.get("task_version", 1) != train.TASK_VERSION:
+            raise ValueError(f"{self.path}: policy trained on task version {config.get('task_version', 1)}; this "
+                             f"harness runs version {train.TASK_VERSION} (observation, action units or networks "
+                             "changed), so it cannot be evaluated; train it again")
         trained_for = config.get("robot", config["target"])
         if robot is not None and robot != trained_for:
             raise ValueError(f"{self.path}: the policy was trained for robot {trained_for!r}, not {robot!r}; "
@@ -183,9 +209,10 @@ class Evaluator:
         self.robot_name = trained_for
         self.config, self.iteration, self.extra = config, iteration, extra
         self.windows = tuple(windows)
-        with tempfile.TemporaryDirectory(prefix="study-eval-") as tmp:
-            self.cell = _cell_for_eval(config, tree, Path(tmp))
-            self.program = train.make_train(self.cell, motions=list(self.windows))
+        self.cell = _cell_for_eval(config)
+        # the policy file holds every weight act uses: the source network is passed as a value
+        self.program = train.make_train(self.cell, motions=list(self.windows),
+                                        source_policy={k: tree[k] for k in ("net", "log_std", "norm")})
         pspec = self.cell.peft_spec
         net, delta = jax.tree.map(jnp.asarray, tree["net"]), jax.tree.map(jnp.asarray, tree["delta"])
         tr, fr = peft.split(pspec, net, delta)
@@ -200,29 +227,20 @@ class Evaluator:
 
     # ------------------------------------------------------------------ compiled pieces
     def _build(self):
-        env, act, r = self.env, self.program.act, self.robot
-        default = jnp.asarray(r.default_joint_pos, jnp.float32)
-        scale = jnp.asarray(r.action_scale, jnp.float32)
+        env, act = self.env, self.program.act
 
-        def policy(params, hist):
+        def policy(params, obs):
             trainable, frozen, norm, masks = params
-            a = jnp.clip(act(trainable, frozen, norm, masks, hist, None), -100.0, 100.0)  # as Env.step
-            return a, default + scale * a
+            a = jnp.clip(act(trainable, frozen, norm, masks, obs, None), -100.0, 100.0)  # as Env.step
+            return a, env.ctrl(a)
 
         def post(bank, state, data, action, target):
-            """Env.step after the physics: frame, failure, observation history (no reward, push, reset)."""
-            frame = env._next_frame(bank, state.clip, state.frame)
-            ref = env._ref(bank, state.clip, frame)
-            bodies = env._bodies(data)
-            failed = env.failure(ref, bodies)
-            nonfinite = ~jnp.all(jnp.isfinite(data.qpos)) | ~jnp.all(jnp.isfinite(data.qvel))
-            next_ref = env._ref(bank, state.clip, env._next_frame(bank, state.clip, frame))
-            now = env._obs_now(data, next_ref, action)
-            hist = {k: jnp.concatenate([state.hist[k][1:], now[k][None]], 0) for k in now}
-            new = state.replace(data=data, frame=frame, t=state.t + 1, last_action=action, hist=hist)
+            """Env.advance: frame, failure test, observation history (no reward, push or reset)."""
+            new, info = env.advance(bank, state, data, action)
+            bodies = info["bodies"]
             rec = {"root_pos": bodies["body_pos"][0], "root_quat": bodies["body_quat"][0],
-                   "body_pos": bodies["body_pos"], "target": target, "qpos": data.qpos, "failed": failed,
-                   "nonfinite": nonfinite}
+                   "body_pos": bodies["body_pos"], "target": target, "qpos": data.qpos, "failed": info["failed"],
+                   "nonfinite": info["nonfinite"]}
             return new, rec
 
         def advance(bank, state, data, action, target, alive, stop_on_failure):
@@ -236,20 +254,13 @@ class Evaluator:
             return state, alive & ~stop & ~end, rec
 
         def mujoco_init(bank, template, fields, clips):
-            """The state reset_at builds, from MuJoCo's kinematics of the start pose (mj_forward).
+            """Env.start_at on MuJoCo's kinematics of each start pose (mj_forward).
 
             ``template``: one mjx.make_data (what reset_at starts from); ``fields`` (E, ...).
             """
             def one(fields, clip):
                 data = template.replace(**{k: v.astype(getattr(template, k).dtype) for k, v in fields.items()})
-                frame = jnp.zeros((), jnp.int32)
-                last_action = jnp.zeros((env.n,), jnp.float32)
-                now = env._obs_now(data, env._ref(bank, clip, env._next_frame(bank, clip, frame)), last_action)
-                hist = {k: jnp.broadcast_to(v, (env.steps,) + v.shape) for k, v in now.items()}
-                return EnvState(data=data, clip=clip, frame=frame, t=jnp.zeros((), jnp.int32),
-                                last_action=last_action, hist=hist, push_timer=jnp.zeros((), jnp.int32),
-                                key=jax.random.key(0), friction=jnp.ones(()),
-                                mass_scale=jnp.ones((r.mj_model.nbody,)))
+                return env.start_at(bank, clip, 0, data, jax.random.key(0))
 
             return jax.vmap(one)(fields, clips)
 
@@ -260,8 +271,8 @@ class Evaluator:
         def mjx_chunk(params, bank, state, alive, stop_on_failure):
             def one(carry, _):
                 state, alive = carry
-                a, target = jax.vmap(policy, in_axes=(None, 0))(params, state.hist)
-                data = jax.vmap(env._physics)(state, target)
+                a, target = jax.vmap(policy, in_axes=(None, 0))(params, jax.vmap(env.observe)(state))
+                data = jax.vmap(env.physics)(state, target)
                 state, alive, rec = advance(bank, state, data, a, target, alive, stop_on_failure)
                 return (state, alive), rec
 
@@ -275,7 +286,8 @@ class Evaluator:
 
         self._reset = jax.jit(reset)
         self._mujoco_init = jax.jit(mujoco_init)
-        self._policy = jax.jit(jax.vmap(policy, in_axes=(None, 0)))
+        self._policy = jax.jit(lambda params, state: jax.vmap(policy, in_axes=(None, 0))(
+            params, jax.vmap(env.observe)(state)))
         self._mjx_chunk = jax.jit(mjx_chunk, static_argnums=4)
         self._mujoco_post = jax.jit(mujoco_post, static_argnums=6)
 
@@ -364,7 +376,7 @@ class Evaluator:
         for _ in range(max_steps):
             if not alive.any():
                 break
-            action, target = self._policy(self.params, state.hist)
+            action, target = self._policy(self.params, state)
             target_np = np.asarray(target, np.float64)
             bad = np.zeros(E, bool)
             for e in np.flatnonzero(alive):
@@ -397,7 +409,7 @@ class Evaluator:
         else:
             m = metrics.rollout_metrics(tr["ref_root_pos"][:k], tr["root_pos"][:k], tr["ref_root_quat"][:k],
                                         tr["root_quat"][:k], tr["ref_body_pos"][:k], tr["body_pos"][:k],
-                                        tr["target"][:k])
+                                        tr["target"][:k], term=self.cell.env.termination)
             if bad.size:
                 m.update(success=False, failure_frame=k, failure_reason="nonfinite")
             elif m["success"] and k < expected:
@@ -409,47 +421,66 @@ class Evaluator:
         m["failure_s"] = round((m["failure_frame"] + 1) * DT_CONTROL, 6) if m["failure_frame"] >= 0 else math.nan
         return {"name": tr["name"], **m}
 
-    def evaluate(self, sets, backend: str = "mjx", num_envs: int | None = None) -> list[dict]:
-        """Per set: the eval.parquet columns, plus source, robot, backend, n_motions and per-window ``clips``."""
-        sets = list(sets)
-        flat = [w for es in sets for w in es.windows]
-        if len(flat) != len(self.windows) or any(a is not b for a, b in zip(flat, self.windows)):
-            raise ValueError("Evaluator.evaluate: the sets' windows must be the windows the Evaluator was built on, "
-                             "in order")
-        # one batch size for every set, so each compiled function is built once
-        num_envs = num_envs or min(max(len(es.windows) for es in sets), DEFAULT_MAX_ENVS)
-        offset, results = 0, []
-        for es in sets:
-            ids = list(range(offset, offset + len(es.windows)))
-            offset += len(es.windows)
-            clips = [self.window_metrics(tr) for tr in self.rollout(ids, backend, num_envs)]
-            agg = metrics.aggregate(clips)
-            row = {"set": es.name, **agg, "source": es.source, "robot": self.robot_name, "backend": backend,
-                   "n_motions": es.n_motions, "seed": self.config.get("seed"), "iteration": self.iteration,
-                   "policy": str(self.path), "clips": clips}
-            log.info("%s/%s (%s, %s): success %.3f over %d windows, mpjpe %.1f mm", self.robot_name, es.name,
-                     es.source, backend, agg["success_rate"], agg["n_clips"], agg["mpjpe_mm"])
-            results.append(row)
-        return results
+    def evaluate_clips(self, ids, backend: str, num_envs: int | None = None) -> list[dict]:
+        """Per-clip metrics (window_metrics) of the bank entries ``ids``."""
+        return [self.window_metrics(tr) for tr in self.rollout(list(ids), backend, num_envs)]
+
+
+def _summary(clips: list[dict], prefix: str = "") -> dict:
+    agg = metrics.aggregate(clips)
+    return {f"{prefix}{k}": v for k, v in agg.items()}
+
+
+def evaluate_sets(policy_path, sets, backend: str = DEFAULT_BACKEND, num_envs: int | None = None,
+                  robot: str | None = None) -> list[dict]:
+    """Evaluate a policy on EvalSets: each set's whole clips (success = tracked to the end, the paper's
+    metric; MPJPE, base errors, smoothness) and its windows (window success, tracked share, MPJPE).
+
+    One dict per set: the eval.parquet columns (``EVAL_COLUMNS``) plus ``source``, ``robot``,
+    ``n_motions``, ``seed``, ``iteration``, ``policy``, ``left_out`` and per-clip / per-window
+    metrics (``clips``, ``windows``).
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend {backend!r}; valid: {', '.join(BACKENDS)}")
+    sets = list(sets)
+    whole = Evaluator(policy_path, [c for es in sets for c in es.clips], robot=robot)
+    wins = Evaluator(policy_path, [w for es in sets for w in es.windows], robot=robot)
+    n_c = num_envs or min(max(len(es.clips) for es in sets), DEFAULT_MAX_ENVS)
+    n_w = num_envs or min(max(len(es.windows) for es in sets), DEFAULT_MAX_ENVS)
+    results, oc, ow = [], 0, 0
+    for es in sets:
+        clips = whole.evaluate_clips(range(oc, oc + len(es.clips)), backend, n_c)
+        windows = wins.evaluate_clips(range(ow, ow + len(es.windows)), backend, n_w)
+        oc, ow = oc + len(es.clips), ow + len(es.windows)
+        agg = _summary(clips)
+        wagg = _summary(windows, "window_")
+        row = {"set": es.name, "n_clips": agg["n_clips"], "n_left_out": len(es.left_out),
+               **{k: agg[k] for k in ("success_rate", "tracked_frac", *metrics.METRIC_KEYS[1:])},
+               "n_windows": wagg["window_n_clips"], "window_success_rate": wagg["window_success_rate"],
+               "window_tracked_frac": wagg["window_tracked_frac"], "window_mpjpe_mm": wagg["window_mpjpe_mm"],
+               "backend": backend, "source": es.source, "robot": whole.robot_name, "n_motions": es.n_motions,
+               "seed": whole.config.get("seed"), "iteration": whole.iteration, "policy": str(whole.path),
+               "left_out": [dataclasses.asdict(x) for x in es.left_out], "clips": clips, "windows": windows}
+        log.info("%s/%s (%s, %s): success %.3f over %d clips, window success %.3f over %d windows, mpjpe %.1f mm",
+                 whole.robot_name, es.name, es.source, backend, row["success_rate"], row["n_clips"],
+                 row["window_success_rate"], row["n_windows"], row["mpjpe_mm"])
+        results.append(row)
+    return results
 
 
 def _policy_robot(policy_path) -> str:
-    _, config, _, _ = checkpoint.load(policy_path)
+    config = checkpoint.header(policy_path)[0]
     if "target" not in config:
         raise ValueError(f"{policy_path}: checkpoint config has no cell (target robot unknown)")
     return config.get("robot", config["target"])
 
 
 def evaluate_policy(policy_path, robot: str | None = None, sets=SETS, window_s: float = 10.0,
-                    max_clips: int | None = None, backend: str = "mjx", num_envs: int | None = None,
-                    motions_dir=None, motions: dict | None = None) -> list[dict]:
-    """Evaluate a policy checkpoint on the held-out sets of its target robot; one dict per set.
-
-    Keys: ``set, n_clips, success_rate, tracked_frac, mpjpe_mm, base_pos_err_cm, base_ori_err_deg,
-    smoothness_mm_per_frame`` (eval.parquet), ``source`` (real | retargeted | synthetic),
-    ``robot, backend, n_motions, seed, iteration, policy`` and ``clips`` (per-window
-    metrics). ``motions`` (set -> list of Motion) replaces the corpus for the sets it names.
-    """
+                    max_clips: int | None = None, backend: str = DEFAULT_BACKEND, num_envs: int | None = None,
+                    motions_dir=None, motions: dict | None = None, synthetic: bool = False) -> list[dict]:
+    """Evaluate a policy checkpoint on the held-out sets of its target robot; one dict per set
+    (``evaluate_sets``). ``max_clips`` caps the windows per set; ``synthetic`` allows synthetic
+    sets for a real robot that has no held-out clips."""
     from study import robots as robots_mod
 
     if backend not in BACKENDS:
@@ -461,24 +492,29 @@ def evaluate_policy(policy_path, robot: str | None = None, sets=SETS, window_s: 
         raise ValueError(f"{policy_path}: the policy was trained for robot {name!r}, not {robot!r}; "
                          f"evaluate it with --robot {name}")
     r = robots_mod.load(name)
-    es = heldout_sets(r, sets, window_s, max_clips, motions_dir, motions)
-    ev = Evaluator(policy_path, [w for s in es for w in s.windows], robot=name)
-    return ev.evaluate(es, backend, num_envs)
+    es = heldout_sets(r, sets, window_s, max_clips, motions_dir, motions, synthetic=synthetic)
+    return evaluate_sets(policy_path, es, backend, num_envs, robot=name)
 
 
 def format_table(results: list[dict]) -> str:
     """A plain-text table of evaluate_policy's result (one row per set)."""
-    head = ("set", "source", "n_clips", "success", "tracked", "mpjpe_mm", "pos_cm", "ori_deg", "smooth")
-    rows = [(r["set"], r["source"], str(r["n_clips"]), f"{r['success_rate']:.3f}", f"{r['tracked_frac']:.3f}",
-             f"{r['mpjpe_mm']:.1f}",
-             f"{r['base_pos_err_cm']:.2f}", f"{r['base_ori_err_deg']:.2f}", f"{r['smoothness_mm_per_frame']:.2f}")
+    head = ("set", "source", "clips", "success", "tracked", "mpjpe_mm", "pos_cm", "ori_deg", "smooth", "windows",
+            "win_success", "win_tracked", "win_mpjpe")
+    rows = [(r["set"], r["source"], f"{r['n_clips']} (+{r['n_left_out']} out)", f"{r['success_rate']:.3f}",
+             f"{r['tracked_frac']:.3f}", f"{r['mpjpe_mm']:.1f}", f"{r['base_pos_err_cm']:.2f}",
+             f"{r['base_ori_err_deg']:.2f}", f"{r['smoothness_mm_per_frame']:.2f}", str(r["n_windows"]),
+             f"{r['window_success_rate']:.3f}", f"{r['window_tracked_frac']:.3f}", f"{r['window_mpjpe_mm']:.1f}")
             for r in results]
     w = [max(len(x) for x in col) for col in zip(head, *rows)]
 
     def line(cells):
         return "  ".join(c.ljust(n) if i < 2 else c.rjust(n) for i, (c, n) in enumerate(zip(cells, w)))
 
-    return "\n".join([line(head), line(["-" * n for n in w])] + [line(r) for r in rows])
+    lines = [line(head), line(["-" * n for n in w])] + [line(r) for r in rows]
+    for r in results:
+        for x in r.get("left_out", ()):
+            lines.append(f"left out of {r['set']}: {x['clip']} ({x['reason']}: {x['detail']})")
+    return "\n".join(lines)
 
 
 # ============================================================================ video
@@ -623,17 +659,28 @@ def _until_failure(tr: dict) -> dict:
 # ============================================================================ CLI
 
 
+def _criterion(results) -> str:
+    """The failure criterion the policies of ``results`` were evaluated with."""
+    config = checkpoint.header(results[0]["policy"])[0]
+    t = _cell_for_eval(config).env.termination
+    return (f"root height error > {t.root_height:g} m, root tilt ({t.tilt}) > {t.root_tilt:g}, "
+            f"any tracked body height error > {t.body_height:g} m")
+
+
 def _cli_eval(args) -> int:
     sets = tuple(s.strip() for s in args.sets.split(",") if s.strip())
     try:
         results = evaluate_policy(args.ckpt, robot=args.robot, sets=sets, window_s=args.window_s,
                                   max_clips=args.max_clips, backend=args.backend, num_envs=args.num_envs,
-                                  motions_dir=args.motions)
+                                  motions_dir=args.motions, synthetic=args.synthetic)
     except (ValueError, checkpoint.CheckpointError, paths.AssetError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
     r0 = results[0]
-    print(f"{args.ckpt}: robot {r0['robot']}, backend {args.backend}, windows of {args.window_s:g} s")
+    print(f"{args.ckpt}: robot {r0['robot']}, backend {args.backend}; success = a whole clip tracked to its end, "
+          f"window success over windows of {args.window_s:g} s")
+    print(f"failure: {_criterion(results)}")
+    print(f"clip selection: {heldout.RULE.describe()}")
     print(format_table(results))
     if args.out:
         out = Path(args.out)
@@ -666,8 +713,11 @@ def register_cli(sub) -> None:
     e.add_argument("ckpt", help="policy checkpoint (policy_<k>.npz)")
     e.add_argument("--robot", help="target robot (default: the one the policy was trained for)")
     e.add_argument("--sets", default=",".join(SETS), help="comma list of static, lafan, train (default: %(default)s)")
-    e.add_argument("--backend", choices=BACKENDS, default="mjx", help="simulator (default: %(default)s)")
-    e.add_argument("--max-clips", type=int, help="evaluate at most N windows per set (evenly spaced)")
+    e.add_argument("--backend", choices=BACKENDS, default=DEFAULT_BACKEND,
+                   help="simulator: mujoco (the C engine, sim-to-sim) or mjx (default: %(default)s)")
+    e.add_argument("--max-clips", type=int, help="evaluate at most N windows per set (evenly spaced; whole clips: all)")
+    e.add_argument("--synthetic", action="store_true",
+                   help="allow synthetic held-out clips for a real robot without retargeted ones (sets named *_synthetic)")
     e.add_argument("--window-s", type=float, default=10.0, help="window length in seconds (default: %(default)s)")
     e.add_argument("--num-envs", type=int, help="windows rolled out at once (default: all, at most 1024)")
     e.add_argument("--motions", help="motion corpus folder (default: ANY2ANY_MOTIONS or ../shared/motions)")
@@ -686,14 +736,3 @@ def register_cli(sub) -> None:
     v.add_argument("--fps", type=float, default=25.0)
     v.add_argument("--motions", help="motion corpus folder")
     v.set_defaults(func=_cli_video)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m study.evaluate eval|video ...`` (the same commands as ``study eval|video``)."""
-    from study import cli
-
-    return cli.main(argv, modules=("study.evaluate",))
-
-
-if __name__ == "__main__":
-    sys.exit(main())

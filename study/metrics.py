@@ -3,26 +3,30 @@
 Arrays run over frames (axis 0). Quaternions are ``wxyz``. Positions are in metres,
 actions in radians (joint-position targets), frames at the control rate.
 
-Failure criteria (the training termination rules, applied per frame, strict ``>``):
+Failure criteria (the training termination rules, applied per frame, strict ``>``; the
+thresholds and the tilt test are a ``Termination``, whose defaults are the paper's):
 
-- root height error ``|z_root - z_root_ref| > 0.25`` m;
-- root orientation error ``> 0.8``, where the error is the rotation angle in radians of
-  the quaternion error ``q_err = conj(q_ref) * q``:
-  ``angle = 2 * atan2(||vec(q_err)||, |w(q_err)|)``. The tracking reward uses this angle
-  squared (``exp(-angle^2 / sigma^2)``, hence "squared quaternion error"); the threshold
-  is on the angle itself: 0.8 rad = 45.8 deg, the paper's "about 46 deg tilt" (for a pure
-  tilt the angle is the tilt). Other readings do not match 46 deg: ``1 - <q_ref, q>^2 =
-  0.8`` is 127 deg, a squared angle of 0.8 is 51 deg, ``||g_ref - g|| = 0.8`` (projected
-  gravity) is 47.2 deg, ``|g_ref,z - g_z| = 0.8`` is 78 deg;
-- any tracked body height error ``|z_b - z_b_ref| > 0.3`` m.
+- root height error ``|z_root - z_root_ref| > 0.25`` m (z only);
+- root tilt error ``> 0.8``, by default (``tilt="gravity_z"``) as the public whole-body
+  tracking code the paper follows computes it: unit gravity projected into the reference
+  and the robot root frames, and the difference of their z components,
+  ``|g_ref,z - g_z| = |cos(tilt_ref) - cos(tilt)|``. Yaw does not count. From an upright
+  reference it fires past ``acos(0.2) = 78.5`` deg of tilt (a 50 deg pitch gives 0.357 and
+  does not fail). The paper's "(squared quaternion error, about 46 deg tilt)" is not that
+  number: ``tilt="angle"`` is the angle in radians between the two gravity directions
+  (0.8 rad = 45.8 deg, yaw-free; a 50 deg pitch fails), and ``tilt="geodesic"`` the full
+  rotation angle of ``conj(q_ref) * q``, yaw included (this harness's criterion before
+  the change: a heading drift of 46 deg failed an upright robot);
+- any tracked body height error ``|z_b - z_b_ref| > 0.3`` m (z only).
 
 Per-clip metrics are averaged over frames ``0..f`` where ``f`` is the first failing
 frame (inclusive), or over the whole clip when it never fails:
 
-- ``mpjpe_mm``: mean over frames of the mean over tracked bodies of
-  ``||(p_b - p_anchor) - (p_b_ref - p_anchor_ref)||``, in mm. Bodies are taken relative
-  to the root (or an anchor body) by translation only, the usual root-relative MPJPE, so
-  global drift is left to the base errors;
+- ``mpjpe_mm``: mean over frames of the mean over the tracked bodies other than the
+  root (or anchor) of ``||(p_b - p_anchor) - (p_b_ref - p_anchor_ref)||``, in mm. Bodies
+  are taken relative to the root (or an anchor body) by translation only, the usual
+  root-relative MPJPE, so global drift is left to the base errors; the root itself is
+  left out of the mean (its relative error is zero by construction);
 - ``base_pos_err_cm``: world-frame ``||p_root - p_root_ref||`` in cm;
 - ``base_ori_err_deg``: world-frame geodesic angle between root quaternions, in degrees;
 - ``smoothness_mm_per_frame``: ``1000 * mean_t ||a_t - a_{t-1}||_2`` over the action
@@ -38,12 +42,47 @@ from __future__ import annotations
 import math
 import sys
 from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, fields
 
 import numpy as np
 
-ROOT_HEIGHT_THRESHOLD = 0.25  # m
-ROOT_ORI_THRESHOLD = 0.8  # rad (45.8 deg)
-BODY_HEIGHT_THRESHOLD = 0.3  # m
+TILTS = ("gravity_z", "angle", "geodesic")
+
+
+@dataclass(frozen=True)
+class Termination:
+    """The failure criterion (training termination and evaluation); defaults are the paper's."""
+
+    root_height: float = 0.25  # m, |z_root - z_root_ref|
+    root_tilt: float = 0.8  # |g_ref,z - g_z| (gravity_z) or rad (angle, geodesic)
+    body_height: float = 0.3  # m, any tracked body's |z_b - z_b_ref|
+    tilt: str = "gravity_z"  # gravity_z | angle | geodesic (module docstring)
+
+    def __post_init__(self):
+        for name in ("root_height", "root_tilt", "body_height"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ValueError(f"env.termination.{name} must be a positive number, got {v!r}")
+        if self.tilt not in TILTS:
+            raise ValueError(f"env.termination.tilt {self.tilt!r}; valid: {', '.join(TILTS)}")
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> "Termination":
+        valid = {f.name for f in fields(cls)}
+        unknown = set(d) - valid
+        if unknown:
+            raise ValueError(f"env.termination: unknown field(s) {sorted(unknown)}; valid: {sorted(valid)}")
+        return cls(**d)
+
+
+PAPER = Termination()
+
+# The columns of an eval.parquet row after (sweep, cell_id, seed): study.evaluate writes them, study.sweep
+# stores them, study.plots and study.claims read them. "n_clips", "success_rate", "tracked_frac" and the
+# error metrics are over whole held-out clips; the window_* columns over the fixed windows cut from them.
+EVAL_COLUMNS = ("set", "n_clips", "n_left_out", "success_rate", "tracked_frac", "mpjpe_mm", "base_pos_err_cm",
+                "base_ori_err_deg", "smoothness_mm_per_frame", "n_windows", "window_success_rate",
+                "window_tracked_frac", "window_mpjpe_mm", "backend", "source")
 
 METRIC_KEYS = (
     "success_rate",
@@ -98,25 +137,57 @@ def quat_angle(q_ref, q):
     return 2.0 * xp.arctan2(vec, xp.abs(e[..., 0]))
 
 
-def failure_terms(ref_root_pos, root_pos, ref_root_quat, root_quat, ref_body_z, body_z):
+def gravity_z(q):
+    """z component of unit gravity (0, 0, -1) in the frame of ``wxyz`` quaternions q: ``-cos(tilt)``."""
+    xp = _xp(q)
+    q = xp.asarray(q)
+    x, y = q[..., 1], q[..., 2]
+    n2 = xp.sum(q * q, axis=-1)
+    return -(1.0 - 2.0 * (x * x + y * y) / n2)
+
+
+def gravity_in_frame(q):
+    """Unit gravity (0, 0, -1) expressed in the frame of ``wxyz`` quaternions q: ``R(q)^T g``."""
+    xp = _xp(q)
+    q = xp.asarray(q)
+    q = q / xp.sqrt(xp.sum(q * q, axis=-1, keepdims=True))
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    # third row of R(q), negated: R^T (0, 0, -1) = -(R_20, R_21, R_22)
+    return -xp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1)
+
+
+def tilt_error(ref_root_quat, root_quat, tilt: str = "gravity_z"):
+    """The root orientation error the failure test compares with ``Termination.root_tilt``."""
+    xp = _xp(ref_root_quat, root_quat)
+    if tilt == "gravity_z":
+        return xp.abs(gravity_z(ref_root_quat) - gravity_z(root_quat))
+    if tilt == "angle":
+        c = xp.sum(gravity_in_frame(ref_root_quat) * gravity_in_frame(root_quat), axis=-1)
+        return xp.arccos(xp.clip(c, -1.0, 1.0))
+    if tilt == "geodesic":
+        return quat_angle(ref_root_quat, root_quat)
+    raise ValueError(f"tilt {tilt!r}; valid: {', '.join(TILTS)}")
+
+
+def failure_terms(ref_root_pos, root_pos, ref_root_quat, root_quat, ref_body_z, body_z, term: Termination = PAPER):
     """The three failure criteria per frame, as a dict of boolean arrays."""
     xp = _xp(ref_root_pos, root_pos, ref_root_quat, root_quat, ref_body_z, body_z)
     ref_root_pos, root_pos = xp.asarray(ref_root_pos), xp.asarray(root_pos)
     ref_body_z, body_z = xp.asarray(ref_body_z), xp.asarray(body_z)
     return {
-        "root_height": xp.abs(root_pos[..., 2] - ref_root_pos[..., 2]) > ROOT_HEIGHT_THRESHOLD,
-        "root_ori": quat_angle(ref_root_quat, root_quat) > ROOT_ORI_THRESHOLD,
-        "body_height": xp.any(xp.abs(body_z - ref_body_z) > BODY_HEIGHT_THRESHOLD, axis=-1),
+        "root_height": xp.abs(root_pos[..., 2] - ref_root_pos[..., 2]) > term.root_height,
+        "root_ori": tilt_error(ref_root_quat, root_quat, term.tilt) > term.root_tilt,
+        "body_height": xp.any(xp.abs(body_z - ref_body_z) > term.body_height, axis=-1),
     }
 
 
-def failure(ref_root_pos, root_pos, ref_root_quat, root_quat, ref_body_z, body_z):
-    """Boolean per frame: True where any of the paper's failure criteria holds.
+def failure(ref_root_pos, root_pos, ref_root_quat, root_quat, ref_body_z, body_z, term: Termination = PAPER):
+    """Boolean per frame: True where any of the failure criteria holds.
 
     Shapes: root positions ``(T, 3)``, root quaternions ``(T, 4)`` wxyz, body heights
     ``(T, B)``.
     """
-    t = failure_terms(ref_root_pos, root_pos, ref_root_quat, root_quat, ref_body_z, body_z)
+    t = failure_terms(ref_root_pos, root_pos, ref_root_quat, root_quat, ref_body_z, body_z, term)
     return t["root_height"] | t["root_ori"] | t["body_height"]
 
 
@@ -129,12 +200,14 @@ def rollout_metrics(
     body_pos,
     actions,
     anchor: int | None = None,
+    term: Termination = PAPER,
 ) -> dict:
     """Metrics of one clip (see the module docstring for definitions).
 
     ``ref_body_pos``/``body_pos``: ``(T, B, 3)`` world positions of the tracked bodies;
     ``actions``: ``(T, N)`` policy outputs in rad; ``anchor``: index of the body that
-    bodies are taken relative to for MPJPE (default: the root position).
+    bodies are taken relative to for MPJPE (default: the root position, body 0, which is then
+    left out of the mean like the anchor); ``term``: the failure criterion.
     Returns success, failure_frame (-1 if none), failure_reason, n_frames,
     n_eval_frames and the four error metrics.
     """
@@ -161,7 +234,7 @@ def rollout_metrics(
             raise ValueError(f"{name}: shape {arr.shape}, expected {want} (None: any)")
 
     terms = failure_terms(
-        ref_root_pos, root_pos, ref_root_quat, root_quat, ref_body_pos[..., 2], body_pos[..., 2]
+        ref_root_pos, root_pos, ref_root_quat, root_quat, ref_body_pos[..., 2], body_pos[..., 2], term
     )
     failed = terms["root_height"] | terms["root_ori"] | terms["body_height"]
     if failed.any():
@@ -173,10 +246,15 @@ def rollout_metrics(
 
     if anchor is None:
         a_ref, a = ref_root_pos[:end, None], root_pos[:end, None]
+        skip = 0  # body 0 is the root
     else:
         a_ref, a = ref_body_pos[:end, anchor : anchor + 1], body_pos[:end, anchor : anchor + 1]
+        skip = anchor
     rel_err = (body_pos[:end] - a) - (ref_body_pos[:end] - a_ref)
-    mpjpe = float(np.linalg.norm(rel_err, axis=-1).mean()) * 1000.0
+    keep = np.arange(body_pos.shape[1]) != skip
+    if not keep.any():
+        raise ValueError("MPJPE needs a tracked body besides the root")
+    mpjpe = float(np.linalg.norm(rel_err[:, keep], axis=-1).mean()) * 1000.0
     pos = float(np.linalg.norm(root_pos[:end] - ref_root_pos[:end], axis=-1).mean()) * 100.0
     ori = float(np.degrees(quat_angle(ref_root_quat[:end], root_quat[:end])).mean())
     if end >= 2:

@@ -149,55 +149,6 @@ class Motion:
 
 ARRAY_FIELDS = ("root_pos", "root_quat", "joint_pos", "joint_vel", "body_pos", "body_quat", "body_lin_vel",
                 "body_ang_vel")
-_VEL_FIELDS = ("joint_vel", "body_lin_vel", "body_ang_vel")
-
-
-@dataclass(frozen=True, eq=False)
-class MotionBank:
-    """Clips of one robot stacked and padded to the longest: (C, Fmax, ...) float32 numpy arrays.
-
-    Past its length a clip repeats its last pose with zero velocities. ``weights`` (C,) is
-    the per-clip sampling weight (data-fraction masks set some to 0).
-    """
-
-    robot: str
-    names: tuple[str, ...]
-    sources: tuple[str, ...]
-    fps: float
-    lengths: np.ndarray  # (C,) int32
-    weights: np.ndarray  # (C,) float32
-    root_pos: np.ndarray
-    root_quat: np.ndarray
-    joint_pos: np.ndarray
-    joint_vel: np.ndarray
-    body_pos: np.ndarray
-    body_quat: np.ndarray
-    body_lin_vel: np.ndarray
-    body_ang_vel: np.ndarray
-    qpos: np.ndarray | None = None  # (C, Fmax, nq) when every clip has one
-
-    @property
-    def num_clips(self) -> int:
-        return len(self.names)
-
-    @property
-    def max_frames(self) -> int:
-        return int(self.joint_pos.shape[1])
-
-    @property
-    def valid(self) -> np.ndarray:
-        """(C, Fmax) bool: frame f of clip c is real (not padding)."""
-        return np.arange(self.max_frames)[None, :] < self.lengths[:, None]
-
-    def arrays(self) -> dict:
-        """The array fields by name (ready for jnp.asarray)."""
-        out = {k: getattr(self, k) for k in ARRAY_FIELDS + ("lengths", "weights")}
-        if self.qpos is not None:
-            out["qpos"] = self.qpos
-        return out
-
-    def with_weights(self, weights) -> "MotionBank":
-        return replace(self, weights=_weights(weights, self.num_clips))
 
 
 # ----------------------------------------------------------------------------- quaternions (numpy, wxyz)
@@ -260,6 +211,24 @@ def _robot(robot):
 
         return robots.load(robot)
     return robot
+
+
+def qpos_labels(model) -> tuple[str, ...]:
+    """What each qpos entry of a model holds, for messages: ``root x`` .. ``root qz`` for a free
+    joint (the root), ``joint <name>`` for a hinge or slide, ``joint <name> qw`` .. for a ball."""
+    out = [""] * model.nq
+    for j in range(model.njnt):
+        t, adr = int(model.jnt_type[j]), int(model.jnt_qposadr[j])
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) or f"#{j}"
+        if t == int(mujoco.mjtJoint.mjJNT_FREE):
+            parts = motion_io.ROOT_WXYZ if adr == 0 else tuple(f"joint {name} {c}" for c in
+                                                                ("x", "y", "z", "qw", "qx", "qy", "qz"))
+        elif t == int(mujoco.mjtJoint.mjJNT_BALL):
+            parts = tuple(f"joint {name} {c}" for c in ("qw", "qx", "qy", "qz"))
+        else:
+            parts = (f"joint {name}",)
+        out[adr:adr + len(parts)] = parts
+    return tuple(out)
 
 
 def _quat_adrs(model) -> list[int]:
@@ -480,10 +449,10 @@ def _check_qpos(model, qpos, fps, label) -> tuple[np.ndarray, float]:
         raise ValueError(f"{label}: qpos is not numeric ({e})") from None
     if qpos.ndim != 2 or qpos.shape[1] != model.nq or qpos.shape[0] < 1:
         raise ValueError(f"{label}: qpos has shape {qpos.shape}, expected (frames >= 1, nq={model.nq})")
-    bad = ~np.isfinite(qpos)
-    if bad.any():
-        f, c = np.argwhere(bad)[0]
-        raise ValueError(f"{label}: {int(bad.sum())} NaN/inf value(s) in qpos (first at frame {f}, column {c})")
+    try:
+        motion_io.check_finite(label, "qpos", qpos, qpos_labels(model))
+    except MotionFormatError as e:
+        raise ValueError(str(e)) from None
     try:
         fps = float(fps)
     except (TypeError, ValueError):
@@ -528,7 +497,7 @@ def from_qpos(robot, qpos, fps, name: str, source: str) -> Motion:
         body_lin_vel=_fd(pos, dt), body_ang_vel=angular_velocity(quat_c, dt), qpos=q, clipped=report)
 
 
-# ----------------------------------------------------------------------------- windows, stacking
+# ----------------------------------------------------------------------------- windows
 
 
 def windows(motion: Motion, length_s: float, stride_s: float | None = None) -> list[Motion]:
@@ -551,51 +520,6 @@ def windows(motion: Motion, length_s: float, stride_s: float | None = None) -> l
     if starts[-1] + n < F:
         starts.append(F - n)
     return [motion.frames(a, a + n, f"{motion.name}[{a}:{a + n}]") for a in starts]
-
-
-def _weights(weights, n: int) -> np.ndarray:
-    if weights is None:
-        return np.ones(n, np.float32)
-    w = np.asarray(weights, np.float32).reshape(-1)
-    if w.shape != (n,):
-        raise ValueError(f"weights: {w.shape[0]} values for {n} clips")
-    if not np.all(np.isfinite(w)) or (w < 0).any():
-        raise ValueError("weights must be finite and >= 0")
-    return w
-
-
-def stack(motions, weights=None) -> MotionBank:
-    """Stack clips of one robot into a padded MotionBank (poses edge-padded, velocities zero-padded)."""
-    motions = list(motions)
-    if not motions:
-        raise ValueError("stack: no motions")
-    robot, fps = motions[0].robot, motions[0].fps
-    for m in motions:
-        if m.robot != robot:
-            raise ValueError(f"stack: motion {m.name!r} is for {m.robot!r}, the first is for {robot!r}")
-        if abs(m.fps - fps) > 1e-9:
-            raise ValueError(f"stack: motion {m.name!r} is at {m.fps} fps, the first at {fps}")
-        for k in ARRAY_FIELDS:
-            if getattr(m, k).shape[1:] != getattr(motions[0], k).shape[1:]:
-                raise ValueError(f"stack: motion {m.name!r} field {k} has shape {getattr(m, k).shape}, "
-                                 f"the first {getattr(motions[0], k).shape}")
-    lengths = np.array([m.num_frames for m in motions], np.int32)
-    fmax = int(lengths.max())
-
-    def pad(x, zero):
-        x = np.asarray(x, np.float32)
-        extra = fmax - x.shape[0]
-        if extra == 0:
-            return x
-        tail = np.zeros((extra,) + x.shape[1:], np.float32) if zero else np.repeat(x[-1:], extra, 0)
-        return np.concatenate([x, tail], 0)
-
-    arrays = {k: np.stack([pad(getattr(m, k), k in _VEL_FIELDS) for m in motions]) for k in ARRAY_FIELDS}
-    qpos = None
-    if all(m.qpos is not None for m in motions):
-        qpos = np.stack([pad(m.qpos, False) for m in motions])
-    return MotionBank(robot=robot, names=tuple(m.name for m in motions), sources=tuple(m.source for m in motions),
-                      fps=fps, lengths=lengths, weights=_weights(weights, len(motions)), qpos=qpos, **arrays)
 
 
 # ----------------------------------------------------------------------------- files
@@ -673,17 +597,21 @@ def load_npz(path, robot=None) -> Motion:
     derived = bool(have)  # False: a qpos-only file (save(..., derived=False))
     arrs = {k: np.asarray(d[k], np.float64) for k in (ARRAY_FIELDS if derived else ()) + ("qpos",)}
     F = arrs["qpos"].shape[0]
+    jn, bn = tuple(map(str, d["joint_names"])), tuple(map(str, d["body_names"]))
+    labels = {"qpos": motion_io.ROOT_WXYZ + motion_io.joint_labels(jn),  # as save() writes it (free root)
+              "root_pos": motion_io.ROOT_WXYZ[:3], "root_quat": motion_io.ROOT_WXYZ[3:]}
+    labels.update({k: motion_io.joint_labels(jn) for k in ("joint_pos", "joint_vel")})
+    labels.update({k: tuple(f"body {b}" for b in bn) for k in ("body_pos", "body_quat", "body_lin_vel",
+                                                               "body_ang_vel")})
     for k, v in arrs.items():
         if v.shape[0] != F:
             raise MotionFormatError(f"{path}: {k} has {v.shape[0]} frames, qpos {F}")
-        if not np.all(np.isfinite(v)):
-            raise MotionFormatError(f"{path}: NaN/inf in {k}")
+        motion_io.check_finite(path, k, v, labels.get(k) if v.ndim > 1 else None)
     name = str(d["robot"])
     if robot is not None or not derived:
         robot = _robot(robot if robot is not None else name)
         if name != robot.name:
             raise WrongRobotError(f"{path}: motion is for robot {name!r}, not {robot.name!r}")
-        jn, bn = tuple(map(str, d["joint_names"])), tuple(map(str, d["body_names"]))
         if jn != robot.joint_names or bn != robot.tracked_bodies or arrs["qpos"].shape[1] != robot.mj_model.nq:
             raise MotionFormatError(f"{path}: saved for another version of robot {name!r} (joints, tracked bodies or "
                                     "nq differ from robots/" f"{name}.toml); rebuild it")

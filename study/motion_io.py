@@ -52,6 +52,7 @@ import zipfile
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -167,15 +168,40 @@ def _err(path, msg) -> MotionFormatError:
     return MotionFormatError(f"{path}: {msg}")
 
 
-def _finite(path, what: str, a: np.ndarray) -> None:
+ROOT_XYZW = ("root x", "root y", "root z", "root qx", "root qy", "root qz", "root qw")  # CSV, pickles
+ROOT_WXYZ = ("root x", "root y", "root z", "root qw", "root qx", "root qy", "root qz")  # MuJoCo qpos, kimodo
+
+
+def joint_labels(names) -> tuple[str, ...]:
+    """Column labels for joint angles, in the order of ``names``."""
+    return tuple(f"joint {n}" for n in names)
+
+
+def check_finite(path, what: str, a: np.ndarray, labels=None) -> None:
+    """Refuse NaN/inf; the message names the first frame and, with ``labels`` (one per index of axis 1:
+    ``joint <name>``, ``root qx``, ``body <name>``), what the bad column holds."""
     bad = ~np.isfinite(a)
-    if bad.any():
-        idx = np.argwhere(bad)[0]
-        where = f"frame {idx[0]}" + (f", column {idx[1]}" if len(idx) > 1 else "")
-        raise _err(path, f"{int(bad.sum())} NaN/inf value(s) in {what} (first at {where})")
+    if not bad.any():
+        return
+    idx = np.argwhere(bad)[0]
+    msg = f"{int(bad.sum())} NaN/inf value(s) in {what}"
+    if len(idx) < 2:
+        raise _err(path, f"{msg} (first at frame {idx[0]})")
+    c = int(idx[1])
+    axis = "column" if a.ndim == 2 else "index"
+    if labels is None or len(labels) != a.shape[1]:
+        raise _err(path, f"{msg} (first at frame {idx[0]}, {axis} {c})")
+    cols = [int(k) for k in np.nonzero(bad.reshape(bad.shape[0], bad.shape[1], -1).any(axis=(0, 2)))[0]]
+    others = [labels[k] for k in cols if k != c]
+    also = ""
+    if others:
+        also = "; also in " + ", ".join(others[:4]) + (f" and {len(others) - 4} more" if len(others) > 4 else "")
+    raise _err(path, f"{msg}: first at frame {idx[0]} in {labels[c]} ({axis} {c}){also}")
 
 
-def _as_float(path, what: str, a, ndim: int, last: int | None = None) -> np.ndarray:
+def _as_float(path, what: str, a, ndim: int, last: int | None = None, labels=None) -> np.ndarray:
+    """``a`` as float64 of ``ndim`` dimensions, finite; ``labels`` name the indices of axis 1 in
+    messages (or a function of the shape that returns them, for orders known from the width)."""
     try:
         a = np.asarray(a, dtype=np.float64)
     except (TypeError, ValueError) as e:
@@ -185,8 +211,20 @@ def _as_float(path, what: str, a, ndim: int, last: int | None = None) -> np.ndar
         raise _err(path, f"{what} has shape {a.shape}, expected {want}")
     if a.shape[0] == 0:
         raise _err(path, f"{what} has no frames")
-    _finite(path, what, a)
+    check_finite(path, what, a, labels(a.shape) if callable(labels) else labels)
     return a
+
+
+def _qpos_labels(joint_names) -> Callable[[tuple], tuple | None]:
+    """Labels of a MuJoCo qpos (root xyz, wxyz, joints) when its width matches ``joint_names``."""
+    names = tuple(str(n) for n in np.asarray(joint_names).reshape(-1))
+    return lambda shape: ROOT_WXYZ + joint_labels(names) if shape[1] == 7 + len(names) else None
+
+
+def _dof_labels(shape) -> tuple | None:
+    """Labels of a pickle's joint array from its documented order (DOF_ORDERS by width)."""
+    o = DOF_ORDERS.get(shape[1])
+    return joint_labels(o.joints) if o is not None else None
 
 
 def unit_quat(path, q: np.ndarray, what: str = "root quaternion", tol: float = QUAT_TOL) -> np.ndarray:
@@ -269,9 +307,10 @@ def _parse_csv(path: Path, quat_order: str | None, fps: float | None) -> list[Ra
         data = np.loadtxt(lines, delimiter=",", dtype=np.float64, ndmin=2)
     except ValueError as e:
         raise _err(path, f"non-numeric value ({e}); the format has no header row") from None
-    _finite(path, "the CSV values", data)
     if quat_order is None:
         quat_order = "wxyz" if "kimodo" in str(path).lower() else "xyzw"
+    root = ROOT_WXYZ if quat_order == "wxyz" else ROOT_XYZW
+    check_finite(path, "the CSV values", data, root + joint_labels(order.joints))
     fmt = "kimodo_csv" if quat_order == "wxyz" else "unitree_csv"
     qw, notes = _root_quat(path, data[:, 3:7], quat_order)
     if fps is None:
@@ -336,7 +375,7 @@ def _parse_npz(path: Path) -> list[Raw]:
         need = {"robot", "name", "fps", "qpos", "joint_names"}
         if need - keys:
             raise _err(path, f"study motion NPZ lacks key(s) {sorted(need - keys)}")
-        qpos = _as_float(path, "qpos", z["qpos"], 2)
+        qpos = _as_float(path, "qpos", z["qpos"], 2, labels=_qpos_labels(z["joint_names"]))
         fps = _fps(path, z["fps"])
         order = JointOrder(f"study motion ({z['robot']})", str(z["robot"]), ())
         return [Raw(str(path), str(z["name"]), "study_npz", fps, qpos[:, :3], unit_quat(path, qpos[:, 3:7]),
@@ -349,7 +388,7 @@ def _parse_npz(path: Path) -> list[Raw]:
     jp = z["joint_pos"]
     if "joint_names" in keys:  # holosoma: joint_pos is the MuJoCo qpos
         names = np.asarray(z["joint_names"]).reshape(-1)
-        qpos = _as_float(path, "joint_pos", jp, 2)
+        qpos = _as_float(path, "joint_pos", jp, 2, labels=_qpos_labels(names))
         if qpos.shape[1] != 7 + names.size:
             raise _err(path, f"holosoma NPZ: joint_pos has {qpos.shape[1]} columns, expected 7 + "
                              f"{names.size} joint_names = {7 + names.size}")
@@ -357,9 +396,10 @@ def _parse_npz(path: Path) -> list[Raw]:
         return [Raw(str(path), path.stem, "holosoma_npz", fps, qpos[:, :3], qw, qpos[:, 7:],
                     _order_from_names(path, names), notes)]
     if "body_pos_w" in keys and "body_quat_w" in keys:  # mjlab / BeyondMimic
-        joints = _as_float(path, "joint_pos", jp, 2)
-        bp = _as_float(path, "body_pos_w", z["body_pos_w"], 3, 3)
-        bq = _as_float(path, "body_quat_w", z["body_quat_w"], 3, 4)
+        bodies = tuple(f"body {b}" for b in MJLAB_G1_BODIES)
+        joints = _as_float(path, "joint_pos", jp, 2, labels=joint_labels(G1_29.joints))
+        bp = _as_float(path, "body_pos_w", z["body_pos_w"], 3, 3, labels=bodies)
+        bq = _as_float(path, "body_quat_w", z["body_quat_w"], 3, 4, labels=bodies)
         if not (bp.shape[0] == bq.shape[0] == joints.shape[0]):
             raise _err(path, f"frame counts differ: joint_pos {joints.shape[0]}, body_pos_w {bp.shape[0]}, "
                              f"body_quat_w {bq.shape[0]}")
@@ -484,35 +524,90 @@ class RestrictedUnpickler(pickle._Unpickler):
 _MAX_DECOMPRESSED = 1 << 30
 
 
+def _is_zlib(head: bytes) -> bool:
+    """A zlib stream header (joblib's compression): deflate method, header checksum valid."""
+    return len(head) >= 2 and head[0] == 0x78 and ((head[0] << 8) | head[1]) % 31 == 0
+
+
+def _compression(head: bytes) -> str:
+    """The compression a file's first bytes announce ('' for none)."""
+    if _is_zlib(head):
+        return "zlib"
+    if head[:2] == b"\x1f\x8b":
+        return "gzip"
+    if head[:3] == b"BZh":
+        return "bz2"
+    if head[:6] == b"\xfd7zXZ\x00":
+        return "xz"
+    if head[:2] == b"\x5d\x00":
+        return "lzma"
+    if head[:4] == b"\x04\x22\x4d\x18":
+        return "lz4"
+    return ""
+
+
 def _decompress(path, data: bytes) -> bytes:
-    head = data[:6]
+    kind = _compression(data[:6])
     try:
-        if head[:1] == b"\x78" or head[:2] == b"\x1f\x8b":  # joblib zlib / gzip
+        if kind in ("zlib", "gzip"):  # joblib zlib / gzip
             d = zlib.decompressobj(zlib.MAX_WBITS | 32)
             out = d.decompress(data, _MAX_DECOMPRESSED)
-        elif head[:3] == b"BZh":
+        elif kind == "bz2":
             out = bz2.BZ2Decompressor().decompress(data, _MAX_DECOMPRESSED)
-        elif head[:5] == b"\xfd7zXZ" or head[:2] == b"\x5d\x00":
+        elif kind in ("xz", "lzma"):
             out = lzma.LZMADecompressor().decompress(data, _MAX_DECOMPRESSED)
-        elif head[:4] == b"\x04\x22\x4d\x18":
+        elif kind == "lz4":
             raise _err(path, "lz4-compressed joblib pickle; decompress it first (lz4 is not a dependency)")
         else:
             return data
-    except (zlib.error, OSError, lzma.LZMAError) as e:
-        raise _err(path, f"corrupt compressed pickle ({e})") from None
+    except (zlib.error, OSError, lzma.LZMAError, EOFError) as e:
+        raise _err(path, f"corrupt {kind}-compressed pickle ({e})") from None
     if len(out) >= _MAX_DECOMPRESSED:
         raise _err(path, "compressed pickle expands beyond 1 GiB; refusing")
     return out
 
 
+# What a file that is not a pickle often is instead: leading bytes -> what to call it.
+_OTHER_FORMATS = (
+    (b"PK\x03\x04", "a zip archive, perhaps an .npz"), (b"PK\x05\x06", "an empty zip archive"),
+    (b"\x93NUMPY", "a NumPy .npy array"), (b"\x89HDF\r\n\x1a\n", "an HDF5 file"),
+    (b"\x89PNG", "a PNG image"), (b"%PDF", "a PDF document"),
+)
+
+
+def _looks_like(data: bytes) -> str:
+    """A short description of bytes that are not a pickle: a known format, text, or binary data."""
+    for magic, what in _OTHER_FORMATS:
+        if data.startswith(magic):
+            return what
+    head = data[:200]
+    try:
+        text = head.decode("utf-8")
+    except UnicodeDecodeError:
+        text = None
+    if text is not None and all(ch.isprintable() or ch in "\t\r\n" for ch in text):
+        first = text.strip().splitlines()[0] if text.strip() else ""
+        return f"text: {first[:40]!r}{'...' if len(first) > 40 else ''}"
+    return f"binary data starting {data[:8]!r}"
+
+
 def restricted_load(path, data: bytes | None = None):
-    """Unpickle a (joblib or plain, optionally compressed) pickle file with ``RestrictedUnpickler``."""
+    """Unpickle a (joblib or plain, optionally compressed) pickle file with ``RestrictedUnpickler``.
+
+    A file that is plainly no pickle (a known other format, or bytes without the protocol 2+
+    header that do not unpickle either) is reported as ``<file>: not a pickle file (<what it
+    looks like>)``; a pickle that breaks off or is damaged as ``not a readable pickle``."""
     path = Path(path)
     if data is None:
         data = path.read_bytes()
     if not data:
         raise _err(path, "empty file")
+    kind = _compression(data[:6])
     data = _decompress(path, data)
+    packed = f"{kind}-compressed " if kind else ""
+    for magic, what in _OTHER_FORMATS:
+        if data.startswith(magic):
+            raise _err(path, f"not a pickle file ({packed}{what})")
     fh = io.BytesIO(data)
     try:
         obj = RestrictedUnpickler(fh, path).load()
@@ -521,7 +616,9 @@ def restricted_load(path, data: bytes | None = None):
     except RecursionError:
         raise _err(path, "pickle nests too deeply") from None
     except Exception as e:  # truncated streams, bad opcodes, bad numpy state
-        raise _err(path, f"not a readable pickle ({type(e).__name__}: {e})") from None
+        if data[:1] != pickle.PROTO:  # no protocol 2+ header and no protocol 0/1 pickle either
+            raise _err(path, f"not a pickle file ({packed}{_looks_like(data)})") from None
+        raise _err(path, f"not a readable pickle: truncated or damaged ({type(e).__name__}: {e})") from None
     return obj
 
 
@@ -539,9 +636,9 @@ def _pickle_clip(path: Path, name: str, fmt: str, d: dict, pos_key: str, dof_key
     miss = [k for k in (pos_key, "root_rot", dof_key, "fps") if k not in d]
     if miss:
         raise _err(path, f"clip {name!r} lacks key(s) {miss} (has {sorted(map(str, d))})")
-    pos = _as_float(path, pos_key, d[pos_key], 2, 3)
-    rot = _as_float(path, "root_rot", d["root_rot"], 2, 4)
-    dof = _as_float(path, dof_key, d[dof_key], 2)
+    pos = _as_float(path, pos_key, d[pos_key], 2, 3, labels=ROOT_XYZW[:3])
+    rot = _as_float(path, "root_rot", d["root_rot"], 2, 4, labels=ROOT_XYZW[3:])
+    dof = _as_float(path, dof_key, d[dof_key], 2, labels=_dof_labels)
     if not (pos.shape[0] == rot.shape[0] == dof.shape[0]):
         raise _err(path, f"clip {name!r}: frame counts differ ({pos_key} {pos.shape[0]}, root_rot "
                          f"{rot.shape[0]}, {dof_key} {dof.shape[0]})")
@@ -592,10 +689,10 @@ def _parse_npy(path: Path) -> list[Raw]:
     miss = [k for k in need if k not in obj]
     if miss:
         raise _err(path, f"Any2Any .npy lacks key(s) {miss} (has {sorted(map(str, obj))})")
-    dpv = _as_float(path, "dof_pos_vel", obj["dof_pos_vel"], 3, 2)
-    bs = _as_float(path, "body_states", obj["body_states"], 3, 13)
     dof_names = [str(n) for n in obj["dof_names"]]
     body_names = [str(n) for n in obj["body_names"]]
+    dpv = _as_float(path, "dof_pos_vel", obj["dof_pos_vel"], 3, 2, labels=joint_labels(dof_names))
+    bs = _as_float(path, "body_states", obj["body_states"], 3, 13, labels=tuple(f"body {b}" for b in body_names))
     if dpv.shape[1] != len(dof_names) or bs.shape[1] != len(body_names) or dpv.shape[0] != bs.shape[0]:
         raise _err(path, f"shapes disagree: dof_pos_vel {dpv.shape}, {len(dof_names)} dof_names, body_states "
                          f"{bs.shape}, {len(body_names)} body_names")

@@ -7,11 +7,17 @@ the linears of a site by walking ``params[net][site]``. The only top-level key t
 not a site is the Transformer's ``"embed"`` (positional and modality embeddings, no
 linears). Layer norms live inside the ``"backbone"`` subtree.
 
-Observations arrive already normalized:
+Observations arrive already normalized (``study.obs``): ``steps`` = H history steps of
+proprioception / privileged state, ``ref_steps`` = F future reference frames:
 
-- actor: ``{"prop": (..., steps, prop_dim), "ref": (..., steps, ref_dim)}`` -> action mean
+- actor: ``{"prop": (..., H, prop_dim), "ref": (..., F, ref_dim)}`` -> action mean
   ``(..., action_dim)``;
-- critic: ``{"priv": (..., steps, priv_dim)}`` -> value ``(...,)``.
+- critic: ``{"priv": (..., H, priv_dim), "ref": (..., F, ref_dim)}`` -> value ``(...,)``.
+
+The MLP flattens each group and sums their input projections (one layer on the
+concatenation); the Transformer reads F reference tokens then H proprioception tokens
+(causal, the action from the last token); the Sonic-style encoder reads the F frames.
+The critic's "in" site holds two linears, ``in/priv`` and ``in/ref``.
 
 The apply functions take optional ``Hooks`` through which PEFT rewrites every linear
 call and, for the Transformer, adds extra attention terms; without hooks they are the
@@ -67,7 +73,7 @@ Path = tuple[str, ...]
 class NetSpec:
     """Shapes of an actor-critic pair. Hashable, so it can be a static jit argument.
 
-    steps is the window length H+1. hidden: MLP widths (also the critic of the MLP and
+    steps is the history length H, ref_steps the number F of future reference frames. hidden: MLP widths (also the critic of the MLP and
     Sonic backbones, and the Sonic dynamics decoder). d_model, n_layers, n_heads,
     ff_mult: Transformer. enc_hidden, fsq_levels, fsq_codes, prop_embed: Sonic motion
     encoder widths, FSQ levels per code dimension, number of FSQ codes, and width of
@@ -80,6 +86,7 @@ class NetSpec:
     ref_dim: int
     priv_dim: int
     action_dim: int
+    ref_steps: int = 1
     hidden: tuple[int, ...] = (512, 256, 128)
     d_model: int = 128
     n_layers: int = 2
@@ -95,7 +102,7 @@ class NetSpec:
             object.__setattr__(self, name, tuple(int(v) for v in getattr(self, name)))
         if self.backbone not in BACKBONES:
             raise ValueError(f"unknown backbone {self.backbone!r}; valid: {', '.join(BACKBONES)}")
-        for name in ("steps", "prop_dim", "ref_dim", "priv_dim", "action_dim", "d_model", "n_layers",
+        for name in ("steps", "ref_steps", "prop_dim", "ref_dim", "priv_dim", "action_dim", "d_model", "n_layers",
                      "n_heads", "ff_mult", "fsq_codes", "prop_embed"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
@@ -242,8 +249,10 @@ def _mlp_stack(widths: tuple[int, ...]) -> Params:
 
 
 def _mlp_critic_init(spec: NetSpec) -> Params:
+    fan = spec.steps * spec.priv_dim + spec.ref_steps * spec.ref_dim  # one layer on the concatenation
     return {
-        "in": _linear_init(spec.steps * spec.priv_dim, spec.hidden[0]),
+        "in": {"priv": _linear_init(spec.steps * spec.priv_dim, spec.hidden[0], fan_in=fan),
+               "ref": _linear_init(spec.ref_steps * spec.ref_dim, spec.hidden[0], fan_in=fan)},
         "backbone": _mlp_stack(spec.hidden),
         "out": _linear_init(spec.hidden[-1], 1),
     }
@@ -270,11 +279,11 @@ def _blocks_init(spec: NetSpec) -> Params:
 
 def init(key: jax.Array, spec: NetSpec) -> Params:
     """Random parameters ``{"actor": ..., "critic": ...}`` for ``spec`` (jit it: one program)."""
-    s, d = spec.steps, spec.d_model
+    s, f, d = spec.steps, spec.ref_steps, spec.d_model
     if spec.backbone == "mlp":
-        fan = s * (spec.ref_dim + spec.prop_dim)  # the two projections act as one layer on the concatenation
+        fan = f * spec.ref_dim + s * spec.prop_dim  # the two projections act as one layer on the concatenation
         actor = {
-            "ref_in": _linear_init(s * spec.ref_dim, spec.hidden[0], fan_in=fan),
+            "ref_in": _linear_init(f * spec.ref_dim, spec.hidden[0], fan_in=fan),
             "prop_in": _linear_init(s * spec.prop_dim, spec.hidden[0], fan_in=fan),
             "backbone": _mlp_stack(spec.hidden),
             "out": _linear_init(spec.hidden[-1], spec.action_dim, _ACTOR_OUT_GAIN),
@@ -284,19 +293,19 @@ def init(key: jax.Array, spec: NetSpec) -> Params:
         actor = {
             "ref_in": _linear_init(spec.ref_dim, d),
             "prop_in": _linear_init(spec.prop_dim, d),
-            "embed": {"pos": Rand((s, d), 0.02), "mod": Rand((2, d), 0.02)},
+            "embed": {"pos": Rand((f + s, d), 0.02), "mod": Rand((2, d), 0.02)},
             "backbone": _blocks_init(spec),
             "out": _linear_init(d, spec.action_dim, _ACTOR_OUT_GAIN),
         }
         critic = {
-            "in": _linear_init(spec.priv_dim, d),
-            "embed": {"pos": Rand((s, d), 0.02)},
+            "in": {"priv": _linear_init(spec.priv_dim, d), "ref": _linear_init(spec.ref_dim, d)},
+            "embed": {"pos": Rand((f + s, d), 0.02), "mod": Rand((2, d), 0.02)},
             "backbone": _blocks_init(spec),
             "out": _linear_init(d, 1),
         }
     else:  # sonic
         actor = {
-            "ref_in": _mlp_stack((s * spec.ref_dim,) + spec.enc_hidden + (spec.code_dim,)),
+            "ref_in": _mlp_stack((f * spec.ref_dim,) + spec.enc_hidden + (spec.code_dim,)),
             "prop_in": _linear_init(s * spec.prop_dim, spec.prop_embed),
             "backbone": _mlp_stack((spec.code_dim + spec.prop_embed,) + spec.hidden),
             "out": _linear_init(spec.hidden[-1], spec.action_dim, _ACTOR_OUT_GAIN),
@@ -340,13 +349,19 @@ def _blocks(bp: Params, net: str, x: jax.Array, spec: NetSpec, hooks: Hooks | No
     return _layer_norm(bp["ln_f"], x)
 
 
+def _tokens(ref: jax.Array, prop: jax.Array, emb: Params) -> jax.Array:
+    """(..., F, d) reference and (..., H, d) proprioception tokens -> (..., F + H, d), with the
+    positional and modality embeddings: ref_0 .. ref_{F-1}, prop_{t-H+1} .. prop_t."""
+    ref = ref + emb["mod"][_MODALITY["ref_in"]]
+    prop = prop + emb["mod"][_MODALITY["prop_in"]]
+    return jnp.concatenate([ref, prop], axis=-2) + emb["pos"]
+
+
 def _actor_tokens(a: Params, obs: Mapping[str, jax.Array], hooks: Hooks | None) -> jax.Array:
-    """Interleaved per-step tokens (..., 2*steps, d): ref_0, prop_0, ref_1, prop_1, ..."""
-    emb = a["embed"]
-    ref = _lin(a["ref_in"], ("actor", "ref_in"), obs["ref"], hooks) + emb["pos"] + emb["mod"][_MODALITY["ref_in"]]
-    prop = _lin(a["prop_in"], ("actor", "prop_in"), obs["prop"], hooks) + emb["pos"] + emb["mod"][_MODALITY["prop_in"]]
-    x = jnp.stack([ref, prop], axis=-2)  # (..., steps, 2, d)
-    return x.reshape(x.shape[:-3] + (2 * x.shape[-3], x.shape[-1]))
+    """Actor tokens (..., F + H, d): the future reference frames, then the proprioception history."""
+    ref = _lin(a["ref_in"], ("actor", "ref_in"), obs["ref"], hooks)
+    prop = _lin(a["prop_in"], ("actor", "prop_in"), obs["prop"], hooks)
+    return _tokens(ref, prop, a["embed"])
 
 
 def prompt_kv(params: Params, spec: NetSpec, net: str, site: str, tokens: jax.Array):
@@ -361,9 +376,10 @@ def prompt_kv(params: Params, spec: NetSpec, net: str, site: str, tokens: jax.Ar
     if spec.backbone != "transformer":
         raise ValueError(f"prompt_kv needs the transformer backbone, not {spec.backbone!r}")
     p = params[net]
-    x = dense(p[site], tokens)  # (P, d)
     if net == "actor":
-        x = x + p["embed"]["mod"][_MODALITY[site]]
+        x = dense(p[site], tokens) + p["embed"]["mod"][_MODALITY[site]]  # (P, d)
+    else:  # the critic's prompts live in its privileged-state input space
+        x = dense(p[site]["priv"], tokens) + p["embed"]["mod"][_MODALITY["prop_in"]]
     ks, vs = [], []
     for i in range(spec.n_layers):
         x, k, v = _block(p["backbone"][f"l{i}"], (net, "backbone", f"l{i}"), x, spec, None, i)
@@ -376,6 +392,7 @@ def prompt_kv(params: Params, spec: NetSpec, net: str, site: str, tokens: jax.Ar
 
 
 def _check(obs: Mapping[str, jax.Array], key: str, steps: int, dim: int):
+    """obs[key] must end in (steps, dim)."""
     if key not in obs:
         raise ValueError(f"observation dict lacks {key!r}; has {sorted(obs)}")
     if tuple(obs[key].shape[-2:]) != (steps, dim):
@@ -391,9 +408,9 @@ def _mlp_stack_apply(p: Params, path: Path, h: jax.Array, n: int, hooks, act_las
 
 
 def actor_apply(params: Params, spec: NetSpec, obs: Mapping[str, jax.Array], hooks: Hooks | None = None) -> jax.Array:
-    """Action mean (..., action_dim) from {"prop": (..., steps, prop_dim), "ref": (..., steps, ref_dim)}."""
+    """Action mean (..., action_dim) from {"prop": (..., H, prop_dim), "ref": (..., F, ref_dim)}."""
     _check(obs, "prop", spec.steps, spec.prop_dim)
-    _check(obs, "ref", spec.steps, spec.ref_dim)
+    _check(obs, "ref", spec.ref_steps, spec.ref_dim)
     a = params["actor"]
     if spec.backbone == "mlp":
         h = _gelu(_lin(a["ref_in"], ("actor", "ref_in"), _flat(obs["ref"]), hooks)
@@ -401,7 +418,7 @@ def actor_apply(params: Params, spec: NetSpec, obs: Mapping[str, jax.Array], hoo
         h = _mlp_stack_apply(a["backbone"], ("actor", "backbone"), h, len(spec.hidden) - 1, hooks)
         return _lin(a["out"], ("actor", "out"), h, hooks)
     if spec.backbone == "transformer":
-        x = _blocks(a["backbone"], "actor", _actor_tokens(a, obs, hooks), spec, hooks)  # (..., 2*steps, d)
+        x = _blocks(a["backbone"], "actor", _actor_tokens(a, obs, hooks), spec, hooks)  # (..., F + H, d)
         return _lin(a["out"], ("actor", "out"), x[..., -1, :], hooks)  # current step's (prop) token
     # sonic: motion encoder -> FSQ code; decoder on [code, projected proprioception]
     z = _mlp_stack_apply(a["ref_in"], ("actor", "ref_in"), _flat(obs["ref"]), len(spec.enc_hidden) + 1, hooks,
@@ -415,14 +432,17 @@ def actor_apply(params: Params, spec: NetSpec, obs: Mapping[str, jax.Array], hoo
 
 
 def critic_apply(params: Params, spec: NetSpec, obs: Mapping[str, jax.Array], hooks: Hooks | None = None) -> jax.Array:
-    """Value (...,) from privileged {"priv": (..., steps, priv_dim)}."""
+    """Value (...,) from {"priv": (..., H, priv_dim), "ref": (..., F, ref_dim)}."""
     _check(obs, "priv", spec.steps, spec.priv_dim)
+    _check(obs, "ref", spec.ref_steps, spec.ref_dim)
     c = params["critic"]
     if spec.backbone == "transformer":
-        x = _lin(c["in"], ("critic", "in"), obs["priv"], hooks) + c["embed"]["pos"]  # (..., steps, d)
-        x = _blocks(c["backbone"], "critic", x, spec, hooks)
+        ref = _lin(c["in"]["ref"], ("critic", "in", "ref"), obs["ref"], hooks)
+        priv = _lin(c["in"]["priv"], ("critic", "in", "priv"), obs["priv"], hooks)
+        x = _blocks(c["backbone"], "critic", _tokens(ref, priv, c["embed"]), spec, hooks)  # (..., F + H, d)
         return _lin(c["out"], ("critic", "out"), x[..., -1, :], hooks)[..., 0]
-    h = _gelu(_lin(c["in"], ("critic", "in"), _flat(obs["priv"]), hooks))
+    h = _gelu(_lin(c["in"]["priv"], ("critic", "in", "priv"), _flat(obs["priv"]), hooks)
+              + _lin(c["in"]["ref"], ("critic", "in", "ref"), _flat(obs["ref"]), hooks))
     h = _mlp_stack_apply(c["backbone"], ("critic", "backbone"), h, len(spec.hidden) - 1, hooks)
     return _lin(c["out"], ("critic", "out"), h, hooks)[..., 0]
 

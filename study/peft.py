@@ -11,7 +11,9 @@ Every module starts as the identity, so the adapted policy starts as the pretrai
 
 - LoRA on each linear of a site: ``y = x W + b + m * s * (x A diag(r)) B`` with A
   (din, max_rank) random, B (max_rank, dout) zero, r the rank mask and
-  ``s = alpha / sum(r)`` (``alpha / sqrt(sum(r))`` with rsLoRA).
+  ``s = alpha / sum(r)`` (``alpha / sqrt(sum(r))`` with rsLoRA). The actor and the critic
+  have their own rank and alpha (the released code: actor r64 / alpha 128, critic
+  r32 / alpha 32, the defaults here).
 - Adapter (bottleneck ``d -> adapter_dim -> d``, GELU, residual; down random, up zero)
   on each linear of a site: after the linear's output, except on "out" sites, where it
   sits on the head's input features instead. An adapter on the output itself would
@@ -51,6 +53,8 @@ import jax
 import jax.numpy as jnp
 
 from study import nets
+from study import obs as obs_mod
+from study.robots import BODY_KEYS
 
 __all__ = [
     "METHODS",
@@ -59,7 +63,6 @@ __all__ = [
     "PeftSpec",
     "init",
     "masks",
-    "stack_masks",
     "actor_apply",
     "critic_apply",
     "hooks",
@@ -98,16 +101,19 @@ Params = dict[str, Any]
 class PeftSpec:
     """How a pretrained policy is adapted. Hashable (usable as a static jit argument).
 
-    rank: LoRA's effective rank (data, <= max_rank, the static width of A and B).
-    alpha: LoRA scale numerator (data); rslora scales by alpha/sqrt(rank) instead of
-    alpha/rank. adapter_dim: adapter bottleneck width. prefix_len: prefix/prompt tokens.
+    rank / critic_rank: LoRA's effective rank on the actor / critic (data, <= max_rank, the
+    static width of A and B). alpha / critic_alpha: LoRA scale numerators (data); rslora
+    scales by alpha/sqrt(rank) instead of alpha/rank. adapter_dim: adapter bottleneck
+    width. prefix_len: prefix/prompt tokens.
     scope: S1..S9 (``"-"`` allowed for scratch and full).
     """
 
     method: str
-    rank: int = 16
+    rank: int = 64
     max_rank: int = 64
-    alpha: float = 32.0
+    alpha: float = 128.0
+    critic_rank: int = 32
+    critic_alpha: float = 32.0
     rslora: bool = False
     adapter_dim: int = 32
     prefix_len: int = 4
@@ -120,16 +126,20 @@ class PeftSpec:
         if self.scope not in valid_scopes:
             raise ValueError(f"unknown scope {self.scope!r} for method {self.method!r}; "
                              f"valid: {', '.join(valid_scopes)}")
-        for name in ("rank", "max_rank", "adapter_dim", "prefix_len"):
+        for name in ("rank", "critic_rank", "max_rank", "adapter_dim", "prefix_len"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
                 raise ValueError(f"PeftSpec.{name} must be a positive int, got {v!r}")
             object.__setattr__(self, name, int(v))  # numpy ints from configs hash like ints
-        if self.rank > self.max_rank:
-            raise ValueError(f"PeftSpec.rank ({self.rank}) exceeds max_rank ({self.max_rank}); raise max_rank")
-        if not (isinstance(self.alpha, numbers.Real) and math.isfinite(self.alpha) and self.alpha > 0):
-            raise ValueError(f"PeftSpec.alpha must be a positive finite number, got {self.alpha!r}")
-        object.__setattr__(self, "alpha", float(self.alpha))
+        for name in ("rank", "critic_rank"):
+            if getattr(self, name) > self.max_rank:
+                raise ValueError(f"PeftSpec.{name} ({getattr(self, name)}) exceeds max_rank ({self.max_rank}); "
+                                 "raise max_rank")
+        for name in ("alpha", "critic_alpha"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, numbers.Real) and math.isfinite(v) and v > 0):
+                raise ValueError(f"PeftSpec.{name} must be a positive finite number, got {v!r}")
+            object.__setattr__(self, name, float(v))
         if not isinstance(self.rslora, bool):
             raise ValueError(f"PeftSpec.rslora must be a bool, got {self.rslora!r}")
 
@@ -142,7 +152,8 @@ class PeftSpec:
 
         Cells whose ``static()`` are equal can share one compiled, vmapped program.
         """
-        return dataclasses.replace(self, rank=1, alpha=1.0, scope="S9" if self.is_peft else NO_SCOPE)
+        return dataclasses.replace(self, rank=1, alpha=1.0, critic_rank=1, critic_alpha=1.0,
+                                   scope="S9" if self.is_peft else NO_SCOPE)
 
     def replace(self, **kw) -> PeftSpec:
         return dataclasses.replace(self, **kw)
@@ -209,26 +220,21 @@ def _set(tree: dict, path: tuple[str, ...], value: Any):
 def masks(peft_spec: PeftSpec) -> Params:
     """Data that selects scope, rank and alpha inside one program.
 
-    ``{"actor": {site: 0/1}, "critic": {site: 0/1}, "rank": (max_rank,) first `rank`
-    ones, "alpha": scalar}``, all float32 arrays (stack several with ``stack_masks``).
+    ``{"actor": {site: 0/1}, "critic": {site: 0/1}, "rank": {net: (max_rank,) first `rank`
+    ones}, "alpha": {net: scalar}}``, all float32 arrays (stack several on a leading axis to
+    vmap cells).
     """
     active = _active(peft_spec)
     out: Params = {net: {s: jnp.float32(s in active[net]) for s in sites} for net, sites in SITES.items()}
-    out["rank"] = (jnp.arange(peft_spec.max_rank) < peft_spec.rank).astype(jnp.float32)
-    out["alpha"] = jnp.float32(peft_spec.alpha)
+    ranks = {"actor": peft_spec.rank, "critic": peft_spec.critic_rank}
+    out["rank"] = {n: (jnp.arange(peft_spec.max_rank) < r).astype(jnp.float32) for n, r in ranks.items()}
+    out["alpha"] = {"actor": jnp.float32(peft_spec.alpha), "critic": jnp.float32(peft_spec.critic_alpha)}
     return out
 
 
-def stack_masks(specs: Sequence[PeftSpec]) -> Params:
-    """Masks of several cells stacked on a leading axis, for ``jax.vmap``."""
-    if len({s.static() for s in specs}) != 1:
-        raise ValueError("stack_masks needs cells that share one program (equal PeftSpec.static())")
-    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[masks(s) for s in specs])
-
-
-def _lora_scale(m: Params, rslora: bool) -> jax.Array:
-    n = jnp.sum(m["rank"])
-    return m["alpha"] / (jnp.sqrt(n) if rslora else n)
+def _lora_scale(m: Params, net: str, rslora: bool) -> jax.Array:
+    n = jnp.sum(m["rank"][net])
+    return m["alpha"][net] / (jnp.sqrt(n) if rslora else n)
 
 
 # --------------------------------------------------------------------------- apply
@@ -257,8 +263,8 @@ def hooks(base: Params, delta: Params, m: Params, net_spec: nets.NetSpec, peft_s
             d = nets.get_path(delta, path)
             if d is None:
                 return y
-            gain = m[path[0]][path[1]] * _lora_scale(m, peft_spec.rslora)
-            return y + gain * (((x @ d["A"]) * m["rank"]) @ d["B"])  # (..., dout)
+            gain = m[path[0]][path[1]] * _lora_scale(m, path[0], peft_spec.rslora)
+            return y + gain * (((x @ d["A"]) * m["rank"][path[0]]) @ d["B"])  # (..., dout)
         return nets.Hooks(linear=linear)
 
     if method == "adapter":
@@ -334,14 +340,13 @@ def merge_lora(base: Params, delta: Params, m: Params, peft_spec: PeftSpec) -> P
         return base
     if peft_spec.method != "lora":
         raise ValueError(f"only LoRA merges into the base weights; method is {peft_spec.method!r}")
-    scale = _lora_scale(m, peft_spec.rslora)
     merged = jax.tree_util.tree_map(lambda x: x, base)  # fresh containers, shared leaves
     for path, lin in nets.iter_linears(base):
         d = nets.get_path(delta, path)
         if d is None:
             continue
-        gain = m[path[0]][path[1]] * scale
-        _set(merged, path, {"w": lin["w"] + gain * ((d["A"] * m["rank"]) @ d["B"]), "b": lin["b"]})
+        gain = m[path[0]][path[1]] * _lora_scale(m, path[0], peft_spec.rslora)
+        _set(merged, path, {"w": lin["w"] + gain * ((d["A"] * m["rank"][path[0]]) @ d["B"]), "b": lin["b"]})
     return merged
 
 
@@ -371,7 +376,8 @@ def count_params(net_spec: nets.NetSpec, peft_spec: PeftSpec) -> dict[str, Any]:
     for net, sites in SITES.items():
         for site in sites + tuple(sorted(set(base[net]) - set(sites))):
             on = site in active[net] if peft_spec.is_peft else True
-            added = _added(delta[net][site], peft_spec.method, peft_spec.rank, peft_spec.max_rank) \
+            rank = peft_spec.rank if net == "actor" else peft_spec.critic_rank
+            added = _added(delta[net][site], peft_spec.method, rank, peft_spec.max_rank) \
                 if peft_spec.is_peft and on and site in delta[net] else 0
             rows.append({
                 "net": net, "site": site, "linears": sum(1 for _ in nets.iter_linears(base[net][site])),
@@ -402,20 +408,23 @@ def register_cli(subparsers) -> None:
                               description="Per-site parameter table (defaults: G1 tracking dims).")
     p.add_argument("--backbone", default="mlp", choices=nets.BACKBONES)
     p.add_argument("--method", default="lora", choices=METHODS)
-    p.add_argument("--rank", type=int, default=16)
+    p.add_argument("--rank", type=int, default=64, help="actor LoRA rank (default: %(default)s, the released code's)")
+    p.add_argument("--alpha", type=float, default=128.0, help="actor LoRA alpha (default: %(default)s)")
+    p.add_argument("--critic-rank", type=int, default=32, help="critic LoRA rank (default: %(default)s)")
+    p.add_argument("--critic-alpha", type=float, default=32.0, help="critic LoRA alpha (default: %(default)s)")
     p.add_argument("--max-rank", type=int, default=64)
-    p.add_argument("--alpha", type=float, default=32.0)
     p.add_argument("--rslora", action="store_true")
     p.add_argument("--adapter-dim", type=int, default=32)
     p.add_argument("--prefix-len", type=int, default=4)
     p.add_argument("--scope", default="S7", help=f"one of {', '.join(SCOPES)}")
     p.add_argument("--all-scopes", action="store_true", help="print S1..S9 side by side")
-    # G1 tracking task: prop = ang vel 3 + gravity 3 + 29 x (pos, vel, last action);
-    # ref = 29 x (pos, vel) + anchor orientation 6 + anchor position 3.
-    p.add_argument("--steps", type=int, default=5, help="window length H+1")
-    p.add_argument("--prop-dim", type=int, default=3 + 3 + 29 * 3)
-    p.add_argument("--ref-dim", type=int, default=2 * 29 + 6 + 3)
-    p.add_argument("--priv-dim", type=int, default=150)
+    # G1 tracking task (study.obs): 29 joints, the tracked bodies of study.robots.BODY_KEYS
+    g1 = obs_mod.dims(29, len(BODY_KEYS))
+    p.add_argument("--steps", type=int, default=10, help="history length H (env.history)")
+    p.add_argument("--ref-steps", type=int, default=10, help="future reference frames F (env.future_frames)")
+    p.add_argument("--prop-dim", type=int, default=g1.prop)
+    p.add_argument("--ref-dim", type=int, default=g1.ref)
+    p.add_argument("--priv-dim", type=int, default=g1.priv)
     p.add_argument("--action-dim", type=int, default=29)
     p.add_argument("--hidden", type=_int_tuple, default=(512, 256, 128))
     p.add_argument("--d-model", type=int, default=128)
@@ -426,10 +435,12 @@ def register_cli(subparsers) -> None:
 
 def _cmd_peft(args) -> int:
     try:
-        net_spec = nets.NetSpec(args.backbone, steps=args.steps, prop_dim=args.prop_dim, ref_dim=args.ref_dim,
+        net_spec = nets.NetSpec(args.backbone, steps=args.steps, ref_steps=args.ref_steps, prop_dim=args.prop_dim,
+                                ref_dim=args.ref_dim,
                                 priv_dim=args.priv_dim, action_dim=args.action_dim, hidden=args.hidden,
                                 d_model=args.d_model, n_layers=args.n_layers, n_heads=args.n_heads)
-        spec = PeftSpec(args.method, rank=args.rank, max_rank=args.max_rank, alpha=args.alpha, rslora=args.rslora,
+        spec = PeftSpec(args.method, rank=args.rank, max_rank=args.max_rank, alpha=args.alpha,
+                        critic_rank=args.critic_rank, critic_alpha=args.critic_alpha, rslora=args.rslora,
                         adapter_dim=args.adapter_dim, prefix_len=args.prefix_len,
                         scope=args.scope if args.method in PEFT_METHODS else NO_SCOPE)
     except ValueError as e:

@@ -21,6 +21,20 @@ Conventions:
   outward is better; raw values are printed under each axis label.
 - Cost table: trainable % and FPS from ``cells``; collection and learning cost are the
   mean seconds per iteration (``collect_s``, ``learn_s``) from ``curves``.
+- Every plot has a y-axis label. Rewards are per control step; ``curves`` logs the raw
+  terms, and the total is sum_k w_k * term_k (``study.rewards``). Tracking terms (w > 0) are
+  drawn raw (0..1, the weight in the panel title); penalties (w < 0: action_rate,
+  joint_limit) are drawn as their contribution w * term, which is negative, and titled
+  "penalty". The weights are each cell's own (``config_json``: cell.env.rewards.weights, over
+  the ``RewardConfig`` defaults).
+- Bars start at 0 (the axis always holds 0), with each bar's value printed on it, so bar
+  lengths compare; the curves beside them show the small differences.
+- Held-out sets: an eval row's ``source`` column (real | retargeted | synthetic, '+' when
+  mixed) says where a set's clips came from; where eval.parquet has no such column, the
+  built-in robots' sets (``mjcf = "builtin:..."``: no clips of their own) count as
+  synthetic and the others as unknown. A set built from synthetic clips is named
+  "<set> set (synthetic clips)" (partly: "... (partly synthetic clips)") in titles,
+  legends and captions, never "OMOMO" or "LAFAN".
 """
 
 from __future__ import annotations
@@ -42,7 +56,7 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
-from study import paths
+from study import metrics, paths
 
 TABLES = ("cells", "curves", "eval")
 TERMS = (
@@ -68,15 +82,14 @@ REQUIRED = {
         *(f"reward_{t}" for t in TERMS), "episode_length", "fps", "collect_s", "learn_s",
         "kl", "lr", "value_loss", "policy_loss", "entropy",
     ),
-    "eval": (
-        "sweep", "cell_id", "seed", "set", "n_clips", "success_rate", "tracked_frac", "mpjpe_mm",
-        "base_pos_err_cm", "base_ori_err_deg", "smoothness_mm_per_frame",
-    ),
+    # backend and source are read where present (older results lack them)
+    "eval": ("sweep", "cell_id", "seed", *(c for c in metrics.EVAL_COLUMNS if c not in ("backend", "source"))),
 }
 CONTEXT = ("pair", "backbone", "data_fraction", "gpus")
 HELDOUT = ("static", "lafan")
 FINAL_FRAC = 0.10  # the "final" window: each seed's last 10 % of logged iterations (at least one)
 SET_NAMES = {"static": "OMOMO (static)", "lafan": "LAFAN", "train": "train"}
+CLIP_SOURCES = ("real", "retargeted", "synthetic")  # eval rows' ``source`` (joined with '+' if mixed)
 ANY2ANY = "Any2Any (LoRA)"
 SCRATCH = "Scratch"
 METHOD_ORDER = (
@@ -90,6 +103,7 @@ COLORS = {
 }
 RADAR_AXES = (  # column, name, unit, higher is better
     ("success_rate", "Success rate", "%", True),
+    ("window_success_rate", "Window success", "%", True),
     ("mpjpe_mm", "MPJPE", "mm", False),
     ("base_pos_err_cm", "Base pos. err.", "cm", False),
     ("base_ori_err_deg", "Base ori. err.", "deg", False),
@@ -200,19 +214,92 @@ def load_sweep(results_dir: str | os.PathLike, name: str) -> Sweep:
         if df is not None:
             df = df[df["cell_id"].isin(done)].reset_index(drop=True)
             tables[t] = df if len(df) else None
+    ev = tables["eval"]
+    if ev is not None:  # a set evaluated on synthetic clips is named "<set>_synthetic" (study.evaluate)
+        syn = ev["set"].astype(str).str.endswith("_synthetic")
+        if syn.any():
+            ev = ev.copy()
+            ev.loc[syn, "set"] = ev.loc[syn, "set"].str.removesuffix("_synthetic")
+            ev["source"] = ev["source"] if "source" in ev.columns else None
+            ev.loc[syn, "source"] = "synthetic"
+            tables["eval"] = ev
     return Sweep(name, folder, cells, tables["curves"], tables["eval"], n_cells, not_done)
 
 
+# Sweeps that are checks of the pipeline, not results: rendered only when named (`--sweep smoke`).
+CHECK_SWEEPS = ("smoke",)
+
+
 def load_sweeps(results_dir: str | os.PathLike, sweeps: Iterable[str] | None = None) -> dict[str, Sweep]:
-    """All (or the named) sweeps under ``results_dir``; a named sweep that is absent raises."""
-    names = list(sweeps) if sweeps else find_sweeps(results_dir)
+    """All (or the named) sweeps under ``results_dir``, the pipeline checks (``CHECK_SWEEPS``) only
+    when named; a named sweep that is absent raises."""
+    names = list(sweeps) if sweeps else [n for n in find_sweeps(results_dir) if n not in CHECK_SWEEPS]
     return {n: load_sweep(results_dir, n) for n in names}
 
 
 def _join(df: pd.DataFrame, cells: pd.DataFrame) -> pd.DataFrame:
     cols = ["cell_id", "label", "base_label", "method", "align", "rank", "scope", "trainable_pct",
-            *CONTEXT, "gpus_used"]
+            *CONTEXT, "gpus_used", "target"]
     return df.merge(cells[cols], on="cell_id", how="inner")
+
+
+def reward_weights(cells: pd.DataFrame) -> pd.DataFrame:
+    """Reward weight of each term per cell (index cell_id, one column per term): the cell's
+    ``config_json`` (cell.env.rewards.weights) over the defaults of ``study.rewards.RewardConfig``."""
+    import json
+
+    defaults = None
+    rows = {}
+    for cid, raw in zip(cells["cell_id"], cells["config_json"]):
+        try:
+            cfg = json.loads(raw) if isinstance(raw, str) and raw else {}
+        except ValueError:
+            cfg = {}
+        w = ((cfg.get("cell") or {}).get("env") or {}).get("rewards", {}).get("weights") if isinstance(cfg, dict) else None
+        if defaults is None:
+            from study.rewards import RewardConfig
+
+            defaults = dict(RewardConfig().weights)
+        rows[cid] = {t: float({**defaults, **(w or {})}.get(t, math.nan)) for t in TERMS}
+    return pd.DataFrame.from_dict(rows, orient="index", columns=list(TERMS))
+
+
+def _builtin_robot(name) -> bool:
+    """A built-in robot (``mjcf = "builtin:..."``): it has no clips of its own, only synthetic ones."""
+    try:
+        from study import robots
+
+        return str(robots.read_config(str(name)).get("mjcf", "")).startswith("builtin:")
+    except Exception:  # an unknown robot: nothing can be said about its clips
+        return False
+
+
+def heldout_source(rows: pd.DataFrame) -> str | None:
+    """Where the clips of these eval rows came from: the kinds of ``CLIP_SOURCES`` joined with '+',
+    or None when unknown. Rows without a ``source`` value count as synthetic when their target is a
+    built-in robot, else as unknown (see the module docstring)."""
+    kinds: set[str] = set()
+    src = rows["source"] if "source" in rows.columns else pd.Series([None] * len(rows), index=rows.index)
+    builtin: dict[str, bool] = {}
+    for v, tgt in zip(src, rows["target"] if "target" in rows.columns else [None] * len(rows)):
+        if isinstance(v, str) and v:
+            kinds.update(k for k in v.split("+") if k)
+        elif tgt is not None:
+            if tgt not in builtin:
+                builtin[tgt] = _builtin_robot(tgt)
+            if builtin[tgt]:
+                kinds.add("synthetic")
+    return "+".join(sorted(kinds)) or None
+
+
+def set_name(s: str, source: str | None = None) -> str:
+    """Display name of held-out set ``s`` whose clips came from ``source`` (see heldout_source)."""
+    kinds = set(source.split("+")) if source else set()
+    if kinds == {"synthetic"}:
+        return f"{s} set (synthetic clips)"
+    if "synthetic" in kinds:
+        return f"{SET_NAMES.get(s, s)} (partly synthetic clips)"
+    return SET_NAMES.get(s, s)
 
 
 def contexts(cells: pd.DataFrame, vary: Sequence[str] = (), main: bool = True):
@@ -405,6 +492,7 @@ def radar(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
             if not {ANY2ANY, SCRATCH} <= set(rows["base_label"]):
                 continue
             labels = [l for l in order if l in set(rows["label"])]
+            sname = set_name(s, heldout_source(rows))
             means = rows.groupby("label")[[c for c, *_ in RADAR_AXES]].mean()
             raw = np.array([[means.loc[l, c] for c, *_ in RADAR_AXES] for l in labels], dtype=np.float64)
             score = _radar_scores(raw)
@@ -426,8 +514,10 @@ def radar(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
             ax.set_ylim(0, 1.05)
             ax.set_yticks([0.25, 0.5, 0.75, 1.0])
             ax.set_yticklabels([])
-            ax.set_title(f"{_title(ctx, sw.cells)} - {SET_NAMES.get(s, s)}", fontsize=9, pad=18)
-            ax.legend(loc="upper right", bbox_to_anchor=(1.3, 1.12), fontsize=7)
+            ax.set_ylabel("ratio to the best method", fontsize=7, labelpad=28)
+            ax.set_title(f"{_title(ctx, sw.cells)} - {sname}", fontsize=9, pad=18)
+            ax.legend(loc="upper right", bbox_to_anchor=(1.3, 1.12), fontsize=7, title=f"held-out: {sname}",
+                      title_fontsize=7)
             fig.text(0.5, -0.02, "each axis: ratio to the best method (outer ring = best, outward is better); "
                      "raw values in legend order", ha="center", fontsize=6)
             stem = f"radar_{_slug(ctx, sw.cells)}_{s}"
@@ -435,7 +525,7 @@ def radar(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
             a2a = labels.index(next(l for l in labels if l.startswith(ANY2ANY)))
             scr = labels.index(SCRATCH)
             cap = (
-                f"{labels[a2a]} vs Scratch on {ctx['pair']}, {SET_NAMES.get(s, s)} "
+                f"{labels[a2a]} vs Scratch on {ctx['pair']}, {sname} "
                 f"({_seed_count(rows)} seeds): success {100 * raw[a2a, 0]:.1f} % vs {100 * raw[scr, 0]:.1f} %, "
                 f"MPJPE {raw[a2a, 1]:.1f} vs {raw[scr, 1]:.1f} mm."
             )
@@ -475,10 +565,22 @@ def curves(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
         return
     cv = _join(sw.curves, sw.cells)
     cols = ["reward_total"] + [f"reward_{t}" for t in TERMS if cv[f"reward_{t}"].notna().any()]
+    weights = reward_weights(sw.cells)
     for ctx, cells in contexts(sw.cells):
-        sub = cv[cv["cell_id"].isin(cells["cell_id"])]
+        sub = cv[cv["cell_id"].isin(cells["cell_id"])].copy()
         if sub.empty:
             continue
+        panels = {"reward_total": ("reward_total", "total", "reward / step")}
+        for col in cols[1:]:
+            t = col.removeprefix("reward_")
+            w = weights.loc[sub["cell_id"], t].to_numpy(np.float64)
+            wtxt = "/".join(f"{v:g}" for v in sorted(set(w.tolist())))
+            name = t.replace("_", " ")
+            if np.all(w <= 0) and np.any(w < 0):  # a penalty: its (negative) contribution to the total
+                sub[f"contrib_{t}"] = w * sub[col].to_numpy(np.float64)
+                panels[col] = (f"contrib_{t}", f"{name} penalty: weight x term (w={wtxt})", "weight x term (reward / step)")
+            else:
+                panels[col] = (col, f"{name} (term, w={wtxt})", "term value (0-1)")
         order = [l for l in _label_order(cells) if l in set(sub["label"])]
         pal = _palette(cells)
         ncol = 5
@@ -487,27 +589,36 @@ def curves(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
         axes = fig.subplots(nrow, ncol, squeeze=False).ravel()
         finals = {}
         for ax, col in zip(axes, cols):
+            ycol, title, ylabel = panels[col]
             for l in order:
                 d = sub[sub["label"] == l]
-                b = _band(d, col)
+                b = _band(d, ycol)
                 ax.plot(b["iteration"], b["mean"], color=pal[l], lw=1.4, label=l)
                 ax.fill_between(b["iteration"], b["mean"] - b["std"], b["mean"] + b["std"], color=pal[l], alpha=0.2, lw=0)
                 if col == "reward_total":
                     finals[l] = _final(d, col)[0]
-            ax.set_title(col.removeprefix("reward_").replace("_", " "), fontsize=8)
+            if ycol.startswith("contrib_"):
+                ax.axhline(0.0, color="0.5", lw=0.6, zorder=0)
+                ax.set_ylim(top=max(0.0, ax.get_ylim()[1]))
+            ax.set_title(title, fontsize=7)
             ax.tick_params(labelsize=6)
             ax.set_xlabel("iteration", fontsize=7)
+            ax.set_ylabel(ylabel, fontsize=7)
             if col == "reward_total":
                 _env_axis(ax, sub)
         for ax in axes[len(cols):]:
             ax.set_visible(False)
         axes[0].legend(fontsize=6)
-        fig.suptitle(f"Training rewards, {_title(ctx, sw.cells)} (mean +/- std over seeds)", fontsize=10)
+        fig.suptitle(f"Training rewards per step, {_title(ctx, sw.cells)} (mean +/- std over seeds; "
+                     "penalties as their negative contribution weight x term)", fontsize=10)
         fig.tight_layout()
         stem = f"curves_{_slug(ctx, sw.cells)}"
         paths_ = _save(fig, out_dir / sw.name, stem)
         last = int(sub["iteration"].max())
-        cap = (f"Total and per-term rewards vs iteration on {_title(ctx, sw.cells)} ({_seed_count(sub)} seeds); "
+        pens = [t for t in TERMS if panels.get(f"reward_{t}", ("",))[0].startswith("contrib_")]
+        cap = (f"Total and per-term rewards vs iteration on {_title(ctx, sw.cells)} ({_seed_count(sub)} seeds; "
+               + (f"penalties {', '.join(pens)} drawn as weight x term, below 0" if pens else "no penalty terms")
+               + "); "
                "final total reward " + ", ".join(f"{l} {finals[l]:.3g}" for l in order) +
                f" (mean of each seed's last {FINAL_FRAC:.0%} of {last} iterations).")
         rendered.artifacts.append(Artifact("curves", sw.name, stem, paths_, cap))
@@ -515,7 +626,8 @@ def curves(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
 
 DATA_METRICS = (  # rows of the data-efficiency figure: column, axis label, scale to the axis unit
     ("success_rate", "success rate (%)", 100.0),
-    ("tracked_frac", "window tracked (%)", 100.0),  # separates methods where none succeeds yet
+    ("window_success_rate", "window success (%)", 100.0),
+    ("window_tracked_frac", "window tracked (%)", 100.0),  # separates methods where none succeeds yet
     ("mpjpe_mm", "MPJPE (mm)", 1.0),
 )
 
@@ -533,6 +645,7 @@ def data_fraction(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
             continue
         order = [l for l in _label_order(cells) if l in set(sub["label"])]
         pal = _palette(cells)
+        snames = {s: set_name(s, heldout_source(sub[sub["set"] == s])) for s in sets}
         fig = Figure(figsize=(4.2 * len(sets), 2.6 * len(DATA_METRICS)))
         axes = fig.subplots(len(DATA_METRICS), len(sets), squeeze=False)
         bits = []
@@ -549,17 +662,21 @@ def data_fraction(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
                     y = scale * g.mean().to_numpy()
                     sd = scale * g.std(ddof=1).fillna(0.0).to_numpy()
                     ax.errorbar(x, y, yerr=sd, color=pal[l], marker="o", capsize=3, label=l)
-                    bits.append(f"{l} {ylabel.split(' (')[0]} on {SET_NAMES.get(s, s)}: "
+                    bits.append(f"{l} {ylabel.split(' (')[0]} on {snames[s]}: "
                                 + ", ".join(f"{xi:g}% {yi:.1f}" for xi, yi in zip(x, y)))
                 ax.set_ylabel(ylabel, fontsize=8)
                 ax.set_xticks(sorted({_pct(f) for f in rows["data_fraction"]}))
                 ax.tick_params(labelsize=7)
                 if i == 0:
-                    ax.set_title(SET_NAMES.get(s, s), fontsize=9)
+                    ax.set_title(snames[s], fontsize=9)
                 if i == len(DATA_METRICS) - 1:
                     ax.set_xlabel("adaptation data (%)", fontsize=8)
-        axes[0, 0].legend(fontsize=7)
-        fig.suptitle(f"Data efficiency, {_title(ctx, sw.cells)} (held-out, mean +/- std over seeds)", fontsize=10)
+        synth = [n for n in snames.values() if "synthetic" in n]
+        only = synth and len(synth) == len(snames) and not any("partly" in n for n in synth)
+        axes[0, 0].legend(fontsize=7, title_fontsize=7, title=None if not synth else
+                          "synthetic held-out clips" if only else "partly synthetic held-out clips")
+        held = "held-out" + (" sets of synthetic clips" if only else ", partly synthetic clips" if synth else "")
+        fig.suptitle(f"Data efficiency, {_title(ctx, sw.cells)} ({held}, mean +/- std over seeds)", fontsize=10)
         fig.tight_layout()
         stem = f"data_fraction_{_slug(ctx, sw.cells)}"
         paths_ = _save(fig, out_dir / sw.name, stem)
@@ -638,7 +755,8 @@ def _reference_lines(ax, sub: pd.DataFrame, col: str, labels: Sequence[str], pal
     for l in labels:
         d = sub[sub["label"] == l]
         if not d.empty:
-            ax.axhline(_final(d, col)[0], color=pal[l], ls="--", lw=1, label=l)
+            v = _final(d, col)[0]
+            ax.axhline(v, color=pal[l], ls="--", lw=1, label=f"{l} ({v:.3f})")
 
 
 def scope(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
@@ -667,27 +785,36 @@ def scope(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
         kcol = {k: cmap(0.9 * i / max(1, len(keys) - 1)) for i, k in enumerate(keys)}
         fig = Figure(figsize=(10, 6.4))
         axes = fig.subplots(2, 2)
+        ylabels = {"reward_joint_pos": ("final joint-pos term (0-1)", "joint-pos term (0-1)"),
+                   "reward_total": ("final total reward / step", "total reward / step")}
         for j, c in enumerate(cols):
             ax = axes[0, j]
             x = np.arange(len(keys))
-            ax.bar(x, tab[c], yerr=tab[c + "_std"], color=[kcol[k] for k in keys], capsize=3)
+            bars = ax.bar(x, tab[c], yerr=tab[c + "_std"], color=[kcol[k] for k in keys], capsize=3)
+            # bar lengths encode the values: the axis holds 0, and each bar carries its value
+            for rect, v, k in zip(bars, tab[c], keys):
+                r, g, b, _ = kcol[k]
+                ax.text(rect.get_x() + rect.get_width() / 2, v / 2, f"{v:.3f}", ha="center", va="center",
+                        rotation=90, fontsize=6, color="white" if 0.299 * r + 0.587 * g + 0.114 * b < 0.5 else "black")
             ax.set_xticks(x)
             ax.set_xticklabels(keys, fontsize=7)
             ax.set_title(f"final {c.removeprefix('reward_').replace('_', ' ')} reward", fontsize=9)
+            ax.set_ylabel(ylabels[c][0], fontsize=8)
             _reference_lines(ax, sub, c, others, pal)
             if others:
                 ax.legend(fontsize=6)
             refs = [_final(sub[sub["label"] == l], c)[0] for l in others if (sub["label"] == l).any()]
-            lo = min([(tab[c] - tab[c + "_std"]).min(), *refs])
-            hi = max([(tab[c] + tab[c + "_std"]).max(), *refs])
-            pad = 0.1 * (hi - lo) if hi > lo else 0.1 * abs(hi) + 1e-6
-            ax.set_ylim(lo - pad, hi + pad)
+            lo = min([0.0, (tab[c] - tab[c + "_std"]).min(), *refs])
+            hi = max([0.0, (tab[c] + tab[c + "_std"]).max(), *refs])
+            pad = 0.08 * (hi - lo) if hi > lo else 1.0
+            ax.set_ylim(lo - pad if lo < 0 else 0.0, hi + pad if hi > 0 else 0.0)
             ax = axes[1, j]
             for k in keys:
                 b = _band(ssub[ssub["scope_key"] == k], c)
                 ax.plot(b["iteration"], b["mean"], color=kcol[k], lw=1.2, label=k)
                 ax.fill_between(b["iteration"], b["mean"] - b["std"], b["mean"] + b["std"], color=kcol[k], alpha=0.12, lw=0)
             ax.set_xlabel("iteration", fontsize=8)
+            ax.set_ylabel(ylabels[c][1], fontsize=8)
             ax.set_title(c.removeprefix("reward_").replace("_", " ") + " reward", fontsize=9)
             ax.legend(fontsize=6, ncol=2)
             for a in axes[:, j]:
@@ -726,6 +853,7 @@ def peft(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
                 ax.plot(b["iteration"], b["mean"], color=pal[l], lw=1.4, label=l)
                 ax.fill_between(b["iteration"], b["mean"] - b["std"], b["mean"] + b["std"], color=pal[l], alpha=0.15, lw=0)
             ax.set_xlabel("iteration", fontsize=8)
+            ax.set_ylabel("joint-pos term (0-1)" if c == "reward_joint_pos" else "total reward / step", fontsize=8)
             ax.set_title(c.removeprefix("reward_").replace("_", " ") + " reward", fontsize=9)
             ax.tick_params(labelsize=7)
             _env_axis(ax, sub)
@@ -775,8 +903,10 @@ def rank(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
             col = cmap(0.9 * i / max(1, len(ranks) - 1))
             axes[2].plot(b["iteration"], b["mean"], color=col, label=f"r={_fmt_key(r)}", lw=1.2)
             axes[2].fill_between(b["iteration"], b["mean"] - b["std"], b["mean"] + b["std"], color=col, alpha=0.12, lw=0)
-        for ax, t in zip(axes, ("final joint-pos reward", "final total reward", "total reward")):
+        for ax, t, yl in zip(axes, ("final joint-pos reward", "final total reward", "total reward"),
+                             ("final joint-pos term (0-1)", "final total reward / step", "total reward / step")):
             ax.set_title(t, fontsize=9)
+            ax.set_ylabel(yl, fontsize=8)
             ax.tick_params(labelsize=7)
             ax.legend(fontsize=6)
         axes[0].set_xlabel("LoRA rank", fontsize=8)

@@ -3,7 +3,9 @@ learning rate, observation normalizer and the epoch/minibatch loop.
 
 Nothing here knows about networks or environments: the trainer evaluates its
 networks and passes the outputs in. Numeric hyperparameters travel as data
-(`hparams(cfg)`), so one compiled program can run a vmapped sweep over them.
+(`hparams(cfg, phase)`, and the optimizer's injected learning rates), so one compiled
+program can run a vmapped sweep over them. The update is an optax chain
+(`make_optimizer`).
 
 Conventions (rsl_rl's, which the released Any2Any code builds on): the value loss
 is the plain mean squared error (no 0.5 factor) weighted by `value_coef`; the KL
@@ -24,9 +26,14 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = [
+    "Rates",
     "PPOConfig",
+    "PHASES",
+    "phase_of",
     "hparams",
-    "stack_hparams",
+    "make_optimizer",
+    "set_rates",
+    "actor_lr",
     "gae",
     "gaussian_log_prob",
     "gaussian_entropy",
@@ -34,7 +41,6 @@ __all__ = [
     "gaussian_kl",
     "ppo_loss",
     "adapt_lr",
-    "clip_by_global_norm",
     "norm_init",
     "norm_update",
     "norm_apply",
@@ -42,20 +48,73 @@ __all__ = [
 ]
 
 SCHEDULES = ("adaptive", "fixed")
-# Fields that change shapes or program structure; everything else is data.
-STATIC_FIELDS = ("num_steps", "epochs", "minibatches", "critic_lr")
+PHASES = ("pretrain", "adapt")
+# Fields that change shapes or program structure; everything else is data of the program.
+STATIC_FIELDS = ("num_steps", "epochs", "minibatches")
 LOG_2PI = math.log(2.0 * math.pi)
 
 
 # --------------------------------------------------------------------------- config
 
 
+def _positive(v, name: str) -> None:
+    if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) or not math.isfinite(v) \
+            or v <= 0:
+        raise ValueError(f"{name} must be a positive number, got {v!r}")
+
+
+@dataclass(frozen=True)
+class Rates:
+    """Learning rates and gradient clip of one training phase.
+
+    ``lr`` is the actor's initial rate, adapted between ``lr_min`` and ``lr_max`` by the KL
+    rule (``kl_target``) when the schedule is adaptive. ``critic_lr=None``: the critic
+    follows the actor's (adapted) rate; a number: the critic keeps that fixed rate.
+    """
+
+    lr: float
+    lr_min: float
+    lr_max: float
+    critic_lr: float | None
+    max_grad_norm: float
+    kl_target: float = 0.01
+
+    def check(self, where: str) -> None:
+        for name in ("lr", "lr_min", "lr_max", "max_grad_norm", "kl_target"):
+            _positive(getattr(self, name), f"{where}.{name}")
+        if self.critic_lr is not None:
+            _positive(self.critic_lr, f"{where}.critic_lr")
+        if not self.lr_min <= self.lr <= self.lr_max:
+            raise ValueError(f"{where}.lr {self.lr} outside its bounds [{where}.lr_min {self.lr_min}, "
+                             f"{where}.lr_max {self.lr_max}]")
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], base: "Rates", where: str) -> "Rates":
+        names = tuple(f.name for f in dataclasses.fields(cls))
+        bad = sorted(set(d) - set(names))
+        if bad:
+            raise ValueError(f"unknown {where} field(s) {bad}; valid: {', '.join(names)}")
+        return dataclasses.replace(base, **d)
+
+
+# rsl_rl-style settings for training from scratch (source policies, scratch baselines)
+PRETRAIN_RATES = Rates(lr=1e-3, lr_min=1e-5, lr_max=1e-2, critic_lr=None, max_grad_norm=1.0)
+# the released Any2Any code's fine-tuning settings (lora, adapter, prefix, full)
+ADAPT_RATES = Rates(lr=5e-5, lr_min=2e-5, lr_max=2e-4, critic_lr=1e-3, max_grad_norm=0.1)
+
+
+def phase_of(method: str) -> str:
+    """Which ``Rates`` a method trains with: scratch pretrains, every other method adapts."""
+    return "pretrain" if method == "scratch" else "adapt"
+
+
 @dataclass(frozen=True)
 class PPOConfig:
-    """PPO settings. Defaults are the reference settings (rsl_rl-style); see `any2any()`.
+    """PPO settings (rsl_rl conventions). ``pretrain`` and ``adapt`` hold the learning rates and
+    gradient clip of each phase (``phase_of(method)`` picks one); the rest is shared.
 
-    `critic_lr=None` means one learning rate for actor and critic (adapted together);
-    a number gives the critic its own fixed rate while the actor's adapts.
+    Only ``num_steps``, ``epochs`` and ``minibatches`` shape the program; every other number
+    is data (``hparams``), so cells that differ in them train as one vmapped program.
     """
 
     num_steps: int = 24  # rollout length per iteration (env-steps per env)
@@ -67,18 +126,20 @@ class PPOConfig:
     lam: float = 0.95
     entropy_coef: float = 0.01
     value_coef: float = 1.0
-    max_grad_norm: float = 1.0  # Any2Any uses 0.1
-    lr: float = 1e-3  # initial (actor) learning rate
-    critic_lr: float | None = None
     # The learner sees reward * reward_scale: the control period (s), so returns are per
     # second of motion as in Isaac Lab and mjlab, and values stay O(10) instead of O(100s).
     reward_scale: float = 0.02
     schedule: str = "adaptive"  # adaptive | fixed
-    kl_target: float = 0.01
-    lr_min: float = 1e-5
-    lr_max: float = 1e-2
     lr_factor: float = 1.5
     normalize_advantages: bool = True  # per minibatch
+    # A run that diverges but stays finite ends as diverged: the KL above diverge_kl for
+    # diverge_iters iterations in a row, or a value loss above diverge_value_loss (returns are
+    # per second of motion, O(10), so a sane value loss is O(1)).
+    diverge_kl: float = 1.0
+    diverge_iters: int = 5
+    diverge_value_loss: float = 1e4
+    pretrain: Rates = PRETRAIN_RATES
+    adapt: Rates = ADAPT_RATES
 
     def __post_init__(self):
         if self.schedule not in SCHEDULES:
@@ -86,15 +147,22 @@ class PPOConfig:
         for name in ("num_steps", "epochs", "minibatches"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"{name} must be a positive int, got {v!r}")
+                raise ValueError(f"ppo.{name} must be a positive int, got {v!r}")
         if not 0.0 < self.gamma <= 1.0 or not 0.0 <= self.lam <= 1.0:
-            raise ValueError(f"need 0 < gamma <= 1 and 0 <= lam <= 1, got {self.gamma}, {self.lam}")
-        if self.clip <= 0 or self.lr <= 0 or self.lr_factor <= 1.0 or self.kl_target <= 0:
-            raise ValueError("clip, lr and kl_target must be > 0 and lr_factor > 1")
-        if self.schedule == "adaptive" and not self.lr_min <= self.lr <= self.lr_max:
-            raise ValueError(f"lr {self.lr} outside its bounds [{self.lr_min}, {self.lr_max}]")
-        if self.critic_lr is not None and self.critic_lr <= 0:
-            raise ValueError(f"critic_lr must be > 0 or None, got {self.critic_lr}")
+            raise ValueError(f"need 0 < ppo.gamma <= 1 and 0 <= ppo.lam <= 1, got {self.gamma}, {self.lam}")
+        _positive(self.diverge_iters, "ppo.diverge_iters")
+        if isinstance(self.diverge_iters, bool) or not isinstance(self.diverge_iters, (int, np.integer)):
+            raise ValueError(f"ppo.diverge_iters must be a positive int, got {self.diverge_iters!r}")
+        for name in ("clip", "reward_scale", "diverge_kl", "diverge_value_loss"):
+            _positive(getattr(self, name), f"ppo.{name}")
+        for name in ("entropy_coef", "value_coef"):
+            v = getattr(self, name)
+            if not math.isfinite(v) or v < 0:
+                raise ValueError(f"ppo.{name} must be >= 0, got {v!r}")
+        if not self.lr_factor > 1.0:
+            raise ValueError(f"ppo.lr_factor must be > 1, got {self.lr_factor!r}")
+        for ph in PHASES:
+            getattr(self, ph).check(f"ppo.{ph}")
 
     @classmethod
     def names(cls) -> tuple[str, ...]:
@@ -102,28 +170,33 @@ class PPOConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> PPOConfig:
-        """Build from a dict; unknown names raise ValueError listing the valid ones."""
+        """Build from a dict (``pretrain`` / ``adapt`` as sub-dicts over the defaults); unknown names
+        raise ValueError listing the valid ones."""
         bad = sorted(set(d) - set(cls.names()))
         if bad:
             raise ValueError(f"unknown PPOConfig field(s) {bad}; valid: {', '.join(cls.names())}")
+        d = dict(d)
+        for ph in PHASES:
+            if isinstance(d.get(ph), Mapping):
+                d[ph] = Rates.from_dict(d[ph], PRETRAIN_RATES if ph == "pretrain" else ADAPT_RATES, f"ppo.{ph}")
         return cls(**d)
 
     def replace(self, **kw) -> PPOConfig:
-        return type(self).from_dict({**dataclasses.asdict(self), **kw})
+        return dataclasses.replace(self, **kw)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
-    @classmethod
-    def any2any(cls, **kw) -> PPOConfig:
-        """Settings of the released Any2Any code (Sonic G1 to Oli fine-tuning)."""
-        base = dict(lr=5e-5, lr_min=2e-5, lr_max=2e-4, critic_lr=1e-3, max_grad_norm=0.1)
-        return cls.from_dict({**base, **kw})
+    def rates(self, phase: str) -> Rates:
+        if phase not in PHASES:
+            raise ValueError(f"phase {phase!r}; valid: {', '.join(PHASES)}")
+        return getattr(self, phase)
 
 
-def hparams(cfg: PPOConfig) -> dict[str, jax.Array]:
-    """The numeric settings as float32 scalars (data: vmappable over a sweep)."""
+def hparams(cfg: PPOConfig, phase: str = "pretrain") -> dict[str, jax.Array]:
+    """The numeric settings of ``phase`` as float32 scalars (data: vmappable over a sweep)."""
     f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
+    r = cfg.rates(phase)
     return {
         "clip": f(cfg.clip),
         "value_clip": f(cfg.value_clip),
@@ -131,30 +204,80 @@ def hparams(cfg: PPOConfig) -> dict[str, jax.Array]:
         "lam": f(cfg.lam),
         "entropy_coef": f(cfg.entropy_coef),
         "value_coef": f(cfg.value_coef),
-        "max_grad_norm": f(cfg.max_grad_norm),
-        "lr": f(cfg.lr),
-        "critic_lr": f(cfg.lr if cfg.critic_lr is None else cfg.critic_lr),
-        "kl_target": f(cfg.kl_target),
-        "lr_min": f(cfg.lr_min),
-        "lr_max": f(cfg.lr_max),
+        "max_grad_norm": f(r.max_grad_norm),
+        "lr": f(r.lr),
+        "critic_lr": f(r.lr if r.critic_lr is None else r.critic_lr),
+        "critic_follows": f(1.0 if r.critic_lr is None else 0.0),
+        "kl_target": f(r.kl_target),
+        "lr_min": f(r.lr_min),
+        "lr_max": f(r.lr_max),
         "lr_factor": f(cfg.lr_factor),
         "adaptive": f(1.0 if cfg.schedule == "adaptive" else 0.0),
         "normalize_advantages": f(1.0 if cfg.normalize_advantages else 0.0),
         "reward_scale": f(cfg.reward_scale),
+        "diverge_kl": f(cfg.diverge_kl),
+        "diverge_iters": f(cfg.diverge_iters),
+        "diverge_value_loss": f(cfg.diverge_value_loss),
     }
 
 
-def stack_hparams(cfgs: Sequence[PPOConfig]) -> dict[str, jax.Array]:
-    """Stack `hparams` of configs along a new leading axis (K,); static fields must agree."""
-    if not cfgs:
-        raise ValueError("stack_hparams needs at least one config")
-    for name in STATIC_FIELDS:
-        vals = {(getattr(c, name) is None) if name == "critic_lr" else getattr(c, name) for c in cfgs}
-        if len(vals) > 1:
-            raise ValueError(f"configs differ in static field {name!r} ({sorted(map(str, vals))}); "
-                             "they cannot share one program")
-    hs = [hparams(c) for c in cfgs]
-    return jax.tree.map(lambda *x: jnp.stack(x), *hs)
+# --------------------------------------------------------------------------- optimizer
+
+
+def _adam():
+    import optax
+
+    return optax.inject_hyperparams(optax.adam)(learning_rate=1.0)
+
+
+def make_optimizer(labels):
+    """The update as an optax chain: global-norm clip, then Adam per group ("actor", "critic").
+
+    ``labels``: a pytree (or function of the parameters) naming each trainable leaf's group.
+    Learning rates and the clip norm are injected hyperparameters, i.e. arrays in the
+    optimizer state: ``set_rates`` writes them (the adaptive-KL rule moves the actor's every
+    minibatch), so they stay data of a vmapped program. Frozen parameters are not in the
+    trained tree and carry no optimizer state.
+    """
+    import optax
+
+    return optax.chain(optax.inject_hyperparams(optax.clip_by_global_norm)(max_norm=1.0),
+                       optax.multi_transform({"actor": _adam(), "critic": _adam()}, labels))
+
+
+def _group_state(opt_state, group: str):
+    return opt_state[1].inner_states[group].inner_state
+
+
+def _with_group(opt_state, group: str, **hyper):
+    clip, multi = opt_state
+    masked = multi.inner_states[group]
+    inner = masked.inner_state
+    inner = inner._replace(hyperparams={**inner.hyperparams, **hyper})
+    states = {**multi.inner_states, group: masked._replace(inner_state=inner)}
+    return (clip, multi._replace(inner_states=states))
+
+
+def set_rates(opt_state, actor_lr=None, critic_lr=None, max_norm=None):
+    """The optimizer state with new learning rates / clip norm (None leaves one as it is)."""
+    if actor_lr is not None:
+        opt_state = _with_group(opt_state, "actor", learning_rate=jnp.asarray(actor_lr, jnp.float32))
+    if critic_lr is not None:
+        opt_state = _with_group(opt_state, "critic", learning_rate=jnp.asarray(critic_lr, jnp.float32))
+    if max_norm is not None:
+        clip, multi = opt_state
+        clip = clip._replace(hyperparams={**clip.hyperparams, "max_norm": jnp.asarray(max_norm, jnp.float32)})
+        opt_state = (clip, multi)
+    return opt_state
+
+
+def actor_lr(opt_state):
+    """The actor's current learning rate."""
+    return _group_state(opt_state, "actor").hyperparams["learning_rate"]
+
+
+def critic_lr(opt_state):
+    return _group_state(opt_state, "critic").hyperparams["learning_rate"]
 
 
 # --------------------------------------------------------------------------- GAE
@@ -294,15 +417,6 @@ def adapt_lr(lr, kl, hp):
     new = jnp.where(kl > 2.0 * t, lr / f, jnp.where(kl < 0.5 * t, lr * f, lr))
     new = jnp.clip(new, hp["lr_min"], hp["lr_max"])
     return jnp.where(hp["adaptive"] > 0, new, lr)
-
-
-def clip_by_global_norm(grads, max_norm):
-    """Scale a gradient pytree to global norm <= max_norm (traced max_norm allowed).
-    Returns (clipped grads, global norm before clipping)."""
-    leaves = jax.tree.leaves(grads)
-    norm = jnp.sqrt(sum(jnp.sum(jnp.square(g.astype(jnp.float32))) for g in leaves))
-    scale = jnp.minimum(1.0, max_norm / jnp.maximum(norm, 1e-12))
-    return jax.tree.map(lambda g: (g * scale).astype(g.dtype), grads), norm
 
 
 # --------------------------------------------------------------------------- observation normalizer

@@ -42,9 +42,6 @@ class RewardConfig:
         if missing:
             raise ValueError(f"reward weights: missing term(s) {sorted(missing)}")
 
-    def weight_vector(self):
-        return jnp.array([self.weights[k] for k in TERMS], jnp.float32)
-
     @classmethod
     def from_dict(cls, d: dict) -> "RewardConfig":
         valid = {f.name for f in fields(cls)}

@@ -7,7 +7,12 @@ and all collision geometry are dropped, each foot gets four sphere contacts with
 explicit foot-floor pair, actuators become position servos with the configured gains,
 and the physics options are fixed for 50 Hz control. Everything measured (hip axis,
 limits, mass, height) is read from the compiled model, so a built model exported to
-a folder and loaded back gives the same Robot.
+a folder and loaded back gives the same Robot. The hip-pitch axes are read in the
+pelvis frame (the free-joint body) at the standing pose, so an inclination that comes
+from a rotated body and one written into the joint axis read the same.
+
+Configs are found in ``--robots DIR`` / ``ANY2ANY_ROBOTS`` before the project's
+``robots/`` (``paths.robot_config_dirs``); docs/ADDING_A_ROBOT.md walks through a new one.
 """
 
 from __future__ import annotations
@@ -35,6 +40,18 @@ BODY_KEYS = (
     "torso", "left_shoulder", "left_elbow", "left_hand", "right_shoulder", "right_elbow", "right_hand",
 )
 
+# Canonical joint names: the keys of a config's [joints] (serial joints; a closed chain's
+# motors take free names and are matched to these through [[closed_chain]]). Joints are
+# matched across robots by equal names, so a name outside this list has no counterpart on
+# another robot and ``study align`` drops it. ``study robots vocab`` prints both lists.
+JOINT_KEYS = tuple(
+    f"{side}_{j}" for side in ("left", "right")
+    for j in ("hip_pitch", "hip_roll", "hip_yaw", "knee", "ankle_pitch", "ankle_roll")
+) + ("waist_yaw", "waist_roll", "waist_pitch", "head_yaw", "head_pitch") + tuple(
+    f"{side}_{j}" for side in ("left", "right")
+    for j in ("shoulder_pitch", "shoulder_roll", "shoulder_yaw", "elbow", "wrist_roll", "wrist_pitch", "wrist_yaw")
+)
+
 
 class ConfigError(ValueError):
     """A robot config or model disagrees with itself or its MJCF; the message names file and field."""
@@ -51,6 +68,10 @@ class Physics:
     ls_iterations: int = 5
     friction: float = 1.0
     sphere_radius: float = 0.01  # m, foot contact spheres
+    # Floor contacts beyond the feet: (canonical body, sphere radius in m) at the body's origin, so
+    # knees, elbows, hands and pelvis cannot pass through the floor. () = feet only.
+    body_contacts: tuple = (("pelvis", 0.08), ("left_knee", 0.05), ("right_knee", 0.05), ("left_elbow", 0.04),
+                            ("right_elbow", 0.04), ("left_hand", 0.04), ("right_hand", 0.04))
 
     def __post_init__(self):
         if abs(self.timestep * self.substeps - DT_CONTROL) > 1e-9:
@@ -103,8 +124,8 @@ class Robot:
     anchor_index: int  # index of the anchor in tracked_bodies
     feet: tuple[str, ...]
     foot_body_ids: np.ndarray
-    hip_pitch_axis: dict
-    hip_inclination_deg: float
+    hip_pitch_axis: dict  # side -> (3,) unit hip-pitch axis in the pelvis frame at the standing pose
+    hip_inclination_deg: float  # mean angle of those axes from the pelvis y axis
     closed_chains: tuple[ClosedChain, ...]
     root_height: float
     height: float
@@ -123,31 +144,51 @@ class Robot:
 
 
 def config_dir() -> Path:
+    """The project's own config folder (robots/); ``config_dirs`` is the full search order."""
     return paths.ROBOT_CONFIG_DIR
 
 
+def config_dirs() -> list[tuple[str, Path]]:
+    """Config folders in search order (``--robots`` / ``ANY2ANY_ROBOTS``, then robots/)."""
+    return paths.robot_config_dirs()
+
+
+def config_path(name: str) -> Path:
+    """The file of robot ``name``: the first ``<name>.toml`` in the config folders."""
+    dirs = config_dirs()
+    for _, d in dirs:
+        p = d / f"{name}.toml"
+        if p.is_file():
+            return p
+    where = "; ".join(f"{o} ({d})" for o, d in dirs)
+    raise ConfigError(f"unknown robot {name!r}: no file {name}.toml in {where}; valid robots: {', '.join(names())}")
+
+
 def names() -> tuple[str, ...]:
-    """Robots with a config in robots/ (real ones first, then the built-in test robots)."""
-    found = sorted(p.stem for p in config_dir().glob("*.toml"))
+    """Robots with a config in the config folders (real ones first, then the rest by name)."""
+    found = sorted({p.stem for _, d in config_dirs() for p in d.glob("*.toml")})
     real = [n for n in ("g1", "h1", "oli", "luna", "t1") if n in found]
     return tuple(real + [n for n in found if n not in real])
 
 
 def real_names() -> tuple[str, ...]:
-    return tuple(n for n in names() if not read_config(n)["mjcf"].startswith("builtin:"))
+    return tuple(n for n in names() if not str(read_config(n).get("mjcf", "")).startswith("builtin:"))
 
 
 def read_config(name: str) -> dict:
-    path = config_dir() / f"{name}.toml"
-    if not path.is_file():
-        raise ConfigError(f"unknown robot {name!r}: no file {path}; valid robots: {', '.join(names())}")
+    path = config_path(name)
     with open(path, "rb") as f:
         try:
             cfg = tomllib.load(f)
         except tomllib.TOMLDecodeError as e:
-            raise ConfigError(f"{path}: {e}") from None
+            raise ConfigError(f"{path}: {_one_line(e)}") from None
     cfg["__file__"] = str(path)
     return cfg
+
+
+def _one_line(e) -> str:
+    """An exception's message on one line (MuJoCo's parse errors span several)."""
+    return " ".join(str(e).split())
 
 
 _REQUIRED = ("name", "display", "family", "mjcf", "model", "anchor", "feet", "sole", "joints", "bodies")
@@ -167,6 +208,11 @@ def _field(cfg, key, kind=None):
     return v
 
 
+def _numbers(v, n: int) -> bool:
+    return (isinstance(v, list) and len(v) == n
+            and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v))
+
+
 def _validate(cfg: dict) -> None:
     f = cfg["__file__"]
     for k in _REQUIRED:
@@ -174,6 +220,33 @@ def _validate(cfg: dict) -> None:
     unknown = set(cfg) - _KNOWN
     if unknown:
         raise ConfigError(f"{f}: unknown field(s) {sorted(unknown)}; valid: {sorted(_KNOWN - {'__file__'})}")
+    stem = Path(f).stem
+    if cfg["name"] != stem:
+        raise ConfigError(f"{f}: name: {cfg['name']!r} differs from the file name; valid: {stem!r} "
+                          f"(a robot is looked up by its file name, so the two must agree)")
+    if not isinstance(cfg["mjcf"], str) or not cfg["mjcf"]:
+        raise ConfigError(f"{f}: mjcf: {cfg['mjcf']!r}; valid: a path to the MJCF (relative to an asset folder, "
+                          f"or absolute) or builtin:toy_a / builtin:toy_b")
+    feet = cfg["feet"]
+    if not (isinstance(feet, list) and len(feet) == 2 and all(isinstance(x, str) for x in feet)):
+        raise ConfigError(f"{f}: feet: {feet!r}; valid: [left foot body, right foot body]")
+    sole = cfg["sole"]
+    if not isinstance(sole, dict) or set(sole) != {"center", "half"}:
+        raise ConfigError(f"{f}: sole: {sole!r}; valid: {{ center = [x, y, z], half = [hx, hy] }} "
+                          f"in the left foot's body frame, m")
+    if not _numbers(sole["center"], 3):
+        raise ConfigError(f"{f}: sole.center: {sole['center']!r}; valid: 3 numbers [x, y, z] "
+                          f"(the sole's centre in the left foot's body frame, m)")
+    if not (_numbers(sole["half"], 2) and all(x > 0 for x in sole["half"])):
+        raise ConfigError(f"{f}: sole.half: {sole['half']!r}; valid: 2 positive numbers [hx, hy] "
+                          f"(half length along the foot's x, half width along its y, m)")
+    for key in ("head_top", "action_scale_factor"):
+        v = cfg.get(key, 0.0)
+        if not isinstance(v, (int, float)) or isinstance(v, bool):
+            raise ConfigError(f"{f}: {key}: {v!r}; valid: a number")
+    for pat, v in (cfg.get("default_pose") or {}).items():
+        if not isinstance(v, (int, float)) or isinstance(v, bool):
+            raise ConfigError(f"{f}: default_pose.{pat}: {v!r}; valid: a joint angle in rad")
     if cfg["model"] not in MODELS:
         raise ConfigError(f"{f}: field 'model' = {cfg['model']!r}; valid: {', '.join(MODELS)}")
     for canon, spec in cfg["joints"].items():
@@ -195,11 +268,11 @@ def _source_spec(cfg: dict, assets) -> tuple[mujoco.MjSpec, str]:
         from study import toy_robots
 
         return mujoco.MjSpec.from_string(toy_robots.xml(src.split(":", 1)[1])), src
-    path = paths.find_asset(src, assets)
+    path = paths.find_asset(src, assets, near=Path(cfg["__file__"]).parent)
     try:
         return mujoco.MjSpec.from_file(str(path)), str(path)
     except Exception as e:  # mujoco's parse errors name the line; add the file
-        raise ConfigError(f"{path}: MuJoCo could not parse it: {e}") from None
+        raise ConfigError(f"{path}: MuJoCo could not parse it: {_one_line(e)}") from None
 
 
 def _strip(spec: mujoco.MjSpec) -> None:
@@ -242,7 +315,7 @@ def _mjcf_joint_info(model: mujoco.MjModel, cfg: dict):
     return act_joints, canon_of
 
 
-def _effort(model: mujoco.MjModel, jid: int, act_id: int) -> float:
+def _effort(model: mujoco.MjModel, jid: int, act_id: int, f: str = "") -> float:
     lo, hi = model.jnt_actfrcrange[jid]
     if model.jnt_actfrclimited[jid] and hi > 0:
         return float(max(abs(lo), abs(hi)))
@@ -250,7 +323,8 @@ def _effort(model: mujoco.MjModel, jid: int, act_id: int) -> float:
         return float(np.abs(model.actuator_forcerange[act_id]).max())
     if model.actuator_gainprm[act_id, 0] == 1 and model.actuator_biastype[act_id] == 0 and model.actuator_ctrllimited[act_id]:
         return float(np.abs(model.actuator_ctrlrange[act_id]).max() * abs(model.actuator_gear[act_id, 0]))
-    raise ConfigError(f"joint {model.joint(jid).name!r}: no effort limit in the MJCF")
+    raise ConfigError(f"{f}: joints: MJCF joint {model.joint(jid).name!r} has no effort limit; valid: an "
+                      f"actuatorfrcrange on the joint, a forcerange on its actuator, or a ctrlrange on its motor")
 
 
 def _by_pattern(table: dict, canon: str, default=None):
@@ -302,11 +376,11 @@ def build_spec(name: str, assets=None, physics: Physics | None = None) -> tuple[
     try:
         upstream = up.compile()
     except Exception as e:
-        raise ConfigError(f"{src}: does not compile with meshes removed: {e}") from None
+        raise ConfigError(f"{src}: does not compile with meshes removed: {_one_line(e)}") from None
     act_joints, canon_of = _mjcf_joint_info(upstream, cfg)
     canon_names = [canon_of[j] for j in act_joints]
     kp, kd = _gains(cfg, upstream, canon_names, act_joints)
-    effort = np.array([_effort(upstream, upstream.joint(j).id, i) for i, j in enumerate(act_joints)])
+    effort = np.array([_effort(upstream, upstream.joint(j).id, i, f) for i, j in enumerate(act_joints)])
 
     _strip(spec)
     spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_FALSE
@@ -375,6 +449,16 @@ def build_spec(name: str, assets=None, physics: Physics | None = None) -> tuple[
                                 group=3, mass=0, density=0, rgba=[0.9, 0.3, 0.2, 1])
             spec.add_pair(geomname1="floor", geomname2=gname, condim=3,
                           friction=[physics.friction, physics.friction, 0.005, 0.0001, 0.0001])
+    for key, radius in physics.body_contacts:
+        bname = cfg["bodies"].get(key)
+        if bname is None or bname not in bodies:
+            raise ConfigError(f"{f}: physics.body_contacts names body {key!r}, which [bodies] does not map; "
+                              f"valid: {', '.join(sorted(cfg['bodies']))}")
+        gname = f"{key}_floor_contact"
+        bodies[bname].add_geom(name=gname, type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[float(radius), 0, 0], pos=[0, 0, 0],
+                               contype=0, conaffinity=0, group=3, mass=0, density=0, rgba=[0.2, 0.6, 0.9, 1])
+        spec.add_pair(geomname1="floor", geomname2=gname, condim=3,
+                      friction=[physics.friction, physics.friction, 0.005, 0.0001, 0.0001])
     for canon, mj, p, d, e in zip(canon_names, act_joints, kp, kd, effort):
         spec.add_actuator(name=canon, target=mj, trntype=mujoco.mjtTrn.mjTRN_JOINT,
                           gaintype=mujoco.mjtGain.mjGAIN_FIXED, gainprm=[p] + [0] * 9,
@@ -384,18 +468,46 @@ def build_spec(name: str, assets=None, physics: Physics | None = None) -> tuple[
     return spec, cfg
 
 
-def _hip_axes(model, cfg):
+def _hip_axes(model, cfg, qpos):
+    """The hip-pitch axes in the pelvis frame at the standing pose ``qpos``, and their inclination.
+
+    ``jnt_axis`` is in the joint's own body frame, which may itself be rotated (a hip-pitch
+    body turned about x with its joint along the body's y is inclined in the pelvis frame);
+    so the axis is taken in the world after forward kinematics (``xaxis``) and expressed in
+    the frame of the root body, the one that carries the free joint. Joints above the hip
+    pitch in the chain (e.g. H1's hip yaw and roll) enter at their standing angles.
+    """
+    f = cfg["__file__"]
     names_ = cfg.get("hip_pitch_joints")
     if names_ is None:
         mj = {c: s[0] for c, s in cfg["joints"].items()}
         names_ = [mj.get("left_hip_pitch"), mj.get("right_hip_pitch")]
+    if not (isinstance(names_, list) and len(names_) == 2):
+        raise ConfigError(f"{f}: hip_pitch_joints: {names_!r}; valid: [left MJCF joint, right MJCF joint]")
+    d = mujoco.MjData(model)
+    d.qpos[:] = qpos
+    mujoco.mj_kinematics(model, d)
+    root = int(model.jnt_bodyid[0])
+    r_root = d.xmat[root].reshape(3, 3)
+    all_joints = {model.joint(j).name for j in range(model.njnt)}
     axes = {}
     for side, j in zip(("left", "right"), names_):
         if j is None:
-            raise ConfigError(f"{cfg['__file__']}: no hip pitch joint for the {side} leg")
-        axes[side] = np.array(model.jnt_axis[model.joint(j).id], float)
-    # Inclination: angle between the axis and the y axis, in the hip's y-z plane.
-    incl = [math.degrees(math.acos(min(1.0, abs(a[1]) / np.linalg.norm(a)))) for a in axes.values()]
+            raise ConfigError(f"{f}: joints: no {side}_hip_pitch joint; valid: map {side}_hip_pitch in [joints], "
+                              f"or name both MJCF joints in hip_pitch_joints")
+        if j not in all_joints:
+            raise ConfigError(f"{f}: hip_pitch_joints: {j!r} is not an MJCF joint")
+        a = r_root.T @ np.asarray(d.xaxis[model.joint(j).id], float)
+        a = a / np.linalg.norm(a)
+        a[np.abs(a) < 1e-12] = 0.0  # rounding of the frame products; keeps orthogonal hips exactly orthogonal
+        if a[1] <= 0:  # align.signed_inclination reads (0, cos a, -/+ sin a): y must point left
+            field_ = "hip_pitch_joints" if cfg.get("hip_pitch_joints") else f"joints.{side}_hip_pitch"
+            raise ConfigError(f"{f}: {field_}: MJCF joint {j!r} turns about {np.round(a, 3).tolist()} in the pelvis "
+                              f"frame at the standing pose, so positive hip pitch turns the other way than on every "
+                              f"other robot; valid: an axis with +y (flip the joint's axis and range in the MJCF)")
+        axes[side] = a
+    # Inclination: angle between the axis and the pelvis y axis.
+    incl = [math.degrees(math.acos(min(1.0, abs(a[1])))) for a in axes.values()]
     return axes, float(np.mean(incl))
 
 
@@ -524,7 +636,7 @@ def _finish(model: mujoco.MjModel, cfg: dict, physics: Physics) -> Robot:
     tracked = tuple(cfg["bodies"][k] for k in body_keys)
     tracked_ids = np.array([model.body(b).id for b in tracked])
     anchor = cfg["bodies"][cfg["anchor"]]
-    axes, incl = _hip_axes(model, cfg)
+    axes, incl = _hip_axes(model, cfg, qpos)
     d = mujoco.MjData(model)
     d.qpos[:] = qpos
     mujoco.mj_kinematics(model, d)
@@ -554,7 +666,7 @@ def load(name: str, assets=None, physics: Physics | None = None) -> Robot:
     ``study robots export``), the built model is loaded directly: no upstream files needed.
     """
     physics = physics or Physics()
-    key = (name, str(assets), physics)
+    key = (name, str(config_path(name)), str(assets), physics)
     if key in _CACHE:
         return _CACHE[key]
     built = os.environ.get("ANY2ANY_BUILT")
@@ -569,7 +681,7 @@ def load(name: str, assets=None, physics: Physics | None = None) -> Robot:
         try:
             model = spec.compile()
         except Exception as e:
-            raise ConfigError(f"{cfg['__file__']}: the built model does not compile: {e}") from None
+            raise ConfigError(f"{cfg['__file__']}: the built model does not compile: {_one_line(e)}") from None
         robot = _finish(model, cfg, physics)
         _BUILT_XML[name] = spec
     _CACHE[key] = robot
@@ -602,10 +714,82 @@ def upstream_model(name: str, assets=None) -> mujoco.MjModel:
     return spec.compile()
 
 
+def sole_from_mjcf(name: str, assets=None) -> list[dict]:
+    """Measure each foot's sole from the upstream MJCF (meshes included), as a starting ``sole``.
+
+    Needs only the config's ``mjcf`` and ``feet``. The collision geoms of each foot body and
+    its subtree (``contype``/``conaffinity`` set, or named in a ``<pair>``; every geom if there
+    is none) are bounded in the foot's body frame at qpos0: mesh vertices, or the corners of
+    a primitive's bounding box. Where the meshes do not load, the primitives alone are
+    measured and ``no_mesh`` says why. Returns per foot: body, geoms, lo, hi (3,), no_mesh
+    and the sole (``center`` = [x, y of the box centre, lowest z], ``half`` = [x, y half extents]).
+    """
+    cfg = read_config(name)
+    f = cfg["__file__"]
+    feet = cfg.get("feet")
+    if not (isinstance(feet, list) and len(feet) == 2):
+        raise ConfigError(f"{f}: feet: {feet!r}; valid: [left foot body, right foot body]")
+    spec, src = _source_spec(cfg, assets)
+    no_mesh = ""
+    try:
+        model = spec.compile()
+    except Exception as e:  # meshes missing: measure the primitive geoms, and say so
+        no_mesh = _one_line(e)
+        for gm in list(spec.geoms):
+            if gm.type == mujoco.mjtGeom.mjGEOM_MESH:
+                spec.delete(gm)
+        for m in list(spec.meshes):
+            spec.delete(m)
+        try:
+            model = spec.compile()
+        except Exception as e2:
+            raise ConfigError(f"{src}: does not compile, with or without meshes: {_one_line(e2)}") from None
+    d = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, d)
+    paired = {model.pair_geom1[i] for i in range(model.npair)} | {model.pair_geom2[i] for i in range(model.npair)}
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+    out = []
+    for fb in feet:
+        if not any(model.body(b).name == fb for b in range(model.nbody)):
+            raise ConfigError(f"{f}: feet names body {fb!r}, which is not in the MJCF")
+        root = model.body(fb).id
+        sub = [b for b in range(model.nbody) if b == root or _is_below(model, b, root)]
+        geoms = [g for g in range(model.ngeom) if model.geom_bodyid[g] in sub]
+        coll = [g for g in geoms if model.geom_contype[g] or model.geom_conaffinity[g] or g in paired] or geoms
+        if not coll:
+            raise ConfigError(f"{src}: foot body {fb!r} has no geoms to measure; give sole by hand")
+        rb, pb = d.xmat[root].reshape(3, 3), d.xpos[root]
+        pts = []
+        for g in coll:
+            if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH:
+                i = int(model.geom_dataid[g])
+                v = model.mesh_vert[model.mesh_vertadr[i]:model.mesh_vertadr[i] + model.mesh_vertnum[i]]
+            else:
+                v = model.geom_aabb[g, :3] + corners * model.geom_aabb[g, 3:]
+            world = v @ d.geom_xmat[g].reshape(3, 3).T + d.geom_xpos[g]
+            pts.append((world - pb) @ rb)
+        p = np.concatenate(pts)
+        lo, hi = p.min(0), p.max(0)
+        out.append(dict(body=fb, geoms=tuple(model.geom(g).name or f"#{g}" for g in coll), lo=lo, hi=hi,
+                        no_mesh=no_mesh,
+                        sole=dict(center=[float((lo[0] + hi[0]) / 2), float((lo[1] + hi[1]) / 2), float(lo[2])],
+                                  half=[float((hi[0] - lo[0]) / 2), float((hi[1] - lo[1]) / 2)])))
+    return out
+
+
+def _is_below(model, b: int, root: int) -> bool:
+    while b > 0:
+        b = int(model.body_parentid[b])
+        if b == root:
+            return True
+    return False
+
+
 # ----------------------------------------------------------------------------- CLI
 
 
-def table(robots: list[Robot]) -> str:
+def table(robots: list[Robot], failed: list[tuple[str, str]] = ()) -> str:
+    """The robots table; ``failed`` rows ``(name, reason)`` follow it, marked ``not built``."""
     rows = [("robot", "model", "DoF l/a/w/h", "paper DoF", "height m", "paper", "mass kg", "paper",
              "hip incl deg", "closed chains")]
     for r in robots:
@@ -616,23 +800,92 @@ def table(robots: list[Robot]) -> str:
                      str(p.get("mass", "-")), f"{r.hip_inclination_deg:.1f}",
                      ", ".join(c.name for c in r.closed_chains) or "-"))
     w = [max(len(x[i]) for x in rows) for i in range(len(rows[0]))]
-    return "\n".join("  ".join(c.ljust(w[i]) for i, c in enumerate(row)) for row in rows)
+    w[0] = max([w[0]] + [len(n) for n, _ in failed])
+    lines = ["  ".join(c.ljust(w[i]) for i, c in enumerate(row)).rstrip() for row in rows]
+    lines += [f"{n.ljust(w[0])}  not built: {why}" for n, why in failed]
+    return "\n".join(lines)
+
+
+def vocabulary() -> str:
+    """The canonical joint names and body keys a config maps (``study robots vocab``)."""
+    return "\n".join([
+        "joints (keys of [joints]; a closed chain's motors take free names, their serial joints these):",
+        "  " + " ".join(JOINT_KEYS),
+        "bodies (keys of [bodies], all required):",
+        "  " + " ".join(BODY_KEYS),
+        f"groups (second entry of each [joints] value): {' '.join(GROUPS)}",
+    ])
+
+
+def _off_vocabulary(r: Robot) -> list[str]:
+    motors = {m for c in r.closed_chains for m in c.motors}
+    return [n for n in r.joint_names if n not in JOINT_KEYS and n not in motors]
 
 
 def _cli_robots(args) -> int:
+    if args.robots:
+        paths.use_robot_dir(args.robots)
+    if args.action == "vocab":
+        print(vocabulary())
+        return 0
+    if args.action == "sole":
+        if not args.names:
+            raise ConfigError("study robots sole: name the robot(s) with --names; valid robots: " + ", ".join(names()))
+        for n in args.names:
+            cur = read_config(n).get("sole")
+            for side, m in zip(("left", "right"), sole_from_mjcf(n, args.assets)):
+                c, h = (", ".join(f"{x:.4f}" for x in m["sole"][k]) for k in ("center", "half"))
+                lo, hi = m["lo"], m["hi"]
+                print(f"{n} {side} foot {m['body']}: {len(m['geoms'])} geom(s), x {lo[0]:+.4f}..{hi[0]:+.4f}, "
+                      f"y {lo[1]:+.4f}..{hi[1]:+.4f}, bottom z {lo[2]:+.4f} -> "
+                      f"sole = {{ center = [{c}], half = [{h}] }}")
+            if m["no_mesh"]:
+                print(f"{n}: meshes not loaded, primitive geoms only ({m['no_mesh']})")
+            print(f"{n} config: sole = {cur}")
+        return 0
     if args.action == "export":
         for n in args.names or real_names():
             print(export(n, args.folder, args.assets))
         return 0
-    robots = [load(n, args.assets) for n in (args.names or names())]
-    print(table(robots))
-    return 0
+    if args.assets is not None:  # a folder named on the command line must exist (ANY2ANY_ASSETS: per row)
+        paths.check_asset_dirs(args.assets)
+    built, failed, missing_assets = [], [], []
+    for n in args.names or names():
+        try:
+            built.append(load(n, args.assets))
+        except paths.AssetError as e:
+            missing_assets.append(n)
+            failed.append((n, _one_line(e)))
+        except ConfigError as e:
+            failed.append((n, _one_line(e)))
+    no_data = not paths.asset_dirs_present(args.assets)
+    if no_data and missing_assets and len(missing_assets) == len(failed):
+        # A fresh machine: the built-in robots, and one line on where the real ones come from.
+        print(table(built))
+        where = "; ".join(f"{o} ({p})" for o, p in paths.asset_candidates(args.assets))
+        print(f"not built, no robot asset folder ({where}): {', '.join(missing_assets)}; "
+              f"point at the upstream robot files with --assets DIR or ANY2ANY_ASSETS=DIR")
+    else:
+        print(table(built, failed))
+    for r in built:
+        off = _off_vocabulary(r)
+        if off:
+            print(f"note: {r.name}: joint(s) {', '.join(off)} are not canonical names (study robots vocab); "
+                  f"study align drops them")
+    config_errors = len(failed) - len(missing_assets)
+    return 1 if config_errors or (args.names and failed) else 0
 
 
 def register_cli(sub) -> None:
-    p = sub.add_parser("robots", help="table of the robots (DoF, height, mass, hip inclination), or export built models")
-    p.add_argument("action", nargs="?", choices=("show", "export"), default="show")
+    p = sub.add_parser("robots", help="table of the robots (DoF, height, mass, hip inclination), export built "
+                                      "models, or the canonical joint/body names",
+                       description="show: one row per robot that builds, a 'not built' row with the reason for "
+                                   "the others; export: mesh-free built models; vocab: the canonical names; "
+                                   "sole: measure the feet of --names robots from their MJCF collision geoms.")
+    p.add_argument("action", nargs="?", choices=("show", "export", "vocab", "sole"), default="show")
     p.add_argument("folder", nargs="?", default="build/robots", help="export: output folder")
     p.add_argument("--names", nargs="*", help="robots (default: all)")
     p.add_argument("--assets", help="folder with the upstream robot files (else ANY2ANY_ASSETS, ../shared/robots)")
+    p.add_argument("--robots", metavar="DIR",
+                   help="folder of robot configs, searched before ANY2ANY_ROBOTS and robots/")
     p.set_defaults(func=_cli_robots)

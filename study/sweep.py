@@ -107,7 +107,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from study import logs, paths, peft, train
+from study import logs, metrics, paths, peft, train
 
 __all__ = [
     "SweepError", "SweepFile", "CellPlan", "GroupPlan", "PretrainPlan", "Plan", "load", "expand",
@@ -130,18 +130,15 @@ CURVE_COLUMNS = (
     "sweep", "cell_id", "seed", "iteration", "env_steps", "reward_total", *(f"reward_{t}" for t in TERMS),
     "episode_length", "fps", "collect_s", "learn_s", "kl", "lr", "value_loss", "policy_loss", "entropy",
 )
-EVAL_COLUMNS = (
-    "sweep", "cell_id", "seed", "set", "n_clips", "success_rate", "tracked_frac", "mpjpe_mm", "base_pos_err_cm",
-    "base_ori_err_deg", "smoothness_mm_per_frame",
-)
+EVAL_COLUMNS = ("sweep", "cell_id", "seed", *metrics.EVAL_COLUMNS)
 _INT_COLS = {"rank", "gpus", "gpus_used", "num_envs", "iterations", "trainable_params", "total_params", "seed",
-             "iteration", "n_clips"}
+             "iteration", "n_clips", "n_left_out", "n_windows"}
 _FLOAT_COLS = {"data_fraction", "trainable_pct", "compile_s", "wall_s", "fps", "env_steps", "reward_total",
                "episode_length", "collect_s", "learn_s", "kl", "lr", "value_loss", "policy_loss", "entropy",
                "success_rate", "tracked_frac", "mpjpe_mm", "base_pos_err_cm", "base_ori_err_deg", "smoothness_mm_per_frame",
-               *(f"reward_{t}" for t in TERMS)}
+               "window_success_rate", "window_tracked_frac", "window_mpjpe_mm", *(f"reward_{t}" for t in TERMS)}
 
-STATUSES = ("done", "failed", "running")
+STATUSES = ("done", "failed", "diverged", "running")
 EXECUTORS = ("inline", "local", "slurm")
 TOP_KEYS = ("name", "description", "seeds", "max_group", "ckpt_every", "export", "defaults", "grid", "include",
             "pretrain",
@@ -188,13 +185,166 @@ def _leaf_defaults() -> tuple[dict[str, Any], set[str]]:
 _LEAVES, _CONTAINERS = _leaf_defaults()
 
 
+# ----------------------------------------------------------------------------- valid ranges
+
+
+def _show(v) -> str:
+    """A value as the sweep file spells it (TOML): true, "text", [1, 2], -6."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_show(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {_show(x)}" for k, x in v.items()) + "}"
+    return repr(v)
+
+
+@dataclass(frozen=True)
+class Range:
+    """The valid values of one numeric setting: an integer or a finite number between optional bounds."""
+
+    kind: str  # "int" | "float" (a float setting also takes an integer: 1 is 1.0)
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False  # lo itself is excluded
+    hi_open: bool = False
+
+    def describe(self, plural: bool = False) -> str:
+        noun = ("integers" if plural else "an integer") if self.kind == "int" else \
+            ("numbers" if plural else "a number")
+        lo, hi = self.lo, self.hi
+        if lo is not None and hi is not None:
+            return f"{noun} in {'(' if self.lo_open else '['}{lo:g}, {hi:g}{')' if self.hi_open else ']'}"
+        if lo is not None:
+            return f"{noun} {'>' if self.lo_open else '>='} {lo:g}"
+        if hi is not None:
+            return f"{noun} {'<' if self.hi_open else '<='} {hi:g}"
+        return ("finite " if self.kind == "float" else "") + noun
+
+    def ok(self, v) -> bool:
+        if isinstance(v, bool) or not isinstance(v, int if self.kind == "int" else (int, float)):
+            return False
+        if not math.isfinite(v):
+            return False
+        if self.lo is not None and (v <= self.lo if self.lo_open else v < self.lo):
+            return False
+        if self.hi is not None and (v >= self.hi if self.hi_open else v > self.hi):
+            return False
+        return True
+
+    def convert(self, v):
+        return float(v) if self.kind == "float" else v
+
+
+@dataclass(frozen=True)
+class ListRange:
+    """A list-valued setting: its length and the range of every element; ``ordered``: low <= high."""
+
+    item: Range
+    min_len: int = 1
+    max_len: int | None = None
+    ordered: bool = False
+    unique: bool = False
+
+    def describe(self) -> str:
+        items = ("distinct " if self.unique else "") + self.item.describe(plural=True)
+        if self.max_len == self.min_len:
+            what = f"a list of {self.min_len} {items}"
+        elif self.min_len > 1:
+            what = f"a list of at least {self.min_len} {items}"
+        elif self.min_len == 1:
+            what = f"a non-empty list of {items}"
+        else:
+            what = f"a list of {items}"
+        return what + (" (low <= high)" if self.ordered else "")
+
+    def ok(self, v) -> bool:
+        if not isinstance(v, (list, tuple)) or len(v) < self.min_len:
+            return False
+        if self.max_len is not None and len(v) > self.max_len:
+            return False
+        if not all(self.item.ok(x) for x in v):
+            return False
+        if self.ordered and list(v) != sorted(v):
+            return False
+        return not (self.unique and len(set(v)) != len(v))
+
+    def convert(self, v):
+        return tuple(self.item.convert(x) for x in v)
+
+
+_COUNT = Range("int", 1)  # sizes, counts, widths: >= 1
+_INDEX = Range("int", 0)  # seeds and other indices: >= 0
+_POS = Range("float", 0.0, lo_open=True)  # > 0
+_NONNEG = Range("float", 0.0)  # >= 0
+_REAL = Range("float")  # any finite number
+_FRACTION = Range("float", 0.0, 1.0, lo_open=True)  # (0, 1]
+_SPAN = ListRange(_POS, 2, 2, ordered=True)  # [low, high], 0 < low <= high
+
+# Learning rates and gradient clip of a PPO training phase (study.ppo.Rates: ppo.pretrain.*, ppo.adapt.*)
+_RATES = {"lr": _POS, "lr_min": _POS, "lr_max": _POS, "critic_lr": _POS, "max_grad_norm": _POS, "kl_target": _POS}
+
+# Every numeric setting a sweep file can make, as it is spelled in a table: Cell fields by their
+# dotted path, then the file's own keys (seeds, max_group, ...), [pretrain], [eval] and [slurm]
+# keys with that prefix. One table, so a setting's range is stated once; a Cell field without an
+# entry here is only type-checked (test_sweep.py checks that every numeric Cell field has one).
+RANGES: dict[str, Range | ListRange] = {
+    # PEFT (study.peft.PeftSpec)
+    "rank": _COUNT, "max_rank": _COUNT, "alpha": _POS, "critic_rank": _COUNT, "critic_alpha": _POS,
+    "adapter_dim": _COUNT, "prefix_len": _COUNT,
+    # sizes
+    "data_fraction": _FRACTION, "num_envs": _COUNT, "iterations": _COUNT, "gpus": _COUNT,
+    # PPO (study.ppo.PPOConfig)
+    "ppo.num_steps": _COUNT, "ppo.epochs": _COUNT, "ppo.minibatches": _COUNT, "ppo.clip": _POS,
+    "ppo.value_clip": _REAL,  # <= 0 disables value clipping
+    "ppo.gamma": _FRACTION, "ppo.lam": Range("float", 0.0, 1.0), "ppo.entropy_coef": _NONNEG,
+    "ppo.value_coef": _NONNEG, "ppo.reward_scale": _POS, "ppo.lr_factor": Range("float", 1.0, lo_open=True),
+    "ppo.diverge_kl": _POS, "ppo.diverge_iters": _COUNT, "ppo.diverge_value_loss": _POS,
+    **{p: _RATES[p.rsplit(".", 1)[1]] for p in _LEAVES if p.startswith("ppo.") and p.rsplit(".", 1)[1] in _RATES},
+    # environment (study.env.EnvConfig, study.rewards.RewardConfig, study.metrics.Termination)
+    "env.history": _COUNT, "env.future_frames": _COUNT, "env.future_dt": _POS, "env.episode_s": _POS,
+    "env.joint_noise": _NONNEG, "env.push_interval_s": _SPAN, "env.push_vel": _NONNEG, "env.friction_range": _SPAN,
+    "env.mass_scale_range": _SPAN,
+    **{p: _REAL for p in _LEAVES if p.startswith("env.rewards.weights.")},  # penalties are negative
+    **{p: _POS for p in _LEAVES if p.startswith("env.rewards.sigma_")},
+    **{f"env.termination.{k}": _POS for k in ("root_height", "root_tilt", "body_height")},
+    # networks (study.train.NetConfig)
+    "net.hidden": ListRange(_COUNT, 2), "net.enc_hidden": ListRange(_COUNT, 0), "net.d_model": _COUNT,
+    "net.n_layers": _COUNT, "net.n_heads": _COUNT, "net.init_std": _POS,
+    # the sweep file's own settings (top level or a scale section)
+    "seeds": ListRange(_INDEX, 1, unique=True), "max_group": _COUNT, "ckpt_every": _COUNT,
+    "pretrain.seed": _INDEX,
+    # [eval] (study.evaluate.evaluate_policy keywords)
+    "eval.seeds": ListRange(_INDEX, 1, unique=True), "eval.window_s": _POS, "eval.max_clips": _COUNT,
+    "eval.num_envs": _COUNT,
+    # [slurm] (submitit's update_parameters; other keys pass through unchecked)
+    "slurm.timeout_min": _COUNT, "slurm.nodes": _COUNT, "slurm.tasks_per_node": _COUNT,
+    "slurm.cpus_per_task": _COUNT, "slurm.gpus_per_node": _INDEX, "slurm.mem_gb": _POS,
+}
+
+
+def _check_range(key: str, v, where: str, label: str | None = None):
+    """Check ``v`` against ``RANGES[key]``; returns it converted (ints -> floats for float settings,
+    lists -> tuples). ``label`` is the name the message gives the setting (default: ``key``)."""
+    r = RANGES[key]
+    if not r.ok(v):
+        inf = isinstance(v, float) and not math.isfinite(v)
+        raise SweepError(f"{where}: {label or key} = {_show(v)}: must be {r.describe()}{' (finite)' if inf else ''}")
+    return r.convert(v)
+
+
 def _choices() -> dict[str, tuple]:
-    from study import motion, ppo, robots
+    from study import metrics, motion, ppo, robots
 
     names = tuple(robots.names())
-    return {"source": names, "target": names, "backbone": tuple(train.BACKBONES), "method": tuple(peft.METHODS),
-            "align": tuple(train.ALIGN_MODES), "scope": tuple(peft.SCOPES) + (peft.NO_SCOPE,),
-            "motions": tuple(motion.SPLITS), "ppo.schedule": tuple(ppo.SCHEDULES)}
+    out = {"source": names, "target": names, "backbone": tuple(train.BACKBONES), "method": tuple(peft.METHODS),
+           "align": tuple(train.ALIGN_MODES), "scope": tuple(peft.SCOPES) + (peft.NO_SCOPE,),
+           "motions": tuple(motion.SPLITS), "ppo.schedule": tuple(ppo.SCHEDULES)}
+    if "env.termination.tilt" in _LEAVES and hasattr(metrics, "TILTS"):
+        out["env.termination.tilt"] = tuple(metrics.TILTS)
+    return out
 
 
 def _valid_at(prefix: str) -> list[str]:
@@ -208,8 +358,9 @@ def _valid_at(prefix: str) -> list[str]:
     return sorted(names)
 
 
-def _flatten(table: dict, where: str, prefix: str = "", allow: Sequence[str] = ()) -> dict[str, Any]:
-    """A (possibly nested) TOML table of settings -> {dotted path: value}, keys validated."""
+def _flatten(table: dict, where: str, prefix: str = "", allow: Sequence[str] = (), label: str = "") -> dict[str, Any]:
+    """A (possibly nested) TOML table of settings -> {dotted path: value}, keys validated.
+    ``label`` prefixes the keys' names in messages (``pretrain.`` in a scale section)."""
     out: dict[str, Any] = {}
     for k, v in table.items():
         p = prefix + k
@@ -217,19 +368,19 @@ def _flatten(table: dict, where: str, prefix: str = "", allow: Sequence[str] = (
             out[p] = v
         elif p in _CONTAINERS:
             if not isinstance(v, dict):
-                raise SweepError(f"{where}: {p!r} is a table of settings (keys: {', '.join(_valid_at(p + '.'))}); "
-                                 f"got {v!r}")
-            out.update(_flatten(v, where, p + "."))
+                raise SweepError(f"{where}: {label + p!r} is a table of settings (keys: "
+                                 f"{', '.join(_valid_at(p + '.'))}); got {_show(v)}")
+            out.update(_flatten(v, where, p + ".", label=label))
         elif p in _LEAVES or p == "pair":
             if isinstance(v, dict):
-                raise SweepError(f"{where}: {p!r} is a single setting, not a table")
+                raise SweepError(f"{where}: {label + p!r} is a single setting, not a table")
             out[p] = v
         elif p == "seed":
-            raise SweepError(f"{where}: 'seed' is not a grid key: list the seeds as `seeds = [...]` at the top level "
-                             f"of the file (or in a scale section)")
+            raise SweepError(f"{where}: '{label}seed' is not a grid key: list the seeds as `seeds = [...]` at the "
+                             f"top level of the file (or in a scale section)")
         else:
             valid = _valid_at(prefix) + ([a for a in allow] if not prefix else [])
-            raise SweepError(f"{where}: unknown key {p!r}; valid: {', '.join(sorted(set(valid)))}")
+            raise SweepError(f"{where}: unknown key {label + p!r}; valid: {', '.join(sorted(set(valid)))}")
     return out
 
 
@@ -241,14 +392,17 @@ def _is_axis(path: str, v) -> bool:
     return True
 
 
-def _check_value(path: str, v, where: str, choices: dict):
-    """Type- and choice-check one value of a setting; returns it converted (lists -> tuples)."""
+def _check_value(path: str, v, where: str, choices: dict, label: str = ""):
+    """Type-, range- and choice-check one value of a setting; returns it converted (lists -> tuples).
+    ``label`` prefixes the setting's name in messages (``pretrain.`` in a scale section)."""
     if path == "pair":
         if not (isinstance(v, str) and v.count("->") == 1):
-            raise SweepError(f"{where}: pair must look like 'g1->oli', got {v!r}")
+            raise SweepError(f"{where}: {label}pair must look like 'g1->oli', got {v!r}")
         for side, name in zip(("source", "target"), v.split("->")):
-            _check_value(side, name.strip(), where, choices)
+            _check_value(side, name.strip(), where, choices, label)
         return v.replace(" ", "")
+    if path in RANGES:
+        return _check_range(path, v, where, label + path)
     d = _LEAVES[path]
     bad = None
     if isinstance(d, bool):
@@ -258,44 +412,44 @@ def _check_value(path: str, v, where: str, choices: dict):
         if isinstance(v, bool) or not isinstance(v, int):
             bad = "an integer"
     elif isinstance(d, float) or d is None:
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            bad = "a number"
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            bad = "a finite number"
         else:
             v = float(v)
     elif isinstance(d, str):
         if not isinstance(v, str):
             bad = "a string"
     elif isinstance(d, tuple):
+        kind = type(d[0]) if d else None
         if not isinstance(v, list):
             bad = "a list"
+        elif kind is not None and not all(isinstance(x, (int, float) if kind is float else kind)
+                                          and not isinstance(x, bool) for x in v):
+            bad = f"a list of {kind.__name__}"
         else:
-            kind = type(d[0]) if d else None
-            if kind is not None and not all(isinstance(x, (int, float) if kind is float else kind)
-                                            and not isinstance(x, bool) for x in v):
-                bad = f"a list of {kind.__name__}"
             v = tuple(float(x) if kind is float else x for x in v)
     if bad:
-        raise SweepError(f"{where}: {path} must be {bad}, got {v!r}")
+        raise SweepError(f"{where}: {label}{path} = {_show(v)}: must be {bad}")
     if path in choices and v not in choices[path]:
-        raise SweepError(f"{where}: {path} = {v!r} is not valid; valid: {', '.join(map(str, choices[path]))}")
+        raise SweepError(f"{where}: {label}{path} = {v!r} is not valid; valid: {', '.join(map(str, choices[path]))}")
     return v
 
 
-def _check_table(flat: dict, where: str, choices: dict, axes_ok: bool) -> dict:
+def _check_table(flat: dict, where: str, choices: dict, axes_ok: bool, label: str = "") -> dict:
     out = {}
     for p, v in flat.items():
         if _is_axis(p, v):
             if not axes_ok:
-                raise SweepError(f"{where}: {p} = {v!r} is a list (an axis); axes are only allowed in [grid] "
-                                 f"and [[include]]")
+                raise SweepError(f"{where}: {label}{p} = {_show(v)} is a list (an axis); axes are only allowed in "
+                                 f"[grid] and [[include]]")
             if not v:
-                raise SweepError(f"{where}: axis {p} is empty")
-            vals = [_check_value(p, x, where, choices) for x in v]
+                raise SweepError(f"{where}: axis {label}{p} is empty")
+            vals = [_check_value(p, x, where, choices, label) for x in v]
             if len(set(map(repr, vals))) != len(vals):
-                raise SweepError(f"{where}: axis {p} repeats a value: {v!r}")
+                raise SweepError(f"{where}: axis {label}{p} repeats a value: {_show(v)}")
             out[p] = vals
         else:
-            out[p] = _check_value(p, v, where, choices)
+            out[p] = _check_value(p, v, where, choices, label)
     return out
 
 
@@ -321,18 +475,12 @@ class SweepFile:
     export: str = ""  # path template: a done cell's first-seed policy is copied there (source policies)
 
 
-def _int_list(v, where: str, what: str) -> tuple:
-    if not (isinstance(v, list) and v and all(isinstance(x, int) and not isinstance(x, bool) for x in v)):
-        raise SweepError(f"{where}: {what} must be a non-empty list of integers, got {v!r}")
-    if len(set(v)) != len(v):
-        raise SweepError(f"{where}: {what} repeats a value: {v!r}")
-    return tuple(v)
-
-
-def _pos_int(v, where: str, what: str) -> int:
-    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-        raise SweepError(f"{where}: {what} must be a positive integer, got {v!r}")
-    return v
+def _check_slurm(t: dict, where: str, label: str = "") -> dict:
+    """A [slurm] table: its known numeric keys range-checked, the rest passed to submitit as they are."""
+    for k, v in t.items():
+        if f"slurm.{k}" in RANGES:
+            _check_range(f"slurm.{k}", v, where, label + k)
+    return t
 
 
 def load(path) -> SweepFile:
@@ -353,11 +501,11 @@ def load(path) -> SweepFile:
         raise SweepError(f"{where}: `name` (the results folder) must be a non-empty word of letters, digits, _ or -; "
                          f"got {name!r}")
     choices = _choices()
-    seeds = _int_list(raw.get("seeds", [0]), where, "seeds")
+    seeds = _check_range("seeds", raw.get("seeds", [0]), where)
     max_group = raw.get("max_group")
     if max_group is not None:
-        max_group = _pos_int(max_group, where, "max_group")
-    ckpt_every = _pos_int(raw.get("ckpt_every", 50), where, "ckpt_every")
+        max_group = _check_range("max_group", max_group, where)
+    ckpt_every = _check_range("ckpt_every", raw.get("ckpt_every", 50), where)
     export = _check_export(raw.get("export", ""), where)
 
     def table(v, what):
@@ -388,7 +536,7 @@ def load(path) -> SweepFile:
         w = f"{where} [pretrain]" + (f" #{i + 1}" if len(pre) > 1 else "")
         pretrain.append(_check_pretrain(t, w, choices))
     ev = _check_eval(table(raw.get("eval", {}), "eval"), f"{where} [eval]")
-    slurm = table(raw.get("slurm", {}), "slurm")
+    slurm = _check_slurm(table(raw.get("slurm", {}), "slurm"), f"{where} [slurm]")
     scales_raw = table(raw.get("scale", {}), "scale")
     if not scales_raw:
         raise SweepError(f"{where}: no [scale.<name>] section (e.g. [scale.cpu] and [scale.gpu])")
@@ -408,13 +556,15 @@ def load(path) -> SweepFile:
                 if k in t:
                     raise SweepError(f"{w}: {k} is also set in {tw.removeprefix(where).strip()}; set it in one place "
                                      f"(sizes belong in the scale sections)")
-        s = {"cell": cell, "seeds": _int_list(special["seeds"], w, "seeds") if "seeds" in special else seeds,
-             "max_group": _pos_int(special["max_group"], w, "max_group") if "max_group" in special else max_group,
-             "ckpt_every": _pos_int(special["ckpt_every"], w, "ckpt_every") if "ckpt_every" in special else ckpt_every,
-             "pretrain": _check_table(_flatten(pre_t, w + " pretrain."), w + " pretrain.", choices, False),
+        s = {"cell": cell,
+             "seeds": _check_range("seeds", special["seeds"], w) if "seeds" in special else seeds,
+             "max_group": _check_range("max_group", special["max_group"], w) if "max_group" in special else max_group,
+             "ckpt_every": _check_range("ckpt_every", special["ckpt_every"], w) if "ckpt_every" in special
+             else ckpt_every,
+             "pretrain": _check_table(_flatten(pre_t, w, label="pretrain."), w, choices, False, label="pretrain."),
              "pretrain_ckpt": pre_ckpt,
-             "eval": _check_eval(table(special.get("eval", {}), f"scale.{sname}.eval"), w + " eval."),
-             "slurm": table(special.get("slurm", {}), f"scale.{sname}.slurm")}
+             "eval": _check_eval(table(special.get("eval", {}), f"scale.{sname}.eval"), w, label="eval."),
+             "slurm": _check_slurm(table(special.get("slurm", {}), f"scale.{sname}.slurm"), w, label="slurm.")}
         scales[sname] = s
     sf = SweepFile(path=path, name=name, description=str(raw.get("description", "")), seeds=seeds,
                    max_group=max_group, ckpt_every=ckpt_every, defaults=defaults, grids=tuple(grids),
@@ -451,9 +601,7 @@ def _check_pretrain(t: dict, where: str, choices: dict) -> dict:
         raise SweepError(f"{where}: ckpt must be a path (may use {{robot}}, {{backbone}}, {{scale}}), got {ckpt!r}")
     if len(bbs) > 1 and "{backbone}" not in ckpt:
         raise SweepError(f"{where}: several backbones need {{backbone}} in ckpt, got {ckpt!r}")
-    seed = t.get("seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, int):
-        raise SweepError(f"{where}: seed must be an integer, got {seed!r}")
+    seed = _check_range("pretrain.seed", t.get("seed", 0), where, "seed")
     rest = {k: v for k, v in t.items() if k not in PRETRAIN_KEYS}
     cell = _check_table(_flatten(rest, where), where, choices, False)
     for k in ("source", "target", "pair", "method", "backbone", "source_ckpt"):
@@ -462,21 +610,23 @@ def _check_pretrain(t: dict, where: str, choices: dict) -> dict:
     return {"robot": robot, "backbones": tuple(bbs), "ckpt": ckpt, "seed": seed, "cell": cell}
 
 
-def _check_eval(t: dict, where: str) -> dict:
+def _check_eval(t: dict, where: str, label: str = "") -> dict:
+    """An [eval] table (``label`` = ``eval.`` in a scale section): sets, seeds, enabled, and
+    evaluate_policy keywords, each type- and range-checked."""
     out = dict(t)
     if "sets" in out:
         from study import motion
 
         s = out["sets"]
         if not (isinstance(s, list) and s and all(isinstance(x, str) for x in s)):
-            raise SweepError(f"{where}: sets must be a non-empty list of set names, got {s!r}")
+            raise SweepError(f"{where}: {label}sets = {_show(s)}: must be a non-empty list of set names")
         bad = [x for x in s if x not in motion.SPLITS]
         if bad:
             raise SweepError(f"{where}: unknown evaluation set(s) {bad}; valid: {', '.join(motion.SPLITS)}")
     if "seeds" in out:
-        out["seeds"] = _int_list(out["seeds"], where, "seeds")
+        out["seeds"] = _check_range("eval.seeds", out["seeds"], where, label + "seeds")
     if "enabled" in out and not isinstance(out["enabled"], bool):
-        raise SweepError(f"{where}: enabled must be true or false")
+        raise SweepError(f"{where}: {label}enabled = {_show(out['enabled'])}: must be true or false")
     kw = {k: v for k, v in out.items() if k not in ("sets", "seeds", "enabled")}
     if kw and importlib.util.find_spec("study.evaluate") is not None:
         from study import evaluate
@@ -486,6 +636,15 @@ def _check_eval(t: dict, where: str) -> dict:
         bad = sorted(set(kw) - set(valid))
         if bad:
             raise SweepError(f"{where}: unknown evaluation key(s) {bad}; valid: sets, seeds, enabled, {', '.join(valid)}")
+        backends = getattr(evaluate, "BACKENDS", None)
+        if "backend" in kw and backends is not None and kw["backend"] not in backends:
+            raise SweepError(f"{where}: {label}backend = {_show(kw['backend'])} is not valid; valid: "
+                             f"{', '.join(backends)}")
+        if "motions_dir" in kw and not isinstance(kw["motions_dir"], str):
+            raise SweepError(f"{where}: {label}motions_dir = {_show(kw['motions_dir'])}: must be a path (a string)")
+    for k in kw:
+        if f"eval.{k}" in RANGES:
+            out[k] = _check_range(f"eval.{k}", kw[k], where, label + k)
     return out
 
 
@@ -887,7 +1046,7 @@ def shard_group(group: train.Group, devices) -> train.Group:
     devices = list(devices)
     if len(devices) <= 1:
         return group
-    abstract = jax.eval_shape(jax.vmap(group.program.init), group.keys, group.masks, group.clip_weight)
+    abstract = jax.eval_shape(jax.vmap(group.program.init), group.keys, group.masks, group.clip_weight, group.hp)
     sh = state_shardings(abstract, devices)
     rep = NamedSharding(Mesh(np.asarray(devices), ("env",)), P())
     init = jax.jit(jax.vmap(group.program.init), out_shardings=sh)
@@ -900,15 +1059,8 @@ _GROUP_CACHE: dict[tuple, train.Group] = {}
 
 def _regroup(template: train.Group, cells: Sequence[train.Cell]) -> train.Group:
     """A built group's program for other cells of the same static key and count (what make_group
-    computes per cell: masks, clip weights, keys)."""
-    import jax
-    import jax.numpy as jnp
-
-    prog = template.program
-    masks = jax.tree.map(lambda *x: jnp.stack(x), *[peft.masks(c.peft_spec) for c in cells])
-    cw = jnp.asarray(np.stack([train.clip_weights(prog.n_clips, c.data_fraction) for c in cells]))
-    keys = jnp.stack([jax.random.key(c.seed) for c in cells])
-    return dataclasses.replace(template, cells=tuple(cells), masks=masks, clip_weight=cw, keys=keys)
+    computes per cell: masks, clip weights, keys, PPO numbers)."""
+    return dataclasses.replace(template, cells=tuple(cells), **train.group_data(cells, template.program.n_clips))
 
 
 def build_group(members: Sequence[train.Cell], devices=None) -> train.Group:
@@ -1229,7 +1381,7 @@ def _train_job(job: dict, members, run_dir: Path, folder: Path, t_job: float) ->
         train_budget = max(1.0, budget - min(15.0, 0.05 * budget) - (time.time() - t_job))
     try:
         out = train.train_group(group, run_dir, iterations=total, ckpt_every=job["ckpt_every"], on_iteration=on_it,
-                                time_budget_s=train_budget)
+                                time_budget_s=train_budget, log=lambda line: log.info("group %s: %s", job["group_id"], line))
     finally:
         for bar in bars:
             bar.close()
@@ -1499,13 +1651,13 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
     todo, skipped = [], []
     for c in plan.selected:
         st = status.get(c.cell_id, {}).get("status")
-        if st == "done" or (st == "failed" and not retry_failed):
+        if st == "done" or (st in ("failed", "diverged") and not retry_failed):
             skipped.append((c, st))
         else:
             todo.append(c)
     for c, st in skipped:
         _event(folder, "skip", cell_id=c.cell_id, status=st)
-    n_failed_prev = sum(1 for _, st in skipped if st == "failed")
+    n_failed_prev = sum(1 for _, st in skipped if st in ("failed", "diverged"))
     if skipped:
         log.info("skipping %d cell(s) already done%s", sum(1 for _, s in skipped if s == "done"),
                  f" and {n_failed_prev} failed (rerun them with --retry-failed)" if n_failed_prev else "")
@@ -1549,7 +1701,7 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
     groups.sort(key=lambda g: min(c.index for c in g.cells))
     if retry_failed:
         for gp in groups:
-            if any(status.get(c.cell_id, {}).get("status") == "failed" for c in gp.cells) and gp.run_dir.exists():
+            if any(status.get(c.cell_id, {}).get("status") in ("failed", "diverged") for c in gp.cells) and gp.run_dir.exists():
                 dst = gp.run_dir.with_name(f"{gp.group_id}.failed-{int(time.time())}")
                 gp.run_dir.rename(dst)
                 log.info("retrying group %s: previous run folder moved to %s", gp.group_id, dst.name)
@@ -1750,11 +1902,12 @@ def _ingest(plan: Plan, store: ResultStore, gp: GroupPlan, res: dict, rev: str, 
                                              "(time budget)")
             status, reason = "running", f"{why}; the next run resumes it"
         else:
-            bad = [s for s, k in zip(c.seeds, idx) if res["status"][k] != 0]
+            bad = [(s, res["status"][k]) for s, k in zip(c.seeds, idx) if res["status"][k] != 0]
             if bad:
-                status = "failed"
-                reason = (f"seed(s) {','.join(map(str, bad))}: non-finite loss or parameters "
-                          f"(training stopped for that run)")
+                # non-finite runs fail; runs that diverged but stayed finite end as diverged (train.STATUS)
+                status = "failed" if any(code == 1 for _, code in bad) else "diverged"
+                reason = "; ".join(f"seed {s_}: {train.STATUS.get(code, f'status {code}')}" for s_, code in bad) \
+                    + " (training stopped for that run)"
                 failed_now.append(c.cell_id)
             else:
                 status, reason = "done", ""

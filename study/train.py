@@ -25,10 +25,11 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
 from study import align as align_mod
-from study import checkpoint, env as env_mod, nets, peft, ppo, rewards
-from study.env import JOINT_TERMS, PRIV_TERMS, PROP_TERMS, REF_TERMS, pytree_dataclass
+from study import checkpoint, env as env_mod, nets, obs as obs_mod, peft, ppo, rewards
+from study.env import pytree_dataclass
 
 BACKBONES = ("mlp", "transformer", "sonic")
 ALIGN_MODES = ("aligned", "none")
@@ -60,6 +61,15 @@ def _from_dict(cls, d: dict, what: str):
 
 
 _PEFT_DEFAULTS = {f.name: f.default for f in dataclasses.fields(peft.PeftSpec) if f.name != "method"}
+# Bumped whenever the task changes what a policy sees or does (observation, action units, networks):
+# a checkpoint of another version cannot be transferred or evaluated, and says so.
+TASK_VERSION = 2
+STATUS = {0: "ok", 1: "non-finite", 2: "diverged: KL", 3: "diverged: value loss"}
+
+
+def _check_int(v, name: str, lo: int = 1) -> None:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+        raise ValueError(f"cell.{name} must be an integer >= {lo}, got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -75,6 +85,8 @@ class Cell:
     rank: int = _PEFT_DEFAULTS["rank"]
     max_rank: int = _PEFT_DEFAULTS["max_rank"]
     alpha: float = _PEFT_DEFAULTS["alpha"]
+    critic_rank: int = _PEFT_DEFAULTS["critic_rank"]
+    critic_alpha: float = _PEFT_DEFAULTS["critic_alpha"]
     rslora: bool = _PEFT_DEFAULTS["rslora"]
     adapter_dim: int = _PEFT_DEFAULTS["adapter_dim"]
     prefix_len: int = _PEFT_DEFAULTS["prefix_len"]
@@ -95,20 +107,29 @@ class Cell:
             raise ValueError(f"cell.backbone {self.backbone!r}; valid: {', '.join(BACKBONES)}")
         if self.align not in ALIGN_MODES:
             raise ValueError(f"cell.align {self.align!r}; valid: {', '.join(ALIGN_MODES)}")
-        if not 0.0 < self.data_fraction <= 1.0:
-            raise ValueError(f"cell.data_fraction must be in (0, 1], got {self.data_fraction}")
+        if self.method not in peft.METHODS:
+            raise ValueError(f"cell.method {self.method!r}; valid: {', '.join(peft.METHODS)}")
+        if isinstance(self.data_fraction, bool) or not isinstance(self.data_fraction, (int, float)) \
+                or not 0.0 < self.data_fraction <= 1.0:
+            raise ValueError(f"cell.data_fraction must be in (0, 1], got {self.data_fraction!r}")
+        for name in ("num_envs", "iterations", "gpus"):
+            _check_int(getattr(self, name), name)
+        _check_int(self.seed, "seed", lo=0)
         if self.method != "scratch" and not self.source_ckpt:
             raise ValueError(f"cell.method {self.method!r} needs source_ckpt (a pretrained source policy)")
         if (self.num_envs * self.gpus * self.ppo.num_steps) % self.ppo.minibatches:
             raise ValueError("cell.num_envs x gpus x ppo.num_steps must be divisible by ppo.minibatches")
-        if self.gpus < 1:
-            raise ValueError(f"cell.gpus must be >= 1, got {self.gpus}")
 
     @property
     def peft_spec(self) -> peft.PeftSpec:
         kw = {k: getattr(self, k) for k in _PEFT_DEFAULTS}  # the flattened PeftSpec fields
         kw["scope"] = self.scope if self.method in peft.PEFT_METHODS else peft.NO_SCOPE
         return peft.PeftSpec(method=self.method, **kw)
+
+    @property
+    def phase(self) -> str:
+        """``pretrain`` (scratch) or ``adapt`` (every transfer method): which PPO rates apply."""
+        return ppo.phase_of(self.method)
 
     @property
     def total_envs(self) -> int:
@@ -119,10 +140,12 @@ class Cell:
         return f"{self.source}->{self.target}"
 
     def static_key(self) -> tuple:
-        """Cells with equal keys share one compiled program (scope, rank, seed, data fraction are data)."""
+        """Cells with equal keys share one compiled program: scope, ranks, alphas, seed, data fraction,
+        iterations and every PPO number but the rollout length and minibatch counts are data."""
         d = dataclasses.asdict(self)
-        for k in ("rank", "alpha", "scope", "seed", "data_fraction", "iterations"):
+        for k in ("rank", "alpha", "critic_rank", "critic_alpha", "scope", "seed", "data_fraction", "iterations"):
             d.pop(k)
+        d["ppo"] = {k: d["ppo"][k] for k in ppo.STATIC_FIELDS}
         d["peft_static"] = dataclasses.asdict(self.peft_spec.static())
         return tuple(sorted((k, json.dumps(v, sort_keys=True, default=str)) for k, v in d.items()))
 
@@ -149,18 +172,18 @@ class Cell:
 class TrainState:
     trainable: Any  # {"net": trainable part of the network, "log_std": (T,)}
     frozen: Any  # frozen part of the network (empty for scratch / full)
-    opt_state: Any
+    opt_state: Any  # optax chain state; its injected hyperparameters hold the learning rates (data)
     norm: Any  # observation normalizer over {"prop", "ref", "priv"}
     env_state: Any  # batched EnvState (E, ...)
     clip_fail: jax.Array  # (C,) EMA of the failure rate per clip (adaptive sampling)
     clip_weight: jax.Array  # (C,) data-fraction mask (1 = clip used for training)
     masks: Any  # PEFT scope and rank masks (data)
-    hp: Any  # PPO numbers (data)
-    lr: jax.Array  # () current learning rate (adaptive KL)
+    hp: Any  # PPO numbers of the cell's phase (data)
     key: jax.Array
     iteration: jax.Array  # () int32
     env_steps: jax.Array  # () float32 (int32 overflows at 2^31)
-    status: jax.Array  # () int32: 0 ok, 1 non-finite loss or parameters (cell stopped)
+    bad_kl: jax.Array  # () int32: consecutive iterations with KL above ppo.diverge_kl
+    status: jax.Array  # () int32: STATUS (0 ok; else the cell stopped, its parameters kept)
 
 
 @dataclass(frozen=True)
@@ -168,9 +191,9 @@ class Program:
     """What make_train builds: pure functions plus the static facts a caller needs."""
 
     cell: Cell
-    init: Any  # (key, masks, clip_weight) -> TrainState
+    init: Any  # (key, masks, clip_weight, hp) -> TrainState
     step: Any  # TrainState -> (TrainState, metrics)
-    act: Any  # (trainable, frozen, norm, masks, hist, key|None) -> target action (deterministic if key None)
+    act: Any  # (trainable, frozen, norm, masks, obs, key|None) -> target action (deterministic if key None)
     env: env_mod.Env
     bank: env_mod.Bank
     net_spec: nets.NetSpec
@@ -178,6 +201,7 @@ class Program:
     n_clips: int
     clip_names: tuple
     params_count: dict
+    hp: Any  # this cell's PPO numbers (ppo.hparams of its phase)
 
 
 def clip_weights(n_clips: int, fraction: float, seed: int = 0) -> np.ndarray:
@@ -189,28 +213,49 @@ def clip_weights(n_clips: int, fraction: float, seed: int = 0) -> np.ndarray:
     return w
 
 
-def _source_dims(n_src: int, n_bodies: int):
-    prop = 3 + 3 + 3 * n_src
-    ref = 2 * n_src + 6 + 3
-    priv = prop + ref + 3 + 6 * n_bodies + 2
-    return prop, ref, priv
-
-
 def load_motions(robot, split: str, motions_dir=None):
     from study import motion
 
     return motion.corpus(robot, split=split, motions_dir=motions_dir)
 
 
-def make_train(cell: Cell, motions=None, robots_override=None) -> Program:
-    """Build everything for one cell and return its pure init/step functions."""
+def load_source_policy(path, cell: Cell) -> dict:
+    """The source policy tree of a transfer cell, checked against the cell (robot, backbone, task)."""
+    tree, src_cfg, _, _ = checkpoint.load(path)
+    version = src_cfg.get("task_version", 1)
+    if version != TASK_VERSION:
+        raise ValueError(f"{path}: policy trained on task version {version}, this harness runs version "
+                         f"{TASK_VERSION} (observation, action units or networks changed); train the source again")
+    if src_cfg.get("target") != cell.source:
+        raise ValueError(f"{path}: policy was trained on {src_cfg.get('target')!r}, "
+                         f"but the cell's source is {cell.source!r}")
+    if src_cfg.get("backbone") != cell.backbone:
+        raise ValueError(f"{path}: backbone {src_cfg.get('backbone')!r} != cell {cell.backbone!r}")
+    return jax.tree.map(jnp.asarray, tree)
+
+
+def _labels(trainable):
+    """Optimizer group of each trainable leaf: the actor's network and log-std, the critic's network."""
+    return {"net": {k: jax.tree.map(lambda _, k=k: "critic" if k == "critic" else "actor", v)
+                    for k, v in trainable["net"].items()},
+            "log_std": "actor"}
+
+
+def make_train(cell: Cell, motions=None, robots_override=None, source_policy=None) -> Program:
+    """Build everything for one cell and return its pure init/step functions.
+
+    ``motions``: the target's clips (default: its ``cell.motions`` corpus); ``robots_override``:
+    (source, target) Robot objects; ``source_policy``: the source's policy tree (default: read
+    from ``cell.source_ckpt``) for transfer cells.
+    """
     from study import robots as robots_mod
 
     src = robots_mod.load(cell.source) if robots_override is None else robots_override[0]
     tgt = robots_mod.load(cell.target) if robots_override is None else robots_override[1]
     al = align_mod.make(src, tgt, mode=cell.align)
-    phi = jnp.asarray(al.Phi, jnp.float32)  # (T, N)
-    phi_plus = jnp.asarray(al.Phi_plus, jnp.float32)  # (N, T)
+    phi = jnp.asarray(al.Phi, jnp.float32)  # (T, N), rad
+    phi_action = jnp.asarray(al.Phi_action, jnp.float32)  # (T, N), action units
+    phi_action_plus = jnp.asarray(al.Phi_action_plus, jnp.float32)  # (N, T), action units
     act_mask = jnp.asarray((np.abs(al.Phi_plus).sum(0) > 0).astype(np.float32))  # (T,) source dims that act
     env = env_mod.make_env(tgt, cell.env)
     if motions is None:
@@ -218,57 +263,52 @@ def make_train(cell: Cell, motions=None, robots_override=None) -> Program:
     bank = env_mod.make_bank(tgt, motions)
     n_clips = len(motions)
     t_dim = src.num_joints
-    dp, dr, dc = _source_dims(t_dim, len(src.tracked_bodies))
+    dm = obs_mod.dims(t_dim, len(src.tracked_bodies))
     nc = cell.net
-    spec = nets.NetSpec(backbone=cell.backbone, steps=env.steps, prop_dim=dp, ref_dim=dr, priv_dim=dc,
-                        action_dim=t_dim, hidden=tuple(nc.hidden), d_model=nc.d_model, n_layers=nc.n_layers,
-                        n_heads=nc.n_heads, enc_hidden=tuple(nc.enc_hidden))
+    spec = nets.NetSpec(backbone=cell.backbone, steps=env.steps, ref_steps=env.future, prop_dim=dm.prop,
+                        ref_dim=dm.ref, priv_dim=dm.priv, action_dim=t_dim, hidden=tuple(nc.hidden),
+                        d_model=nc.d_model, n_layers=nc.n_layers, n_heads=nc.n_heads, enc_hidden=tuple(nc.enc_hidden))
     pspec = cell.peft_spec
     E = cell.total_envs
     T = cell.ppo.num_steps
     cfg_ppo = cell.ppo
+    hp_cell = ppo.hparams(cfg_ppo, cell.phase)
+    # The frozen source stays frozen: a PEFT cell keeps the source's observation normalizer as it
+    # is (it belongs to the frozen network); scratch and full fine-tuning update theirs.
+    update_norm = not pspec.is_peft
 
     source_params = None
     if cell.method != "scratch":
-        tree, src_cfg, _, _ = checkpoint.load(cell.source_ckpt)
-        if src_cfg.get("target") != cell.source:
-            raise ValueError(f"{cell.source_ckpt}: policy was trained on {src_cfg.get('target')!r}, "
-                             f"but the cell's source is {cell.source!r}")
-        if src_cfg.get("backbone") != cell.backbone:
-            raise ValueError(f"{cell.source_ckpt}: backbone {src_cfg.get('backbone')!r} != cell {cell.backbone!r}")
-        source_params = jax.tree.map(jnp.asarray, tree)
+        source_params = source_policy if source_policy is not None else load_source_policy(cell.source_ckpt, cell)
+        source_params = jax.tree.map(jnp.asarray, source_params)
 
     # --------------------------------------------------------------- observation plumbing
-    def to_source(hist):
-        """Target observation terms (..., S, size) -> source-layout {"prop", "ref", "priv"}."""
-        h = {k: (v @ phi.T if k in JOINT_TERMS else v) for k, v in hist.items()}
-        prop = jnp.concatenate([h[k] for k in PROP_TERMS], -1)
-        ref = jnp.concatenate([h[k] for k in REF_TERMS], -1)
-        priv = jnp.concatenate([prop, ref] + [h[k] for k in PRIV_TERMS], -1)
-        return {"prop": prop, "ref": ref, "priv": priv}
+    def to_source(o):
+        """Target observation terms -> source-layout {"prop", "ref", "priv"} (any leading axes)."""
+        return obs_mod.to_source(o, phi, phi_action)
 
-    def forward(trainable, frozen, masks, obs):
+    def forward(trainable, frozen, masks, o):
         base, delta = peft.combine(pspec, trainable["net"], frozen)
-        mean = peft.actor_apply(base, delta, masks, spec, pspec, {"prop": obs["prop"], "ref": obs["ref"]})
-        value = peft.critic_apply(base, delta, masks, spec, pspec, {"priv": obs["priv"]})
+        mean = peft.actor_apply(base, delta, masks, spec, pspec, {"prop": o["prop"], "ref": o["ref"]})
+        value = peft.critic_apply(base, delta, masks, spec, pspec, {"priv": o["priv"], "ref": o["ref"]})
         return mean, value
 
-    def normalize(norm, obs):
-        return ppo.norm_apply(norm, obs)
+    def normalize(norm, o):
+        return ppo.norm_apply(norm, o)
 
-    def act(trainable, frozen, norm, masks, hist, key=None):
-        obs = normalize(norm, to_source(hist))
-        mean, _ = forward(trainable, frozen, masks, obs)
+    def act(trainable, frozen, norm, masks, o, key=None):
+        """Target action (N,) in the target's action units from its observation terms."""
+        mean, _ = forward(trainable, frozen, masks, normalize(norm, to_source(o)))
         a_src = mean if key is None else ppo.gaussian_sample(key, mean, trainable["log_std"])
-        return a_src @ phi_plus.T
+        return a_src @ phi_action_plus.T
 
     def log_prob(mean, log_std, a):
         return ppo.gaussian_log_prob(mean, log_std, a, act_mask)
 
     # --------------------------------------------------------------- init
-    opt = ppo_optimizer()
+    opt = ppo.make_optimizer(_labels)
 
-    def init(key, masks, clip_weight):
+    def init(key, masks, clip_weight, hp):
         k_net, k_peft, k_env, k_next = jax.random.split(key, 4)
         if source_params is None:
             base = nets.init(k_net, spec)
@@ -281,36 +321,37 @@ def make_train(cell: Cell, motions=None, robots_override=None) -> Program:
         trainable = {"net": tr, "log_std": log_std}
         probs = _clip_probs(jnp.zeros(n_clips), clip_weight)
         env_state = jax.vmap(lambda k: env.reset(bank, k, probs))(jax.random.split(k_env, E))
-        shapes = to_source(jax.tree.map(lambda x: x[0], env_state.hist))
+        shapes = to_source(jax.tree.map(lambda x: x[0], env.observe(env_state)))
         norm = ppo.norm_init(jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, jnp.float32), shapes))
         if source_params is not None and "norm" in source_params:
             norm = jax.tree.map(jnp.asarray, source_params["norm"])
-        hp = ppo.hparams(cfg_ppo)
-        return TrainState(trainable=trainable, frozen=fr, opt_state=opt.init(trainable), norm=norm,
+        opt_state = ppo.set_rates(opt.init(trainable), hp["lr"], hp["critic_lr"], hp["max_grad_norm"])
+        return TrainState(trainable=trainable, frozen=fr, opt_state=opt_state, norm=norm,
                           env_state=env_state, clip_fail=jnp.zeros(n_clips), clip_weight=clip_weight,
-                          masks=masks, hp=hp, lr=hp["lr"], key=k_next, iteration=jnp.zeros((), jnp.int32),
-                          env_steps=jnp.zeros((), jnp.float32), status=jnp.zeros((), jnp.int32))
+                          masks=masks, hp=hp, key=k_next, iteration=jnp.zeros((), jnp.int32),
+                          env_steps=jnp.zeros((), jnp.float32), bad_kl=jnp.zeros((), jnp.int32),
+                          status=jnp.zeros((), jnp.int32))
 
     # --------------------------------------------------------------- rollout
+    batched_forward = jax.vmap(forward, in_axes=(None, None, None, 0))
+
     def rollout(state: TrainState):
         probs = _clip_probs(state.clip_fail, state.clip_weight)
 
         def one(carry, _):
             env_state, key = carry
             key, k_act = jax.random.split(key)
-            obs_raw = jax.vmap(to_source)(env_state.hist)
-            obs = normalize(state.norm, obs_raw)
-            mean, value = jax.vmap(forward, in_axes=(None, None, None, 0))(state.trainable, state.frozen,
-                                                                             state.masks, obs)
+            obs_raw = jax.vmap(to_source)(env.observe(env_state))
+            o = normalize(state.norm, obs_raw)
+            mean, value = batched_forward(state.trainable, state.frozen, state.masks, o)
             log_std = state.trainable["log_std"]
             a_src = ppo.gaussian_sample(k_act, mean, log_std)
-            a_tgt = a_src @ phi_plus.T
+            a_tgt = a_src @ phi_action_plus.T
             env_state, reward, done, trunc, info = jax.vmap(env.step, in_axes=(None, 0, 0, None))(
                 bank, env_state, a_tgt, probs)
-            final = normalize(state.norm, jax.vmap(to_source)(info["final_hist"]))
-            _, final_value = jax.vmap(forward, in_axes=(None, None, None, 0))(state.trainable, state.frozen,
-                                                                                state.masks, final)
-            tr = {"obs": obs, "obs_raw": obs_raw, "actions": a_src, "mean": mean,
+            final = normalize(state.norm, jax.vmap(to_source)(info["final_obs"]))
+            _, final_value = batched_forward(state.trainable, state.frozen, state.masks, final)
+            tr = {"obs": o, "obs_raw": obs_raw, "actions": a_src, "mean": mean,
                   "log_std": jnp.broadcast_to(log_std, mean.shape), "log_prob": log_prob(mean, log_std, a_src),
                   "value": value, "reward": reward, "done": done.astype(jnp.float32),
                   "trunc": trunc.astype(jnp.float32), "next_value": final_value, "terms": info["terms"],
@@ -318,62 +359,72 @@ def make_train(cell: Cell, motions=None, robots_override=None) -> Program:
             return (env_state, key), tr
 
         (env_state, key), traj = jax.lax.scan(one, (state.env_state, state.key), None, length=T)
-        obs_last = normalize(state.norm, jax.vmap(to_source)(env_state.hist))
-        _, last_value = jax.vmap(forward, in_axes=(None, None, None, 0))(state.trainable, state.frozen,
-                                                                           state.masks, obs_last)
+        obs_last = normalize(state.norm, jax.vmap(to_source)(env.observe(env_state)))
+        _, last_value = batched_forward(state.trainable, state.frozen, state.masks, obs_last)
         return env_state, key, traj, last_value
 
     # --------------------------------------------------------------- update
     def loss_fn(trainable, frozen, masks, mb, hp):
-        mean, value = jax.vmap(forward, in_axes=(None, None, None, 0))(trainable, frozen, masks, mb["obs"])
+        mean, value = batched_forward(trainable, frozen, masks, mb["obs"])
         return ppo.ppo_loss(mean, trainable["log_std"], value, mb, hp, act_mask)
 
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
-    separate_critic = cfg_ppo.critic_lr is not None  # static: the critic keeps its own fixed rate
 
     def update(state: TrainState, traj, last_value, key):
-        adv, ret = ppo.gae(traj["reward"] * state.hp["reward_scale"], traj["value"], traj["done"], traj["trunc"],
-                           last_value,
-                           state.hp["gamma"], state.hp["lam"], next_values=traj["next_value"])
+        hp = state.hp
+        adv, ret = ppo.gae(traj["reward"] * hp["reward_scale"], traj["value"], traj["done"], traj["trunc"],
+                           last_value, hp["gamma"], hp["lam"], next_values=traj["next_value"])
         batch = {"obs": traj["obs"], "actions": traj["actions"], "mean": traj["mean"], "log_std": traj["log_std"],
                  "log_prob": traj["log_prob"], "value": traj["value"], "advantages": adv, "returns": ret}
         batch = jax.tree.map(lambda x: x.reshape((T * E,) + x.shape[2:]), batch)
 
         def upd(carry, mb):
-            trainable, opt_state, lr = carry
-            (loss, m), grads = grad_fn(trainable, state.frozen, state.masks, mb, state.hp)
-            grads, gnorm = ppo.clip_by_global_norm(grads, state.hp["max_grad_norm"])
-            updates, opt_state = opt.update(grads, opt_state)
-            trainable = _apply_updates(trainable, updates, lr, state.hp["critic_lr"], separate_critic)
-            new_lr = ppo.adapt_lr(lr, m["approx_kl"], state.hp)
-            return (trainable, opt_state, new_lr), dict(m, loss=loss, grad_norm=gnorm, lr_used=lr)
+            trainable, opt_state = carry
+            (loss, m), grads = grad_fn(trainable, state.frozen, state.masks, mb, hp)
+            gnorm = optax.global_norm(grads)
+            lr = ppo.actor_lr(opt_state)
+            updates, opt_state = opt.update(grads, opt_state, trainable)
+            trainable = optax.apply_updates(trainable, updates)
+            # adaptive KL rule on the actor's rate (and the critic's where it follows the actor)
+            new_lr = ppo.adapt_lr(lr, m["approx_kl"], hp)
+            critic = jnp.where(hp["critic_follows"] > 0, new_lr, ppo.critic_lr(opt_state))
+            opt_state = ppo.set_rates(opt_state, new_lr, critic)
+            return (trainable, opt_state), dict(m, loss=loss, grad_norm=gnorm, lr_used=lr)
 
-        (trainable, opt_state, lr), metrics = ppo.minibatch_epochs(
-            key, batch, cfg_ppo.epochs, cfg_ppo.minibatches, upd, (state.trainable, state.opt_state, state.lr))
-        return trainable, opt_state, lr, metrics
+        (trainable, opt_state), metrics = ppo.minibatch_epochs(
+            key, batch, cfg_ppo.epochs, cfg_ppo.minibatches, upd, (state.trainable, state.opt_state))
+        return trainable, opt_state, metrics
 
     def step(state: TrainState):
         t0_env = state.env_state
         env_state, key, traj, last_value = rollout(state)
         key, k_upd = jax.random.split(key)
-        trainable, opt_state, lr, m = update(state, traj, last_value, k_upd)
-        norm = ppo.norm_update(state.norm, jax.tree.map(lambda x: x.reshape((T * E,) + x.shape[2:]),
-                                                       traj["obs_raw"]))
+        trainable, opt_state, m = update(state, traj, last_value, k_upd)
+        norm = state.norm
+        if update_norm:
+            norm = ppo.norm_update(state.norm, jax.tree.map(lambda x: x.reshape((T * E,) + x.shape[2:]),
+                                                            traj["obs_raw"]))
         # Adaptive clip sampling: EMA of failures per clip over the episodes that ended.
         ends = jax.ops.segment_sum(traj["done"].reshape(-1), traj["clip"].reshape(-1), n_clips)
         fails = jax.ops.segment_sum((traj["failed"] & (traj["done"] > 0)).reshape(-1).astype(jnp.float32),
                                     traj["clip"].reshape(-1), n_clips)
         rate = jnp.where(ends > 0, fails / jnp.maximum(ends, 1.0), state.clip_fail)
         clip_fail = 0.9 * state.clip_fail + 0.1 * rate
-        ok = jnp.all(jnp.array([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(trainable)])) & jnp.isfinite(
-            m["loss"])
-        ok = ok & (state.status == 0)
-        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)
+        finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(trainable)])) \
+            & jnp.isfinite(m["loss"]) & jnp.isfinite(m["grad_norm"])
+        # Divergence that stays finite: a KL far above its target for several iterations in a row, or
+        # a value loss far outside what returns of this scale allow. The cell stops alone, as for NaN.
+        bad_kl = jnp.where(m["approx_kl"] > state.hp["diverge_kl"], state.bad_kl + 1, 0)
+        code = jnp.where(~finite, 1, jnp.where(bad_kl >= state.hp["diverge_iters"], 2,
+                                               jnp.where(m["value_loss"] > state.hp["diverge_value_loss"], 3, 0)))
+        code = jnp.where(state.status != 0, state.status, code)
+        ok = (code == 0)
+        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)  # noqa: E731
         new = state.replace(
             trainable=keep(trainable, state.trainable), opt_state=keep(opt_state, state.opt_state),
             norm=keep(norm, state.norm), env_state=keep(env_state, t0_env), clip_fail=keep(clip_fail, state.clip_fail),
-            lr=keep(lr, state.lr), key=key, iteration=state.iteration + 1,
-            env_steps=state.env_steps + jnp.float32(T * E), status=jnp.where(ok, state.status, 1))
+            key=key, iteration=state.iteration + 1, env_steps=state.env_steps + jnp.float32(T * E),
+            bad_kl=bad_kl, status=code.astype(jnp.int32))
         dn = traj["done"]
         metrics = {
             "reward_total": traj["reward"].mean(),
@@ -384,8 +435,8 @@ def make_train(cell: Cell, motions=None, robots_override=None) -> Program:
             "value_loss": m["value_loss"], "policy_loss": m["policy_loss"], "entropy": m["entropy"],
             # the adaptive rate moves every minibatch: "lr" is the mean of the rates this iteration's
             # steps were taken at, "lr_last" the one the next iteration starts from
-            "kl": m["approx_kl"], "lr": m["lr_used"], "lr_last": lr, "grad_norm": m["grad_norm"], "action_std": jnp.exp(
-                trainable["log_std"]).mean(), "status": new.status,
+            "kl": m["approx_kl"], "lr": m["lr_used"], "lr_last": ppo.actor_lr(new.opt_state),
+            "grad_norm": m["grad_norm"], "action_std": jnp.exp(trainable["log_std"]).mean(), "status": new.status,
         }
         return new, metrics
 
@@ -394,23 +445,7 @@ def make_train(cell: Cell, motions=None, robots_override=None) -> Program:
     counts["total"] += t_dim
     counts["trainable_pct"] = 100.0 * counts["trainable"] / counts["total"]
     return Program(cell=cell, init=init, step=step, act=act, env=env, bank=bank, net_spec=spec, alignment=al,
-                   n_clips=n_clips, clip_names=tuple(m.name for m in motions), params_count=counts)
-
-
-def ppo_optimizer():
-    """Adam moments only: the learning rate is data (adaptive KL) and applied in the update."""
-    import optax
-
-    return optax.scale_by_adam()
-
-
-def _apply_updates(trainable, updates, lr, critic_lr, separate_critic: bool):
-    """p - lr * u, with the critic's parameters at critic_lr when the config separates them."""
-    out = jax.tree.map(lambda p, u: p - lr * u, trainable, updates)
-    if separate_critic and "critic" in trainable["net"]:
-        out["net"]["critic"] = jax.tree.map(lambda p, u: p - critic_lr * u, trainable["net"]["critic"],
-                                            updates["net"]["critic"])
-    return out
+                   n_clips=n_clips, clip_names=tuple(m.name for m in motions), params_count=counts, hp=hp_cell)
 
 
 def _clip_probs(clip_fail, clip_weight):
@@ -428,45 +463,81 @@ class Group:
 
     cells: tuple
     program: Program
-    init: Any  # (keys (K,), masks (K,...), clip_weight (K, C)) -> TrainState (K, ...)
+    init: Any  # (keys (K,), masks (K,...), clip_weight (K, C), hp (K,...)) -> TrainState (K, ...)
     step: Any  # jitted vmapped step
     masks: Any
     clip_weight: Any
     keys: Any
+    hp: Any  # (K,) PPO numbers per cell
+
+    def initial_state(self):
+        return self.init(self.keys, self.masks, self.clip_weight, self.hp)
 
 
-def make_group(cells, motions=None) -> Group:
-    """One vmapped program for cells that differ only in data (seed, scope, rank, data fraction)."""
+def group_data(cells, n_clips: int) -> dict:
+    """The per-cell data of a group, stacked on a leading axis: masks, clip weights, keys, PPO numbers."""
+    stack = lambda xs: jax.tree.map(lambda *x: jnp.stack(x), *xs)  # noqa: E731
+    return {"masks": stack([peft.masks(c.peft_spec) for c in cells]),
+            "clip_weight": jnp.asarray(np.stack([clip_weights(n_clips, c.data_fraction) for c in cells])),
+            "keys": jnp.stack([jax.random.key(c.seed) for c in cells]),
+            "hp": stack([ppo.hparams(c.ppo, c.phase) for c in cells])}
+
+
+def make_group(cells, motions=None, source_policy=None) -> Group:
+    """One vmapped program for cells that differ only in data (seed, scope, rank, data fraction, PPO numbers)."""
     cells = tuple(cells)
     keys = {c.static_key() for c in cells}
     if len(keys) != 1:
         raise ValueError("make_group: cells differ in static settings (robot pair, backbone, method, sizes); "
                          "group them with study.sweep.group_cells")
-    prog = make_train(cells[0], motions=motions)
-    masks = jax.tree.map(lambda *x: jnp.stack(x), *[peft.masks(c.peft_spec) for c in cells])
-    cw = jnp.asarray(np.stack([clip_weights(prog.n_clips, c.data_fraction) for c in cells]))
+    prog = make_train(cells[0], motions=motions, source_policy=source_policy)
     init = jax.jit(jax.vmap(prog.init))
     step = jax.jit(jax.vmap(prog.step), donate_argnums=0)
-    rng = jnp.stack([jax.random.key(c.seed) for c in cells])
-    return Group(cells=cells, program=prog, init=init, step=step, masks=masks, clip_weight=cw, keys=rng)
+    return Group(cells=cells, program=prog, init=init, step=step, **group_data(cells, prog.n_clips))
 
 
-LEARNER_FIELDS = ("trainable", "frozen", "opt_state", "norm", "clip_fail", "lr", "key", "iteration",
-                  "env_steps", "status")
+LEARNER_FIELDS = ("trainable", "frozen", "opt_state", "norm", "clip_fail", "key", "iteration", "env_steps",
+                  "bad_kl", "status")
+# What of an environment's mjx.Data the next mjx.step reads (the rest it recomputes): enough for a
+# resumed run to continue bit for bit.
+DATA_FIELDS = ("qpos", "qvel", "ctrl", "act", "qacc_warmstart", "time")
+ENV_STATE_MAX_MB = 16.0  # larger environment states (thousands of environments) are not checkpointed
 
 
-def learner_tree(state: TrainState) -> dict:
-    """The part of the state a checkpoint keeps (environments are re-reset on resume, as rsl_rl does)."""
+def _env_tree(env_state) -> dict:
+    tree = {f.name: getattr(env_state, f.name) for f in dataclasses.fields(env_state) if f.name != "data"}
+    tree["key"] = jax.random.key_data(tree["key"])
+    tree["data"] = {k: getattr(env_state.data, k) for k in DATA_FIELDS}
+    return tree
+
+
+def env_state_mb(state: TrainState) -> float:
+    """Size of the checkpointed environment state (MB)."""
+    return sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(_env_tree(state.env_state))) / 1e6
+
+
+def learner_tree(state: TrainState, with_env: bool = True) -> dict:
+    """The part of the state a checkpoint keeps; ``with_env`` adds the environments (what the next
+    physics step reads, the observation history and the keys), so a resume continues bit for bit."""
     tree = {k: getattr(state, k) for k in LEARNER_FIELDS}
     tree["key"] = jax.random.key_data(tree["key"])
+    if with_env:
+        tree["env"] = _env_tree(state.env_state)
     return tree
 
 
 def restore_learner(state: TrainState, tree: dict) -> TrainState:
-    """Put a checkpoint's learner tree (loaded with ``like=learner_tree(state)``) back into state."""
+    """Put a checkpoint's learner tree (loaded with ``like=learner_tree(state, with_env)``) back into state;
+    without an ``env`` entry the environments keep their fresh reset (as rsl_rl resumes)."""
     tree = dict(tree)
     tree["key"] = jax.random.wrap_key_data(jnp.asarray(tree["key"]))
-    return state.replace(**{k: jax.tree.map(jnp.asarray, tree[k]) for k in LEARNER_FIELDS})
+    new = state.replace(**{k: jax.tree.map(jnp.asarray, tree[k]) for k in LEARNER_FIELDS})
+    if "env" in tree:
+        env = {k: jax.tree.map(jnp.asarray, v) for k, v in tree["env"].items()}
+        env["key"] = jax.random.wrap_key_data(env["key"])
+        data = state.env_state.data.replace(**env.pop("data"))
+        new = new.replace(env_state=state.env_state.replace(data=data, **env))
+    return new
 
 
 def policy_tree(program: Program, state: TrainState) -> dict:
@@ -479,6 +550,7 @@ def policy_tree(program: Program, state: TrainState) -> dict:
 def policy_config(cell: Cell) -> dict:
     d = cell.to_dict()
     d["robot"] = cell.target
+    d["task_version"] = TASK_VERSION
     return d
 
 
@@ -487,12 +559,14 @@ def _index(tree, i):
 
 
 def train_group(group: Group, run_dir, iterations: int | None = None, ckpt_every: int = 50,
-                on_iteration=None, resume: bool = True, time_budget_s: float | None = None) -> dict:
+                on_iteration=None, resume: bool = True, time_budget_s: float | None = None,
+                log=print) -> dict:
     """Run a group for its iterations (resuming from run_dir's checkpoint), saving checkpoints and policies.
 
-    Returns {"curves": list of per-(cell, iteration) metric dicts, "compile_s", "wall_s",
-    "status": per-cell list, "policies": paths, "finished": bool}. ``on_iteration(it, metrics)``
-    is called on the host after each iteration (progress bars, wandb).
+    Returns {"curves": list of per-(cell, iteration) metric dicts, "compile_s", "wall_s" (this
+    call's), "status": per-cell list, "policies": paths, "finished": bool, "resumed_from"}.
+    ``on_iteration(it, metrics)`` is called on the host after each iteration (progress bars, wandb);
+    ``log`` gets one line when the run resumes.
     """
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -500,12 +574,18 @@ def train_group(group: Group, run_dir, iterations: int | None = None, ckpt_every
     K = len(cells)
     total = iterations or max(c.iterations for c in cells)
     t_start = time.time()
-    state = group.init(group.keys, group.masks, group.clip_weight)
+    state = group.initial_state()
+    with_env = env_state_mb(state) <= ENV_STATE_MAX_MB
     start_it = 0
     ck = checkpoint.latest(run_dir) if resume else None
     if ck is not None:
-        tree, _, start_it, _ = checkpoint.load(ck, like=jax.device_get(learner_tree(state)))
+        saved_env = bool(checkpoint.header(ck)[0].get("env_state", False))
+        tree, _, start_it, _ = checkpoint.load(ck, like=jax.device_get(learner_tree(state, saved_env)))
         state = restore_learner(state, tree)
+        if log is not None:
+            log(f"{run_dir.name}: resuming from iteration {start_it} ({ck.name}"
+                + ("" if saved_env else "; environments start from a fresh reset: the checkpoint holds no "
+                   "environment state") + ")")
     curves_path = run_dir / "curves.jsonl"
     rows = []
     if curves_path.exists() and ck is not None:
@@ -514,7 +594,6 @@ def train_group(group: Group, run_dir, iterations: int | None = None, ckpt_every
     compiled = group.step.lower(state).compile()
     compile_s = time.time() - t0
     it = start_it
-    finished = it >= total
     while it < total:
         t_it = time.time()
         state, metrics = compiled(state)
@@ -529,13 +608,13 @@ def train_group(group: Group, run_dir, iterations: int | None = None, ckpt_every
         if on_iteration is not None:
             on_iteration(it, metrics)
         if it % ckpt_every == 0 or it == total:
-            _save_run(run_dir, group, state, it, rows)
+            _save_run(run_dir, group, state, it, rows, with_env)
         if bool(np.all(metrics["status"] != 0)):
-            _save_run(run_dir, group, state, it, rows)
+            _save_run(run_dir, group, state, it, rows, with_env)
             break
         # Stop before the budget runs out: the next iteration must fit, with a margin for the save.
         if time_budget_s is not None and time.time() - t_start + 1.5 * dt > time_budget_s:
-            _save_run(run_dir, group, state, it, rows)
+            _save_run(run_dir, group, state, it, rows, with_env)
             break
     finished = it >= total or bool(np.all(np.asarray(jax.device_get(state.status)) != 0))
     status = np.asarray(jax.device_get(state.status)).tolist()
@@ -546,15 +625,17 @@ def train_group(group: Group, run_dir, iterations: int | None = None, ckpt_every
         for k, c in enumerate(cells):
             p = run_dir / f"policy_{k}.npz"
             checkpoint.save(p, jax.device_get(policy_tree(group.program, _index(state, k))), policy_config(c),
-                            it, extra={"status": int(status[k])})
+                            it, extra={"status": int(status[k]), "status_reason": STATUS.get(int(status[k]), "?")})
             policies.append(str(p))
     return {"curves": rows, "compile_s": compile_s, "wall_s": time.time() - t_start, "status": status,
-            "policies": policies, "finished": finished, "iteration": it, "state": state}
+            "policies": policies, "finished": finished, "iteration": it, "state": state,
+            "resumed_from": start_it if ck is not None else None}
 
 
-def _save_run(run_dir: Path, group: Group, state, it: int, rows) -> None:
-    checkpoint.save(checkpoint.ckpt_path(run_dir, it), jax.device_get(learner_tree(state)),
-                    {"cells": [c.to_dict() for c in group.cells]}, it)
+def _save_run(run_dir: Path, group: Group, state, it: int, rows, with_env: bool) -> None:
+    checkpoint.save(checkpoint.ckpt_path(run_dir, it), jax.device_get(learner_tree(state, with_env)),
+                    {"cells": [c.to_dict() for c in group.cells], "env_state": with_env,
+                     "task_version": TASK_VERSION}, it)
     checkpoint.prune(run_dir, keep=2)
     tmp = run_dir / "curves.jsonl.tmp"
     tmp.write_text("".join(json.dumps(r) + "\n" for r in rows))
@@ -654,7 +735,8 @@ def _single_run(cell: Cell, run_dir: Path, out: Path, args, label: str) -> int:
             print(f"policy as of iteration {res['iteration']}: {res['policies'][0]}", flush=True)
         return 3
     if res["status"][0] != 0:
-        print(f"training stopped: non-finite loss or parameters (checkpoints in {run_dir})", file=sys.stderr)
+        print(f"training stopped: {STATUS.get(int(res['status'][0]), 'failed')} (checkpoints in {run_dir})",
+              file=sys.stderr)
         return 1
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -703,17 +785,22 @@ def _cmd_adapt(args) -> int:
     from study import paths
 
     try:
-        _, cfg, _, _ = checkpoint.load(args.source)
+        cfg = checkpoint.header(args.source)[0]
         for k in ("target", "backbone", "net", "env"):
             if k not in cfg:
                 raise ValueError(f"{args.source}: not a policy checkpoint of this harness (no {k!r} in its config)")
+        if cfg.get("task_version", 1) != TASK_VERSION:
+            raise ValueError(f"{args.source}: policy trained on task version {cfg.get('task_version', 1)}, this "
+                             f"harness runs version {TASK_VERSION}; train the source again")
         d = Cell().to_dict()
         d.update(source=cfg["target"], target=args.target, backbone=cfg["backbone"], method=args.method,
-                 align=args.align, rank=args.rank, max_rank=max(args.max_rank, args.rank), alpha=args.alpha,
+                 align=args.align, rank=args.rank, max_rank=max(args.max_rank, args.rank, args.critic_rank),
+                 alpha=args.alpha, critic_rank=args.critic_rank, critic_alpha=args.critic_alpha,
                  scope=args.scope, data_fraction=args.data_fraction, num_envs=args.num_envs,
                  iterations=args.iterations, seed=args.seed, gpus=args.gpus, source_ckpt=str(args.source))
         d["net"] = cfg["net"]  # the network the source policy has
-        d["env"]["history"] = cfg["env"]["history"]
+        for k in ("history", "future_frames", "future_dt"):  # what the source network reads
+            d["env"][k] = cfg["env"][k]
         if args.num_steps is not None:
             d["ppo"]["num_steps"] = args.num_steps
         cell = Cell.from_dict(_apply_sets(d, args.set))
@@ -760,9 +847,13 @@ def register_cli(subparsers) -> None:
     a.add_argument("--target", required=True)
     a.add_argument("--method", default="lora", choices=[m for m in peft_mod.METHODS if m != "scratch"])
     a.add_argument("--align", default="aligned", choices=ALIGN_MODES)
-    a.add_argument("--rank", type=int, default=16)
-    a.add_argument("--max-rank", type=int, default=64)
-    a.add_argument("--alpha", type=float, default=32.0)
+    a.add_argument("--rank", type=int, default=peft_mod.PeftSpec.rank, help="actor LoRA rank (default: %(default)s)")
+    a.add_argument("--alpha", type=float, default=peft_mod.PeftSpec.alpha, help="actor LoRA alpha (default: %(default)s)")
+    a.add_argument("--critic-rank", type=int, default=peft_mod.PeftSpec.critic_rank,
+                   help="critic LoRA rank (default: %(default)s)")
+    a.add_argument("--critic-alpha", type=float, default=peft_mod.PeftSpec.critic_alpha,
+                   help="critic LoRA alpha (default: %(default)s)")
+    a.add_argument("--max-rank", type=int, default=peft_mod.PeftSpec.max_rank)
     a.add_argument("--scope", default="S7", help=f"one of {', '.join(peft_mod.SCOPES)}")
     a.add_argument("--data-fraction", type=float, default=1.0)
     _common_run_args(a)

@@ -1,4 +1,4 @@
-"""Kinematic alignment (paper Sec. 3.3.1): S, D, J, Phi, Phi+, observation layout, jit."""
+"""Kinematic alignment (paper Sec. 3.3.1): S, D, J, Phi, Phi+, actions in radians, observation map, jit."""
 
 import argparse
 import math
@@ -9,7 +9,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from study import align, paths, robots
+from study import align, obs as obs_mod, paths, robots
 
 TOY_PAIRS = (("toy_a", "toy_b"), ("toy_b", "toy_a"))
 
@@ -28,8 +28,11 @@ def make_or_skip(source, target, mode="aligned"):
     return align.make(load_or_skip(source), load_or_skip(target), mode=mode)
 
 
-def rand_obs(rng, robot, steps, batch=(3,)):
-    return {t: rng.normal(size=(*batch, steps, s)).astype(np.float32) for t, s in align.obs_layout(robot)}
+def rand_obs(rng, robot, steps, future, batch=(3,)):
+    """Random target observation terms: history terms (steps, size), reference terms (future, size)."""
+    sizes = obs_mod.term_sizes(robot.num_joints, len(robot.tracked_bodies))
+    return {t: rng.normal(size=(*batch, future if t in obs_mod.REF_TERMS else steps, sizes[t])).astype(np.float32)
+            for t in obs_mod.ALL_TERMS}
 
 
 # --------------------------------------------------------------------------- round trip, every pair
@@ -101,20 +104,10 @@ def test_mode_none_pads_and_truncates_in_target_order():
     np.testing.assert_array_equal(pad.J, np.eye(20))
 
 
-def test_unknown_mode_and_term_raise():
+def test_unknown_mode_raises():
     a, b = load_or_skip("toy_a"), load_or_skip("toy_b")
     with pytest.raises(ValueError, match="valid: aligned, none"):
         align.make(a, b, mode="partial")
-    with pytest.raises(ValueError, match="valid: base_ang_vel"):
-        align.obs_layout(a, ("joint_pos", "joint_acc"))
-    al = align.make(a, b)
-    obs = rand_obs(np.random.default_rng(0), b, 2)
-    obs["joint_acc"] = obs["joint_pos"]
-    with pytest.raises(ValueError, match="unknown observation term"):
-        align.to_source_obs(al, obs)
-    del obs["joint_acc"], obs["joint_vel"]
-    with pytest.raises(ValueError, match="lacks term"):
-        align.to_source_obs(al, obs)
 
 
 # --------------------------------------------------------------------------- D_r
@@ -376,40 +369,62 @@ def test_g1_motion_to_h1_and_back_keeps_matched_joints():
                                    atol=1e-5)
 
 
-# --------------------------------------------------------------------------- observation layout
+# --------------------------------------------------------------------------- actions in radians
 
 
-def test_obs_layout_sizes():
-    b = load_or_skip("toy_b")
-    lay = align.obs_layout(b)
-    assert [t for t, _ in lay] == list(align.OBS_TERMS)
-    sizes = dict(lay)
-    assert sizes["joint_pos"] == sizes["last_action"] == sizes["ref_joint_vel"] == 20
-    assert (sizes["base_ang_vel"], sizes["projected_gravity"], sizes["ref_anchor_ori"], sizes["ref_anchor_pos"]) == \
-        (3, 3, 6, 3)
+@pytest.mark.parametrize("pair", TOY_PAIRS + align.PAIRS[:6], ids=lambda p: f"{p[0]}->{p[1]}")
+def test_aligned_actions_command_the_same_offsets_in_radians(pair):
+    """The source policy's action on the target commands the joint-target offsets (rad) that it
+    commands on the source, mapped by Phi+: on a joint the alignment only permutes, the same
+    radians, whatever the two robots' action scales (G1 ankle 0.44 rad per unit, Oli 0.11)."""
+    src, tgt = load_or_skip(pair[0]), load_or_skip(pair[1])
+    al = align.make(src, tgt)
+    rng = np.random.default_rng(3)
+    a_src = rng.normal(size=(5, al.T))
+    off_src = a_src * src.action_scale  # rad on the source
+    off_tgt = np.asarray(align.action_to_target(al, a_src), float) * tgt.action_scale  # rad on the target
+    np.testing.assert_allclose(off_tgt, off_src @ al.Phi_plus.T, rtol=1e-5, atol=1e-6)
+    plain = [j for j in range(al.N) if al.pi[j] >= 0 and np.count_nonzero(al.Phi_plus[j]) == 1
+             and al.Phi_plus[j, al.pi[j]] == 1.0]
+    assert plain, "some joints map one to one"
+    for j in plain:
+        np.testing.assert_allclose(off_tgt[:, j], off_src[:, al.pi[j]], rtol=1e-5, atol=1e-7)
+    # the observed last action goes the other way with the inverse scaling: Phi_action+ Phi_action = I on
+    # matched joints, as Phi+ Phi
+    rt = al.Phi_action_plus @ al.Phi_action
+    np.testing.assert_allclose(rt, np.diag(al.matched.astype(float)), atol=1e-6)
+    # without the alignment nothing of it is used: actions stay in the target's units
+    none = align.make(src, tgt, mode="none")
+    np.testing.assert_array_equal(none.Phi_action_plus, none.Phi_plus)
 
 
-def test_to_source_obs_places_each_term_for_every_step():
+# --------------------------------------------------------------------------- observation map
+
+
+def test_obs_to_source_maps_joint_terms_and_places_groups():
     a, b = load_or_skip("toy_a"), load_or_skip("toy_b")
-    # The target's policy lists its terms in another order; Level 1 restores the source's.
-    t_order = ("joint_vel", "base_ang_vel", "ref_anchor_pos", "last_action", "ref_joint_pos", "projected_gravity",
-               "joint_pos", "ref_anchor_ori", "ref_joint_vel")
-    al = align.make(a, b, target_terms=t_order)
+    al = align.make(a, b)
     rng = np.random.default_rng(1)
-    steps = 4
-    obs = rand_obs(rng, b, steps, batch=(2,))
-    flat_target = align.flatten_obs(al.target_layout, obs)
-    obs_back = align.split_obs(al.target_layout, flat_target, steps)
-    for k in obs:
-        np.testing.assert_array_equal(np.asarray(obs_back[k]), obs[k])
-    out = np.asarray(align.to_source_obs(al, obs_back))
-    assert out.shape == (2, steps * sum(s for _, s in al.source_layout))
-    o = 0
-    for term, size in al.source_layout:
-        seg = out[:, o:o + steps * size].reshape(2, steps, size)
-        expected = obs[term] @ al.Phi.T if term in align.JOINT_TERMS else obs[term]
-        np.testing.assert_allclose(seg, expected, atol=1e-5, err_msg=term)
-        o += steps * size
+    H, F = 4, 3
+    o = rand_obs(rng, b, H, F, batch=(2,))
+    out = jax.jit(lambda x: obs_mod.to_source(x, jnp.asarray(al.Phi, jnp.float32),
+                                               jnp.asarray(al.Phi_action, jnp.float32)))(o)
+    d = obs_mod.dims(a.num_joints, len(a.tracked_bodies))
+    assert out["prop"].shape == (2, H, d.prop) and out["ref"].shape == (2, F, d.ref)
+    assert out["priv"].shape == (2, H, d.priv)
+    sizes_s = obs_mod.term_sizes(a.num_joints, len(a.tracked_bodies))
+    def mapped(t):
+        if t in obs_mod.JOINT_TERMS:
+            return o[t] @ al.Phi.T
+        return o[t] @ al.Phi_action.T if t in obs_mod.ACTION_TERMS else o[t]
+    for group, terms in (("prop", obs_mod.PROP_TERMS), ("ref", obs_mod.REF_TERMS),
+                         ("priv", obs_mod.PROP_TERMS + obs_mod.PRIV_TERMS)):
+        i = 0
+        for t in terms:
+            np.testing.assert_allclose(np.asarray(out[group])[..., i:i + sizes_s[t]], mapped(t), atol=1e-5,
+                                       err_msg=f"{group}/{t}")
+            i += sizes_s[t]
+        assert i == out[group].shape[-1]
 
 
 @pytest.mark.parametrize("pair", (("toy_a", "toy_b"), ("g1", "luna")), ids=lambda p: f"{p[0]}->{p[1]}")
@@ -417,26 +432,20 @@ def test_jit_matches_numpy(pair):
     al = make_or_skip(*pair)
     tgt = load_or_skip(pair[1])
     rng = np.random.default_rng(2)
-    obs = rand_obs(rng, tgt, 5)
-    ref = np.concatenate([(obs[t] @ al.Phi.T if t in align.JOINT_TERMS else obs[t]).reshape(3, -1)
-                          for t, _ in al.source_layout], -1)
     arrs = al.jax()
-    const = jax.jit(lambda o: align.to_source_obs(al, o))(obs)
-    passed = jax.jit(align.to_source_obs)(arrs, obs)
-    np.testing.assert_allclose(np.asarray(const), ref, atol=1e-5)
-    np.testing.assert_allclose(np.asarray(passed), ref, atol=1e-5)
     a_src = rng.normal(size=(7, al.T)).astype(np.float32)
-    np.testing.assert_allclose(np.asarray(jax.jit(align.action_to_target)(arrs, a_src)), a_src @ al.Phi_plus.T,
-                               atol=1e-5)
+    np.testing.assert_allclose(np.asarray(jax.jit(align.action_to_target)(arrs, a_src)),
+                               a_src @ al.Phi_action_plus.T, atol=1e-5)
     x = rng.normal(size=(7, al.N)).astype(np.float32)
     np.testing.assert_allclose(np.asarray(jax.jit(align.to_source_joints)(arrs, x)), x @ al.Phi.T, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(jax.jit(align.action_to_source)(arrs, x)), x @ al.Phi_action.T, atol=1e-5)
     q = tgt.default_joint_pos + 0.1 * x
     np.testing.assert_allclose(np.asarray(jax.jit(align.to_source_joint_pos)(arrs, q)),
                                al.q_default_source + (q - al.q_default_target) @ al.Phi.T, atol=1e-5)
-    # The pytree form is a valid jit argument and vmaps over a batch of observations.
-    batched = jax.vmap(lambda o: align.to_source_obs(arrs, o))(obs)
-    np.testing.assert_allclose(np.asarray(batched), ref, atol=1e-5)
-    assert jnp.asarray(passed).dtype == jnp.float32
+    # the pytree form vmaps
+    batched = jax.vmap(lambda v: align.to_source_joints(arrs, v))(x)
+    np.testing.assert_allclose(np.asarray(batched), x @ al.Phi.T, atol=1e-5)
+    assert jnp.asarray(batched).dtype == jnp.float32
 
 
 # --------------------------------------------------------------------------- CLI

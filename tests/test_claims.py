@@ -11,8 +11,10 @@ def test_claims_values_by_hand(tmp_path):
     # final: the last iteration (9) -> 2.9 + 0.025. Scratch is higher on both: the claim disagrees.
     assert "| g1->oli | 10 it x 64 envs x 2 seed(s) (15,360 env-steps per run) | 2.125 vs 2.425 | disagrees " \
            "| 2.925 vs 3.225 | disagrees |" in md
-    # held-out static: success 0.5 + 0.05 seed (+0.05 k), tracked 0.7 (+0.05 k), MPJPE 80 + seed (-5 k)
-    assert ("| g1->oli | OMOMO (static) | 52.5 % vs 57.5 % | disagrees | 70.0 % vs 75.0 % | disagrees "
+    # held-out static: success 0.5 + 0.05 seed (+0.05 k), window success 0.6 + 0.05 seed (+0.05 k),
+    # window tracked 0.7 (+0.05 k), MPJPE 80 + seed (-5 k)
+    assert ("| g1->oli | OMOMO (static) | 52.5 % vs 57.5 % | disagrees | 62.5 % vs 67.5 % | disagrees "
+            "| 70.0 % vs 75.0 % | disagrees "
             "| 80.5 vs 75.5 | disagrees |") in md
     # peft: lora k=0 (6150 of 100000 params trainable), full align k=3, full no-align k=4; every curve
     # has slope 0.1, so every late s.d. is equal: Prefix is not *more* unstable, a tie.
@@ -112,4 +114,4 @@ def test_data_table_ties_when_no_method_succeeds(tmp_path):
     assert "on LAFAN, Any2Any's success rate rises with data (50 % -> 100 %: 0.0 % -> 0.0 %): tie" in md
     # tracked (lafan) 0.6 + 0.05 k: LoRA 60 -> 65 %, below Scratch's 70 / 75 %
     assert "| 50 % | 2.925 vs 3.525 | 0.0 % vs 0.0 % | 70.0 % vs 80.0 % | 80.5 vs 70.5 |" in md
-    assert "on LAFAN, Any2Any's tracked share rises with data (50 % -> 100 %: 60.0 % -> 65.0 %): agrees" in md
+    assert "on LAFAN, Any2Any's window tracked share rises with data (50 % -> 100 %: 60.0 % -> 65.0 %): agrees" in md

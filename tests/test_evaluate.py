@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from study import checkpoint, evaluate, metrics, motion, nets, paths, peft, ppo, robots, synthetic, train
+from study import checkpoint, cli, evaluate, heldout, metrics, motion, nets, paths, peft, ppo, robots, synthetic, train
 
 WINDOW_S = 0.2  # 10 frames: 9 control steps per window
 E = 4  # one batch size for every rollout of the shared Evaluator
@@ -52,7 +52,7 @@ def policy_path(tmp_path_factory, toy, clips):
                       ppo=ppo.PPOConfig(num_steps=4, minibatches=2), net=train.NetConfig(hidden=(32, 32)))
     prog = train.make_train(cell, motions=[clips["stand"]])
     masks = peft.masks(cell.peft_spec)
-    shapes = jax.eval_shape(prog.init, jax.random.key(0), masks, jnp.ones(prog.n_clips))  # traced, not compiled
+    shapes = jax.eval_shape(prog.init, jax.random.key(0), masks, jnp.ones(prog.n_clips), prog.hp)  # traced only
     net = nets.init(jax.random.key(1), prog.net_spec)
     net["actor"]["out"]["w"] = net["actor"]["out"]["w"] * 100.0
     tree = {"net": net,
@@ -78,20 +78,23 @@ def _ids(ev, prefix):
 
 
 def test_eval_cli_on_synthetic_heldout_sets(policy_path, tmp_path, capsys):
-    """`study eval` on toy_a's held-out sets (the synthetic fallback corpus), MuJoCo backend."""
+    """`study eval` on toy_a's held-out sets (synthetic: a built-in robot), MuJoCo backend by default:
+    whole clips (success) and windows (window success), the criterion and the selection rule printed."""
     out = tmp_path / "eval.json"
-    rc = evaluate.main(["eval", str(policy_path), "--robot", "toy_a", "--sets", "static,lafan", "--backend",
-                        "mujoco", "--window-s", str(WINDOW_S), "--max-clips", "3", "--out", str(out)])
+    rc = cli.main(["eval", str(policy_path), "--robot", "toy_a", "--sets", "static,lafan",
+                   "--window-s", str(WINDOW_S), "--max-clips", "3", "--out", str(out)], modules=("study.evaluate",))
     text = capsys.readouterr().out
     assert rc == 0, text
-    assert "success" in text and "static" in text and "lafan" in text
+    assert "success" in text and "static_synthetic" in text and "lafan_synthetic" in text
+    assert "root tilt (gravity_z) > 0.8" in text and "near_ground" in text
     rows = json.loads(out.read_text())
-    assert [r["set"] for r in rows] == ["static", "lafan"]
+    assert [r["set"] for r in rows] == ["static_synthetic", "lafan_synthetic"]
     for r in rows:
         assert set(evaluate.EVAL_COLUMNS) <= set(r)
-        assert r["n_clips"] == 3 and len(r["clips"]) == 3 and r["source"] == "synthetic"
-        assert 0.0 <= r["success_rate"] <= 1.0
-        for k in metrics.METRIC_KEYS[1:]:
+        assert r["n_windows"] == 3 and len(r["windows"]) == 3 and r["source"] == "synthetic"
+        assert r["n_clips"] == len(r["clips"]) >= 3 and r["n_left_out"] == 0
+        assert 0.0 <= r["success_rate"] <= 1.0 and 0.0 <= r["window_success_rate"] <= 1.0
+        for k in metrics.METRIC_KEYS[1:] + ("window_mpjpe_mm", "window_tracked_frac"):
             assert math.isfinite(r[k]), (k, r[k])
         assert r["robot"] == "toy_a" and r["backend"] == "mujoco"
 
@@ -100,7 +103,8 @@ def test_wrong_robot_and_window_selection(policy_path, toy, clips):
     with pytest.raises(ValueError, match="trained for robot 'toy_a'"):
         evaluate.evaluate_policy(policy_path, robot="toy_b")
     es = evaluate.make_set(toy, "static", [clips["stand"], clips["walk"]], WINDOW_S, max_clips=3)
-    assert len(es.windows) == 3 and es.source == "synthetic" and es.n_motions == 2
+    assert len(es.windows) == 3 and es.source == "synthetic" and es.n_motions == 2 and len(es.clips) == 2
+    assert es.name == "static_synthetic"  # synthetic clips say so in the set's name
     assert {w.name.split("[")[0] for w in es.windows} == {clips["stand"].name, clips["walk"].name}
     assert all(w.num_frames == 10 for w in es.windows)
 
@@ -141,7 +145,7 @@ def test_failure_at_the_root_height_threshold(ev, backend):
     assert not m["success"] and "root_height" in m["failure_reason"]
     f = m["failure_frame"]
     dz = np.abs(tr["root_pos"][:, 2] - tr["ref_root_pos"][:, 2])
-    assert dz[f] > metrics.ROOT_HEIGHT_THRESHOLD >= dz[:f].max()  # the first crossing, strict '>'
+    assert dz[f] > metrics.PAPER.root_height >= dz[:f].max()  # the first crossing, strict '>'
     assert tr["steps"] == f + 1 < ev.bank_np.length[lift] - 1  # the episode ended there
     assert bool(tr["failed"][-1]) and not tr["failed"][:-1].any()  # Env.failure agrees on the frame
     m_ok = ev.window_metrics(ok)
@@ -174,7 +178,7 @@ def test_video_gif(policy_path, clips, tmp_path):
     clip = motion.save(clips["stand"], tmp_path / "stand.npz")
     out = tmp_path / "rollout.gif"
     env = dict(os.environ, MUJOCO_GL=gl)
-    r = subprocess.run([sys.executable, "-m", "study.evaluate", "video", str(policy_path), "--robot", "toy_a",
+    r = subprocess.run([sys.executable, "-m", "study", "video", str(policy_path), "--robot", "toy_a",
                         "--clip", str(clip), "--out", str(out), "--seconds", "0.12", "--width", "96", "--height",
                         "112"], env=env, capture_output=True, text=True, timeout=300,
                        cwd=str(paths.PROJECT_ROOT))
@@ -193,3 +197,55 @@ def test_video_without_gl_says_how_to_fix(toy):
     else:
         mujoco_renderer.close()
         pytest.skip("this process has an OpenGL context")
+
+
+# ----------------------------------------------------------------------------- which clips are evaluated
+
+
+def _clip_from_root_z(robot, name, z):
+    qpos = np.tile(robot.default_qpos, (len(z), 1))
+    qpos[:, 2] = z
+    return motion.from_qpos(robot, qpos, motion.FPS, name, "synthetic:test")
+
+
+def test_selection_rule_near_ground_duplicate_and_corrupted(toy, tmp_path, monkeypatch):
+    h0 = toy.root_height
+    up = np.full(200, h0)
+    down_long = up.copy()
+    down_long[50:111] = 0.4 * h0  # 61 frames = 1.22 s below half the standing height
+    down_short = up.copy()
+    down_short[50:95] = 0.4 * h0  # 0.9 s: kept
+    clips = [_clip_from_root_z(toy, "crawl", down_long), _clip_from_root_z(toy, "squat", down_short),
+             _clip_from_root_z(toy, "stand", up), _clip_from_root_z(toy, "stand", up)]
+    kept, out = heldout.select(toy, "lafan", clips, retargeted=False)
+    assert [m.name for m in kept] == ["squat", "stand"]
+    assert [(x.clip, x.reason) for x in out] == [("crawl", "near_ground"), ("stand", "duplicate")]
+    assert "1.2 s" in out[0].detail
+    # a retarget whose report has more than 10 % poor frames is corrupted
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    (cache / "quality.json").write_text(json.dumps([{"clip": "squat", "frames": 200, "poor_frames": 21},
+                                                    {"clip": "stand", "frames": 200, "poor_frames": 20}]))
+    monkeypatch.setattr(motion, "cache_dir", lambda robot, split="train": cache)
+    kept, out = heldout.select(toy, "static", clips[1:3], retargeted=True)
+    assert [m.name for m in kept] == ["stand"] and out[0].reason == "corrupted" and "21 of 200" in out[0].detail
+
+
+@pytest.mark.shared
+def test_real_robot_without_heldout_clips_is_an_error(monkeypatch, tmp_path):
+    h1 = robots.load("h1")
+    monkeypatch.setattr(motion, "cache_dir", lambda robot, split="train": tmp_path / "no_cache")
+    with pytest.raises(ValueError, match="study motions retarget --source g1 --target h1 --split static"):
+        evaluate.heldout_sets(h1, ("static",))
+    es = evaluate.heldout_sets(h1, ("static",), synthetic=True)[0]
+    assert es.name == "static_synthetic" and es.source == "synthetic"
+
+
+@pytest.mark.shared
+def test_g1_lafan_and_static_selection():
+    g1 = robots.load("g1")
+    sets = {es.name: es for es in evaluate.heldout_sets(g1, ("static", "lafan"))}
+    lafan_out = {x.clip: x.reason for x in sets["lafan"].left_out}
+    assert lafan_out == {"fallAndGetUp3_subject1": "near_ground"}
+    static_out = {x.clip: x.reason for x in sets["static"].left_out}
+    assert static_out == {"B_HandsUp": "duplicate"}  # shipped as both CSV and NPZ

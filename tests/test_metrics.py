@@ -21,6 +21,7 @@ def reference(T=40, B=4, seed=0):
     root[:, 2] = 0.75
     quat = np.stack([axis_angle([0, 0, 1], 0.02 * t) for t in range(T)])
     offsets = rng.normal(scale=0.2, size=(B, 3))
+    offsets[0] = 0.0  # body 0 is the root, as in the harness's tracked bodies
     bodies = root[:, None, :] + offsets[None]
     return root, quat, bodies
 
@@ -46,18 +47,18 @@ def test_constant_offset_exact_values():
     shift = np.array([0.03, 0.04, 0.0])  # 5 cm in the plane
     root = ref_root + shift
     bodies = ref_bodies + shift
-    bodies[:, 1, 2] += 0.02  # one body 20 mm high: MPJPE = 20 / 4 bodies = 5 mm
+    bodies[:, 1, 2] += 0.02  # one body 20 mm high: MPJPE = 20 / 3 non-root bodies
     quat = np.stack([metrics.quat_mul(q, axis_angle([0, 0, 1], math.radians(10.0))) for q in ref_quat])
     actions = np.arange(T)[:, None] * np.array([0.003, 0.004])[None]  # 5 mrad per frame
     m = run(ref_root, root, ref_quat, quat, ref_bodies, bodies, actions)
     assert m["success"]
-    assert m["mpjpe_mm"] == pytest.approx(5.0, abs=1e-9)
+    assert m["mpjpe_mm"] == pytest.approx(20.0 / 3.0, abs=1e-9)
     assert m["base_pos_err_cm"] == pytest.approx(5.0, abs=1e-9)
     assert m["base_ori_err_deg"] == pytest.approx(10.0, abs=1e-9)
     assert m["smoothness_mm_per_frame"] == pytest.approx(5.0, abs=1e-9)
-    # Relative to body 1 instead of the root: the other three bodies are 20 mm off.
+    # Relative to body 1 instead of the root: the other three bodies are 20 mm off (body 1 left out).
     m1 = run(ref_root, root, ref_quat, quat, ref_bodies, bodies, actions, anchor=1)
-    assert m1["mpjpe_mm"] == pytest.approx(15.0, abs=1e-9)
+    assert m1["mpjpe_mm"] == pytest.approx(20.0, abs=1e-9)
 
 
 def test_fall_root_height_exact_frame():
@@ -92,29 +93,59 @@ def test_fall_body_height_exact_threshold():
 
 
 def test_fall_orientation_exact_frame():
+    # Tilt about x by a: |g_ref,z - g_z| = 1 - cos a crosses 0.8 at a = acos(0.2) (yaw of the
+    # reference does not count).
     T = 10
     ref_root, ref_quat, ref_bodies = reference(T)
-    angles = np.array([0.0, 0.2, 0.4, 0.6, 0.8 - 1e-7, 0.8 + 1e-7, 1.0, 1.2, 1.4, 1.6])
+    a_star = math.acos(0.2)
+    angles = np.array([0.0, 0.4, 0.8, 1.2, a_star - 1e-7, a_star + 1e-7, 1.5, 1.6, 1.7, 1.8])
     quat = np.stack([metrics.quat_mul(q, axis_angle([1, 0, 0], a)) for q, a in zip(ref_quat, angles)])
-    np.testing.assert_allclose(metrics.quat_angle(ref_quat, quat), angles, atol=1e-12)
+    np.testing.assert_allclose(metrics.tilt_error(ref_quat, quat), 1.0 - np.cos(angles), atol=1e-12)
     m = run(ref_root, ref_root, ref_quat, quat, ref_bodies, ref_bodies, np.zeros((T, 2)))
     assert m["failure_frame"] == 5 and m["failure_reason"] == "root_ori"
     assert m["base_ori_err_deg"] == pytest.approx(np.degrees(angles[:6]).mean(), abs=1e-6)
 
 
-def test_orientation_threshold_is_46_degree_tilt():
-    # 0.8 rad of rotation angle is the paper's "about 46 deg" tilt.
-    assert math.degrees(metrics.ROOT_ORI_THRESHOLD) == pytest.approx(46.0, abs=0.2)
-    up = np.array([[1.0, 0.0, 0.0, 0.0]])
-    for axis in ([1, 0, 0], [0, 1, 0], [1, 1, 0]):
-        q45 = axis_angle(axis, math.radians(45.5))[None]
-        q46 = axis_angle(axis, math.radians(46.0))[None]
-        assert not metrics.failure_terms(np.zeros((1, 3)), np.zeros((1, 3)), up, q45, np.zeros((1, 1)), np.zeros((1, 1)))["root_ori"][0]
-        assert metrics.failure_terms(np.zeros((1, 3)), np.zeros((1, 3)), up, q46, np.zeros((1, 1)), np.zeros((1, 1)))["root_ori"][0]
-    # Readings that do not fit 46 deg: 1 - <q_ref, q>^2 at a 46 deg tilt is far below 0.8.
-    q46 = axis_angle([1, 0, 0], math.radians(46.0))
-    assert 1.0 - float(up[0] @ q46) ** 2 == pytest.approx(math.sin(math.radians(23.0)) ** 2)
-    assert 1.0 - float(up[0] @ q46) ** 2 < 0.2
+def _ori_fails(q_ref, q, term=metrics.PAPER):
+    z = np.zeros((1, 3))
+    return bool(metrics.failure_terms(z, z, np.asarray(q_ref)[None], np.asarray(q)[None], np.zeros((1, 1)),
+                                      np.zeros((1, 1)), term)["root_ori"][0])
+
+
+def test_tilt_criterion_hand_computed():
+    up = np.array([1.0, 0.0, 0.0, 0.0])
+    yaw90 = axis_angle([0, 0, 1], math.radians(90.0))
+    pitch50 = axis_angle([0, 1, 0], math.radians(50.0))
+    pitch80 = axis_angle([0, 1, 0], math.radians(80.0))
+    # gravity_z (default, the public tracking code): yaw is free, 50 deg gives 1 - cos 50 = 0.357
+    assert metrics.tilt_error(up, yaw90) == pytest.approx(0.0, abs=1e-12)
+    assert metrics.tilt_error(up, pitch50) == pytest.approx(1.0 - math.cos(math.radians(50.0)), abs=1e-12)
+    assert not _ori_fails(up, yaw90) and not _ori_fails(up, pitch50) and _ori_fails(up, pitch80)
+    # angle: the angle between the gravity directions, 0.8 rad = 45.8 deg (the paper's "about 46 deg")
+    angle = metrics.Termination(tilt="angle")
+    assert metrics.tilt_error(up, pitch50, "angle") == pytest.approx(math.radians(50.0), abs=1e-9)
+    assert not _ori_fails(up, yaw90, angle) and _ori_fails(up, pitch50, angle)
+    assert not _ori_fails(up, axis_angle([1, 0, 0], math.radians(45.5)), angle)
+    assert _ori_fails(up, axis_angle([1, 0, 0], math.radians(46.0)), angle)
+    # a reference pitched 30 deg against a robot rolled 30 deg: equal g_z (cos 30), and the gravity
+    # directions (sin 30, 0, -cos 30) and (0, -sin 30, -cos 30) are acos(cos^2 30) = 41.4 deg apart
+    p30, r30 = axis_angle([0, 1, 0], math.radians(30.0)), axis_angle([1, 0, 0], math.radians(30.0))
+    assert metrics.tilt_error(p30, r30) == pytest.approx(0.0, abs=1e-12)
+    assert metrics.tilt_error(p30, r30, "angle") == pytest.approx(math.acos(0.75), abs=1e-9)
+    np.testing.assert_allclose(metrics.gravity_in_frame(p30), [0.5, 0.0, -math.cos(math.radians(30.0))], atol=1e-12)
+    # geodesic (the old criterion): a heading drift of 90 deg fails an upright robot
+    geo = metrics.Termination(tilt="geodesic")
+    assert _ori_fails(up, yaw90, geo) and metrics.tilt_error(up, yaw90, "geodesic") == pytest.approx(math.pi / 2)
+
+
+def test_termination_fields_are_checked():
+    for bad in ({"root_tilt": 0.0}, {"root_height": -0.1}, {"body_height": float("nan")}):
+        with pytest.raises(ValueError, match=f"env.termination.{next(iter(bad))}"):
+            metrics.Termination(**bad)
+    with pytest.raises(ValueError, match="valid: gravity_z, angle, geodesic"):
+        metrics.Termination(tilt="yaw")
+    with pytest.raises(ValueError, match="unknown field"):
+        metrics.Termination.from_dict({"root_tlt": 0.8})
 
 
 def test_one_frame_clip_and_aggregate():

@@ -416,6 +416,112 @@ def test_truncated_and_odd_pickles(tmp_path, g1):
         motion.load(tmp_path / "dof20.pkl", g1)
 
 
+# A NaN is reported by the joint its column holds, in the file's documented joint order.
+def _h1_rows(n=40):
+    t = np.arange(n) / 30.0
+    root = np.stack([0.1 * t, 0 * t, 1.0 + 0 * t], 1)
+    quat = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))  # xyzw
+    return np.concatenate([root, quat, 0.02 * np.sin(t[:, None] + np.arange(19)[None])], 1)
+
+
+@pytest.mark.parametrize("robot, column, where", [
+    ("g1", 7 + 3, "joint left_knee_joint (column 10)"),  # G1 29-DoF: joint 3 is the left knee
+    ("g1", 7 + 28, "joint right_wrist_yaw_joint (column 35)"),
+    ("h1", 7 + 2, "joint left_hip_pitch (column 9)"),  # H1 19-DoF: yaw, roll, pitch at the hip
+    ("h1", 7 + 10, "joint torso (column 17)"),
+    ("g1", 4, "root qy (column 4)"),  # the xyzw root quaternion
+])
+def test_csv_nan_names_its_joint(tmp_path, g1_rows, robot, column, where):
+    rows = np.array(g1_rows if robot == "g1" else _h1_rows())
+    rows[7, column] = np.nan
+    p = _write_csv(tmp_path / "lafan" / f"{robot}.csv", rows)
+    with pytest.raises(MotionFormatError) as e:
+        motion_io.parse(p)
+    assert str(e.value) == f"{p}: 1 NaN/inf value(s) in the CSV values: first at frame 7 in {where}"
+
+
+def test_nan_in_several_joints_and_other_formats(tmp_path, g1_rows):
+    rows = np.array(g1_rows)
+    rows[9, 7 + 12] = np.inf
+    rows[4, 7 + 0] = np.nan
+    rows[5, 7 + 0] = np.nan
+    p = _write_csv(tmp_path / "g1_moves" / "two.csv", rows)
+    msg = (r"3 NaN/inf value\(s\) in the CSV values: first at frame 4 in joint left_hip_pitch_joint \(column 7\); "
+           r"also in joint waist_yaw_joint$")
+    with pytest.raises(MotionFormatError, match=msg):
+        motion_io.parse(p)
+    # kimodo CSVs put qw first
+    k = rows[:, [0, 1, 2, 6, 3, 4, 5] + list(range(7, 36))].copy()
+    k[~np.isfinite(k)] = 0.0
+    k[2, 3] = np.nan
+    pk = _write_csv(tmp_path / "protomotions_kimodo" / "k.csv", k)
+    with pytest.raises(MotionFormatError, match=r"first at frame 2 in root qw \(column 3\)$"):
+        motion_io.parse(pk)
+    # a GMT pickle's 23 joints (G1 without wrists), an ASAP clip, an mjlab NPZ
+    gmt = {"fps": 30.0, "root_pos": np.zeros((10, 3)), "root_rot": np.tile([0, 0, 0, 1.0], (10, 1)),
+           "dof_pos": np.zeros((10, 23))}
+    gmt["dof_pos"][6, 19] = np.nan
+    (tmp_path / "gmt.pkl").write_bytes(pickle.dumps(gmt))
+    with pytest.raises(MotionFormatError, match=r"gmt.pkl: 1 NaN/inf value\(s\) in dof_pos: first at frame 6 in "
+                                                r"joint right_shoulder_pitch_joint \(column 19\)$"):
+        motion_io.parse(tmp_path / "gmt.pkl")
+    asap = {"clip": {"fps": 30, "root_trans_offset": np.zeros((10, 3)), "root_rot": np.tile([0, 0, 0, 1.0], (10, 1)),
+                     "dof": np.zeros((10, 23))}}
+    asap["clip"]["root_rot"][1, 2] = np.nan
+    (tmp_path / "asap.pkl").write_bytes(pickle.dumps(asap))
+    with pytest.raises(MotionFormatError, match=r"in root_rot: first at frame 1 in root qz \(column 2\)$"):
+        motion_io.parse(tmp_path / "asap.pkl")
+    jp = np.zeros((10, 29))
+    jp[3, 25] = np.nan
+    bq = np.tile([1.0, 0, 0, 0], (10, 30, 1))
+    np.savez(tmp_path / "mj.npz", fps=np.array([50.0]), joint_pos=jp, body_pos_w=np.zeros((10, 30, 3)), body_quat_w=bq)
+    with pytest.raises(MotionFormatError, match=r"joint_pos: first at frame 3 in joint right_elbow_joint \(column 25\)"):
+        motion_io.parse(tmp_path / "mj.npz")
+
+
+def test_study_npz_and_qpos_nan_name_the_joint(tmp_path, toy_a, stand):
+    p = motion.save(stand, tmp_path / "stand.npz")
+    d = dict(np.load(p, allow_pickle=False))
+    j = 2
+    d["joint_pos"] = d["joint_pos"].copy()
+    d["joint_pos"][5, j] = np.nan
+    np.savez(tmp_path / "nan.npz", **d)
+    name = toy_a.joint_names[j]
+    with pytest.raises(MotionFormatError, match=rf"nan.npz: 1 NaN/inf value\(s\) in joint_pos: first at frame 5 in "
+                                                rf"joint {name} \(column {j}\)$"):
+        motion.load_npz(tmp_path / "nan.npz")
+    rc, out = _cli(["motions", "check", str(tmp_path / "nan.npz")])
+    assert rc == 1 and f"FAILED  {tmp_path / 'nan.npz'}: 1 NaN/inf value(s) in joint_pos: first at frame 5 in " \
+                       f"joint {name} (column {j})" in out
+    # a qpos given to from_qpos: the column by the model's joint names
+    model = toy_a.mj_model
+    q = np.tile(toy_a.default_qpos, (4, 1))
+    jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, model.joint(model.njnt - 1).name)
+    adr = int(model.jnt_qposadr[jid])
+    q[1, adr] = np.nan
+    with pytest.raises(ValueError, match=rf"first at frame 1 in joint {model.joint(jid).name} \(column {adr}\)$"):
+        motion.from_qpos(toy_a, q, 50.0, "x", "test")
+    assert motion.qpos_labels(model)[:7] == motion_io.ROOT_WXYZ
+
+
+@pytest.mark.parametrize("name, data, looks", [
+    ("text.pkl", b"hello, this is not a pickle\n", "text: 'hello, this is not a pickle'"),
+    ("x.pkl", b"x,y,z\n1,2,3\n", "text: 'x,y,z'"),  # starts like zlib, is not
+    ("zip.pkl", b"PK\x03\x04" + b"\0" * 40, "a zip archive, perhaps an .npz"),
+    ("npy.pkl", b"\x93NUMPY\x01\x00" + b"\0" * 40, "a NumPy .npy array"),
+    ("bin.pkl", bytes(range(7, 40)), "binary data starting b'\\x07\\x08\\t\\n\\x0b\\x0c\\r\\x0e'"),
+    ("gz.pkl", zlib.compress(b"just some text"), "zlib-compressed text: 'just some text'"),
+])
+def test_a_pkl_that_is_not_a_pickle_says_so(tmp_path, name, data, looks):
+    p = tmp_path / name
+    p.write_bytes(data)
+    with pytest.raises(MotionFormatError) as e:
+        motion_io.parse(p)
+    assert str(e.value) == f"{p}: not a pickle file ({looks})"
+    rc, out = _cli(["motions", "check", str(p)])
+    assert rc == 1 and out.splitlines()[0] == f"FAILED  {p}: not a pickle file ({looks})"
+
+
 def test_multi_clip_asap_pickle(tmp_path, g1):
     m = synthetic.synthesize(g1, "squat", 2.0)
     clip = {"root_trans_offset": m.root_pos, "root_rot": m.root_quat[:, [1, 2, 3, 0]], "fps": 50,
@@ -563,21 +669,6 @@ def test_windows(stand):
     assert [x.name for x in motion.windows(stand, 1.0)] == [x.name for x in motion.windows(stand, 1.0)]
     with pytest.raises(ValueError):
         motion.windows(stand, 0.0)
-
-
-def test_stack(stand):
-    a, b = stand.frames(0, 100, "a"), stand.frames(0, 60, "b")
-    bank = motion.stack([a, b], weights=[1.0, 0.0])
-    assert bank.joint_pos.shape == (2, 100, a.joint_pos.shape[1]) and bank.joint_pos.dtype == np.float32
-    assert bank.lengths.tolist() == [100, 60] and bank.weights.tolist() == [1.0, 0.0]
-    assert bank.valid.sum() == 160 and bank.qpos.shape == (2, 100, a.qpos.shape[1])
-    np.testing.assert_allclose(bank.body_pos[1, 60:], np.repeat(b.body_pos[-1:], 40, 0), atol=1e-6)
-    assert np.all(bank.body_lin_vel[1, 60:] == 0)
-    assert set(bank.arrays()) >= {"root_pos", "lengths", "weights", "qpos"}
-    with pytest.raises(ValueError, match="weights"):
-        motion.stack([a, b], weights=[1.0])
-    with pytest.raises(ValueError, match="no motions"):
-        motion.stack([])
 
 
 def test_save_load_roundtrip(tmp_path, toy_a, stand):

@@ -13,7 +13,7 @@ from study import nets
 FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
 jit = functools.partial(jax.jit, compiler_options=FAST_COMPILE if jax.default_backend() == "cpu" else None)
 
-SMALL = dict(steps=3, prop_dim=7, ref_dim=5, priv_dim=9, action_dim=4, hidden=(16, 12, 8), d_model=8,
+SMALL = dict(steps=3, ref_steps=2, prop_dim=7, ref_dim=5, priv_dim=9, action_dim=4, hidden=(16, 12, 8), d_model=8,
              n_layers=2, n_heads=2, enc_hidden=(12,), fsq_levels=(8, 5, 5), fsq_codes=2, prop_embed=6)
 
 
@@ -30,8 +30,9 @@ def params(s, seed=0):
 def obs(s, lead=(4,), seed=0):
     """Normalized-looking observations from numpy (no per-shape compiles)."""
     rng = np.random.default_rng(seed)
-    f = lambda d: jnp.asarray(rng.standard_normal(lead + (s.steps, d)), jnp.float32)
-    return {"prop": f(s.prop_dim), "ref": f(s.ref_dim)}, {"priv": f(s.priv_dim)}
+    f = lambda t, d: jnp.asarray(rng.standard_normal(lead + (t, d)), jnp.float32)
+    ref = f(s.ref_steps, s.ref_dim)
+    return {"prop": f(s.steps, s.prop_dim), "ref": ref}, {"priv": f(s.steps, s.priv_dim), "ref": ref}
 
 
 def test_spec_validation():
@@ -81,11 +82,11 @@ def test_bad_obs_shape_is_explained():
 EXPECTED_LINEARS = {
     # (net, site) -> number of linears
     "mlp": {("actor", "ref_in"): 1, ("actor", "prop_in"): 1, ("actor", "backbone"): 2, ("actor", "out"): 1,
-            ("critic", "in"): 1, ("critic", "backbone"): 2, ("critic", "out"): 1},
+            ("critic", "in"): 2, ("critic", "backbone"): 2, ("critic", "out"): 1},
     "transformer": {("actor", "ref_in"): 1, ("actor", "prop_in"): 1, ("actor", "backbone"): 12, ("actor", "out"): 1,
-                    ("critic", "in"): 1, ("critic", "backbone"): 12, ("critic", "out"): 1},
+                    ("critic", "in"): 2, ("critic", "backbone"): 12, ("critic", "out"): 1},
     "sonic": {("actor", "ref_in"): 2, ("actor", "prop_in"): 1, ("actor", "backbone"): 3, ("actor", "out"): 1,
-              ("critic", "in"): 1, ("critic", "backbone"): 2, ("critic", "out"): 1},
+              ("critic", "in"): 2, ("critic", "backbone"): 2, ("critic", "out"): 1},
 }
 
 
@@ -184,8 +185,9 @@ def test_sonic_encoder_gets_gradient_through_fsq():
 
 
 def test_param_count():
-    s = spec("mlp", steps=2, prop_dim=3, ref_dim=2, priv_dim=4, action_dim=2, hidden=(4, 3))
+    s = spec("mlp", steps=2, ref_steps=3, prop_dim=3, ref_dim=2, priv_dim=4, action_dim=2, hidden=(4, 3))
     p = params(s)
-    # actor: ref_in 4*4+4, prop_in 6*4+4, backbone 4*3+3, out 3*2+2; critic: in 8*4+4, backbone 15, out 3+1
-    assert nets.param_count(p["actor"]) == 20 + 28 + 15 + 8
-    assert nets.param_count(p["critic"]) == 36 + 15 + 4
+    # actor: ref_in (3*2)*4+4, prop_in (2*3)*4+4, backbone 4*3+3, out 3*2+2;
+    # critic: in/priv (2*4)*4+4, in/ref (3*2)*4+4, backbone 15, out 3+1
+    assert nets.param_count(p["actor"]) == 28 + 28 + 15 + 8
+    assert nets.param_count(p["critic"]) == 36 + 28 + 15 + 4

@@ -12,14 +12,21 @@ import pytest
 from jax.flatten_util import ravel_pytree
 
 from study import nets, peft
+from study import obs as obs_mod
+from study.robots import BODY_KEYS
 
 # Tests compile many small programs; LLVM's optimizations cost more than they save here.
 FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
 jit = functools.partial(jax.jit, compiler_options=FAST_COMPILE if jax.default_backend() == "cpu" else None)
 
-SMALL = dict(steps=3, prop_dim=7, ref_dim=5, priv_dim=9, action_dim=4, hidden=(16, 12, 8), d_model=8,
+SMALL = dict(steps=3, ref_steps=2, prop_dim=7, ref_dim=5, priv_dim=9, action_dim=4, hidden=(16, 12, 8), d_model=8,
              n_layers=2, n_heads=2, enc_hidden=(12,), fsq_levels=(8, 5, 5), fsq_codes=2, prop_embed=6)
-PEFT_KW = dict(rank=3, max_rank=6, alpha=6.0, adapter_dim=3, prefix_len=2)
+def stack_masks(specs):
+    """The masks of several cells on a leading axis, as a vmapped group holds them."""
+    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[peft.masks(sp) for sp in specs])
+
+
+PEFT_KW = dict(rank=3, max_rank=6, alpha=6.0, critic_rank=2, critic_alpha=4.0, adapter_dim=3, prefix_len=2)
 ALL_SITES = [(net, s) for net, sites in nets.SITES.items() for s in sites]
 
 
@@ -49,8 +56,9 @@ def _delta_params(s, ps):
 
 def obs(s, n=6, seed=0):
     rng = np.random.default_rng(seed)
-    f = lambda d: jnp.asarray(rng.standard_normal((n, s.steps, d)), jnp.float32)
-    return {"prop": f(s.prop_dim), "ref": f(s.ref_dim)}, {"priv": f(s.priv_dim)}
+    f = lambda t, d: jnp.asarray(rng.standard_normal((n, t, d)), jnp.float32)
+    ref = f(s.ref_steps, s.ref_dim)
+    return {"prop": f(s.steps, s.prop_dim), "ref": ref}, {"priv": f(s.steps, s.priv_dim), "ref": ref}
 
 
 def perturb(tree, seed=2, scale=0.3):
@@ -154,6 +162,10 @@ def test_peft_spec_validation():
         peft.PeftSpec("lora", scope="S10")
     with pytest.raises(ValueError, match="max_rank"):
         peft.PeftSpec("lora", rank=65)
+    with pytest.raises(ValueError, match="critic_rank"):
+        peft.PeftSpec("lora", rank=8, max_rank=16)  # the default critic rank 32 does not fit
+    with pytest.raises(ValueError, match="critic_alpha"):
+        peft.PeftSpec("lora", critic_alpha=-1.0)
     with pytest.raises(ValueError, match="alpha"):
         peft.PeftSpec("lora", alpha=0.0)
     with pytest.raises(ValueError, match="rank"):
@@ -164,15 +176,19 @@ def test_peft_spec_validation():
 
 
 def test_masks_are_data_and_cells_share_a_program():
-    a, b = peft.PeftSpec("lora", rank=4, scope="S2"), peft.PeftSpec("lora", rank=16, alpha=8.0, scope="S9")
+    a = peft.PeftSpec("lora", rank=4, scope="S2")
+    b = peft.PeftSpec("lora", rank=16, alpha=8.0, critic_rank=8, critic_alpha=2.0, scope="S9")
     assert a.static() == b.static() and hash(a.static()) == hash(b.static())
-    assert a.static() != peft.PeftSpec("lora", max_rank=32).static()
-    np.testing.assert_array_equal(peft.masks(a)["rank"], [1] * 4 + [0] * 60)
-    st = peft.stack_masks([a, b])
-    assert st["rank"].shape == (2, 64) and st["actor"]["out"].shape == (2,)
+    assert a.static() != peft.PeftSpec("lora", rank=8, critic_rank=8, max_rank=32).static()
+    m = peft.masks(a)
+    np.testing.assert_array_equal(m["rank"]["actor"], [1] * 4 + [0] * 60)
+    np.testing.assert_array_equal(m["rank"]["critic"], [1] * 32 + [0] * 32)  # the released critic r32
+    assert float(m["alpha"]["actor"]) == 128.0 and float(m["alpha"]["critic"]) == 32.0
+    st = jax.tree.map(lambda *x: np.stack(x), peft.masks(a), peft.masks(b))
+    assert st["rank"]["actor"].shape == (2, 64) and st["actor"]["out"].shape == (2,)
     np.testing.assert_array_equal(st["critic"]["in"], [0.0, 1.0])
-    with pytest.raises(ValueError, match="share one program"):
-        peft.stack_masks([a, peft.PeftSpec("adapter")])
+    np.testing.assert_array_equal(st["alpha"]["critic"], [32.0, 2.0])
+    assert a.static() != peft.PeftSpec("adapter").static()
 
 
 # --------------------------------------------------------------------------- identity at init
@@ -223,7 +239,7 @@ def test_adam_step_touches_only_the_scope(backbone, method):
     trainable, frozen = peft.split(ps, base, delta)
     assert trainable is delta and frozen is base
     # the two scopes as one vmapped program, as a sweep runs them
-    _, _, new, state = programs(s, ps)[1](trainable, frozen, peft.stack_masks(cells), *obs(s))
+    _, _, new, state = programs(s, ps)[1](trainable, frozen, stack_masks(cells), *obs(s))
     # optimizer state exists only for the delta: Adam's mu and nu (+ a step count)
     n_state = sum(x.size for x in jax.tree_util.tree_leaves(state)) // 2  # per cell
     assert n_state == 2 * nets.param_count(delta) + 1
@@ -240,7 +256,7 @@ def test_full_finetuning_moves_every_base_parameter(backbone):
     s, ps = gspec(backbone), peft.PeftSpec("full")
     base = base_params(s)
     trainable, frozen = peft.split(ps, base, peft.init(jax.random.key(0), s, ps))
-    _, _, new, _ = programs(s, ps)[1](trainable, frozen, peft.stack_masks([ps]), *obs(s))
+    _, _, new, _ = programs(s, ps)[1](trainable, frozen, stack_masks([ps]), *obs(s))
     flat_old = jax.tree_util.tree_flatten_with_path(base)[0]
     flat_new = [x[0] for x in jax.tree_util.tree_leaves(jax.device_get(new))]
     assert len(flat_old) == len(flat_new)
@@ -270,7 +286,7 @@ def test_vmapped_cells_match_one_at_a_time(backbone, method, differ, diffs):
     delta = perturb(delta_params(s, ps))
     one, many = programs(s, ps)  # the programs of the tests above: nothing new to compile
     o = obs(s)
-    lv, gv, _, _ = jax.device_get(many(delta, base, peft.stack_masks(cells), *o))
+    lv, gv, _, _ = jax.device_get(many(delta, base, stack_masks(cells), *o))
     singles = jax.device_get([one(delta, base, peft.masks(c), *o) for c in cells])
     assert not np.isclose(singles[0][0][0], singles[1][0][0])  # the cells do differ
     for i, ((l1, _), g1) in enumerate(singles):
@@ -304,44 +320,44 @@ def test_merged_lora_reproduces_adapted_outputs(backbone, rslora):
         peft.merge_lora(base, delta, m, peft.PeftSpec("adapter"))
 
 
-TINY = dict(steps=2, prop_dim=3, ref_dim=2, priv_dim=4, action_dim=2, hidden=(4, 3))
-# MLP base: actor ref_in 4*4+4=20, prop_in 6*4+4=28, backbone 4*3+3=15, out 3*2+2=8 (71);
-# critic in 8*4+4=36, backbone 15, out 3*1+1=4 (55). Total 126.
+TINY = dict(steps=2, ref_steps=3, prop_dim=3, ref_dim=2, priv_dim=4, action_dim=2, hidden=(4, 3))
+# MLP base: actor ref_in (3*2)*4+4=28, prop_in (2*3)*4+4=28, backbone 4*3+3=15, out 3*2+2=8 (79);
+# critic in/priv (2*4)*4+4=36, in/ref (3*2)*4+4=28, backbone 15, out 3*1+1=4 (83). Total 162.
 
 
 def test_count_params_by_hand():
     s = nets.NetSpec("mlp", **TINY)
-    # LoRA r=2 on S7: actor backbone 2*(4+3)=14, prop_in 2*(6+4)=20, out 2*(3+2)=10; critic backbone 14
-    c = peft.count_params(s, peft.PeftSpec("lora", rank=2, max_rank=8, scope="S7"))
-    assert (c["base"], c["trainable"], c["total"]) == (126, 58, 184)
-    assert c["trainable_pct"] == pytest.approx(100 * 58 / 184)
+    # LoRA r=2 on S7: actor backbone 2*(4+3)=14, prop_in 2*(6+4)=20, out 2*(3+2)=10; critic r=1: backbone 7
+    c = peft.count_params(s, peft.PeftSpec("lora", rank=2, critic_rank=1, max_rank=8, scope="S7"))
+    assert (c["base"], c["trainable"], c["total"]) == (162, 51, 213)
+    assert c["trainable_pct"] == pytest.approx(100 * 51 / 213)
     rows = {(r["net"], r["site"]): r for r in c["sites"]}
     assert rows[("actor", "prop_in")] == dict(net="actor", site="prop_in", linears=1, base=28, added=20,
                                               trainable=True)
     assert rows[("actor", "ref_in")]["added"] == 0 and not rows[("actor", "ref_in")]["trainable"]
     # adapter d=2 on S1: actor backbone l0 output 3 -> down 3*2+2, up 2*3+3 = 17
     c = peft.count_params(s, peft.PeftSpec("adapter", adapter_dim=2, scope="S1"))
-    assert (c["trainable"], c["total"]) == (17, 143)
-    # S9: post-adapters on outputs of width 4 (ref_in, prop_in, critic in: 4*2+2 + 2*4+4 = 22 each) and 3
-    # (both backbone l0: 17); "out" adapters sit on the head's 3 input features (17 each, actor and critic)
-    assert peft.count_params(s, peft.PeftSpec("adapter", adapter_dim=2, scope="S9"))["trainable"] == 3 * 22 + 4 * 17
+    assert (c["trainable"], c["total"]) == (17, 179)
+    # S9: post-adapters on outputs of width 4 (ref_in, prop_in, critic in/priv, in/ref: 4*2+2 + 2*4+4 = 22
+    # each) and 3 (both backbone l0: 17); "out" adapters sit on the head's 3 input features (17 each)
+    assert peft.count_params(s, peft.PeftSpec("adapter", adapter_dim=2, scope="S9"))["trainable"] == 4 * 22 + 4 * 17
     # prefix on S5: input offsets of actor backbone l0 (4) and out (3), critic backbone l0 (4)
     assert peft.count_params(s, peft.PeftSpec("prefix", scope="S5"))["trainable"] == 11
     full = peft.count_params(s, peft.PeftSpec("full"))
-    assert (full["trainable"], full["total"], full["trainable_pct"]) == (126, 126, 100.0)
+    assert (full["trainable"], full["total"], full["trainable_pct"]) == (162, 162, 100.0)
 
 
 def test_count_params_transformer_prefix_by_hand():
     s = nets.NetSpec("transformer", **TINY, d_model=4, n_layers=1, n_heads=2)
     # block: ln1 8, q/k/v/o 4*(4*4+4)=80, ln2 8, fc1 4*16+16=80, fc2 16*4+4=68; + ln_f 8 -> 252
-    # actor: ref_in 2*4+4=12, prop_in 3*4+4=16, embed pos 2*4 + mod 2*4 = 16, out 4*2+2=10 -> 306
-    # critic: in 4*4+4=20, embed pos 8, out 4+1=5 -> 285
+    # actor: ref_in 2*4+4=12, prop_in 3*4+4=16, embed pos (3+2)*4 + mod 2*4 = 28, out 4*2+2=10 -> 318
+    # critic: in/priv 4*4+4=20, in/ref 2*4+4=12, embed pos 20 + mod 8 = 28, out 4+1=5 -> 317
     c = peft.count_params(s, peft.PeftSpec("prefix", prefix_len=3, scope="S7"))
     # S7: actor backbone k,v 2*(1 layer*2 heads*3*2)=24; prop_in prompts 3*3 + gate 1*2 = 11;
     # out input offset 4; critic backbone 24
-    assert (c["base"], c["trainable"], c["total"]) == (591, 63, 654)
+    assert (c["base"], c["trainable"], c["total"]) == (635, 63, 698)
     rows = {(r["net"], r["site"]): r for r in c["sites"]}
-    assert rows[("actor", "embed")] == dict(net="actor", site="embed", linears=0, base=16, added=0, trainable=False)
+    assert rows[("actor", "embed")] == dict(net="actor", site="embed", linears=0, base=28, added=0, trainable=False)
 
 
 # --------------------------------------------------------------------------- CLI
@@ -358,12 +374,13 @@ def _run_cli(argv, capsys):
 def test_cli_site_table(capsys):
     rc, out = _run_cli(["--backbone", "mlp", "--method", "lora", "--rank", "16", "--scope", "S7"], capsys)
     assert rc == 0
-    s = nets.NetSpec("mlp", steps=5, prop_dim=93, ref_dim=67, priv_dim=150, action_dim=29)
+    d = obs_mod.dims(29, len(BODY_KEYS))  # the G1 task the CLI defaults to
+    s = nets.NetSpec("mlp", steps=10, ref_steps=10, prop_dim=d.prop, ref_dim=d.ref, priv_dim=d.priv, action_dim=29)
     c = peft.count_params(s, peft.PeftSpec("lora", rank=16, scope="S7"))
     assert f"{c['trainable']:,}" in out and f"{c['trainable_pct']:.2f} %" in out
     lines = {tuple(line.split()[:2]): line.split() for line in out.splitlines() if line.startswith(("actor", "critic"))}
     assert lines[("actor", "ref_in")][-1] == "no" and lines[("actor", "prop_in")][-1] == "yes"
-    assert lines[("critic", "backbone")][-2] == f"{16 * (512 + 256) + 16 * (256 + 128):,}"
+    assert lines[("critic", "backbone")][-2] == f"{32 * (512 + 256) + 32 * (256 + 128):,}"  # critic rank 32
 
 
 def test_cli_all_scopes(capsys):

@@ -56,9 +56,13 @@ def _eval(cell, k, sets=("static", "lafan", "train")):
         for j, s in enumerate(sets):
             rows.append({"sweep": cell["sweep"], "cell_id": cell["cell_id"], "seed": seed, "set": s, "n_clips": 20,
                          "success_rate": min(1.0, 0.5 + 0.05 * k + 0.05 * seed - 0.1 * j),
-                         "tracked_frac": min(1.0, 0.7 + 0.05 * k - 0.1 * j),
+                         "tracked_frac": min(1.0, 0.6 + 0.05 * k - 0.1 * j),
                          "mpjpe_mm": 80.0 - 5 * k + seed + j, "base_pos_err_cm": 12.0 - k + 0.5 * seed,
-                         "base_ori_err_deg": 8.0 - 0.5 * k, "smoothness_mm_per_frame": 30.0 - k})
+                         "base_ori_err_deg": 8.0 - 0.5 * k, "smoothness_mm_per_frame": 30.0 - k,
+                         "n_left_out": 0, "n_windows": 40,
+                         "window_success_rate": min(1.0, 0.6 + 0.05 * k + 0.05 * seed - 0.1 * j),
+                         "window_tracked_frac": min(1.0, 0.7 + 0.05 * k - 0.1 * j),
+                         "window_mpjpe_mm": 70.0 - 5 * k + seed + j})
     return rows
 
 
@@ -112,9 +116,38 @@ def results(tmp_path_factory):
     return make_results(tmp_path_factory.mktemp("r") / "results")
 
 
+def _render_keeping_figures(results, out, sweeps=None, kinds=None):
+    """``plots.figures`` (or, with ``kinds``, ``plots.render`` of those kinds), keeping each saved
+    Figure by (sweep, file stem): what a figure shows is read off its axes."""
+    figs = {}
+    save = plots._save
+
+    def keep(fig, folder, stem, tight=False):
+        figs[(Path(folder).name, stem)] = fig
+        return save(fig, folder, stem, tight)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(plots, "_save", keep)
+        if kinds is None:
+            out = plots.figures(results, out, sweeps)
+        else:
+            out = plots.render(plots.load_sweeps(results, sweeps), out, kinds)
+    return out, figs
+
+
 @pytest.fixture(scope="module")
-def rendered(results):
-    return plots.figures(results, results / "figures")
+def rendered_and_figs(results):
+    return _render_keeping_figures(results, results / "figures")
+
+
+@pytest.fixture(scope="module")
+def rendered(rendered_and_figs):
+    return rendered_and_figs[0]
+
+
+@pytest.fixture(scope="module")
+def figs(rendered_and_figs):
+    return rendered_and_figs[1]
 
 
 def test_labels_and_loading(results):
@@ -192,10 +225,11 @@ def test_cost_table_numbers_match_fixture(results, rendered):
 
 
 def test_radar_scores_outward_is_better():
-    raw = np.array([[0.9, 50.0, 8.0, 5.0, 20.0], [0.6, 100.0, 10.0, 5.0, 40.0]])
+    # axes: success, window success (higher is better), MPJPE, base pos, base ori, smoothness (lower)
+    raw = np.array([[0.9, 0.8, 50.0, 8.0, 5.0, 20.0], [0.6, 0.4, 100.0, 10.0, 5.0, 40.0]])
     s = plots._radar_scores(raw)
-    np.testing.assert_allclose(s[0], [1, 1, 1, 1, 1])
-    np.testing.assert_allclose(s[1], [2 / 3, 0.5, 0.8, 1.0, 0.5])
+    np.testing.assert_allclose(s[0], [1, 1, 1, 1, 1, 1])
+    np.testing.assert_allclose(s[1], [2 / 3, 0.5, 0.5, 0.8, 1.0, 0.5])
 
 
 def test_empty_results_and_cli(tmp_path, capsys):
@@ -247,3 +281,132 @@ def test_saved_figures_are_byte_identical_across_runs(tmp_path):
         plt.close(fig)
         time.sleep(1.1)  # a date with one-second resolution would differ
     assert digests[0] == digests[1]
+
+
+# ----------------------------------------------------------------------------- what the figures show
+
+
+def _axes(fig):
+    return [ax for ax in fig.axes if ax.get_visible()]
+
+
+def test_every_plot_has_a_y_label(figs):
+    kinds = {stem.split("_")[0] for _, stem in figs}
+    assert kinds >= {"radar", "curves", "data", "gpu", "scope", "peft", "rank"}
+    for key, fig in figs.items():
+        for ax in _axes(fig):
+            assert ax.get_ylabel().strip(), f"{key}: an axes titled {ax.get_title()!r} has no y label"
+
+
+def test_penalties_are_negative_contributions(figs, results):
+    fig = figs[("transfer", "curves_g1-oli")]
+    by_title = {ax.get_title(): ax for ax in _axes(fig)}
+    from study.rewards import RewardConfig
+
+    w = RewardConfig().weights
+    penalties = [t for t in plots.TERMS if w[t] < 0]
+    assert set(penalties) == {"action_rate", "joint_limit"}
+    cells = pd.read_parquet(results / "transfer" / "cells.parquet")
+    curves = pd.read_parquet(results / "transfer" / "curves.parquet")
+    cid = cells[(cells["pair"] == "g1->oli") & (cells["method"] == "lora")]["cell_id"].iloc[0]
+    for t in plots.TERMS:
+        name = t.replace("_", " ")
+        ax = next(a for title, a in by_title.items() if title.startswith(name + " "))
+        title = ax.get_title()
+        line = next(l for l in ax.get_lines() if l.get_label() == "Any2Any (LoRA)")
+        raw = curves[curves["cell_id"] == cid].groupby("iteration")[f"reward_{t}"].mean().to_numpy()
+        y = np.asarray(line.get_ydata(), dtype=float)
+        if t in penalties:
+            assert "penalty" in title and ax.get_ylabel().startswith("weight x term"), title
+            np.testing.assert_allclose(y, w[t] * raw, rtol=1e-9)
+            assert np.all(y <= 0) and ax.get_ylim()[1] >= 0  # drawn below zero, zero in view
+        else:
+            assert "penalty" not in title, title
+            np.testing.assert_allclose(y, raw, rtol=1e-9)
+            assert np.all(y >= 0)
+
+
+def test_reward_weights_read_per_cell():
+    cells = pd.DataFrame({"cell_id": ["a", "b"], "config_json": [
+        json.dumps({"cell": {"env": {"rewards": {"weights": {"action_rate": -0.5}}}}}), json.dumps({"i": 1})]})
+    w = plots.reward_weights(cells)
+    assert w.loc["a", "action_rate"] == -0.5 and w.loc["a", "joint_limit"] == -10.0
+    assert w.loc["b", "action_rate"] == -0.1 and w.loc["b", "joint_pos"] == 1.0
+
+
+def test_bars_start_at_zero(figs):
+    bar_axes = [(key, ax) for key, fig in figs.items() for ax in _axes(fig) if ax.containers and any(
+        type(c).__name__ == "BarContainer" for c in ax.containers)]
+    assert {key for key, _ in bar_axes} >= {("scope", "scope_oli-luna_mlp"), ("scope", "scope_oli-luna_transformer")}
+    for key, ax in bar_axes:
+        lo, hi = ax.get_ylim()
+        heights = [r.get_height() for c in ax.containers if type(c).__name__ == "BarContainer" for r in c]
+        assert all(r.get_y() == 0 for c in ax.containers if type(c).__name__ == "BarContainer" for r in c)
+        assert lo <= 0 <= hi, (key, lo, hi)
+        if min(heights) >= 0:
+            assert lo == 0, (key, ax.get_title(), lo)
+        # each bar's value is printed on it
+        texts = {t.get_text() for t in ax.texts}
+        assert all(f"{h:.3f}" in texts for h in heights), (key, texts)
+
+
+def _heldout_results(root, pair, source=None):
+    i = iter(range(1000))
+    cells = [_cell("transfer", next(i), pair=pair, data_fraction=f) for f in (0.5, 1.0)]
+    cells += [_cell("transfer", next(i), pair=pair, method="scratch", align=False, rank=0, scope="-",
+                    data_fraction=f) for f in (0.5, 1.0)]
+    _write(root, "transfer", cells)
+    if source is not None:
+        ev = pd.read_parquet(root / "transfer" / "eval.parquet")
+        ev["source"] = source
+        ev.to_parquet(root / "transfer" / "eval.parquet")
+    return root
+
+
+def _texts(fig):
+    out = [t.get_text() for t in fig.texts]
+    for ax in fig.axes:
+        out.append(ax.get_title())
+        leg = ax.get_legend()
+        if leg is not None:
+            out += [leg.get_title().get_text()] + [t.get_text() for t in leg.get_texts()]
+    return out
+
+
+@pytest.mark.parametrize("pair, source, expect", [
+    ("toy_a->toy_b", None, "synthetic"),  # no source column: a built-in robot's sets are synthetic
+    ("g1->oli", "synthetic", "synthetic"),
+    ("g1->oli", "real+synthetic", "partly synthetic"),
+    ("g1->oli", "retargeted", None),
+    ("g1->oli", None, None),  # unknown: named as usual
+])
+def test_synthetic_heldout_sets_are_named(tmp_path, pair, source, expect):
+    res = _heldout_results(tmp_path / "results", pair, source)
+    out, figs = _render_keeping_figures(res, tmp_path / "figs", kinds=("radar", "data_fraction"))
+    radars = {k: f for k, f in figs.items() if k[1].startswith("radar_")}
+    assert len(radars) == 2 and ("transfer", f"data_fraction_{pair.replace('->', '-')}") in figs
+    checked = {**radars, "df": figs[("transfer", f"data_fraction_{pair.replace('->', '-')}")]}
+    for key, fig in checked.items():
+        texts = " | ".join(_texts(fig))
+        titles = [ax.get_title() for ax in fig.axes if ax.get_title()]
+        legends = [ax.get_legend().get_title().get_text() for ax in fig.axes if ax.get_legend() is not None]
+        if expect is None:
+            assert "synthetic" not in texts, (key, texts)
+            assert "OMOMO (static)" in texts or "LAFAN" in texts
+        else:
+            assert any(expect in t for t in titles), (key, titles)
+            assert any(expect in t for t in legends), (key, legends)
+            if expect == "synthetic":
+                assert "OMOMO" not in texts and "LAFAN" not in texts, (key, texts)
+    caps = " ".join(a.caption for a in out.artifacts if a.kind in ("radar", "data_fraction"))
+    assert ("synthetic" in caps) == (expect is not None)
+
+
+def test_rendered_pdfs_are_byte_identical(results, rendered, tmp_path):
+    """The real figures (text, bars, bands, polar axes) render the same PDF bytes again."""
+    again = plots.render(plots.load_sweeps(results, ["scope"]), tmp_path, ("radar", "curves", "scope"))
+    pdfs = [p for p in again.paths() if p.suffix == ".pdf"]
+    assert len(pdfs) >= 5
+    first = {(p.parent.name, p.name): p for p in rendered if p.suffix == ".pdf"}
+    for p in pdfs:
+        assert p.read_bytes() == first[(p.parent.name, p.name)].read_bytes(), p.name

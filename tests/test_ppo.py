@@ -10,21 +10,35 @@ import pytest
 from study import ppo
 
 
+RATE_FIELDS = ("lr", "lr_min", "lr_max", "critic_lr", "max_grad_norm", "kl_target")
+
+
 def hp(**kw):
-    return ppo.hparams(ppo.PPOConfig(**kw))
+    """hparams of a config; rate fields (lr, kl_target, ...) go to the pretraining phase."""
+    rates = {k: kw.pop(k) for k in list(kw) if k in RATE_FIELDS}
+    return ppo.hparams(ppo.PPOConfig.from_dict({**kw, "pretrain": rates}), "pretrain")
 
 
 # --------------------------------------------------------------------------- config
 
 
-def test_config_defaults_and_presets():
+def test_config_defaults_and_phases():
     c = ppo.PPOConfig()
     assert (c.num_steps, c.epochs, c.minibatches, c.clip, c.gamma, c.lam) == (24, 5, 4, 0.2, 0.99, 0.95)
-    a = ppo.PPOConfig.any2any()
-    assert (a.lr, a.lr_min, a.lr_max, a.critic_lr, a.max_grad_norm) == (5e-5, 2e-5, 2e-4, 1e-3, 0.1)
-    h = ppo.hparams(a)
+    p, a = c.pretrain, c.adapt
+    assert (p.lr, p.lr_min, p.lr_max, p.critic_lr, p.max_grad_norm) == (1e-3, 1e-5, 1e-2, None, 1.0)
+    assert (a.lr, a.lr_min, a.lr_max, a.critic_lr, a.max_grad_norm, a.kl_target) == (5e-5, 2e-5, 2e-4, 1e-3, 0.1, 0.01)
+    assert ppo.phase_of("scratch") == "pretrain"
+    assert {ppo.phase_of(m) for m in ("full", "lora", "adapter", "prefix")} == {"adapt"}
+    h = ppo.hparams(c, "adapt")
     assert all(v.shape == () and v.dtype == jnp.float32 for v in h.values())
-    assert float(h["critic_lr"]) == pytest.approx(1e-3) and float(h["adaptive"]) == 1.0
+    assert float(h["lr"]) == pytest.approx(5e-5) and float(h["critic_lr"]) == pytest.approx(1e-3)
+    assert float(h["critic_follows"]) == 0.0 and float(h["max_grad_norm"]) == pytest.approx(0.1)
+    hp0 = ppo.hparams(c, "pretrain")
+    assert float(hp0["critic_follows"]) == 1.0 and float(hp0["critic_lr"]) == pytest.approx(1e-3)
+    # a sub-table overrides only what it names
+    c2 = ppo.PPOConfig.from_dict({"adapt": {"lr": 1e-4}})
+    assert c2.adapt.lr == 1e-4 and c2.adapt.critic_lr == 1e-3 and c2.pretrain == c.pretrain
 
 
 def test_config_rejects_unknown_and_bad_values():
@@ -32,18 +46,42 @@ def test_config_rejects_unknown_and_bad_values():
         ppo.PPOConfig.from_dict({"gama": 0.9})
     with pytest.raises(ValueError, match="schedule"):
         ppo.PPOConfig(schedule="cosine")
-    with pytest.raises(ValueError, match="bounds"):
-        ppo.PPOConfig(lr=1.0)
+    with pytest.raises(ValueError, match="ppo.adapt.lr 1.0 outside its bounds"):
+        ppo.PPOConfig.from_dict({"adapt": {"lr": 1.0}})
+    with pytest.raises(ValueError, match="unknown ppo.pretrain field"):
+        ppo.PPOConfig.from_dict({"pretrain": {"learning_rate": 1e-3}})
+    with pytest.raises(ValueError, match="ppo.pretrain.max_grad_norm must be a positive number"):
+        ppo.PPOConfig.from_dict({"pretrain": {"max_grad_norm": 0.0}})
+    with pytest.raises(ValueError, match="ppo.diverge_iters"):
+        ppo.PPOConfig(diverge_iters=0)
 
 
-def test_stack_hparams_vmaps_and_checks_static():
+def test_hparams_stack_and_vmap():
     cfgs = [ppo.PPOConfig(clip=0.1), ppo.PPOConfig(clip=0.3)]
-    h = ppo.stack_hparams(cfgs)
+    h = jax.tree.map(lambda *x: jnp.stack(x), *[ppo.hparams(c) for c in cfgs])
     assert h["clip"].shape == (2,)
     lr = jax.vmap(ppo.adapt_lr, in_axes=(0, None, 0))(h["lr"], 0.1, h)
     np.testing.assert_allclose(lr, [1e-3 / 1.5] * 2, rtol=1e-6)
-    with pytest.raises(ValueError, match="epochs"):
-        ppo.stack_hparams([ppo.PPOConfig(epochs=5), ppo.PPOConfig(epochs=4)])
+
+
+def test_optimizer_chain_clip_adam_groups_and_injected_rates():
+    params = {"net": {"actor": {"w": jnp.zeros(2)}, "critic": {"w": jnp.zeros(1)}}, "log_std": jnp.zeros(1)}
+    labels = {"net": {"actor": {"w": "actor"}, "critic": {"w": "critic"}}, "log_std": "actor"}
+    opt = ppo.make_optimizer(labels)
+    st = ppo.set_rates(opt.init(params), 0.1, 0.01, 1.0)
+    assert float(ppo.actor_lr(st)) == pytest.approx(0.1) and float(ppo.critic_lr(st)) == pytest.approx(0.01)
+    # global norm of (3, 4, 0, 12) is 13 > 1: clipped to norm 1, then Adam's first step is -lr * sign
+    g = {"net": {"actor": {"w": jnp.array([3.0, 4.0])}, "critic": {"w": jnp.array([12.0])}}, "log_std": jnp.zeros(1)}
+    u, st2 = opt.update(g, st, params)
+    np.testing.assert_allclose(u["net"]["actor"]["w"], [-0.1, -0.1], rtol=1e-5)
+    np.testing.assert_allclose(u["net"]["critic"]["w"], [-0.01], rtol=1e-5)
+    # the first moment holds (1 - b1) x the clipped gradient: the clip ran before Adam
+    mu = jax.tree.leaves(st2[1].inner_states["critic"].inner_state.inner_state[0].mu)
+    assert any(np.allclose(np.asarray(m), [0.1 * 12.0 / 13.0], rtol=1e-5) for m in mu if np.size(m) == 1)
+    # rates are data: a vmapped batch of optimizer states with different learning rates
+    sts = jax.vmap(lambda lr: ppo.set_rates(opt.init(params), lr, 0.01, 1.0))(jnp.array([0.1, 0.2]))
+    us, _ = jax.vmap(lambda s: opt.update(g, s, params))(sts)
+    np.testing.assert_allclose(us["net"]["actor"]["w"][:, 0], [-0.1, -0.2], rtol=1e-5)
 
 
 # --------------------------------------------------------------------------- GAE
@@ -202,15 +240,6 @@ def test_adapt_lr_regimes():
     assert float(f(1e-2, 0.0, h)) == pytest.approx(1e-2, rel=1e-6)  # upper bound
     assert float(f(1e-5, 1.0, h)) == pytest.approx(1e-5, rel=1e-6)  # lower bound
     assert float(f(1e-3, 0.05, hp(schedule="fixed"))) == pytest.approx(1e-3, rel=1e-6)
-
-
-def test_clip_by_global_norm():
-    g = {"a": jnp.array([3.0]), "b": jnp.array([4.0])}
-    c, n = ppo.clip_by_global_norm(g, jnp.float32(1.0))
-    assert float(n) == pytest.approx(5.0)
-    np.testing.assert_allclose([c["a"][0], c["b"][0]], [0.6, 0.8], rtol=1e-6)
-    c, _ = ppo.clip_by_global_norm(g, 10.0)
-    np.testing.assert_allclose(c["a"], g["a"])
 
 
 # --------------------------------------------------------------------------- normalizer

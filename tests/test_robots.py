@@ -9,12 +9,14 @@ from __future__ import annotations
 import copy
 import math
 import re
+import tomllib
+from pathlib import Path
 
 import mujoco
 import numpy as np
 import pytest
 
-from study import paths, robots
+from study import align, paths, robots, toy_robots
 
 REAL = ("g1", "h1", "oli", "luna", "t1")
 TOYS = ("toy_a", "toy_b")
@@ -78,7 +80,8 @@ def test_builds_in_mujoco_and_mjx(name):
     m = r.mj_model
     assert m.nu == r.num_joints == len(r.mjcf_joint_names) == len(r.groups)
     assert not any(m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH for g in range(m.ngeom))
-    assert m.nmesh == 0 and m.npair == 8  # four sole spheres per foot against the floor
+    # four sole spheres per foot, and one sphere each on the pelvis, knees, elbows and hands, against the floor
+    assert m.nmesh == 0 and m.npair == 8 + len(robots.Physics().body_contacts)
     assert m.opt.timestep * r.physics.substeps == pytest.approx(robots.DT_CONTROL)
     assert set(r.groups) <= set(robots.GROUPS)
     lo, hi = r.joint_limits.T
@@ -200,6 +203,93 @@ def test_hip_inclination(name, expected):
     for side in ("left", "right"):
         a = r.hip_pitch_axis[side]
         assert abs(a[0]) < 1e-6 and a[1] > 0  # in the y-z plane, pointing left
+
+
+# Hip inclination in the pelvis frame. toy_b writes its 20 deg into the hip-pitch joint axis; the
+# same robot can be written with the hip-pitch *body* turned about x and the joint along the
+# body's y (the child body turned back, so everything below is unchanged). jnt_axis then reads
+# (0, 1, 0), but the axis in the pelvis frame, the inclination and D_r must be those of toy_b.
+
+
+def _rot_x(angle: float) -> np.ndarray:
+    return np.array([math.cos(angle / 2), math.sin(angle / 2), 0.0, 0.0])
+
+
+def _quat_mat(q) -> np.ndarray:
+    m = np.zeros(9)
+    mujoco.mju_quat2Mat(m, np.asarray(q, float))
+    return m.reshape(3, 3)
+
+
+def _toy_b_with_rotated_hip_bodies(body_deg: float, axis_deg: float) -> str:
+    """toy_b's MJCF with each hip-pitch body turned about x by body_deg and its joint axis at axis_deg in it.
+
+    Left turns by -body_deg, right by +body_deg (mirrored), as the axes of toy_robots do; the
+    joint axis is (0, cos b, -/+ sin b) with b = axis_deg in the turned body, so the pelvis-frame
+    inclination is body_deg + axis_deg. Inertia and child frames are turned back.
+    """
+    spec = mujoco.MjSpec.from_string(toy_robots.xml("toy_b"))
+    for side, s in (("left", 1), ("right", -1)):
+        q = _rot_x(-s * math.radians(body_deg))
+        r = _quat_mat(q)
+        body = spec.body(f"{side}_hip_pitch_link")
+        body.quat = q
+        body.ipos = r.T @ np.asarray(body.ipos, float)
+        b = math.radians(axis_deg)
+        spec.joint(f"{side}_hip_pitch_joint").axis = [0.0, math.cos(b), -s * math.sin(b)]
+        child = spec.body(f"{side}_hip_roll_link")
+        child.quat = _rot_x(s * math.radians(body_deg))
+        child.pos = r.T @ np.asarray(child.pos, float)
+    return spec.to_xml()
+
+
+def _robot_dir(tmp_path, monkeypatch, name: str, src: str = "toy_b", mjcf_xml: str | None = None) -> str:
+    """A robot config folder outside the repo, on ANY2ANY_ROBOTS: robots/<src>.toml renamed, MJCF beside it."""
+    folder = tmp_path / "my_robots"
+    folder.mkdir(exist_ok=True)
+    text = (paths.PROJECT_ROOT / "robots" / f"{src}.toml").read_text()
+    text = text.replace(f'name = "{src}"', f'name = "{name}"', 1)
+    if mjcf_xml is not None:
+        (folder / f"{name}.xml").write_text(mjcf_xml)
+        text = text.replace(f'mjcf = "builtin:{src}"', f'mjcf = "{name}.xml"', 1)  # found beside the config
+    (folder / f"{name}.toml").write_text(text)
+    monkeypatch.setenv("ANY2ANY_ROBOTS", str(folder))
+    return str(folder / f"{name}.toml")
+
+
+def test_hip_inclination_from_a_rotated_body(tmp_path, monkeypatch):
+    _robot_dir(tmp_path, monkeypatch, "tilted_body", mjcf_xml=_toy_b_with_rotated_hip_bodies(20.0, 0.0))
+    tilted, toy_b, toy_a = robots.load("tilted_body"), robots.load("toy_b"), robots.load("toy_a")
+    m = tilted.mj_model
+    mj = dict(zip(tilted.joint_names, tilted.mjcf_joint_names))
+    np.testing.assert_allclose(m.jnt_axis[m.joint(mj["left_hip_pitch"]).id], [0, 1, 0], atol=1e-6)  # in its body
+    assert tilted.hip_inclination_deg == pytest.approx(toy_b.hip_inclination_deg, abs=1e-3)
+    assert tilted.hip_inclination_deg == pytest.approx(20.0, abs=1e-3)
+    for side in ("left", "right"):
+        np.testing.assert_allclose(tilted.hip_pitch_axis[side], toy_b.hip_pitch_axis[side], atol=1e-5)
+        assert align.signed_inclination(tilted.hip_pitch_axis[side], side) == pytest.approx(math.radians(20), abs=1e-5)
+    # the same robot: same standing pose and body positions
+    np.testing.assert_allclose(tilted.default_qpos, toy_b.default_qpos, atol=1e-5)
+    d1, d2 = mujoco.MjData(m), mujoco.MjData(toy_b.mj_model)
+    d1.qpos[:], d2.qpos[:] = tilted.default_qpos, toy_b.default_qpos
+    mujoco.mj_kinematics(m, d1), mujoco.mj_kinematics(toy_b.mj_model, d2)
+    np.testing.assert_allclose(d1.xpos[tilted.tracked_body_ids], d2.xpos[toy_b.tracked_body_ids], atol=1e-5)
+    # and the same alignment, the tilted robot as target and as source
+    pairs = ((align.make(toy_a, tilted), align.make(toy_a, toy_b)), (align.make(tilted, toy_a), align.make(toy_b, toy_a)))
+    for a, b in pairs:
+        assert [blk[:2] for blk in a.hip_blocks] == [blk[:2] for blk in b.hip_blocks] and len(a.hip_blocks) == 2
+        np.testing.assert_allclose(a.D, b.D, atol=1e-5)
+        np.testing.assert_allclose(a.Phi, b.Phi, atol=1e-5)
+        assert not np.allclose(a.D, np.eye(a.T))
+
+
+def test_hip_inclination_rotated_body_and_axis_cancel(tmp_path, monkeypatch):
+    """A body turned +20 deg with its joint axis turned back 20 deg in it is an orthogonal hip."""
+    _robot_dir(tmp_path, monkeypatch, "tilted_back", mjcf_xml=_toy_b_with_rotated_hip_bodies(20.0, -20.0))
+    r = robots.load("tilted_back")
+    assert r.hip_inclination_deg == pytest.approx(0.0, abs=1e-3)
+    al = align.make("toy_a", r)
+    np.testing.assert_allclose(al.D, np.eye(al.T), atol=1e-5)
 
 
 # Semantic check of the canonical names: at the standing pose each joint turns about the world
@@ -332,9 +422,12 @@ def test_missing_assets_dir_from_environment(tmp_path, monkeypatch):
         robots.load("h1")
 
 
-def test_missing_assets_dir_from_cli(tmp_path, monkeypatch, capsys):
-    with pytest.raises(paths.AssetError, match="--assets .*nowhere: no such directory"):
-        _cli(monkeypatch, capsys, ["robots", "--names", "g1", "--assets", str(tmp_path / "nowhere")])
+def test_missing_assets_dir_from_cli(tmp_path, capsys):
+    from study import cli
+
+    rc = cli.main(["robots", "--names", "g1", "--assets", str(tmp_path / "nowhere")], modules=("study.robots",))
+    err = capsys.readouterr().err
+    assert rc != 0 and f"--assets {tmp_path / 'nowhere'}: no such directory" in err and err.count("\n") == 1
 
 
 def test_config_joint_absent_from_mjcf(tmp_path, monkeypatch):
@@ -389,6 +482,120 @@ def test_bad_frame_parent(tmp_path, monkeypatch):
     assert f in str(e.value) and "frames.left_hand_point.parent" in str(e.value) and "left_forearm" in str(e.value)
 
 
+def test_hip_pitch_axis_pointing_right_is_an_error(tmp_path, monkeypatch):
+    """A left hip pitch about -y would turn the other way than its source: one line naming the field."""
+    spec = mujoco.MjSpec.from_string(toy_robots.xml("toy_a"))
+    j = spec.joint("left_hip_pitch_joint")
+    j.axis, j.range = [0, -1, 0], [-2.5, 2.5]
+    f = _robot_dir(tmp_path, monkeypatch, "flipped", src="toy_a", mjcf_xml=spec.to_xml())
+    with pytest.raises(robots.ConfigError) as e:
+        robots.load("flipped")
+    assert str(e.value).startswith(f"{f}: joints.left_hip_pitch: MJCF joint 'left_hip_pitch_joint' turns about")
+
+
+# ----------------------------------------------------------------------------- configs outside the repo
+
+
+def test_new_robot_from_a_folder_outside_the_repo(tmp_path, monkeypatch):
+    """A config on ANY2ANY_ROBOTS builds with robots.load and aligns to a built-in source."""
+    f = _robot_dir(tmp_path, monkeypatch, "newbot", src="toy_b")
+    assert "newbot" in robots.names() and "toy_a" in robots.names()  # the repo's robots/ is still searched
+    new = robots.load("newbot")
+    assert new.name == "newbot" and new.config_file == f and new.num_joints == 20
+    assert new.hip_inclination_deg == pytest.approx(20.0, abs=0.1)
+    al = align.make("toy_a", "newbot")
+    assert al.pair == "toy_a->newbot" and len(al.hip_blocks) == 2
+    assert al.round_trip_error() < 1e-9
+    # and a policy of the built-in source adapts to it: 2 LoRA iterations from a 1-iteration toy_a source
+    from study import env as env_mod, ppo, synthetic, train
+
+    small = dict(num_envs=4, ppo=ppo.PPOConfig(num_steps=4, epochs=1, minibatches=2),
+                 net=train.NetConfig(hidden=(16, 16)), env=env_mod.EnvConfig(history=2, future_frames=2))
+    src_clips = [synthetic.synthesize(robots.load("toy_a"), "stand", 1.0, 0)]
+    src = train.train_group(train.make_group([train.Cell(source="toy_a", target="toy_a", iterations=1, **small)],
+                                             motions=src_clips), tmp_path / "src", iterations=1)
+    cell = train.Cell(source="toy_a", target="newbot", method="lora", rank=4, critic_rank=4, max_rank=4,
+                      source_ckpt=src["policies"][0], iterations=2, **small)
+    out = train.train_group(train.make_group([cell], motions=[synthetic.synthesize(new, "stand", 1.0, 0)]),
+                            tmp_path / "adapt", iterations=2)
+    assert out["finished"] and out["status"] == [0] and len(out["curves"]) == 2
+
+
+def test_robot_folder_is_searched_before_the_repo(tmp_path, monkeypatch):
+    f = _robot_dir(tmp_path, monkeypatch, "toy_a", src="toy_a")
+    assert robots.config_path("toy_a") == Path(f)
+    assert robots.load("toy_a").config_file == f
+
+
+def test_missing_robot_folder_from_environment(tmp_path, monkeypatch):
+    monkeypatch.setenv("ANY2ANY_ROBOTS", str(tmp_path / "nowhere"))
+    with pytest.raises(paths.AssetError, match=r"ANY2ANY_ROBOTS=.*nowhere: no such directory"):
+        robots.load("toy_a")
+
+
+def test_name_must_equal_the_file_name(tmp_path, monkeypatch):
+    f = _robot_dir(tmp_path, monkeypatch, "newbot")
+    Path(f).rename(Path(f).with_name("otherbot.toml"))
+    with pytest.raises(robots.ConfigError) as e:
+        robots.load("otherbot")
+    msg = str(e.value)
+    assert msg.startswith(f"{Path(f).with_name('otherbot.toml')}: name: 'newbot'") and "valid: 'otherbot'" in msg
+
+
+@pytest.mark.parametrize("edit, field", [
+    (("half = [0.08, 0.035]", "half = [0.08, 0.035, 0.01]"), "sole.half"),
+    (("half = [0.08, 0.035]", "half = [0.08]"), "sole.half"),
+    (("center = [0.03, 0.0, -0.04]", "center = [0.03, -0.04]"), "sole.center"),
+    (('feet = ["left_ankle_roll_link", "right_ankle_roll_link"]', 'feet = ["left_ankle_roll_link"]'), "feet"),
+    (('"knee" = 0.4', '"knee" = "bent"'), "default_pose.knee"),
+])
+def test_bad_field_is_one_line_naming_file_and_field(tmp_path, monkeypatch, edit, field):
+    f = _write_config(tmp_path, monkeypatch, "toy_a", "bad_field", edit)
+    with pytest.raises(robots.ConfigError) as e:
+        robots.load("bad_field")
+    msg = str(e.value)
+    assert msg.startswith(f"{f}: {field}: ") and "; valid: " in msg and "\n" not in msg
+
+
+def test_mjcf_parse_error_is_one_line(tmp_path, monkeypatch):
+    _robot_dir(tmp_path, monkeypatch, "broken", mjcf_xml='<mujoco><worldbody><body name="a"><joint typo="1"/>'
+                                                         "</body></worldbody></mujoco>")
+    with pytest.raises(robots.ConfigError) as e:
+        robots.load("broken")
+    assert "broken.xml: MuJoCo could not parse it" in str(e.value) and "\n" not in str(e.value)
+
+
+def test_sole_measured_from_a_mesh_foot(tmp_path, monkeypatch):
+    """study robots sole: the foot's collision mesh (vertices in the MJCF) bounds the suggested sole."""
+    spec = mujoco.MjSpec.from_string(toy_robots.xml("toy_b"))
+    lo, hi = np.array([-0.05, -0.03, -0.06]), np.array([0.15, 0.04, 0.0])
+    verts = [c for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2]) for c in (x, y, z)]
+    spec.add_mesh(name="foot_mesh", uservert=verts)
+    for side in ("left", "right"):
+        spec.body(f"{side}_ankle_roll_link").add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname="foot_mesh",
+                                                      pos=[0.01, 0, 0], contype=1, conaffinity=1)
+        spec.body(f"{side}_ankle_roll_link").add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.5, 0, 0],
+                                                      contype=0, conaffinity=0, group=1)  # visual: ignored
+    _robot_dir(tmp_path, monkeypatch, "meshfoot", mjcf_xml=spec.to_xml())
+    left, right = robots.sole_from_mjcf("meshfoot")
+    assert left["body"] == "left_ankle_roll_link" and len(left["geoms"]) == 1 and not left["no_mesh"]
+    np.testing.assert_allclose(left["lo"], lo + [0.01, 0, 0], atol=1e-6)
+    np.testing.assert_allclose(left["hi"], hi + [0.01, 0, 0], atol=1e-6)
+    np.testing.assert_allclose(left["sole"]["center"], [0.06, 0.005, -0.06], atol=1e-6)
+    np.testing.assert_allclose(left["sole"]["half"], [0.10, 0.035], atol=1e-6)
+    assert robots.load("meshfoot").num_joints == 20  # and the build drops the mesh
+
+
+def test_canonical_vocabulary_covers_every_config():
+    """Every [joints] key of robots/*.toml is a canonical name or a closed-chain motor."""
+    for path in sorted((paths.PROJECT_ROOT / "robots").glob("*.toml")):
+        cfg = tomllib.loads(path.read_text())
+        motors = {m for ch in cfg.get("closed_chain", []) for m in ch["motors"]}
+        for canon, (mj, _) in cfg["joints"].items():
+            assert canon in robots.JOINT_KEYS or mj in motors, f"{path.name}: {canon}"
+        assert set(cfg["bodies"]) == set(robots.BODY_KEYS), path.name
+
+
 # ----------------------------------------------------------------------------- CLI, export
 
 
@@ -396,8 +603,8 @@ def _cli(monkeypatch, capsys, argv):
     from study import cli
 
     # Only the robots command is under test; other command modules are tested on their own.
-    monkeypatch.setattr(cli, "COMMAND_MODULES", ("study.robots",))
-    assert cli.main(argv) == 0
+    # (main's default binds COMMAND_MODULES when it is defined, so pass the modules explicitly.)
+    assert cli.main(argv, modules=("study.robots",)) == 0
     return capsys.readouterr().out
 
 
@@ -416,6 +623,71 @@ def test_cli_table_lists_every_robot(monkeypatch, capsys):
 def test_cli_table_toys(monkeypatch, capsys):
     out = _cli(monkeypatch, capsys, ["robots", "--names", "toy_a", "toy_b"])
     assert [ln.split()[0] for ln in out.strip().splitlines()] == ["robot", "toy_a", "toy_b"]
+
+
+def test_cli_robots_flag_finds_a_config_folder(tmp_path, monkeypatch, capsys):
+    folder = tmp_path / "elsewhere"
+    folder.mkdir()
+    text = (paths.PROJECT_ROOT / "robots" / "toy_a.toml").read_text().replace('name = "toy_a"', 'name = "flagbot"')
+    (folder / "flagbot.toml").write_text(text)
+    # the flag sets ANY2ANY_ROBOTS for the process: setting it here first makes monkeypatch restore its
+    # earlier state (unset) after the test, so later tests do not see the folder
+    monkeypatch.setenv("ANY2ANY_ROBOTS", str(folder))
+    out = _cli(monkeypatch, capsys, ["robots", "--robots", str(folder), "--names", "flagbot"])
+    assert [ln.split()[0] for ln in out.strip().splitlines()] == ["robot", "flagbot"]
+
+
+def _no_asset_folder(tmp_path, monkeypatch):
+    """An asset search that finds nothing: no ../shared, no ANY2ANY_ASSETS, no menagerie package."""
+    monkeypatch.setattr(paths, "SHARED_DIR", tmp_path / "no_shared")
+    monkeypatch.delenv("ANY2ANY_ASSETS", raising=False)
+    monkeypatch.delenv("ANY2ANY_BUILT", raising=False)
+    monkeypatch.delenv("ANY2ANY_ROBOTS", raising=False)
+    monkeypatch.setattr(paths, "_menagerie_dir", lambda: None)
+
+
+def test_cli_without_asset_folder_shows_the_builtin_robots(tmp_path, monkeypatch, capsys):
+    _no_asset_folder(tmp_path, monkeypatch)
+    lines = _cli(monkeypatch, capsys, ["robots"]).strip().splitlines()
+    assert [ln.split()[0] for ln in lines[:-1]] == ["robot", "toy_a", "toy_b"]
+    real = [n for n in robots.names() if n not in TOYS]
+    assert lines[-1].startswith("not built, no robot asset folder") and ", ".join(real) in lines[-1]
+    assert "--assets DIR or ANY2ANY_ASSETS=DIR" in lines[-1] and str(tmp_path / "no_shared" / "robots") in lines[-1]
+
+
+def test_cli_marks_robots_it_cannot_build(tmp_path, monkeypatch, capsys):
+    """With an asset folder that lacks a robot's MJCF, that row says so and where it looked; the rest build."""
+    _no_asset_folder(tmp_path, monkeypatch)
+    assets = tmp_path / "assets"
+    assets.mkdir()
+    monkeypatch.setenv("ANY2ANY_ASSETS", str(assets))
+    f = _robot_dir(tmp_path, monkeypatch, "ghost", src="toy_a")
+    Path(f).write_text(Path(f).read_text().replace('mjcf = "builtin:toy_a"', 'mjcf = "vendor/ghost.xml"'))
+    repo = tmp_path / "repo_robots"  # the repo's configs, toys only (fast)
+    repo.mkdir()
+    for n in TOYS:
+        (repo / f"{n}.toml").write_text((paths.PROJECT_ROOT / "robots" / f"{n}.toml").read_text())
+    monkeypatch.setattr(paths, "ROBOT_CONFIG_DIR", repo)
+    lines = _cli(monkeypatch, capsys, ["robots"]).strip().splitlines()
+    rows = {ln.split()[0]: ln for ln in lines[1:]}
+    assert set(rows) == {"ghost", "toy_a", "toy_b"} and "20.0" in rows["toy_b"]
+    assert rows["ghost"].split()[1:3] == ["not", "built:"] and "'vendor/ghost.xml' not found in" in rows["ghost"]
+    assert f"ANY2ANY_ASSETS ({assets})" in rows["ghost"] and f"config folder ({Path(f).parent})" in rows["ghost"]
+
+
+def test_cli_notes_joint_names_outside_the_vocabulary(tmp_path, monkeypatch, capsys):
+    f = _robot_dir(tmp_path, monkeypatch, "typo", src="toy_a")
+    text = Path(f).read_text().replace('left_elbow = ["left_elbow_joint"', 'left_elbw = ["left_elbow_joint"')
+    Path(f).write_text(text)
+    lines = _cli(monkeypatch, capsys, ["robots", "--names", "typo"]).strip().splitlines()
+    assert lines[1].split()[0] == "typo" and lines[-1].startswith("note: typo: joint(s) left_elbw are not canonical")
+    assert "left_elbw" in align.make("toy_a", "typo").dropped
+
+
+def test_cli_vocab_prints_the_canonical_names(monkeypatch, capsys):
+    out = _cli(monkeypatch, capsys, ["robots", "vocab"])
+    words = set(out.split())
+    assert set(robots.JOINT_KEYS) <= words and set(robots.BODY_KEYS) <= words
 
 
 @pytest.mark.parametrize("name", ALL)

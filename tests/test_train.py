@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from study import checkpoint, env as env_mod, nets, peft, ppo, robots, synthetic, train
+from study import checkpoint, env as env_mod, nets, obs as obs_mod, peft, ppo, robots, synthetic, train
 
 SMALL_PPO = ppo.PPOConfig(num_steps=8, epochs=2, minibatches=2)
 SMALL_NET = train.NetConfig(hidden=(32, 32), d_model=32, n_layers=1, n_heads=2, enc_hidden=(32,))
@@ -18,7 +18,7 @@ SMALL_NET = train.NetConfig(hidden=(32, 32), d_model=32, n_layers=1, n_heads=2, 
 
 def _cell(**kw):
     base = dict(source="toy_a", target="toy_a", num_envs=8, iterations=3, ppo=SMALL_PPO, net=SMALL_NET,
-                env=env_mod.EnvConfig(history=2))
+                env=env_mod.EnvConfig(history=2, future_frames=2))
     base.update(kw)
     return train.Cell(**base)
 
@@ -53,14 +53,15 @@ def test_env_toy_random_actions():
 def _env_random_rollout(name, steps=100):
     r = robots.load(name)
     m = synthetic.synthesize(r, "squat", 2.0, 0)
-    env = env_mod.make_env(r, env_mod.EnvConfig(history=2))
+    env = env_mod.make_env(r, env_mod.EnvConfig(history=2, future_frames=3))
     bank = env_mod.make_bank(r, [m])
     probs = jnp.ones(1)
     keys = jax.random.split(jax.random.key(0), 2)
     state = jax.vmap(lambda k: env.reset(bank, k, probs))(keys)
     sizes = env.term_sizes()
     for k, v in env.observe(state).items():
-        assert v.shape == (2, env.steps, sizes[k]), (k, v.shape)
+        t = env.future if k in obs_mod.REF_TERMS else env.steps
+        assert v.shape == (2, t, sizes[k]), (k, v.shape)
 
     @jax.jit
     def roll(state, key):
@@ -92,12 +93,12 @@ def test_backbones_on_env_observations(backbone, toy_motions):
     params = nets.init(jax.random.key(0), spec)
     env = prog.env
     state = env.reset(prog.bank, jax.random.key(1), jnp.ones(prog.n_clips) / prog.n_clips)
-    hist = env.observe(state)
-    norm = ppo.norm_init({"prop": (spec.steps, spec.prop_dim), "ref": (spec.steps, spec.ref_dim),
+    o = env.observe(state)
+    norm = ppo.norm_init({"prop": (spec.steps, spec.prop_dim), "ref": (spec.ref_steps, spec.ref_dim),
                           "priv": (spec.steps, spec.priv_dim)})
     trainable = {"net": params, "log_std": jnp.zeros(spec.action_dim)}
     masks = peft.masks(cell.peft_spec)
-    a = jax.jit(prog.act)(trainable, {}, norm, masks, hist)
+    a = jax.jit(prog.act)(trainable, {}, norm, masks, o)
     assert a.shape == (robots.load("toy_a").num_joints,)
     assert np.isfinite(np.asarray(a)).all()
 
@@ -106,7 +107,7 @@ def test_backbones_on_env_observations(backbone, toy_motions):
 
 
 def _run(group, n):
-    state = group.init(group.keys, group.masks, group.clip_weight)
+    state = group.initial_state()
     out = []
     for _ in range(n):
         state, m = group.step(state)
@@ -122,10 +123,12 @@ def test_step_shapes_and_one_compilation(group2):
         for k, v in m.items():
             assert v.shape == (2,), k
             assert np.isfinite(v).all(), k
+    # scratch updates its observation normalizer
+    assert np.all(np.asarray(state.norm["count"]) > 0)
     # The jitted step compiled once: dtypes and weak types of the state are stable across iterations.
     assert group2.step._cache_size() == 1
     # "lr" is the mean rate the minibatch steps used (inside the adaptive bounds); "lr_last" is the carried one.
-    np.testing.assert_array_equal(ms[-1]["lr_last"], np.asarray(state.lr))
+    np.testing.assert_array_equal(ms[-1]["lr_last"], np.asarray(ppo.actor_lr(state.opt_state)))
     lo, hi = np.asarray(state.hp["lr_min"]), np.asarray(state.hp["lr_max"])
     for m in ms:
         assert np.all((m["lr"] >= lo * (1 - 1e-6)) & (m["lr"] <= hi * (1 + 1e-6)))
@@ -143,9 +146,9 @@ def test_same_seed_same_metrics(group2):
 
 def test_diverging_cell_is_stopped_and_isolated(group2):
     """A NaN in one member's parameters marks that member failed and leaves the other untouched."""
-    state = group2.init(group2.keys, group2.masks, group2.clip_weight)
+    state = group2.initial_state()
     clean, m_clean = group2.step(state)
-    state = group2.init(group2.keys, group2.masks, group2.clip_weight)
+    state = group2.initial_state()
     poisoned = state.replace(trainable=jax.tree.map(lambda x: x.at[1].set(jnp.nan), state.trainable))
     bad, m_bad = group2.step(poisoned)
     assert int(m_bad["status"][1]) == 1 and int(m_bad["status"][0]) == 0
@@ -156,24 +159,91 @@ def test_diverging_cell_is_stopped_and_isolated(group2):
     assert np.isnan(np.asarray(leaf[1])).all()
 
 
-def test_checkpoint_round_trip_and_resume(group2, tmp_path):
+def test_finite_divergence_ends_the_cell_as_diverged(group2):
+    """A KL above ppo.diverge_kl for diverge_iters iterations in a row stops that member (status 2);
+    a value loss above diverge_value_loss stops it at once (status 3). Both are data of the program."""
+    state = group2.initial_state()
+    hp = dict(state.hp)
+    hp["diverge_kl"] = jnp.asarray([1e9, -1.0])  # member 1: every KL counts as too large
+    hp["diverge_iters"] = jnp.asarray([5.0, 2.0])
+    s1, m1 = group2.step(state.replace(hp=hp))
+    assert m1["status"].tolist() == [0, 0] and np.asarray(s1.bad_kl).tolist() == [0, 1]
+    before = np.asarray(jax.tree.leaves(s1.trainable)[0][1])
+    s2, m2 = group2.step(s1)
+    assert m2["status"].tolist() == [0, 2] and train.STATUS[2] == "diverged: KL"
+    np.testing.assert_array_equal(np.asarray(jax.tree.leaves(s2.trainable)[0][1]), before)  # kept, not updated
+    state = group2.initial_state()  # the step donated the first state's buffers
+    hp = dict(state.hp)
+    hp["diverge_value_loss"] = jnp.asarray([-1.0, 1e9])
+    _, m3 = group2.step(state.replace(hp=hp))
+    assert m3["status"].tolist() == [3, 0]
+
+
+def test_ppo_numbers_are_data_of_one_program(toy_motions):
+    """Cells that differ in learning rate, clip and entropy coefficient share one compiled program."""
+    a = _cell()
+    b = _cell(ppo=SMALL_PPO.replace(clip=0.1, entropy_coef=0.0,
+                                    pretrain=dataclasses.replace(SMALL_PPO.pretrain, lr=3e-4)))
+    assert a.static_key() == b.static_key()
+    g = train.make_group([a, b], motions=toy_motions)
+    state = g.initial_state()
+    np.testing.assert_allclose(np.asarray(ppo.actor_lr(state.opt_state)), [1e-3, 3e-4], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(state.hp["clip"]), [0.2, 0.1], rtol=1e-6)
+    _, m = g.step(state)
+    np.testing.assert_allclose(np.asarray(m["lr"])[1] / np.asarray(m["lr"])[0], 0.3, rtol=0.5)
+    assert _cell(ppo=SMALL_PPO.replace(num_steps=4)).static_key() != a.static_key()  # shapes stay static
+
+
+def test_adaptation_phase_settings_and_frozen_normalizer(toy_motions, tmp_path):
+    """A transfer cell trains with the adaptation rates (actor 5e-5, critic 1e-3, clip 0.1); a PEFT
+    cell keeps the source's observation normalizer, full fine-tuning updates it."""
+    src = train.train_group(train.make_group([_cell()], motions=toy_motions), tmp_path / "src", iterations=1)
+    pol = src["policies"][0]
+    for method, frozen in (("lora", True),):  # full fine-tuning updates it, as scratch does (test above)
+        cell = _cell(method=method, source_ckpt=pol, rank=4, critic_rank=4, max_rank=4, alpha=8.0)
+        assert cell.phase == "adapt"
+        g = train.make_group([cell], motions=toy_motions)
+        st = g.initial_state()
+        assert float(ppo.actor_lr(st.opt_state)[0]) == pytest.approx(5e-5)
+        assert float(ppo.critic_lr(st.opt_state)[0]) == pytest.approx(1e-3)
+        assert float(st.hp["max_grad_norm"][0]) == pytest.approx(0.1)
+        before = jax.device_get(st.norm)  # the step donates st
+        new, _ = g.step(st)
+        same = all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in
+                   zip(jax.tree.leaves(before), jax.tree.leaves(new.norm)))
+        assert same == frozen, method
+
+
+def test_checkpoint_round_trip_and_bit_identical_resume(group2, tmp_path):
     out = train.train_group(group2, tmp_path / "run", iterations=2, ckpt_every=1)
-    assert out["finished"] and out["iteration"] == 2
+    assert out["finished"] and out["iteration"] == 2 and out["resumed_from"] is None
     ck = checkpoint.latest(tmp_path / "run")
     like = jax.device_get(train.learner_tree(out["state"]))
     tree, cfg, it, _ = checkpoint.load(ck, like=like)
-    assert it == 2
+    assert it == 2 and cfg["env_state"] is True
     for a, b in zip(jax.tree.leaves(tree), jax.tree.leaves(like)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    restored = train.restore_learner(group2.init(group2.keys, group2.masks, group2.clip_weight), tree)
+    restored = train.restore_learner(group2.initial_state(), tree)
     assert int(restored.iteration[0]) == 2
-    # Resuming continues from iteration 2 and keeps the earlier curve rows exactly once.
-    more = train.train_group(group2, tmp_path / "run", iterations=3, ckpt_every=1)
+    # Resuming continues from iteration 2, keeps the earlier curve rows exactly once, says so,
+    # and gives bit for bit what an uninterrupted run gives.
+    said = []
+    more = train.train_group(group2, tmp_path / "run", iterations=3, ckpt_every=1, log=said.append)
+    assert more["resumed_from"] == 2 and said and "resuming from iteration 2" in said[0]
     its = [(r["member"], r["iteration"]) for r in more["curves"]]
     assert sorted(its) == sorted({(k, i) for k in (0, 1) for i in (1, 2, 3)})
+    straight = train.train_group(group2, tmp_path / "straight", iterations=3, ckpt_every=10)
+    key = lambda r: (r["member"], r["iteration"])  # noqa: E731
+    for r1, r2 in zip(sorted(more["curves"], key=key), sorted(straight["curves"], key=key)):
+        for k in ("reward_total", "value_loss", "kl", "lr", "episode_length"):
+            assert r1[k] == r2[k], (k, r1["iteration"], r1[k], r2[k])
+    for a, b in zip(jax.tree.leaves(jax.device_get(more["state"].trainable)),
+                    jax.tree.leaves(jax.device_get(straight["state"].trainable))):
+        np.testing.assert_array_equal(a, b)
     # The policy file loads back into a transfer cell's source.
     pol, pcfg, _, _ = checkpoint.load(more["policies"][0])
-    assert pcfg["robot"] == "toy_a" and set(pol) >= {"net", "log_std", "norm"}
+    assert pcfg["robot"] == "toy_a" and pcfg["task_version"] == train.TASK_VERSION
+    assert set(pol) >= {"net", "log_std", "norm"}
 
 
 def test_data_fraction_masks_are_deterministic():
@@ -189,6 +259,13 @@ def test_unknown_cell_field_lists_valid_ones():
         train.Cell.from_dict({"sourse": "g1"})
     with pytest.raises(ValueError, match="source_ckpt"):
         train.Cell(method="lora")
+    for bad in (dict(iterations=0), dict(iterations=-6), dict(num_envs=0), dict(gpus=0), dict(seed=-1),
+                dict(data_fraction=1.5)):
+        with pytest.raises(ValueError, match=f"cell.{next(iter(bad))}"):
+            train.Cell(**bad)
+    for bad in (dict(history=0), dict(future_frames=0), dict(future_dt=0.0), dict(future_dt=0.03)):
+        with pytest.raises(ValueError, match=f"env.{next(iter(bad))}"):
+            env_mod.EnvConfig(**bad)
 
 
 # --------------------------------------------------------------------------- a tiny run that must learn
@@ -206,7 +283,7 @@ def test_tiny_run_learns():
     cell = train.Cell(source="toy_a", target="toy_a", num_envs=64, iterations=40, seed=0,
                       ppo=ppo.PPOConfig(num_steps=16, epochs=4, minibatches=2),
                       net=train.NetConfig(hidden=(64, 64), init_std=1.0),
-                      env=env_mod.EnvConfig(history=1, randomize=False, episode_s=1.0))
+                      env=env_mod.EnvConfig(history=1, future_frames=1, randomize=False, episode_s=1.0))
     group = train.make_group([cell], motions=clip)
     _, ms = _run(group, cell.iterations)
     reward = np.array([m["reward_total"][0] for m in ms])

@@ -1,0 +1,72 @@
+"""The observation schema: every observation term, its size and its group, defined once.
+
+An observation is a dict of named terms with a leading time axis:
+
+- proprioception (``PROP_TERMS``) and privileged state (``PRIV_TERMS``) over the last
+  ``EnvConfig.history`` control steps, oldest first: ``(H, size)``;
+- the reference (``REF_TERMS``) at ``EnvConfig.future_frames`` future frames of the clip,
+  ``future_dt`` apart, nearest first: ``(F, size)``.
+
+The networks read three groups in the *source* robot's layout (``to_source``): ``prop``
+``(H, d_prop)``, ``ref`` ``(F, d_ref)`` for the actor, and ``priv`` ``(H, d_priv)`` (the
+proprioception plus the privileged terms) with ``ref`` for the critic. Joint terms are
+mapped into the source's joint space by the alignment: positions and velocities through
+``Phi`` (radians), the action history through the action map (each robot's action units).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax.numpy as jnp
+
+PROP_TERMS = ("base_ang_vel", "projected_gravity", "joint_pos", "joint_vel", "last_action")
+REF_TERMS = ("ref_joint_pos", "ref_joint_vel", "ref_anchor_ori", "ref_anchor_pos")
+PRIV_TERMS = ("base_lin_vel", "body_pos", "body_pos_err", "foot_contact")
+HIST_TERMS = PROP_TERMS + PRIV_TERMS  # the terms with a history axis
+ALL_TERMS = HIST_TERMS + REF_TERMS
+JOINT_TERMS = ("joint_pos", "joint_vel", "ref_joint_pos", "ref_joint_vel")  # rad, rad/s: mapped with Phi
+ACTION_TERMS = ("last_action",)  # action units: mapped with the action map
+
+
+def term_sizes(n_joints: int, n_bodies: int) -> dict[str, int]:
+    """Per-step (or per-frame) size of every term for a robot with ``n_joints`` actuated joints
+    and ``n_bodies`` tracked bodies."""
+    n, b = int(n_joints), int(n_bodies)
+    return {"base_ang_vel": 3, "projected_gravity": 3, "joint_pos": n, "joint_vel": n, "last_action": n,
+            "ref_joint_pos": n, "ref_joint_vel": n, "ref_anchor_ori": 6, "ref_anchor_pos": 3,
+            "base_lin_vel": 3, "body_pos": 3 * b, "body_pos_err": 3 * b, "foot_contact": 2}
+
+
+@dataclass(frozen=True)
+class Dims:
+    """Per-step widths of the network groups: prop (actor), ref (actor and critic), priv (critic)."""
+
+    prop: int
+    ref: int
+    priv: int
+
+
+def dims(n_joints: int, n_bodies: int) -> Dims:
+    s = term_sizes(n_joints, n_bodies)
+    prop = sum(s[k] for k in PROP_TERMS)
+    return Dims(prop=prop, ref=sum(s[k] for k in REF_TERMS), priv=prop + sum(s[k] for k in PRIV_TERMS))
+
+
+def to_source(obs: dict, phi, phi_action) -> dict:
+    """Target observation terms -> the source policy's groups ``{"prop", "ref", "priv"}``.
+
+    ``obs[term]`` is ``(..., steps, size)``; ``phi`` (T, N) maps joint terms, ``phi_action``
+    (T, N) the action history. Any leading axes pass through.
+    """
+    h = {}
+    for k, v in obs.items():
+        if k in JOINT_TERMS:
+            v = v @ phi.T
+        elif k in ACTION_TERMS:
+            v = v @ phi_action.T
+        h[k] = v
+    prop = jnp.concatenate([h[k] for k in PROP_TERMS], -1)
+    ref = jnp.concatenate([h[k] for k in REF_TERMS], -1)
+    priv = jnp.concatenate([prop] + [h[k] for k in PRIV_TERMS], -1)
+    return {"prop": prop, "ref": ref, "priv": priv}

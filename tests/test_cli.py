@@ -1,0 +1,135 @@
+"""The ``study`` command: expected errors are one line on stderr (``--debug`` shows the traceback),
+and MJX's notices about the absent Warp backend are not printed."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import subprocess
+import sys
+import textwrap
+import types
+from pathlib import Path
+
+import pytest
+
+from study import cli
+
+ROOT = Path(__file__).resolve().parent.parent
+WARP_NOTICE = "Failed to import warp"
+
+
+def _study(*args, env=None, timeout=300) -> subprocess.CompletedProcess:
+    """``python -m study ARGS`` from the repository root."""
+    e = dict(os.environ)
+    e.pop("MJX_WARP", None)
+    e.update(env or {})
+    return subprocess.run([sys.executable, "-m", "study", *args], cwd=ROOT, env=e, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def _lines(text: str) -> list[str]:
+    return [ln for ln in text.splitlines() if ln.strip()]
+
+
+# ----------------------------------------------------------------------------- main's error handler
+
+
+@pytest.fixture
+def fake_commands(monkeypatch):
+    """A command module whose ``boom`` command raises the exception it is given."""
+    mod = types.ModuleType("fake_study_commands")
+    mod.to_raise = None
+
+    def run(args):
+        raise mod.to_raise
+
+    def register_cli(sub):
+        sub.add_parser("boom").set_defaults(func=run)
+
+    mod.register_cli = register_cli
+    monkeypatch.setitem(sys.modules, mod.__name__, mod)
+    return mod
+
+
+def test_expected_error_is_one_line(fake_commands, capsys):
+    from study import checkpoint, motion_io, paths, robots, sweep
+
+    for exc in (robots.ConfigError("robots/x.toml: bad field"), paths.AssetError("robot asset 'x.xml' not found"),
+                motion_io.MotionFormatError("a.csv: bad"), checkpoint.CheckpointError("c.npz: bad"),
+                sweep.SweepError("s.toml [grid]: bad"), ValueError("first line\n  second line")):
+        fake_commands.to_raise = exc
+        assert cli.main(["boom"], modules=(fake_commands.__name__,)) == 2
+        out, err = capsys.readouterr()
+        assert out == ""
+        assert _lines(err) == [f"error: {'; '.join(x.strip() for x in str(exc).splitlines())}"]
+
+
+def test_debug_reraises_and_other_errors_keep_their_traceback(fake_commands, capsys):
+    fake_commands.to_raise = ValueError("bad value")
+    with pytest.raises(ValueError, match="bad value"):
+        cli.main(["--debug", "boom"], modules=(fake_commands.__name__,))
+    fake_commands.to_raise = RuntimeError("a bug")
+    with pytest.raises(RuntimeError, match="a bug"):  # not an expected error: never reduced to one line
+        cli.main(["boom"], modules=(fake_commands.__name__,))
+
+
+# ----------------------------------------------------------------------------- the real command
+
+
+def test_bad_robot_name_is_one_line_and_debug_shows_the_traceback(tmp_path):
+    r = _study("motions", "synth", "--robot", "atlas", "--out", str(tmp_path / "synth"))
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr
+    lines = _lines(r.stderr)
+    assert len(lines) == 1 and lines[0].startswith("error: unknown robot 'atlas'"), r.stderr
+    assert "valid robots: " in lines[0]
+
+    d = _study("--debug", "motions", "synth", "--robot", "atlas", "--out", str(tmp_path / "synth"))
+    assert d.returncode != 0
+    assert "Traceback (most recent call last)" in d.stderr and "ConfigError: unknown robot 'atlas'" in d.stderr
+    assert not (tmp_path / "synth").exists()
+
+
+def test_bad_sweep_file_is_one_line(tmp_path):
+    f = tmp_path / "bad.toml"
+    f.write_text(textwrap.dedent("""
+        name = "bad"
+        [grid]
+        method = "scratch"
+        target = "toy_b"
+        [scale.cpu]
+        num_envs = 8
+        iterations = -6
+    """))
+    r = _study("sweep", "run", str(f), "--scale", "cpu", "--results", str(tmp_path / "results"))
+    assert r.returncode == 2
+    assert "Traceback" not in r.stderr
+    assert _lines(r.stderr) == [f"error: {f} [scale.cpu]: iterations = -6: must be an integer >= 1"]
+    assert not (tmp_path / "results").exists()  # refused on load: nothing ran, nothing was marked done
+
+
+def test_no_warp_notice(tmp_path):
+    r = _study("--help")
+    assert r.returncode == 0 and "COMMAND" in r.stdout
+    assert WARP_NOTICE not in r.stdout + r.stderr
+    # a library import is as quiet, and whatever else the import prints still comes through
+    code = "import study.env, mujoco.mjx; print('imported')"
+    lib = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                         env={k: v for k, v in os.environ.items() if k != "MJX_WARP"})
+    assert lib.returncode == 0 and lib.stdout.strip() == "imported", lib.stderr
+    assert WARP_NOTICE not in lib.stdout + lib.stderr
+    if importlib.util.find_spec("warp") is None:  # MJX_WARP=1 leaves MJX's messages alone
+        loud = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                              env={**os.environ, "MJX_WARP": "1"})
+        assert loud.returncode == 0 and WARP_NOTICE in loud.stdout
+
+
+def test_quiet_filter_keeps_other_output(capsys):
+    from study import _quiet
+
+    with _quiet.warp_notices_dropped():
+        print("Failed to import warp: No module named 'warp'")
+        print("something else")
+        print("Failed to import mujoco_warp: No module named 'warp'")
+    assert capsys.readouterr().out == "something else\n"

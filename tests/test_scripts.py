@@ -1,0 +1,163 @@
+"""scripts/unslice.sh: a GPU slice unpacks into results/gpu, never over the CPU sweeps' folders;
+scripts/slice.sh records the scale it ran at."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tarfile
+from pathlib import Path
+
+import pytest
+
+from study import sweep
+
+ROOT = Path(__file__).resolve().parent.parent
+SCRIPTS = ROOT / "scripts"
+
+pytestmark = pytest.mark.skipif(shutil.which("bash") is None or shutil.which("tar") is None,
+                                reason="needs bash and tar")
+
+
+def _cells(folder: Path, scale: str, n: int = 2) -> Path:
+    """A cells.parquet as study.sweep writes it, for cells of one scale."""
+    rows = []
+    for i in range(n):
+        cid = f"g1-h1-mlp-lora-S7-r16-{scale}{i}"
+        cfg = {"sweep": folder.name, "file": f"sweeps/{folder.name}.toml", "scale": scale, "cell_id": cid}
+        rows.append({"sweep": folder.name, "cell_id": cid, "group_id": f"lora-h1-mlp-k2-{i}", "source": "g1",
+                     "target": "h1", "pair": "g1->h1", "backbone": "mlp", "method": "lora", "align": True,
+                     "rank": 16, "scope": "S7", "data_fraction": 1.0, "gpus": 1, "num_envs": 8, "iterations": 4,
+                     "seeds": "0,1", "status": "done", "reason": "", "config_json": json.dumps(cfg)})
+    folder.mkdir(parents=True, exist_ok=True)
+    sweep._frame(rows, sweep.CELL_COLUMNS).to_parquet(folder / "cells.parquet", index=False)
+    return folder / "cells.parquet"
+
+
+def _fake_slice(tmp: Path, scale: str | None = "slice", with_scale_file: bool = True) -> Path:
+    """What slice.sh leaves in its OUTDIR: meta.tgz (a sweep folder, bench), npz parts, SCALE."""
+    src = tmp / "device_results"
+    run = src / "transfer_mlp" / "runs" / "lora-h1-mlp-k2-0"
+    run.mkdir(parents=True)
+    (run / "result.json").write_text('{"finished": true}')
+    (src / "bench").mkdir()
+    (src / "bench" / "train.json").write_text("{}")
+    if scale is not None:
+        _cells(src / "transfer_mlp", scale)
+    out = tmp / "slice_out"
+    out.mkdir()
+    with tarfile.open(out / "meta.tgz", "w:gz") as t:
+        for name in ("transfer_mlp", "bench"):
+            t.add(src / name, arcname=name)
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w") as t:
+        data = b"fake npz"
+        info = tarfile.TarInfo("transfer_mlp/runs/lora-h1-mlp-k2-0/ckpt_4.npz")
+        info.size = len(data)
+        t.addfile(info, io.BytesIO(data))
+    raw = buf.getvalue()
+    (out / "npz.tar.part-aa").write_bytes(raw[:1000])
+    (out / "npz.tar.part-ab").write_bytes(raw[1000:])
+    if with_scale_file and scale is not None:
+        (out / "SCALE").write_text(scale + "\n")
+    return out
+
+
+def _repo(tmp: Path) -> Path:
+    """A stand-in repository root with the scripts (so `results` is its own, not this repo's)."""
+    repo = tmp / "repo"
+    (repo / "scripts").mkdir(parents=True)
+    for s in ("slice.sh", "unslice.sh"):
+        shutil.copy2(SCRIPTS / s, repo / "scripts" / s)
+    (repo / "sweeps").mkdir()
+    return repo
+
+
+def _unslice(repo: Path, *args, cwd=None) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PY": sys.executable}
+    return subprocess.run(["bash", str(repo / "scripts" / "unslice.sh"), *map(str, args)], cwd=cwd or repo,
+                          env=env, capture_output=True, text=True, timeout=120)
+
+
+def _snapshot(folder: Path) -> dict:
+    return {str(p.relative_to(folder)): (p.read_bytes() if p.is_file() else None, p.stat().st_mtime_ns)
+            for p in sorted(folder.rglob("*"))}
+
+
+def test_unslice_into_results_gpu(tmp_path):
+    repo = _repo(tmp_path)
+    out = _fake_slice(tmp_path)
+    r = _unslice(repo, out)  # the default: results/gpu
+    assert r.returncode == 0, r.stderr
+    gpu = repo / "results" / "gpu"
+    assert (gpu / "transfer_mlp" / "cells.parquet").is_file()
+    assert (gpu / "transfer_mlp" / "runs" / "lora-h1-mlp-k2-0" / "result.json").is_file()
+    assert (gpu / "transfer_mlp" / "runs" / "lora-h1-mlp-k2-0" / "ckpt_4.npz").read_bytes() == b"fake npz"
+    assert (gpu / "bench" / "train.json").is_file()
+    assert not (gpu / "SCALE").exists()
+    assert "into results/gpu (scale slice)" in r.stdout
+    again = _unslice(repo, out, "results/gpu")  # a later slice of the same scale: fine
+    assert again.returncode == 0, again.stderr
+
+
+def test_unslice_refuses_a_folder_with_cpu_cells(tmp_path):
+    repo = _repo(tmp_path)
+    out = _fake_slice(tmp_path)
+    cpu = tmp_path / "cpu_results"
+    _cells(cpu / "transfer_mlp", "cpu_long")
+    (cpu / "transfer_mlp" / "curves.parquet").write_bytes(b"keep me")
+    before = _snapshot(cpu)
+    r = _unslice(repo, out, cpu)
+    assert r.returncode == 1
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("unslice: refusing to unpack into"), r.stderr
+    assert "holds cells of scale cpu_long, this slice is scale slice" in lines[0]
+    assert _snapshot(cpu) == before  # untouched
+
+    # without a SCALE file the slice's own cells tell its scale
+    out2 = _fake_slice(tmp_path / "b", with_scale_file=False)
+    r2 = _unslice(repo, out2, cpu)
+    assert r2.returncode == 1 and "this slice is scale slice" in r2.stderr
+    assert _snapshot(cpu) == before
+
+
+def test_unslice_refuses_the_repository_results_folder(tmp_path):
+    repo = _repo(tmp_path)
+    out = _fake_slice(tmp_path)
+    results = repo / "results"
+    (results / "smoke").mkdir(parents=True)  # even without cells of another scale there yet
+    before = _snapshot(results)
+    for target in ("results", "results/", str(results), "./results/../results"):
+        r = _unslice(repo, out, target)
+        assert r.returncode == 1, (target, r.stdout)
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith(f"unslice: refusing to unpack into {target}")
+    sub = _unslice(repo, out, "../results", cwd=repo / "scripts")  # by any path
+    assert sub.returncode == 1
+    assert _snapshot(results) == before
+
+
+def test_unslice_without_a_known_scale(tmp_path):
+    repo = _repo(tmp_path)
+    out = _fake_slice(tmp_path, scale=None)  # e.g. a step stopped before it wrote any cell
+    assert _unslice(repo, out, tmp_path / "empty").returncode == 0  # nothing to mix up with
+    cpu = tmp_path / "cpu_results"
+    _cells(cpu / "transfer_mlp", "cpu_long")
+    r = _unslice(repo, out, cpu)
+    assert r.returncode == 1 and "does not say its scale" in r.stderr
+    bad = _unslice(repo, tmp_path / "nowhere")
+    assert bad.returncode == 1 and "meta.tgz: no such file" in bad.stderr
+
+
+def test_slice_records_its_scale(tmp_path):
+    repo = _repo(tmp_path)
+    env = {**os.environ, "SCALE": "slice", "RESULTS": str(tmp_path / "r"), "PY": sys.executable,
+           "PATH": os.environ.get("PATH", "")}
+    r = subprocess.run(["bash", "scripts/slice.sh", str(tmp_path / "out"), "100"], cwd=repo, env=env,
+                       capture_output=True, text=True, timeout=120)  # no steps: nothing runs or packs
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "out" / "SCALE").read_text().strip() == "slice"
