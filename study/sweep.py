@@ -2032,6 +2032,8 @@ def _cmd_run(args) -> int:
                    use_wandb=args.wandb, wandb_project=args.wandb_project, progress=not args.no_progress,
                    prune=args.prune, evaluate=not args.no_eval)
     except SweepError as e:
+        if getattr(args, "debug", False):  # study --debug: the traceback
+            raise
         print(f"error: {e}", file=sys.stderr)
         return 2
 
@@ -2041,6 +2043,8 @@ def _cmd_show(args) -> int:
         sf = load(args.file)
         plan = expand(sf, args.scale, args.results, args.only or ())
     except SweepError as e:
+        if getattr(args, "debug", False):
+            raise
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(describe(plan))
