@@ -16,8 +16,9 @@ $(BIN)/python:
 install: $(BIN)/python
 	$(BIN)/python -m pip install -q -e '.[test]'
 
+# Two workers on two cores (at most 4): the tests' cost is single-threaded XLA compilation.
 test:
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto --maxprocesses 4 --dist loadgroup
 
 # CPU-scale programs are tiny: compile time dominates, so compile without LLVM optimizations.
 CPU_XLA := --xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false

@@ -152,31 +152,47 @@ def _time_group(group, iters: int):
     return (time.time() - t0) / iters, compile_s, jax.device_get(m)
 
 
-def bench_train(robot_name="g1", backbone="mlp", batches=(4096, 16384), iters=5, k_cells=3, out=None,
-                num_steps=24) -> dict:
-    """Training env-steps/s vs raw physics, compile time, K-vmapped vs sequential speedup, memory."""
-    from study import checkpoint, motion, ppo, robots, train
+# bench train --obs: the paper's observation window (EnvConfig defaults: 10 steps of history, 10
+# future frames 0.1 s apart), the window of the task before it (5 steps, the next frame), or both
+# side by side with their ratio, to state what the longer window costs.
+OBS = {"paper": {}, "short": dict(history=5, future_frames=1, future_dt=0.02)}
+OBS_CHOICES = ("paper", "short", "both")
 
+
+def bench_train(robot_name="g1", backbone="mlp", batches=(4096, 16384), iters=5, k_cells=3, out=None,
+                num_steps=24, obs: str = "paper") -> dict:
+    """Training env-steps/s vs raw physics, compile time, K-vmapped vs sequential speedup, memory."""
+    from study import env as env_mod, motion, ppo, robots, train
+
+    if obs not in OBS_CHOICES:
+        raise ValueError(f"obs {obs!r}; valid: {', '.join(OBS_CHOICES)}")
+    labels = list(OBS) if obs == "both" else [obs]
     r = robots.load(robot_name)
     motions = motion.corpus(r, split="train")
     target = out or paths.RESULTS_DIR / "bench" / f"train_{robot_name}_{backbone}.json"
     res = {"env": _env_info(r), "robot": robot_name, "backbone": backbone, "rows": []}
     for E in batches:
-        cell = train.Cell(source=robot_name, target=robot_name, backbone=backbone, num_envs=E,
-                          ppo=ppo.PPOConfig(num_steps=num_steps))
-        group = train.make_group([cell], motions=motions)
-        it_s, compile_s, m = _time_group(group, iters)
-        fps = E * num_steps / it_s
         phys = physics_throughput(r, E)
-        row = {"batch": E, "train_env_steps_per_s": fps, "iteration_s": it_s, "compile_s": compile_s,
-               "physics_control_steps_per_s": phys["control_steps_per_s"],
-               "ratio_train_to_physics": fps / phys["control_steps_per_s"], "peak_gib": _peak_gib(),
-               "reward_total": float(np.asarray(m["reward_total"])[0])}
-        print(f"train {robot_name}/{backbone} E={E}: {fps / 1e3:.1f}k env-steps/s, physics "
-              f"{phys['control_steps_per_s'] / 1e3:.1f}k, ratio {row['ratio_train_to_physics']:.2f}, "
-              f"compile {compile_s:.1f} s, peak {row['peak_gib']} GiB", flush=True)
-        res["rows"].append(row)
-        _write(res, target)  # after every row, so a time limit keeps what was measured
+        fps_of = {}
+        for label in labels:
+            cell = train.Cell(source=robot_name, target=robot_name, backbone=backbone, num_envs=E,
+                              ppo=ppo.PPOConfig(num_steps=num_steps), env=env_mod.EnvConfig(**OBS[label]))
+            group = train.make_group([cell], motions=motions)
+            it_s, compile_s, m = _time_group(group, iters)
+            fps = fps_of[label] = E * num_steps / it_s
+            row = {"batch": E, "obs": label, "history": cell.env.history, "future_frames": cell.env.future_frames,
+                   "train_env_steps_per_s": fps, "iteration_s": it_s, "compile_s": compile_s,
+                   "physics_control_steps_per_s": phys["control_steps_per_s"],
+                   "ratio_train_to_physics": fps / phys["control_steps_per_s"], "peak_gib": _peak_gib(),
+                   "reward_total": float(np.asarray(m["reward_total"])[0])}
+            print(f"train {robot_name}/{backbone} E={E} obs={label}: {fps / 1e3:.2f}k env-steps/s, physics "
+                  f"{phys['control_steps_per_s'] / 1e3:.2f}k, ratio {row['ratio_train_to_physics']:.2f}, "
+                  f"compile {compile_s:.1f} s, peak {row['peak_gib']} GiB", flush=True)
+            res["rows"].append(row)
+            _write(res, target)  # after every row, so a time limit keeps what was measured
+        if len(fps_of) == 2:
+            print(f"train {robot_name}/{backbone} E={E}: the paper's observation window runs at "
+                  f"{fps_of['paper'] / fps_of['short']:.2f}x the short window's speed", flush=True)
     if k_cells > 1:
         # K LoRA cells differing only in scope: one vmapped program vs K single-cell programs.
         E = batches[0]
@@ -216,7 +232,7 @@ def _cli(args) -> int:
         names = args.robots.split(",") if args.robots else list(robots.real_names())
         bench_physics(names, batches, args.steps, args.out, args.contacts)
     else:
-        bench_train(args.robot, args.backbone, batches, args.iters, args.k_cells, args.out, args.num_steps)
+        bench_train(args.robot, args.backbone, batches, args.iters, args.k_cells, args.out, args.num_steps, args.obs)
     return 0
 
 
@@ -230,6 +246,8 @@ def register_cli(sub) -> None:
     p.add_argument("--steps", type=int, default=100, help="physics steps per timed scan")
     p.add_argument("--contacts", choices=CONTACTS, default="default",
                    help="physics: the built model (feet and body floor contacts), feet only, or both with their ratio")
+    p.add_argument("--obs", choices=OBS_CHOICES, default="paper",
+                   help="train: the paper's observation window, the short one of the task before, or both with their ratio")
     p.add_argument("--iters", type=int, default=5, help="timed training iterations")
     p.add_argument("--num-steps", type=int, default=24, help="rollout length per iteration")
     p.add_argument("--k-cells", type=int, default=3, help="cells vmapped together for the speedup figure")

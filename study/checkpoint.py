@@ -10,6 +10,7 @@ their key data with the implementation's name. Writes are atomic.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -200,18 +201,26 @@ def _read_meta(z, path) -> dict:
 _UNREADABLE = (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError, UnicodeDecodeError)
 
 
-def header(path) -> tuple[dict, int, dict]:
-    """(config, iteration, extra) of a checkpoint, without reading its arrays."""
+@contextlib.contextmanager
+def _open(path):
+    """(the open archive, its checked header) of a checkpoint; a missing, corrupt or foreign file
+    raises CheckpointError naming it, also for what the caller reads inside the ``with``."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
     try:
         with np.load(path, allow_pickle=False) as z:
-            meta = _read_meta(z, path)
+            yield z, _read_meta(z, path)
     except CheckpointError:
         raise
     except _UNREADABLE as e:
         raise CheckpointError(f"checkpoint {path} is corrupt or unreadable: {type(e).__name__}: {e}") from e
+
+
+def header(path) -> tuple[dict, int, dict]:
+    """(config, iteration, extra) of a checkpoint, without reading its arrays."""
+    with _open(path) as (_, meta):
+        pass
     return meta.get("config", {}), int(meta.get("iteration", 0)), meta.get("extra", {})
 
 
@@ -223,19 +232,11 @@ def load(path, like=None):
     optimizer states) come back as dicts unless `like` (a tree of the same structure,
     e.g. a fresh optimizer state) is given, whose structure is then used exactly."""
     path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint {path} does not exist")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            meta = _read_meta(z, path)
-            for field in ("iteration", "config", "extra", "structure", "leaves"):
-                if field not in meta:
-                    raise CheckpointError(f"checkpoint {path}: field {field!r} is missing from {META_KEY}")
-            arrays = {name: _read_leaf(z, name, info, path) for name, info in meta["leaves"].items()}
-    except CheckpointError:
-        raise
-    except _UNREADABLE as e:
-        raise CheckpointError(f"checkpoint {path} is corrupt or unreadable: {type(e).__name__}: {e}") from e
+    with _open(path) as (z, meta):
+        for field in ("iteration", "config", "extra", "structure", "leaves"):
+            if field not in meta:
+                raise CheckpointError(f"checkpoint {path}: field {field!r} is missing from {META_KEY}")
+        arrays = {name: _read_leaf(z, name, info, path) for name, info in meta["leaves"].items()}
     try:
         tree = _decode(meta["structure"], arrays, path)
     except (KeyError, TypeError, AttributeError) as e:

@@ -359,6 +359,15 @@ def _gains(cfg, upstream, canon_names, mjcf_names):
     return np.array(kp), np.array(kd)
 
 
+def _strip_meshes(spec) -> None:
+    """Delete every mesh geom and mesh asset of an MjSpec, in place (models built without mesh files)."""
+    for gm in list(spec.geoms):
+        if gm.type == mujoco.mjtGeom.mjGEOM_MESH:
+            spec.delete(gm)
+    for m in list(spec.meshes):
+        spec.delete(m)
+
+
 def build_spec(name: str, assets=None, physics: Physics | None = None) -> tuple[mujoco.MjSpec, dict]:
     """The MjSpec transform of the upstream MJCF; returns the spec and the resolved config."""
     physics = physics or Physics()
@@ -368,11 +377,7 @@ def build_spec(name: str, assets=None, physics: Physics | None = None) -> tuple[
     spec, src = _source_spec(cfg, assets)
     # Compile the upstream model once, meshes removed, to read actuators and armature.
     up = spec.copy()
-    for gm in list(up.geoms):
-        if gm.type == mujoco.mjtGeom.mjGEOM_MESH:
-            up.delete(gm)
-    for m in list(up.meshes):
-        up.delete(m)
+    _strip_meshes(up)
     try:
         upstream = up.compile()
     except Exception as e:
@@ -735,11 +740,7 @@ def sole_from_mjcf(name: str, assets=None) -> list[dict]:
         model = spec.compile()
     except Exception as e:  # meshes missing: measure the primitive geoms, and say so
         no_mesh = _one_line(e)
-        for gm in list(spec.geoms):
-            if gm.type == mujoco.mjtGeom.mjGEOM_MESH:
-                spec.delete(gm)
-        for m in list(spec.meshes):
-            spec.delete(m)
+        _strip_meshes(spec)
         try:
             model = spec.compile()
         except Exception as e2:

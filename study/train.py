@@ -14,6 +14,7 @@ in source joint space, and Phi+ brings the action back to the target's joints.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import math
@@ -381,7 +382,7 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
         def upd(carry, mb):
             trainable, opt_state = carry
             (loss, m), grads = grad_fn(trainable, state.frozen, state.masks, mb, hp)
-            gnorm = optax.global_norm(grads)
+            gnorm = optax.tree.norm(grads)
             lr = ppo.actor_lr(opt_state)
             updates, opt_state = opt.update(grads, opt_state, trainable)
             trainable = optax.apply_updates(trainable, updates)
@@ -531,13 +532,22 @@ def restore_learner(state: TrainState, tree: dict) -> TrainState:
     without an ``env`` entry the environments keep their fresh reset (as rsl_rl resumes)."""
     tree = dict(tree)
     tree["key"] = jax.random.wrap_key_data(jnp.asarray(tree["key"]))
-    new = state.replace(**{k: jax.tree.map(jnp.asarray, tree[k]) for k in LEARNER_FIELDS})
+    new = state.replace(**{k: _placed_like(getattr(state, k), tree[k]) for k in LEARNER_FIELDS})
     if "env" in tree:
-        env = {k: jax.tree.map(jnp.asarray, v) for k, v in tree["env"].items()}
-        env["key"] = jax.random.wrap_key_data(env["key"])
-        data = state.env_state.data.replace(**env.pop("data"))
-        new = new.replace(env_state=state.env_state.replace(data=data, **env))
+        env = dict(tree["env"])
+        env["key"] = jax.random.wrap_key_data(jnp.asarray(env["key"]))
+        saved = env.pop("data")
+        data = state.env_state.data.replace(**{k: _placed_like(getattr(state.env_state.data, k), v)
+                                               for k, v in saved.items()})
+        new = new.replace(env_state=state.env_state.replace(
+            data=data, **{k: _placed_like(getattr(state.env_state, k), v) for k, v in env.items()}))
     return new
+
+
+def _placed_like(template, tree):
+    """``tree``'s values with ``template``'s dtypes and placement (a sharded state stays sharded), so
+    the restored state is the same program input as a fresh one: no retrace, no recompile."""
+    return jax.tree.map(lambda t, x: jax.device_put(jnp.asarray(x, t.dtype), t.sharding), template, tree)
 
 
 def policy_tree(program: Program, state: TrainState) -> dict:
@@ -591,7 +601,7 @@ def train_group(group: Group, run_dir, iterations: int | None = None, ckpt_every
     if curves_path.exists() and ck is not None:
         rows = [r for r in map(json.loads, curves_path.read_text().splitlines()) if r["iteration"] <= start_it]
     t0 = time.time()
-    compiled = group.step.lower(state).compile()
+    compiled = _compiled_step(group, state)
     compile_s = time.time() - t0
     it = start_it
     while it < total:
@@ -630,6 +640,24 @@ def train_group(group: Group, run_dir, iterations: int | None = None, ckpt_every
     return {"curves": rows, "compile_s": compile_s, "wall_s": time.time() - t_start, "status": status,
             "policies": policies, "finished": finished, "iteration": it, "state": state,
             "resumed_from": start_it if ck is not None else None}
+
+
+# (the group's jitted step, the state's abstract values) -> its compiled executable, so train_group
+# called again on the same group in this process (a resume, the next seed of a regrouped program)
+# neither lowers nor compiles again. The key holds the step function, so its id is never reused;
+# the oldest entries go first.
+_COMPILED: "collections.OrderedDict[tuple, Any]" = collections.OrderedDict()
+_COMPILED_MAX = 8
+
+
+def _compiled_step(group: Group, state):
+    key = (group.step, jax.tree.structure(state), tuple(map(jax.typeof, jax.tree.leaves(state))))
+    if key not in _COMPILED:
+        _COMPILED[key] = group.step.lower(state).compile()
+        while len(_COMPILED) > _COMPILED_MAX:
+            _COMPILED.popitem(last=False)
+    _COMPILED.move_to_end(key)
+    return _COMPILED[key]
 
 
 def _save_run(run_dir: Path, group: Group, state, it: int, rows, with_env: bool) -> None:

@@ -26,7 +26,16 @@ def shared_available() -> bool:
     return paths.have_shared_robots()
 
 
+# Module fixtures that compile or train for minutes: under pytest-xdist (`make test` runs two
+# workers) every test that uses one runs on the same worker, so each is built once.
+EXPENSIVE_FIXTURES = {"smoke", "group2", "policy_path", "results"}
+
+
+@pytest.hookimpl(tryfirst=True)  # before xdist's own hook, which reads the groups
 def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if EXPENSIVE_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
     if shared_available():
         return
     skip = pytest.mark.skip(reason=SHARED_REASON)

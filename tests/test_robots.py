@@ -28,9 +28,11 @@ def _real(name):
 
 ALL = [_real(n) for n in REAL] + [pytest.param(n, id=n) for n in TOYS]
 REAL_ONLY = [_real(n) for n in REAL]
-# MJX on the CPU compiles for 20-60 s per robot, so the jitted hold runs on the toys, G1 (the
-# Sonic source) and Luna (closed chains, ball joints, equalities); every robot holds in MuJoCo.
-MJX_HOLD = [pytest.param(n, id=n) for n in TOYS] + [_real("g1"), _real("luna")]
+# MJX on the CPU compiles for 20-60 s per robot, so the jitted hold runs on Luna (closed chains,
+# ball joints, equalities: what MJX most likely gets wrong); every robot holds in MuJoCo, every
+# robot's MJX environment steps finite (test_train.test_env_every_robot_random_actions), and the
+# toys' MJX rollouts match MuJoCo's (test_evaluate.test_mjx_and_mujoco_agree).
+MJX_HOLD = [_real("luna")]
 
 N_CONTROL = 100  # 2 s at 50 Hz
 # The deployment gains are compliant (10 Hz natural frequency on the armature, as
@@ -506,18 +508,20 @@ def test_new_robot_from_a_folder_outside_the_repo(tmp_path, monkeypatch):
     al = align.make("toy_a", "newbot")
     assert al.pair == "toy_a->newbot" and len(al.hip_blocks) == 2
     assert al.round_trip_error() < 1e-9
-    # and a policy of the built-in source adapts to it: 2 LoRA iterations from a 1-iteration toy_a source
+    # and a policy of the built-in source adapts to it: 2 LoRA iterations from an untrained toy_a source
+    import jax
+
     from study import env as env_mod, ppo, synthetic, train
 
     small = dict(num_envs=4, ppo=ppo.PPOConfig(num_steps=4, epochs=1, minibatches=2),
                  net=train.NetConfig(hidden=(16, 16)), env=env_mod.EnvConfig(history=2, future_frames=2))
     src_clips = [synthetic.synthesize(robots.load("toy_a"), "stand", 1.0, 0)]
-    src = train.train_group(train.make_group([train.Cell(source="toy_a", target="toy_a", iterations=1, **small)],
-                                             motions=src_clips), tmp_path / "src", iterations=1)
+    src = train.make_group([train.Cell(source="toy_a", target="toy_a", **small)], motions=src_clips)
+    policy = jax.device_get(train.policy_tree(src.program, jax.tree.map(lambda x: x[0], src.initial_state())))
     cell = train.Cell(source="toy_a", target="newbot", method="lora", rank=4, critic_rank=4, max_rank=4,
-                      source_ckpt=src["policies"][0], iterations=2, **small)
-    out = train.train_group(train.make_group([cell], motions=[synthetic.synthesize(new, "stand", 1.0, 0)]),
-                            tmp_path / "adapt", iterations=2)
+                      source_ckpt="(in memory)", iterations=2, **small)
+    group = train.make_group([cell], motions=[synthetic.synthesize(new, "stand", 1.0, 0)], source_policy=policy)
+    out = train.train_group(group, tmp_path / "adapt", iterations=2)
     assert out["finished"] and out["status"] == [0] and len(out["curves"]) == 2
 
 

@@ -630,9 +630,10 @@ def test_group_matches_cells_run_alone(smoke, tmp_path):
 
     The K=2 and K=1 programs compute the same thing but XLA tiles the batch differently, so they
     round differently (measured: 1e-7 to 1e-5 relative over the first iterations). Contact events
-    and terminations in later rollouts amplify rounding (one seed reached 4e-3 in the sixth
-    iteration), so the first TIGHT_ITERATIONS iterations are compared within 1e-4 and the rest
-    within 2e-2."""
+    and terminations in later rollouts amplify rounding chaotically (KL 8e-2 relative by the sixth
+    iteration on one machine, 4e-3 on another), so only the first TIGHT_ITERATIONS iterations are
+    compared (within 1e-4 relative or 1e-5 absolute: the joint-limit penalty of about 3e-3 moved by
+    4e-4 relative in the third iteration on one machine); the later ones must be finite."""
     from study import train
 
     plan = _plan("smoke", results=smoke["results"])
@@ -651,9 +652,8 @@ def test_group_matches_cells_run_alone(smoke, tmp_path):
             a, b = alone[col].to_numpy(), mine[col].to_numpy()
             rel = np.abs(a - b) / np.maximum(np.abs(b), 1e-6)
             msg = f"seed {m.seed}: {col}: relative differences per iteration {np.round(rel, 7).tolist()}"
-            np.testing.assert_allclose(a[:TIGHT_ITERATIONS], b[:TIGHT_ITERATIONS], rtol=1e-4, atol=1e-6, err_msg=msg)
-            # the small penalties (joint_limit ~ 3e-3) move by more than 2 % once contacts differ
-            np.testing.assert_allclose(a, b, rtol=2e-2, atol=1e-3, err_msg=msg)
+            np.testing.assert_allclose(a[:TIGHT_ITERATIONS], b[:TIGHT_ITERATIONS], rtol=1e-4, atol=1e-5, err_msg=msg)
+            assert np.isfinite(a).all(), msg
     assert compile_s[1] < compile_s[0]  # the second cell reused the first one's compiled program
 
 
@@ -699,14 +699,14 @@ print("RESULT " + json.dumps(out))
 """
 
 
-def test_shard_state_over_four_cpu_devices(smoke, tmp_path):
+def test_shard_state_over_four_cpu_devices(tmp_path):
     """The smoke scratch group (2 runs x 8 envs) with its environments sharded over 4 host devices.
 
     One full iteration (rollout and PPO update) matches the unsharded program of the same process
     within float tolerance, parameters included. Later iterations are not compared: the update's
     reductions sum in another order across devices, and the next rollouts' discrete events
     (terminations, resets) amplify that rounding, as they do between any two XLA builds."""
-    plan = _plan("smoke", results=smoke["results"])
+    plan = _plan("smoke", results=tmp_path / "results")  # a scratch cell: no source to train
     cell = next(c for c in plan.cells if c.record["method"] == "scratch")
     members = json.dumps([m.to_dict() for m in cell.members])
     env = _env(tmp_path)

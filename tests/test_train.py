@@ -38,16 +38,16 @@ def group2(toy_motions):
 # --------------------------------------------------------------------------- environment, every robot
 
 
-@pytest.mark.shared
+def _real(name):
+    return pytest.param(name, marks=pytest.mark.shared, id=name)
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["g1", "h1", "oli", "luna", "t1", "toy_b"])
+@pytest.mark.parametrize("name", ["toy_b"] + [_real(n) for n in ("g1", "h1", "oli", "luna", "t1")])
 def test_env_every_robot_random_actions(name):
-    """reset and step jit, observation shapes as declared, finite over 100 steps of random actions."""
+    """reset and step jit, observation shapes as declared, finite over 100 steps of random actions.
+    (toy_a's environment runs in every training test below, group2's rollouts included.)"""
     _env_random_rollout(name)
-
-
-def test_env_toy_random_actions():
-    _env_random_rollout("toy_a")
 
 
 def _env_random_rollout(name, steps=100):
@@ -57,9 +57,10 @@ def _env_random_rollout(name, steps=100):
     bank = env_mod.make_bank(r, [m])
     probs = jnp.ones(1)
     keys = jax.random.split(jax.random.key(0), 2)
-    state = jax.vmap(lambda k: env.reset(bank, k, probs))(keys)
+    observe = jax.jit(env.observe)  # jitted: eager MJX costs 20 s more
+    state = jax.jit(jax.vmap(lambda k: env.reset(bank, k, probs)))(keys)
     sizes = env.term_sizes()
-    for k, v in env.observe(state).items():
+    for k, v in observe(state).items():
         t = env.future if k in obs_mod.REF_TERMS else env.steps
         assert v.shape == (2, t, sizes[k]), (k, v.shape)
 
@@ -77,7 +78,7 @@ def _env_random_rollout(name, steps=100):
     assert np.isfinite(np.asarray(state.data.qpos)).all()
     for k, v in terms.items():
         assert np.isfinite(np.asarray(v)).all(), k
-    for k, v in env.observe(state).items():
+    for k, v in observe(state).items():
         assert np.isfinite(np.asarray(v)).all(), k
 
 
@@ -92,8 +93,8 @@ def test_backbones_on_env_observations(backbone, toy_motions):
     spec = prog.net_spec
     params = nets.init(jax.random.key(0), spec)
     env = prog.env
-    state = env.reset(prog.bank, jax.random.key(1), jnp.ones(prog.n_clips) / prog.n_clips)
-    o = env.observe(state)
+    reset_observe = jax.jit(lambda k: env.observe(env.reset(prog.bank, k, jnp.ones(prog.n_clips) / prog.n_clips)))
+    o = reset_observe(jax.random.key(1))  # jitted: eager MJX costs 20 s more
     norm = ppo.norm_init({"prop": (spec.steps, spec.prop_dim), "ref": (spec.ref_steps, spec.ref_dim),
                           "priv": (spec.steps, spec.priv_dim)})
     trainable = {"net": params, "log_std": jnp.zeros(spec.action_dim)}
@@ -179,39 +180,48 @@ def test_finite_divergence_ends_the_cell_as_diverged(group2):
     assert m3["status"].tolist() == [3, 0]
 
 
-def test_ppo_numbers_are_data_of_one_program(toy_motions):
-    """Cells that differ in learning rate, clip and entropy coefficient share one compiled program."""
+def test_ppo_numbers_are_data_of_one_program(group2, toy_motions):
+    """Cells that differ in learning rate, clip and entropy coefficient share one compiled program:
+    the state their group builds runs in the program group2 compiled for two default cells."""
     a = _cell()
     b = _cell(ppo=SMALL_PPO.replace(clip=0.1, entropy_coef=0.0,
                                     pretrain=dataclasses.replace(SMALL_PPO.pretrain, lr=3e-4)))
-    assert a.static_key() == b.static_key()
+    assert a.static_key() == b.static_key() == group2.cells[0].static_key()
     g = train.make_group([a, b], motions=toy_motions)
     state = g.initial_state()
     np.testing.assert_allclose(np.asarray(ppo.actor_lr(state.opt_state)), [1e-3, 3e-4], rtol=1e-6)
     np.testing.assert_allclose(np.asarray(state.hp["clip"]), [0.2, 0.1], rtol=1e-6)
-    _, m = g.step(state)
+    _, m = group2.step(state)
+    assert group2.step._cache_size() == 1  # no second compilation for the other numbers
     np.testing.assert_allclose(np.asarray(m["lr"])[1] / np.asarray(m["lr"])[0], 0.3, rtol=0.5)
     assert _cell(ppo=SMALL_PPO.replace(num_steps=4)).static_key() != a.static_key()  # shapes stay static
 
 
-def test_adaptation_phase_settings_and_frozen_normalizer(toy_motions, tmp_path):
+def _trained_source(group2) -> dict:
+    """Member 0 of group2 after one iteration, as a transfer cell's in-memory source policy."""
+    state, _ = group2.step(group2.initial_state())
+    return jax.device_get(train.policy_tree(group2.program, jax.tree.map(lambda x: x[0], state)))
+
+
+def test_adaptation_phase_settings_and_frozen_normalizer(group2, toy_motions):
     """A transfer cell trains with the adaptation rates (actor 5e-5, critic 1e-3, clip 0.1); a PEFT
-    cell keeps the source's observation normalizer, full fine-tuning updates it."""
-    src = train.train_group(train.make_group([_cell()], motions=toy_motions), tmp_path / "src", iterations=1)
-    pol = src["policies"][0]
-    for method, frozen in (("lora", True),):  # full fine-tuning updates it, as scratch does (test above)
-        cell = _cell(method=method, source_ckpt=pol, rank=4, critic_rank=4, max_rank=4, alpha=8.0)
-        assert cell.phase == "adapt"
-        g = train.make_group([cell], motions=toy_motions)
-        st = g.initial_state()
-        assert float(ppo.actor_lr(st.opt_state)[0]) == pytest.approx(5e-5)
-        assert float(ppo.critic_lr(st.opt_state)[0]) == pytest.approx(1e-3)
-        assert float(st.hp["max_grad_norm"][0]) == pytest.approx(0.1)
-        before = jax.device_get(st.norm)  # the step donates st
-        new, _ = g.step(st)
-        same = all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in
-                   zip(jax.tree.leaves(before), jax.tree.leaves(new.norm)))
-        assert same == frozen, method
+    cell keeps the source's observation normalizer (full fine-tuning updates it, as scratch does:
+    test_step_shapes_and_one_compilation)."""
+    pol = _trained_source(group2)
+    assert float(pol["norm"]["count"]) > 0  # a normalizer that has seen data
+    cell = _cell(method="lora", source_ckpt="(in memory)", rank=4, critic_rank=4, max_rank=4, alpha=8.0)
+    assert cell.phase == "adapt"
+    g = train.make_group([cell], motions=toy_motions, source_policy=pol)
+    st = g.initial_state()
+    assert float(ppo.actor_lr(st.opt_state)[0]) == pytest.approx(5e-5)
+    assert float(ppo.critic_lr(st.opt_state)[0]) == pytest.approx(1e-3)
+    assert float(st.hp["max_grad_norm"][0]) == pytest.approx(0.1)
+    before = jax.device_get(st.norm)  # the step donates st
+    assert float(before["count"][0]) == float(pol["norm"]["count"])  # the source's normalizer
+    new, m = g.step(st)
+    assert np.isfinite(np.asarray(m["reward_total"])).all()
+    for x, y in zip(jax.tree.leaves(before), jax.tree.leaves(new.norm)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 def test_checkpoint_round_trip_and_bit_identical_resume(group2, tmp_path):
@@ -230,6 +240,8 @@ def test_checkpoint_round_trip_and_bit_identical_resume(group2, tmp_path):
     said = []
     more = train.train_group(group2, tmp_path / "run", iterations=3, ckpt_every=1, log=said.append)
     assert more["resumed_from"] == 2 and said and "resuming from iteration 2" in said[0]
+    # the restored state has the fresh one's dtypes and placement: one compiled program for both calls
+    assert sum(k[0] is group2.step for k in train._COMPILED) == 1
     its = [(r["member"], r["iteration"]) for r in more["curves"]]
     assert sorted(its) == sorted({(k, i) for k in (0, 1) for i in (1, 2, 3)})
     straight = train.train_group(group2, tmp_path / "straight", iterations=3, ckpt_every=10)
@@ -277,10 +289,12 @@ def test_tiny_run_learns():
     iterations the tracking reward rises clearly and the policy narrows its action noise.
 
     (Learning to balance needs millions of samples; what a CPU run can show in a minute is
-    the policy learning to track the arms and to stop the noise that topples it.)"""
+    the policy learning to track the arms and to stop the noise that topples it. Measured at 32
+    envs, seed 0: reward +2.2 (asserted > 0.8), joint-position term +0.07 (> 0.03), action std
+    x0.78 (< 0.9).)"""
     r = robots.load("toy_a")
     clip = [synthetic.synthesize(r, "arm_swing", 4.0, 0)]
-    cell = train.Cell(source="toy_a", target="toy_a", num_envs=64, iterations=40, seed=0,
+    cell = train.Cell(source="toy_a", target="toy_a", num_envs=32, iterations=40, seed=0,
                       ppo=ppo.PPOConfig(num_steps=16, epochs=4, minibatches=2),
                       net=train.NetConfig(hidden=(64, 64), init_std=1.0),
                       env=env_mod.EnvConfig(history=1, future_frames=1, randomize=False, episode_s=1.0))
