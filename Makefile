@@ -48,17 +48,17 @@ sweep-scope:
 	$(STUDY) sweep run sweeps/scope.toml --scale $(SCALE)
 sweep-transfer:
 	$(STUDY) sweep run sweeps/transfer.toml --scale $(SCALE)
-sweep-transfer-mlp:  # make sweep-transfer-mlp SCALE=cpu_long: the transfer check on two CPU cores (~40 min)
+sweep-transfer-mlp:  # make sweep-transfer-mlp SCALE=cpu_long: the transfer check on two CPU cores (hours: README Status)
 	$(STUDY) sweep run sweeps/transfer_mlp.toml --scale $(SCALE)
-sweep-scope-mlp:  # make sweep-scope-mlp SCALE=cpu_long: the scope ablation on two CPU cores (~95 min)
+sweep-scope-mlp:  # make sweep-scope-mlp SCALE=cpu_long: the scope ablation on two CPU cores (not timed under the paper's task)
 	$(STUDY) sweep run sweeps/scope_mlp.toml --scale $(SCALE)
-sweep-peft-mlp:  # make sweep-peft-mlp SCALE=cpu_long: the PEFT and alignment ablation on two CPU cores (~65 min)
+sweep-peft-mlp:  # make sweep-peft-mlp SCALE=cpu_long: the PEFT and alignment ablation on two CPU cores (not timed under the paper's task)
 	$(STUDY) sweep run sweeps/peft_mlp.toml --scale $(SCALE)
 sweep-peft:
 	$(STUDY) sweep run sweeps/peft.toml --scale $(SCALE)
 sweep-data:
 	$(STUDY) sweep run sweeps/data_fraction.toml --scale $(SCALE)
-sweep-data-mlp:  # make sweep-data-mlp SCALE=cpu_long: the data-efficiency study on two CPU cores (~50 min)
+sweep-data-mlp:  # make sweep-data-mlp SCALE=cpu_long: the data-efficiency study on two CPU cores (not timed under the paper's task)
 	$(STUDY) sweep run sweeps/data_fraction_mlp.toml --scale $(SCALE)
 sweep-gpu:
 	$(STUDY) sweep run sweeps/gpu_budget.toml --scale $(SCALE)

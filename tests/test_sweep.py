@@ -622,18 +622,19 @@ def test_smoke_end_to_end(smoke):
 # ----------------------------------------------------------------------------- grouped == one by one
 
 
-TIGHT_ITERATIONS = 3  # iterations compared at 1e-4; see test_group_matches_cells_run_alone
+TIGHT_ITERATIONS = 2  # iterations compared at 1e-4; see test_group_matches_cells_run_alone
 
 
 def test_group_matches_cells_run_alone(smoke, tmp_path):
     """The smoke scratch cell's two seeds trained as one vmapped group (by the sweep) and each alone.
 
     The K=2 and K=1 programs compute the same thing but XLA tiles the batch differently, so they
-    round differently (measured: 1e-7 to 1e-5 relative over the first iterations). Contact events
-    and terminations in later rollouts amplify rounding chaotically (KL 8e-2 relative by the sixth
-    iteration on one machine, 4e-3 on another), so only the first TIGHT_ITERATIONS iterations are
-    compared (within 1e-4 relative or 1e-5 absolute: the joint-limit penalty of about 3e-3 moved by
-    4e-4 relative in the third iteration on one machine); the later ones must be finite."""
+    round differently (measured: 1e-7 to 4e-6 relative in the first two iterations). Contact events
+    and terminations in later rollouts amplify rounding chaotically (from the third iteration on,
+    1e-4 to 4e-4 relative on two machines, and KL 8e-2 by the sixth), so only the first
+    TIGHT_ITERATIONS iterations are compared (within 1e-4 relative or 1e-5 absolute); they hold
+    a rollout and a full PPO update each, the second from the updated parameters. The later
+    iterations must be finite."""
     from study import train
 
     plan = _plan("smoke", results=smoke["results"])
