@@ -530,17 +530,14 @@ def learner_tree(state: TrainState, with_env: bool = True) -> dict:
 def restore_learner(state: TrainState, tree: dict) -> TrainState:
     """Put a checkpoint's learner tree (loaded with ``like=learner_tree(state, with_env)``) back into state;
     without an ``env`` entry the environments keep their fresh reset (as rsl_rl resumes)."""
-    tree = dict(tree)
-    tree["key"] = jax.random.wrap_key_data(jnp.asarray(tree["key"]))
-    new = state.replace(**{k: _placed_like(getattr(state, k), tree[k]) for k in LEARNER_FIELDS})
+    tree = _placed_like(learner_tree(state, "env" in tree), tree)
+    tree["key"] = jax.random.wrap_key_data(tree["key"])
+    new = state.replace(**{k: tree[k] for k in LEARNER_FIELDS})
     if "env" in tree:
         env = dict(tree["env"])
-        env["key"] = jax.random.wrap_key_data(jnp.asarray(env["key"]))
-        saved = env.pop("data")
-        data = state.env_state.data.replace(**{k: _placed_like(getattr(state.env_state.data, k), v)
-                                               for k, v in saved.items()})
-        new = new.replace(env_state=state.env_state.replace(
-            data=data, **{k: _placed_like(getattr(state.env_state, k), v) for k, v in env.items()}))
+        env["key"] = jax.random.wrap_key_data(env["key"])
+        data = state.env_state.data.replace(**env.pop("data"))
+        new = new.replace(env_state=state.env_state.replace(data=data, **env))
     return new
 
 
