@@ -4,7 +4,7 @@
 ``Failed to import mujoco_warp: ...`` (with ``print``, on stdout) whenever the optional ``warp``
 package is absent. This harness runs MJX's JAX implementation only, so every command and
 library import would open with those two lines. ``install()`` (called by ``study/__init__.py``,
-so it covers ``study ...``, ``python -m study ...`` and ``import study.env``) adds an import hook
+so it covers ``study ...``, ``python -m study ...`` and ``import study.rl.env``) adds an import hook
 that drops exactly those two lines while ``mujoco.mjx.warp`` is first imported; anything else it
 prints still reaches stdout. Nothing is imported early: the hook waits for the first import.
 

@@ -1,6 +1,6 @@
 """Kinematic alignment of a target robot to a source policy (paper Sec. 3.3.1).
 
-Level 1 (observation layout): the target's observation terms (``study.obs``, each with a
+Level 1 (observation layout): the target's observation terms (``study.schema``, each with a
 time axis) are placed into the source policy's layout by ``obs.to_source``, term by term
 and step by step, with the joint terms mapped as below.
 
@@ -85,6 +85,8 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+
+from study.robots import model as robots
 
 MODES = ("aligned", "none")
 
@@ -483,8 +485,6 @@ def make(source, target, mode: str = "aligned") -> Alignment:
     if mode not in MODES:
         raise ValueError(f"alignment mode {mode!r}; valid: {', '.join(MODES)}")
     if isinstance(source, str) or isinstance(target, str):
-        from study import robots
-
         source = robots.load(source) if isinstance(source, str) else source
         target = robots.load(target) if isinstance(target, str) else target
     t, n = source.num_joints, target.num_joints
@@ -623,8 +623,6 @@ def describe(al: Alignment) -> str:
 
 
 def _cli(args) -> int:
-    from study import robots
-
     src = robots.load(args.source, args.assets)
     tgt = robots.load(args.target, args.assets)
     print(describe(make(src, tgt, mode=args.mode)))

@@ -23,6 +23,9 @@ import numpy as np
 from mujoco import mjx
 
 from study import paths
+from study.motions import corpus, motion
+from study.rl import env as env_mod, ppo, train
+from study.robots import model as robots
 
 
 def _env_info(robot=None) -> dict:
@@ -100,8 +103,6 @@ CONTACTS = ("default", "feet", "both")  # bench physics --contacts: the built mo
 def bench_physics(robot_names, batches, steps=100, out=None, contacts: str = "default", reps: int = 5) -> dict:
     """Physics steps/s per robot and batch; ``contacts="both"`` also times the feet-only model
     (``Physics(body_contacts=())``) and prints the ratio, to choose the default by it."""
-    from study import robots
-
     if contacts not in CONTACTS:
         raise ValueError(f"contacts {contacts!r}; valid: {', '.join(CONTACTS)}")
     variants = {"default": [("body+feet", None)], "feet": [("feet", robots.Physics(body_contacts=()))],
@@ -162,13 +163,11 @@ OBS_CHOICES = ("paper", "short", "both")
 def bench_train(robot_name="g1", backbone="mlp", batches=(4096, 16384), iters=5, k_cells=3, out=None,
                 num_steps=24, obs: str = "paper") -> dict:
     """Training env-steps/s vs raw physics, compile time, K-vmapped vs sequential speedup, memory."""
-    from study import env as env_mod, motion, ppo, robots, train
-
     if obs not in OBS_CHOICES:
         raise ValueError(f"obs {obs!r}; valid: {', '.join(OBS_CHOICES)}")
     labels = list(OBS) if obs == "both" else [obs]
     r = robots.load(robot_name)
-    motions = motion.corpus(r, split="train")
+    motions = corpus.load(r, split="train")
     target = out or paths.RESULTS_DIR / "bench" / f"train_{robot_name}_{backbone}.json"
     res = {"env": _env_info(r), "robot": robot_name, "backbone": backbone, "rows": []}
     for E in batches:
@@ -227,8 +226,6 @@ def _write(res: dict, path) -> None:
 def _cli(args) -> int:
     batches = [int(b) for b in args.batches.split(",")]
     if args.what == "physics":
-        from study import robots
-
         names = args.robots.split(",") if args.robots else list(robots.real_names())
         bench_physics(names, batches, args.steps, args.out, args.contacts)
     else:

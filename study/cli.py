@@ -16,14 +16,14 @@ import importlib
 import sys
 
 COMMAND_MODULES = (
-    "study.robots",
-    "study.motion",
+    "study.robots.model",
+    "study.motions.cli",
     "study.align",
-    "study.peft",
-    "study.train",
+    "study.policy.peft",
+    "study.rl.train",
     "study.sweep",
-    "study.evaluate",
-    "study.plots",
+    "study.evaluation.evaluate",
+    "study.report.plots",
     "study.bench",
 )
 
@@ -31,10 +31,10 @@ COMMAND_MODULES = (
 # (module, class) of the project's expected errors; all but AssetError (a FileNotFoundError) are
 # ValueErrors, and ValueError itself is what the config dataclasses raise on a bad value.
 EXPECTED_ERRORS = (
-    ("study.robots", "ConfigError"),
+    ("study.robots.model", "ConfigError"),
     ("study.paths", "AssetError"),
-    ("study.motion_io", "MotionFormatError"),
-    ("study.checkpoint", "CheckpointError"),
+    ("study.motions.io", "MotionFormatError"),
+    ("study.rl.checkpoint", "CheckpointError"),
     ("study.sweep", "SweepError"),
 )
 EXIT_ERROR = 2

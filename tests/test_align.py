@@ -9,7 +9,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from study import align, obs as obs_mod, paths, robots
+from study import align, paths, schema as obs_mod
+from study.robots import model as robots
 
 TOY_PAIRS = (("toy_a", "toy_b"), ("toy_b", "toy_a"))
 

@@ -10,7 +10,7 @@ import numpy as np
 import optax
 import pytest
 
-from study import checkpoint as ck
+from study.rl import checkpoint as ck
 
 
 def _tree():

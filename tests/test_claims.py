@@ -1,7 +1,7 @@
 """The README's Results block: claims beside measurements, values worked out by hand from the
 synthetic results of test_plots (reward = 2 + 0.3 k + 0.1 it + 0.05 seed, 10 iterations, seeds 0, 1)."""
 
-from study import claims
+from study.report import claims
 from test_plots import _cell, _write, make_results
 
 
@@ -60,7 +60,7 @@ def test_readme_block_is_replaced_only_between_markers(tmp_path):
     # `study figures --readme` with no results at all still fills the block (everything not measured)
     import argparse
 
-    from study import plots
+    from study.report import plots
 
     parser = argparse.ArgumentParser()
     plots.register_cli(parser.add_subparsers())

@@ -53,7 +53,10 @@ def fake_commands(monkeypatch):
 
 
 def test_expected_error_is_one_line(fake_commands, capsys):
-    from study import checkpoint, motion_io, paths, robots, sweep
+    from study import paths, sweep
+    from study.motions import io as motion_io
+    from study.rl import checkpoint
+    from study.robots import model as robots
 
     for exc in (robots.ConfigError("robots/x.toml: bad field"), paths.AssetError("robot asset 'x.xml' not found"),
                 motion_io.MotionFormatError("a.csv: bad"), checkpoint.CheckpointError("c.npz: bad"),
@@ -114,7 +117,7 @@ def test_no_warp_notice(tmp_path):
     assert r.returncode == 0 and "COMMAND" in r.stdout
     assert WARP_NOTICE not in r.stdout + r.stderr
     # a library import is as quiet, and whatever else the import prints still comes through
-    code = "import study.env, mujoco.mjx; print('imported')"
+    code = "import study.rl.env, mujoco.mjx; print('imported')"
     lib = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300,
                          env={k: v for k, v in os.environ.items() if k != "MJX_WARP"})
     assert lib.returncode == 0 and lib.stdout.strip() == "imported", lib.stderr

@@ -17,7 +17,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from study import checkpoint, cli, evaluate, heldout, metrics, motion, nets, paths, peft, ppo, robots, synthetic, train
+from study import cli, paths
+from study.evaluation import evaluate
+from study.motions import corpus, heldout, motion, preview, synthetic
+from study.policy import nets, peft
+from study.rl import checkpoint, metrics, ppo, train
+from study.robots import model as robots
 
 WINDOW_S = 0.2  # 10 frames: 9 control steps per window
 E = 4  # one batch size for every rollout of the shared Evaluator
@@ -82,7 +87,7 @@ def test_eval_cli_on_synthetic_heldout_sets(policy_path, tmp_path, capsys):
     whole clips (success) and windows (window success), the criterion and the selection rule printed."""
     out = tmp_path / "eval.json"
     rc = cli.main(["eval", str(policy_path), "--robot", "toy_a", "--sets", "static,lafan",
-                   "--window-s", str(WINDOW_S), "--max-clips", "3", "--out", str(out)], modules=("study.evaluate",))
+                   "--window-s", str(WINDOW_S), "--max-clips", "3", "--out", str(out)], modules=("study.evaluation.evaluate",))
     text = capsys.readouterr().out
     assert rc == 0, text
     assert "success" in text and "static_synthetic" in text and "lafan_synthetic" in text
@@ -192,7 +197,7 @@ def test_video_gif(policy_path, clips, tmp_path):
 def test_video_without_gl_says_how_to_fix(toy):
     try:
         mujoco_renderer = evaluate._renderer(toy.mj_model, 32, 32)
-    except motion.RenderError as e:
+    except preview.RenderError as e:
         assert "MUJOCO_GL=egl" in str(e) and "osmesa" in str(e)
     else:
         mujoco_renderer.close()
@@ -226,7 +231,7 @@ def test_selection_rule_near_ground_duplicate_and_corrupted(toy, tmp_path, monke
     cache.mkdir()
     (cache / "quality.json").write_text(json.dumps([{"clip": "squat", "frames": 200, "poor_frames": 21},
                                                     {"clip": "stand", "frames": 200, "poor_frames": 20}]))
-    monkeypatch.setattr(motion, "cache_dir", lambda robot, split="train": cache)
+    monkeypatch.setattr(corpus, "cache_dir", lambda robot, split="train": cache)
     kept, out = heldout.select(toy, "static", clips[1:3], retargeted=True)
     assert [m.name for m in kept] == ["stand"] and out[0].reason == "corrupted" and "21 of 200" in out[0].detail
 
@@ -234,7 +239,7 @@ def test_selection_rule_near_ground_duplicate_and_corrupted(toy, tmp_path, monke
 @pytest.mark.shared
 def test_real_robot_without_heldout_clips_is_an_error(monkeypatch, tmp_path):
     h1 = robots.load("h1")
-    monkeypatch.setattr(motion, "cache_dir", lambda robot, split="train": tmp_path / "no_cache")
+    monkeypatch.setattr(corpus, "cache_dir", lambda robot, split="train": tmp_path / "no_cache")
     with pytest.raises(ValueError, match="study motions retarget --source g1 --target h1 --split static"):
         evaluate.heldout_sets(h1, ("static",))
     es = evaluate.heldout_sets(h1, ("static",), synthetic=True)[0]

@@ -5,7 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from study import metrics
+from study import quat as qm
+from study.rl import metrics
 
 
 def axis_angle(axis, angle):
@@ -48,7 +49,7 @@ def test_constant_offset_exact_values():
     root = ref_root + shift
     bodies = ref_bodies + shift
     bodies[:, 1, 2] += 0.02  # one body 20 mm high: MPJPE = 20 / 3 non-root bodies
-    quat = np.stack([metrics.quat_mul(q, axis_angle([0, 0, 1], math.radians(10.0))) for q in ref_quat])
+    quat = np.stack([qm.mul(q, axis_angle([0, 0, 1], math.radians(10.0))) for q in ref_quat])
     actions = np.arange(T)[:, None] * np.array([0.003, 0.004])[None]  # 5 mrad per frame
     m = run(ref_root, root, ref_quat, quat, ref_bodies, bodies, actions)
     assert m["success"]
@@ -99,7 +100,7 @@ def test_fall_orientation_exact_frame():
     ref_root, ref_quat, ref_bodies = reference(T)
     a_star = math.acos(0.2)
     angles = np.array([0.0, 0.4, 0.8, 1.2, a_star - 1e-7, a_star + 1e-7, 1.5, 1.6, 1.7, 1.8])
-    quat = np.stack([metrics.quat_mul(q, axis_angle([1, 0, 0], a)) for q, a in zip(ref_quat, angles)])
+    quat = np.stack([qm.mul(q, axis_angle([1, 0, 0], a)) for q, a in zip(ref_quat, angles)])
     np.testing.assert_allclose(metrics.tilt_error(ref_quat, quat), 1.0 - np.cos(angles), atol=1e-12)
     m = run(ref_root, ref_root, ref_quat, quat, ref_bodies, ref_bodies, np.zeros((T, 2)))
     assert m["failure_frame"] == 5 and m["failure_reason"] == "root_ori"
@@ -132,7 +133,7 @@ def test_tilt_criterion_hand_computed():
     p30, r30 = axis_angle([0, 1, 0], math.radians(30.0)), axis_angle([1, 0, 0], math.radians(30.0))
     assert metrics.tilt_error(p30, r30) == pytest.approx(0.0, abs=1e-12)
     assert metrics.tilt_error(p30, r30, "angle") == pytest.approx(math.acos(0.75), abs=1e-9)
-    np.testing.assert_allclose(metrics.gravity_in_frame(p30), [0.5, 0.0, -math.cos(math.radians(30.0))], atol=1e-12)
+    np.testing.assert_allclose(qm.gravity_in_frame(p30), [0.5, 0.0, -math.cos(math.radians(30.0))], atol=1e-12)
     # geodesic (the old criterion): a heading drift of 90 deg fails an upright robot
     geo = metrics.Termination(tilt="geodesic")
     assert _ori_fails(up, yaw90, geo) and metrics.tilt_error(up, yaw90, "geodesic") == pytest.approx(math.pi / 2)
@@ -175,7 +176,7 @@ def test_failure_with_jax_arrays():
     ref_root, ref_quat, ref_bodies = reference(T)
     root = ref_root.copy()
     root[:, 2] -= 0.045 * np.arange(T)
-    quat = np.stack([metrics.quat_mul(q, axis_angle([0, 1, 0], 0.12 * t)) for t, q in enumerate(ref_quat)])
+    quat = np.stack([qm.mul(q, axis_angle([0, 1, 0], 0.12 * t)) for t, q in enumerate(ref_quat)])
     args = (ref_root, root, ref_quat, quat, ref_bodies[..., 2], ref_bodies[..., 2] + 0.04 * np.arange(T)[:, None])
     expected = metrics.failure(*args)
     got = jax.jit(metrics.failure)(*[jnp.asarray(a, dtype=jnp.float32) for a in args])

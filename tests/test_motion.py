@@ -17,8 +17,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from study import motion, motion_io, paths, robots, synthetic
-from study.motion_io import MotionFormatError, UnsafePickleError, WrongRobotError
+from study import paths, quat
+from study.motions import cli as motions_cli, corpus, io as motion_io, motion, synthetic
+from study.robots import model as robots
+from study.motions.io import MotionFormatError, UnsafePickleError, WrongRobotError
 
 MOTIONS = paths.motions_dir()
 needs_motions = pytest.mark.skipif(MOTIONS is None, reason="../shared/motions is absent (no real motion corpus)")
@@ -101,9 +103,9 @@ def _robot_or_skip(name):
 
 
 def _cli(argv):
-    """Run `study motions ...` through motion.register_cli alone; (exit code, stdout)."""
+    """Run `study motions ...` through motions_cli.register_cli alone; (exit code, stdout)."""
     parser = argparse.ArgumentParser(prog="study")
-    motion.register_cli(parser.add_subparsers(dest="command"))
+    motions_cli.register_cli(parser.add_subparsers(dest="command"))
     args = parser.parse_args(argv)
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
@@ -263,10 +265,10 @@ def test_slerp_keeps_unit_quaternions():
     b[:5] = a[:5]  # identical endpoints
     b[5:10] = -a[5:10]  # same rotation, other hemisphere
     for t in (0.0, 0.3, 0.5, 1.0):
-        q = motion.slerp(a, b, np.full(500, t))
+        q = quat.slerp(a, b, np.full(500, t))
         np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-12)
-    np.testing.assert_allclose(motion.slerp(a, b, np.zeros(500)), a, atol=1e-12)
-    assert np.abs(np.abs(np.sum(motion.slerp(a, b, np.ones(500)) * b, 1)) - 1).max() < 1e-12
+    np.testing.assert_allclose(quat.slerp(a, b, np.zeros(500)), a, atol=1e-12)
+    assert np.abs(np.abs(np.sum(quat.slerp(a, b, np.ones(500)) * b, 1)) - 1).max() < 1e-12
 
 
 def test_joint_limit_violations_are_clipped_and_reported(toy_a):
@@ -710,8 +712,8 @@ def test_qpos_only_npz_rebuilds_the_derived_arrays(tmp_path, toy_a):
 
 @pytest.fixture
 def motion_log(monkeypatch, caplog):
-    """caplog for study.motion, whose records do not propagate to the root logger by default."""
-    monkeypatch.setattr(motion.log, "propagate", True)
+    """caplog for study.motions.motion, whose records do not propagate to the root logger by default."""
+    monkeypatch.setattr(corpus.log, "propagate", True)
     return caplog
 
 
@@ -719,30 +721,30 @@ def test_corpus_rule(tmp_path, monkeypatch, motion_log, toy_a, stand):
     caplog = motion_log
     monkeypatch.setattr(paths, "RESULTS_DIR", tmp_path / "results")
     with pytest.raises(ValueError, match="valid: train, static, lafan"):
-        motion.corpus(toy_a, "test")
-    with caplog.at_level(logging.INFO, logger="study.motion"):
-        clips = synth = motion.corpus(toy_a, "train")
+        corpus.load(toy_a, "test")
+    with caplog.at_level(logging.INFO, logger="study.motions.corpus"):
+        clips = synth = corpus.load(toy_a, "train")
     assert len(clips) == len(synthetic.KINDS) and all(c.source.startswith("synthetic:") for c in clips)
     assert "synthetic clips" in caplog.text
-    cache = motion.cache_dir("toy_a")
+    cache = corpus.cache_dir("toy_a")
     motion.save(stand.frames(0, 100, "r1"), cache / "r1.npz")
     caplog.clear()
-    with caplog.at_level(logging.INFO, logger="study.motion"):
-        clips = motion.corpus(toy_a, "train")
+    with caplog.at_level(logging.INFO, logger="study.motions.corpus"):
+        clips = corpus.load(toy_a, "train")
     assert [c.name for c in clips] == ["r1"] and "retargeted clips" in caplog.text
     from dataclasses import replace
     motion.save(replace(stand, name="leak", source="/x/motions/heldout/lafan/a.csv"), cache / "leak.npz")
     with pytest.raises(ValueError, match="held-out sources"):
-        motion.corpus(toy_a, "train")
-    held = motion.corpus(toy_a, "lafan")  # no heldout cache: synthetic, another seed
+        corpus.load(toy_a, "train")
+    held = corpus.load(toy_a, "lafan")  # no heldout cache: synthetic, another seed
     assert held[0].source.startswith("synthetic:") and held[0].num_frames != synth[0].num_frames
 
 
 @needs_motions
 def test_corpus_real_clips(g1, motion_log):
     caplog = motion_log
-    with caplog.at_level(logging.INFO, logger="study.motion"):
-        clips = motion.corpus(g1, "static")
+    with caplog.at_level(logging.INFO, logger="study.motions.corpus"):
+        clips = corpus.load(g1, "static")
     assert sorted(c.name for c in clips) == sorted(["B_Fence1", "B_Fence2", "B_HandsChop", "B_HandsUp", "B_HandsUp",
                                                     "sub3_largebox_003_mj"])
     assert "6 real clips" in caplog.text
@@ -779,8 +781,8 @@ def test_cli_synth(tmp_path):
     assert motion.load(files[0], robots.load("toy_b")).robot == "toy_b"
 
 
-_PREVIEW = ("import argparse, sys; from study import motion; p = argparse.ArgumentParser(); "
-            "motion.register_cli(p.add_subparsers()); a = p.parse_args(sys.argv[1:]); sys.exit(a.func(a))")
+_PREVIEW = ("import argparse, sys; from study.motions import cli as motions_cli; p = argparse.ArgumentParser(); "
+            "motions_cli.register_cli(p.add_subparsers()); a = p.parse_args(sys.argv[1:]); sys.exit(a.func(a))")
 
 
 def test_cli_preview(tmp_path):

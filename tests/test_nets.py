@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from study import nets
+from study.policy import nets
 
 # Tests compile many small programs; LLVM's optimizations cost more than they save here.
 FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}

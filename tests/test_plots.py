@@ -9,10 +9,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from study import plots
+from study.report import data, figures, plots
 
 ROOT = Path(__file__).resolve().parent.parent
-TERMS = plots.TERMS
+TERMS = data.TERMS
 ITERS = 10
 SEEDS = (0, 1)
 ENVS = 64
@@ -117,21 +117,21 @@ def results(tmp_path_factory):
 
 
 def _render_keeping_figures(results, out, sweeps=None, kinds=None):
-    """``plots.figures`` (or, with ``kinds``, ``plots.render`` of those kinds), keeping each saved
+    """``plots.figures`` (or, with ``kinds``, ``figures.render`` of those kinds), keeping each saved
     Figure by (sweep, file stem): what a figure shows is read off its axes."""
     figs = {}
-    save = plots._save
+    save = figures._save
 
     def keep(fig, folder, stem, tight=False):
         figs[(Path(folder).name, stem)] = fig
         return save(fig, folder, stem, tight)
 
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(plots, "_save", keep)
+        mp.setattr(figures, "_save", keep)
         if kinds is None:
             out = plots.figures(results, out, sweeps)
         else:
-            out = plots.render(plots.load_sweeps(results, sweeps), out, kinds)
+            out = figures.render(data.load_sweeps(results, sweeps), out, kinds)
     return out, figs
 
 
@@ -151,21 +151,21 @@ def figs(rendered_and_figs):
 
 
 def test_labels_and_loading(results):
-    sw = plots.load_sweep(results, "transfer")
+    sw = data.load_sweep(results, "transfer")
     assert sw.n_cells == 5 and len(sw.cells) == 4  # the failed cell is left out
     assert set(sw.cells["label"]) == {"Any2Any (LoRA)", "Scratch"}
     assert set(sw.curves["cell_id"]) == set(sw.cells["cell_id"])
-    sc = plots.load_sweep(results, "scope")
+    sc = data.load_sweep(results, "scope")
     assert {"Any2Any (LoRA) S1", "Any2Any (LoRA) S5", "Any2Any (LoRA) S7", "Scratch"} == set(sc.cells["label"])
-    assert plots.find_sweeps(results) == ["data_fraction", "gpu_budget", "peft", "rank", "scope", "transfer"]
+    assert data.find_sweeps(results) == ["data_fraction", "gpu_budget", "peft", "rank", "scope", "transfer"]
     with pytest.raises(ValueError):
-        plots.method_label("lorax", True)
+        data.method_label("lorax", True)
 
 
 def test_figures_written(results, rendered):
     assert all(p.is_file() and p.stat().st_size > 0 for p in rendered)
     kinds = {a.kind for a in rendered.artifacts}
-    assert kinds == set(plots.KINDS)
+    assert kinds == set(data.KINDS)
     names = {(a.sweep, a.name) for a in rendered.artifacts}
     for s in ("static", "lafan"):
         for pair in ("g1-oli", "oli-luna"):
@@ -227,7 +227,7 @@ def test_cost_table_numbers_match_fixture(results, rendered):
 def test_radar_scores_outward_is_better():
     # axes: success, window success (higher is better), MPJPE, base pos, base ori, smoothness (lower)
     raw = np.array([[0.9, 0.8, 50.0, 8.0, 5.0, 20.0], [0.6, 0.4, 100.0, 10.0, 5.0, 40.0]])
-    s = plots._radar_scores(raw)
+    s = figures._radar_scores(raw)
     np.testing.assert_allclose(s[0], [1, 1, 1, 1, 1, 1])
     np.testing.assert_allclose(s[1], [2 / 3, 0.5, 0.5, 0.8, 1.0, 0.5])
 
@@ -277,7 +277,7 @@ def test_saved_figures_are_byte_identical_across_runs(tmp_path):
     for run in range(2):
         fig, ax = plt.subplots()
         ax.plot([1.0, 2.0, 4.0])
-        digests.append([p.read_bytes() for p in plots._save(fig, tmp_path / str(run), "curve")])
+        digests.append([p.read_bytes() for p in figures._save(fig, tmp_path / str(run), "curve")])
         plt.close(fig)
         time.sleep(1.1)  # a date with one-second resolution would differ
     assert digests[0] == digests[1]
@@ -301,15 +301,15 @@ def test_every_plot_has_a_y_label(figs):
 def test_penalties_are_negative_contributions(figs, results):
     fig = figs[("transfer", "curves_g1-oli")]
     by_title = {ax.get_title(): ax for ax in _axes(fig)}
-    from study.rewards import RewardConfig
+    from study.rl.rewards import RewardConfig
 
     w = RewardConfig().weights
-    penalties = [t for t in plots.TERMS if w[t] < 0]
+    penalties = [t for t in data.TERMS if w[t] < 0]
     assert set(penalties) == {"action_rate", "joint_limit"}
     cells = pd.read_parquet(results / "transfer" / "cells.parquet")
     curves = pd.read_parquet(results / "transfer" / "curves.parquet")
     cid = cells[(cells["pair"] == "g1->oli") & (cells["method"] == "lora")]["cell_id"].iloc[0]
-    for t in plots.TERMS:
+    for t in data.TERMS:
         name = t.replace("_", " ")
         ax = next(a for title, a in by_title.items() if title.startswith(name + " "))
         title = ax.get_title()
@@ -329,7 +329,7 @@ def test_penalties_are_negative_contributions(figs, results):
 def test_reward_weights_read_per_cell():
     cells = pd.DataFrame({"cell_id": ["a", "b"], "config_json": [
         json.dumps({"cell": {"env": {"rewards": {"weights": {"action_rate": -0.5}}}}}), json.dumps({"i": 1})]})
-    w = plots.reward_weights(cells)
+    w = data.reward_weights(cells)
     assert w.loc["a", "action_rate"] == -0.5 and w.loc["a", "joint_limit"] == -10.0
     assert w.loc["b", "action_rate"] == -0.1 and w.loc["b", "joint_pos"] == 1.0
 
@@ -404,7 +404,7 @@ def test_synthetic_heldout_sets_are_named(tmp_path, pair, source, expect):
 
 def test_rendered_pdfs_are_byte_identical(results, rendered, tmp_path):
     """The real figures (text, bars, bands, polar axes) render the same PDF bytes again."""
-    again = plots.render(plots.load_sweeps(results, ["scope"]), tmp_path, ("radar", "curves", "scope"))
+    again = figures.render(data.load_sweeps(results, ["scope"]), tmp_path, ("radar", "curves", "scope"))
     pdfs = [p for p in again.paths() if p.suffix == ".pdf"]
     assert len(pdfs) >= 5
     first = {(p.parent.name, p.name): p for p in rendered if p.suffix == ".pdf"}

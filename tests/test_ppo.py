@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from study import ppo
+from study.rl import ppo
 
 
 RATE_FIELDS = ("lr", "lr_min", "lr_max", "critic_lr", "max_grad_norm", "kl_target")

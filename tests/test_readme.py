@@ -33,7 +33,7 @@ What is checked:
      into" or "exported to".
 
   Text between ``<!-- results...:begin -->`` and ``<!-- results...:end -->`` is written by
-  ``make figures`` (study.claims, tested there) and is not checked here.
+  ``make figures`` (study.report.claims, tested there) and is not checked here.
 - Layout: the first-column entries of the "## Layout" block are exactly the top-level
   folders tracked by git (dot-folders aside), and the modules its study/ entry names exist.
 """
@@ -519,11 +519,14 @@ def test_layout_lists_the_top_level_folders():
     missing, extra = sorted(real - listed), sorted(listed - real)
     assert not missing and not extra, (f"README Layout: folders tracked by git but not listed: {missing}; "
                                        f"listed but not in the repo: {extra}")
-    m = re.search(r"one module per concept:\s*([^)]*)\)", study_text)
-    if m:
-        names = [n.strip() for n in m.group(1).split(",") if n.strip()]
-        absent = [n for n in names if not (ROOT / "study" / f"{n}.py").is_file()]
-        assert not absent, f"README Layout names modules that study/ does not have: {absent}"
+    m = re.search(r"bottom to top:\s*([^(]*)\(", study_text)
+    assert m, "README Layout: the study/ entry lists its stages after 'bottom to top:'"
+    names = [n.strip() for n in m.group(1).split(",") if n.strip()]
+    absent = [n for n in names if not ((ROOT / "study" / n).is_dir() if n.endswith("/")
+                                       else (ROOT / "study" / f"{n}.py").is_file())]
+    assert names and not absent, f"README Layout names stages that study/ does not have: {absent}"
+    on_disk = {p.name + "/" for p in (ROOT / "study").iterdir() if (p / "__init__.py").is_file()}
+    assert on_disk <= set(names), f"README Layout leaves out the study/ folders {sorted(on_disk - set(names))}"
 
 
 # ----------------------------------------------------------------------------- the test's own rules

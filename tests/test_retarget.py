@@ -13,7 +13,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from study import motion, paths, retarget as rt, robots, synthetic
+from study import paths, quat
+from study.motions import cli as motions_cli, corpus, motion, retarget as rt, synthetic
+from study.robots import model as robots
 
 MOTIONS = paths.motions_dir()
 # A short real G1 clip from the training split: karate (stances with one foot hovering ~1.5 cm,
@@ -73,7 +75,7 @@ def test_g1_to_g1_returns_the_input(g1, g1_clip):
     assert dk.mean() < 0.005 and dk.max() < 0.025, (dk.mean(), dk.max())
     assert dj.mean() < 0.02 and np.percentile(dj, 95) < 0.08, (dj.mean(), np.percentile(dj, 95))
     assert np.abs(out.root_pos - g1_clip.root_pos).max() < 0.01
-    assert np.all(np.abs(motion.qlog(motion.qmul(out.root_quat, motion.qconj(g1_clip.root_quat)))) < 0.03)
+    assert np.all(np.abs(quat.log(quat.mul(out.root_quat, quat.conj(g1_clip.root_quat)))) < 0.03)
 
     # Default settings: heights from the clip's floor and stance feet put on it; the horizontal
     # paths of the feet are the input's ("follow" lock, scale 1).
@@ -232,7 +234,7 @@ def results_dir(tmp_path, monkeypatch):
 
 def test_cache_layout_is_what_corpus_reads(results_dir, toy_walk):
     clips = [toy_walk, synthetic.synthesize("toy_a", "squat", 2.0, 0)]
-    train = motion.cache_dir("toy_b", "train")
+    train = corpus.cache_dir("toy_b", "train")
     assert train == results_dir / "cache" / "retarget" / "toy_b"
     res = rt.retarget_motions(clips, "toy_a", "toy_b", train, "train")
     assert [r.status for r in res] == ["ok", "ok"]
@@ -242,37 +244,37 @@ def test_cache_layout_is_what_corpus_reads(results_dir, toy_walk):
     js = json.loads((train / "quality.json").read_text())
     assert set(js[0]["kp_err_by_body_m"]) == set(robots.BODY_KEYS)
     # motion.corpus serves the cached clips for the target robot.
-    got = motion.corpus("toy_b", "train")
+    got = corpus.load("toy_b", "train")
     assert sorted(m.name for m in got) == ["squat_0", "walk_0"]
     assert all(m.robot == "toy_b" and m.source.startswith("retarget:toy_a:synthetic:") for m in got)
     # A second run finds them cached; force redoes them.
     assert [r.status for r in rt.retarget_motions(clips, "toy_a", "toy_b", train, "train")] == ["cached"] * 2
     assert [r.status for r in rt.retarget_motions(clips[:1], "toy_a", "toy_b", train, "train", force=True)] == ["ok"]
     # Held-out splits go to their own folders, which the training corpus does not read.
-    static = motion.cache_dir("toy_b", "static")
+    static = corpus.cache_dir("toy_b", "static")
     assert static == train / "heldout" / "static"
     rt.retarget_motions(clips[:1], "toy_a", "toy_b", static, "static")
-    assert len(motion.corpus("toy_b", "train")) == 2 and len(motion.corpus("toy_b", "static")) == 1
+    assert len(corpus.load("toy_b", "train")) == 2 and len(corpus.load("toy_b", "static")) == 1
 
 
 def test_heldout_clips_never_enter_the_training_cache(results_dir, toy_walk):
     from dataclasses import replace
 
     held = replace(toy_walk, source="/x/motions/heldout/lafan/clip.csv")
-    train = motion.cache_dir("toy_b", "train")
+    train = corpus.cache_dir("toy_b", "train")
     with pytest.raises(ValueError, match="held-out"):
         rt.retarget_motions([held], "toy_a", "toy_b", train, "train")
     with pytest.raises(ValueError, match="held-out"):  # a held-out split aimed at the training folder
         rt.retarget_motions([held], "toy_a", "toy_b", train, "lafan")
     assert not list(train.glob("*.npz"))
-    res = rt.retarget_motions([held], "toy_a", "toy_b", motion.cache_dir("toy_b", "lafan"), "lafan")
+    res = rt.retarget_motions([held], "toy_a", "toy_b", corpus.cache_dir("toy_b", "lafan"), "lafan")
     assert res[0].status == "ok"
     assert "/heldout/" in motion.load_npz(res[0].path).source  # the leak check of motion.corpus still sees it
 
 
 def _cli(*argv) -> tuple[int, str]:
     parser = argparse.ArgumentParser(prog="study")
-    motion.register_cli(parser.add_subparsers(dest="command"))
+    motions_cli.register_cli(parser.add_subparsers(dest="command"))
     args = parser.parse_args(["motions", "retarget", *argv])
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
@@ -293,7 +295,7 @@ def test_cli_retarget(tmp_path, results_dir, toy_walk):
     assert rc == 0 and "cached  walk_0__toy_a.npz" in text
     # Without --out a file goes to the target's cache for its split (train here).
     rc, text = _cli("--source", "toy_a", "--target", "toy_b", str(src), "--stance-lock", "fixed")
-    assert rc == 0 and (motion.cache_dir("toy_b", "train") / "walk_0__toy_a.npz").is_file()
+    assert rc == 0 and (corpus.cache_dir("toy_b", "train") / "walk_0__toy_a.npz").is_file()
     rc, text = _cli("--source", "toy_a", "--target", "toy_b", str(tmp_path / "missing.csv"))
     assert rc == 1
 

@@ -16,7 +16,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from study import align, paths, robots, toy_robots
+from study import align, paths
+from study.robots import model as robots, toy as toy_robots
 
 REAL = ("g1", "h1", "oli", "luna", "t1")
 TOYS = ("toy_a", "toy_b")
@@ -427,7 +428,7 @@ def test_missing_assets_dir_from_environment(tmp_path, monkeypatch):
 def test_missing_assets_dir_from_cli(tmp_path, capsys):
     from study import cli
 
-    rc = cli.main(["robots", "--names", "g1", "--assets", str(tmp_path / "nowhere")], modules=("study.robots",))
+    rc = cli.main(["robots", "--names", "g1", "--assets", str(tmp_path / "nowhere")], modules=("study.robots.model",))
     err = capsys.readouterr().err
     assert rc != 0 and f"--assets {tmp_path / 'nowhere'}: no such directory" in err and err.count("\n") == 1
 
@@ -511,7 +512,8 @@ def test_new_robot_from_a_folder_outside_the_repo(tmp_path, monkeypatch):
     # and a policy of the built-in source adapts to it: 2 LoRA iterations from an untrained toy_a source
     import jax
 
-    from study import env as env_mod, ppo, synthetic, train
+    from study.motions import synthetic
+    from study.rl import env as env_mod, ppo, train
 
     small = dict(num_envs=4, ppo=ppo.PPOConfig(num_steps=4, epochs=1, minibatches=2),
                  net=train.NetConfig(hidden=(16, 16)), env=env_mod.EnvConfig(history=2, future_frames=2))
@@ -608,7 +610,7 @@ def _cli(monkeypatch, capsys, argv):
 
     # Only the robots command is under test; other command modules are tested on their own.
     # (main's default binds COMMAND_MODULES when it is defined, so pass the modules explicitly.)
-    assert cli.main(argv, modules=("study.robots",)) == 0
+    assert cli.main(argv, modules=("study.robots.model",)) == 0
     return capsys.readouterr().out
 
 

@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from study import sweep
+from study.sweep import store
 
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPTS = ROOT / "scripts"
@@ -34,7 +35,7 @@ def _cells(folder: Path, scale: str, n: int = 2) -> Path:
                      "rank": 16, "scope": "S7", "data_fraction": 1.0, "gpus": 1, "num_envs": 8, "iterations": 4,
                      "seeds": "0,1", "status": "done", "reason": "", "config_json": json.dumps(cfg)})
     folder.mkdir(parents=True, exist_ok=True)
-    sweep._frame(rows, sweep.CELL_COLUMNS).to_parquet(folder / "cells.parquet", index=False)
+    store._frame(rows, sweep.CELL_COLUMNS).to_parquet(folder / "cells.parquet", index=False)
     return folder / "cells.parquet"
 
 

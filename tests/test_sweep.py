@@ -25,7 +25,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from study import peft, robots, sweep
+from study import sweep
+from study.sweep import driver, job as sweep_job, spec
+from study.policy import peft
+from study.rl import devices
+from study.robots import model as robots
 
 ROOT = Path(__file__).resolve().parent.parent
 SWEEPS = ROOT / "sweeps"
@@ -210,7 +214,7 @@ def test_validation_errors_list_valid_values(tmp_path, edit, match):
         sweep.load(_write(tmp_path, text))
 
 
-_LR = "ppo.adapt.lr" if "ppo.adapt.lr" in sweep._LEAVES else "ppo.lr"  # the adaptation phase's learning rate
+_LR = "ppo.adapt.lr" if "ppo.adapt.lr" in spec._LEAVES else "ppo.lr"  # the adaptation phase's learning rate
 # (the line of BASE the edit follows, or replaces when it sets the same key; the line; the table the
 # message names; the message after "<file> [table]: ")
 RANGE_CASES = [
@@ -287,12 +291,12 @@ def test_range_checks_accept_the_edges(tmp_path):
 
 def test_every_numeric_setting_has_a_range():
     """A numeric Cell field added later must get its valid range in sweep.RANGES."""
-    numeric = [p for p, d in sweep._LEAVES.items()
+    numeric = [p for p, d in spec._LEAVES.items()
                if d is None or isinstance(d, tuple) or (isinstance(d, (int, float)) and not isinstance(d, bool))]
     assert numeric and [p for p in numeric if p not in sweep.RANGES] == []
     for p, r in sweep.RANGES.items():  # every default is valid
-        if p in sweep._LEAVES and sweep._LEAVES[p] is not None:
-            assert r.ok(sweep._LEAVES[p]), (p, sweep._LEAVES[p])
+        if p in spec._LEAVES and spec._LEAVES[p] is not None:
+            assert r.ok(spec._LEAVES[p]), (p, spec._LEAVES[p])
 
 
 @pytest.mark.parametrize("name", sorted(EXPECTED))
@@ -324,15 +328,15 @@ def test_scale_and_axes(tmp_path):
 def test_devices_for_emulates_missing_gpus():
     import jax
 
-    from study import train
+    from study.rl import train
 
     cpu = jax.devices()[0]
     cell = train.Cell(source="toy_b", target="toy_b", num_envs=8, gpus=4)
-    devs, note = sweep.devices_for(cell, [cpu])
+    devs, note = devices.devices_for(cell, [cpu])
     assert devs == [cpu] and "asked for 4 GPUs, 1 device(s) present: running 32 environments" in note
-    devs, note = sweep.devices_for(cell, [cpu] * 8)
+    devs, note = devices.devices_for(cell, [cpu] * 8)
     assert len(devs) == 4 and note == ""
-    devs, _ = sweep.devices_for(dataclasses.replace(cell, num_envs=3, gpus=2, ppo=cell.ppo.replace(minibatches=1)),
+    devs, _ = devices.devices_for(dataclasses.replace(cell, num_envs=3, gpus=2, ppo=cell.ppo.replace(minibatches=1)),
                                 [cpu] * 4)
     assert len(devs) == 2
 
@@ -358,13 +362,13 @@ def test_result_store_replaces_rows_atomically(tmp_path):
 
 
 def test_schema_matches_contract():
-    from study import plots
+    from study.report import data, plots
 
-    assert sweep.CELL_COLUMNS == plots.REQUIRED["cells"]
-    assert sweep.CURVE_COLUMNS == plots.REQUIRED["curves"]
-    assert set(plots.REQUIRED["eval"]) <= set(sweep.EVAL_COLUMNS)  # the figures read all but backend, source
+    assert sweep.CELL_COLUMNS == data.REQUIRED["cells"]
+    assert sweep.CURVE_COLUMNS == data.REQUIRED["curves"]
+    assert set(data.REQUIRED["eval"]) <= set(sweep.EVAL_COLUMNS)  # the figures read all but backend, source
     # the evaluator's per-set rows are eval.parquet rows without the identity columns
-    from study import evaluate
+    from study.evaluation import evaluate
 
     assert sweep.EVAL_COLUMNS == ("sweep", "cell_id", "seed", *evaluate.EVAL_COLUMNS)
 
@@ -374,7 +378,7 @@ def test_schema_matches_contract():
 
 def _fake_source(plan):
     """A stand-in for the pretrained toy_a policy: the checkpoint config is all the driver reads."""
-    from study import checkpoint
+    from study.rl import checkpoint
 
     for pre in plan.pretrains.values():
         checkpoint.save(pre.ckpt, {"net": np.zeros(1, np.float32)}, {**pre.cell.to_dict(), "robot": pre.robot}, 6)
@@ -408,7 +412,7 @@ def test_driver_time_budget_resume_and_failures(tmp_path, monkeypatch):
     plan = _plan("smoke", results=tmp_path)
     _fake_source(plan)
     calls = []
-    monkeypatch.setattr(sweep, "run_group_job", _fake_job(calls, stop_at=3))
+    monkeypatch.setattr(driver, "run_group_job", _fake_job(calls, stop_at=3))
     assert sweep.run(plan, progress=False, evaluate=False) == sweep.EXIT_INCOMPLETE
     cells = pd.read_parquet(tmp_path / "smoke" / "cells.parquet")
     assert (cells["status"] == "running").all()
@@ -416,7 +420,7 @@ def test_driver_time_budget_resume_and_failures(tmp_path, monkeypatch):
     assert len(pd.read_parquet(tmp_path / "smoke" / "curves.parquet")) == 8 * 3  # partial curves, 8 runs
     first = list(calls)
     # the next invocation resumes the same groups (same run folders); one of them fails
-    monkeypatch.setattr(sweep, "run_group_job", _fake_job(calls, fail=("lora",)))
+    monkeypatch.setattr(driver, "run_group_job", _fake_job(calls, fail=("lora",)))
     assert sweep.run(plan, progress=False, evaluate=False) == sweep.EXIT_FAILED
     assert calls[len(first):] == first
     cells = pd.read_parquet(tmp_path / "smoke" / "cells.parquet").set_index("cell_id")
@@ -427,7 +431,7 @@ def test_driver_time_budget_resume_and_failures(tmp_path, monkeypatch):
     # failed cells are skipped unless asked for; --retry-failed reruns exactly them
     n = len(calls)
     assert sweep.run(plan, progress=False, evaluate=False) == sweep.EXIT_FAILED and len(calls) == n
-    monkeypatch.setattr(sweep, "run_group_job", _fake_job(calls))
+    monkeypatch.setattr(driver, "run_group_job", _fake_job(calls))
     assert sweep.run(plan, retry_failed=True, progress=False, evaluate=False) == sweep.EXIT_OK
     assert [g.split("-")[0] for g in calls[n:]] == ["lora"]
     cells = pd.read_parquet(tmp_path / "smoke" / "cells.parquet")
@@ -460,7 +464,7 @@ def test_export_copies_the_first_seed_policy_of_done_cells(tmp_path, monkeypatch
             (Path(payload["run_dir"]) / f"policy_{m}.npz").write_bytes(payload["group_id"].encode())
         return out
 
-    monkeypatch.setattr(sweep, "run_group_job", job)
+    monkeypatch.setattr(driver, "run_group_job", job)
     assert sweep.run(plan, progress=False, evaluate=False) == sweep.EXIT_INCOMPLETE
     g1 = tmp_path / "checkpoints" / "cpu" / "g1_mlp.npz"
     assert g1.read_bytes().startswith(b"scratch-g1-mlp")
@@ -471,7 +475,7 @@ def test_export_copies_the_first_seed_policy_of_done_cells(tmp_path, monkeypatch
 def test_scale_mismatch_and_prune(tmp_path, monkeypatch):
     gpu = _plan("smoke", "gpu", results=tmp_path)
     _fake_source(gpu)
-    monkeypatch.setattr(sweep, "run_group_job", _fake_job([]))
+    monkeypatch.setattr(driver, "run_group_job", _fake_job([]))
     assert sweep.run(gpu, progress=False, evaluate=False) == 0
     cpu = _plan("smoke", "cpu", results=tmp_path)
     _fake_source(cpu)
@@ -585,7 +589,7 @@ def test_kill_and_rerun(smoke):
 
 def test_smoke_end_to_end(smoke):
     """`make smoke`: every stage on the CPU, the parquet files exactly as the contract says, figures."""
-    from study import plots
+    from study.report import data, plots
 
     assert smoke["run2"].returncode == 0
     folder = smoke["folder"]
@@ -603,19 +607,13 @@ def test_smoke_end_to_end(smoke):
     curves = pd.read_parquet(folder / "curves.parquet")
     assert np.isfinite(curves[list(CURVE_METRICS)].to_numpy()).all()
     assert (curves["env_steps"] == curves["iteration"] * 8 * 8).all()
-    ok, why = sweep.evaluator_status()
-    if ok:
-        ev = pd.read_parquet(folder / "eval.parquet")
-        assert len(ev) == len(cells) * 2  # seed 0 of every cell on static and lafan
-        assert set(ev["set"]) == {"static_synthetic", "lafan_synthetic"} and not ev.duplicated(["cell_id", "seed", "set"]).any()
-        assert ev["success_rate"].between(0, 1).all()
-    else:
-        assert "evaluation will be skipped" in smoke["log1"] and why in smoke["log1"]
+    ev = pd.read_parquet(folder / "eval.parquet")
+    assert len(ev) == len(cells) * 2  # seed 0 of every cell on static and lafan
+    assert set(ev["set"]) == {"static_synthetic", "lafan_synthetic"} and not ev.duplicated(["cell_id", "seed", "set"]).any()
+    assert ev["success_rate"].between(0, 1).all()
     out = plots.figures(smoke["results"], sweeps=["smoke"])
     kinds = {a.kind for a in out.artifacts}
-    assert {"curves", "scope", "cost"} <= kinds, out.skipped
-    if ok:
-        assert {"radar", "data_fraction"} <= kinds, out.skipped
+    assert {"curves", "scope", "radar", "data_fraction", "cost"} <= kinds, out.skipped
     print(f"\nsmoke sweep: first run killed after {smoke['t_kill']:.0f} s, rerun {smoke['t_rerun']:.0f} s")
 
 
@@ -635,7 +633,7 @@ def test_group_matches_cells_run_alone(smoke, tmp_path):
     TIGHT_ITERATIONS iterations are compared (within 1e-4 relative or 1e-5 absolute); they hold
     a rollout and a full PPO update each, the second from the updated parameters. The later
     iterations must be finite."""
-    from study import train
+    from study.rl import train
 
     plan = _plan("smoke", results=smoke["results"])
     cell = next(c for c in plan.cells if c.record["method"] == "scratch")
@@ -664,7 +662,7 @@ SHARD_SCRIPT = r"""
 import json, sys
 import jax
 import numpy as np
-from study import sweep, train
+from study.rl import devices as devices_mod, train
 
 def host(x):
     return np.asarray(jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x)
@@ -674,7 +672,7 @@ members = [train.Cell.from_dict(d) for d in json.loads(sys.argv[1])]
 devices = jax.devices()
 group = train.make_group(members)
 state = group.initial_state()
-placed = sweep.shard_state(state, devices)
+placed = devices_mod.shard_state(state, devices)
 leaf = placed.env_state.data.qpos
 out = {"qpos_devices": len(leaf.sharding.device_set),
        "qpos_shards": sorted({str(tuple((x.start, x.stop) for x in s.index)) for s in leaf.addressable_shards}),
@@ -682,7 +680,7 @@ out = {"qpos_devices": len(leaf.sharding.device_set),
                           for a, b in zip(jax.tree.leaves(placed), jax.tree.leaves(state)))}
 # one iteration (rollout and PPO update) unsharded and sharded, in this same 4-device process
 u = train.train_group(group, sys.argv[2] + "/u", iterations=1)
-sharded = sweep.shard_group(group, devices)
+sharded = devices_mod.shard_group(group, devices)
 s1 = train.train_group(sharded, sys.argv[2] + "/s", iterations=1)
 pairs = list(zip(jax.tree.leaves((u["state"].trainable, u["state"].norm)),
                  jax.tree.leaves((s1["state"].trainable, s1["state"].norm))))
@@ -730,7 +728,7 @@ def test_shard_state_over_four_cpu_devices(tmp_path):
 def test_eval_job_reevaluates_rows_missing_a_column(tmp_path, monkeypatch):
     """Stored evaluation rows written before a column joined the schema are evaluated again;
     complete rows are kept."""
-    from study import evaluate
+    from study.evaluation import evaluate
 
     calls = []
 
@@ -745,7 +743,7 @@ def test_eval_job_reevaluates_rows_missing_a_column(tmp_path, monkeypatch):
     result = {"status": [0, 0, 1], "policies": ["policy_0.npz", "policy_1.npz", "policy_2.npz"],
               "eval": {"0": [old], "1": [full]}}
     job = {"eval": {"sets": ["static"]}, "eval_members": [0, 1, 2], "group_id": "g"}
-    out = sweep._eval_job(job, result, tmp_path, tmp_path, time.time())
+    out = sweep_job._eval_job(job, result, tmp_path, tmp_path, time.time())
     assert calls == ["policy_0.npz"]  # member 1 is complete, member 2 failed in training
     assert out["eval"]["0"] == [{**{c: 0.5 for c in want}, "set": "static"}]
     assert out["eval"]["1"] == [full]

@@ -10,7 +10,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from study import checkpoint, env as env_mod, nets, obs as obs_mod, peft, ppo, robots, synthetic, train
+from study import schema as obs_mod
+from study.motions import synthetic
+from study.policy import nets, peft
+from study.rl import checkpoint, env as env_mod, ppo, train
+from study.robots import model as robots
 
 SMALL_PPO = ppo.PPOConfig(num_steps=8, epochs=2, minibatches=2)
 SMALL_NET = train.NetConfig(hidden=(32, 32), d_model=32, n_layers=1, n_heads=2, enc_hidden=(32,))

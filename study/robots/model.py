@@ -28,6 +28,7 @@ import mujoco
 import numpy as np
 
 from study import paths
+from study.robots import toy as toy_robots
 
 GROUPS = ("leg", "arm", "waist", "head")
 MODELS = ("serial", "closed_chain")
@@ -265,8 +266,6 @@ def _validate(cfg: dict) -> None:
 def _source_spec(cfg: dict, assets) -> tuple[mujoco.MjSpec, str]:
     src = cfg["mjcf"]
     if src.startswith("builtin:"):
-        from study import toy_robots
-
         return mujoco.MjSpec.from_string(toy_robots.xml(src.split(":", 1)[1])), src
     path = paths.find_asset(src, assets, near=Path(cfg["__file__"]).parent)
     try:

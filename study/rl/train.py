@@ -28,9 +28,14 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from study import align as align_mod
-from study import checkpoint, env as env_mod, nets, obs as obs_mod, peft, ppo, rewards
-from study.env import pytree_dataclass
+from study import align as align_mod, schema as obs_mod
+from study.policy import nets, peft
+from study.rl import checkpoint, devices as devices_mod, env as env_mod, ppo, rewards
+from study.rl.env import pytree_dataclass
+from study import paths
+from study.motions import corpus, motion
+from study.policy import peft as peft_mod
+from study.robots import model as robots_mod
 
 BACKBONES = ("mlp", "transformer", "sonic")
 ALIGN_MODES = ("aligned", "none")
@@ -215,9 +220,7 @@ def clip_weights(n_clips: int, fraction: float, seed: int = 0) -> np.ndarray:
 
 
 def load_motions(robot, split: str, motions_dir=None):
-    from study import motion
-
-    return motion.corpus(robot, split=split, motions_dir=motions_dir)
+    return corpus.load(robot, split=split, motions_dir=motions_dir)
 
 
 def load_source_policy(path, cell: Cell) -> dict:
@@ -249,8 +252,6 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
     (source, target) Robot objects; ``source_policy``: the source's policy tree (default: read
     from ``cell.source_ckpt``) for transfer cells.
     """
-    from study import robots as robots_mod
-
     src = robots_mod.load(cell.source) if robots_override is None else robots_override[0]
     tgt = robots_mod.load(cell.target) if robots_override is None else robots_override[1]
     al = align_mod.make(src, tgt, mode=cell.align)
@@ -721,10 +722,8 @@ def _single_run(cell: Cell, run_dir: Path, out: Path, args, label: str) -> int:
     group = make_group([cell])
     n_dev = jax.device_count()
     if cell.gpus > 1 and n_dev > 1:
-        from study import sweep
-
-        devices, note = sweep.devices_for(cell)
-        group = sweep.shard_group(group, devices)
+        devices, note = devices_mod.devices_for(cell)
+        group = devices_mod.shard_group(group, devices)
         print(f"sharding {cell.total_envs} environments over {len(devices)} devices", flush=True)
     elif cell.gpus > n_dev:
         print(f"asked for {cell.gpus} GPUs, {n_dev} device(s) present: {cell.total_envs} environments on "
@@ -775,8 +774,6 @@ def _single_run(cell: Cell, run_dir: Path, out: Path, args, label: str) -> int:
 def _run_dir_for(kind: str, name: str, cell: Cell, run_dir) -> Path:
     import hashlib
 
-    from study import paths
-
     if run_dir:
         return Path(run_dir)
     h = hashlib.sha1(json.dumps(cell.to_dict(), sort_keys=True).encode()).hexdigest()[:8]
@@ -785,8 +782,6 @@ def _run_dir_for(kind: str, name: str, cell: Cell, run_dir) -> Path:
 
 def _cmd_pretrain(args) -> int:
     import sys
-
-    from study import paths
 
     try:
         d = Cell(source=args.robot, target=args.robot, backbone=args.backbone, method="scratch").to_dict()
@@ -806,8 +801,6 @@ def _cmd_pretrain(args) -> int:
 
 def _cmd_adapt(args) -> int:
     import sys
-
-    from study import paths
 
     try:
         cfg = checkpoint.header(args.source)[0]
@@ -858,8 +851,6 @@ def _common_run_args(p) -> None:
 
 def register_cli(subparsers) -> None:
     """``study pretrain`` (scratch on one robot) and ``study adapt`` (transfer a policy to a target)."""
-    from study import peft as peft_mod
-
     p = subparsers.add_parser("pretrain", help="train a source policy from scratch on one robot")
     p.add_argument("--robot", required=True)
     p.add_argument("--backbone", default="mlp", choices=BACKBONES)

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from study import motion as motion_mod
+from study.motions import corpus, motion as motion_mod
 
 
 @dataclass(frozen=True)
@@ -70,7 +70,7 @@ def _same_motion(a: np.ndarray, b: np.ndarray, frames: int = 2, tol: float = 0.0
 
 def _quality(robot_name: str, split: str) -> dict:
     """The retarget report rows of a robot's cached split, by clip name."""
-    p = Path(motion_mod.cache_dir(robot_name, split)) / "quality.json"
+    p = Path(corpus.cache_dir(robot_name, split)) / "quality.json"
     if not p.is_file():
         return {}
     try:
@@ -86,7 +86,7 @@ def select(robot, split: str, clips, rule: Rule = RULE, retargeted: bool | None 
     real clips in the corpus); only those are tested for corruption.
     """
     if retargeted is None:
-        retargeted = robot.name not in motion_mod.REAL_CLIP_ROBOTS
+        retargeted = robot.name not in corpus.REAL_CLIP_ROBOTS
     quality = _quality(robot.name, split) if retargeted else {}
     kept, out = [], []
     seen: dict[str, np.ndarray] = {}

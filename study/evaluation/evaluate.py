@@ -1,10 +1,10 @@
 """Deployment evaluation of a trained policy on the held-out sets (the paper's protocol), and videos.
 
 ``evaluate_policy`` loads a policy checkpoint (``policy_<k>.npz`` of ``train.train_group``),
-takes the target robot's held-out clips (``motion.corpus(robot, split="static" | "lafan")``:
+takes the target robot's held-out clips (``corpus.load(robot, split="static" | "lafan")``:
 real clips for G1/H1, else the retargeted cache; synthetic clips only for the built-in toy
 robots or on request, in sets named ``<set>_synthetic``), leaves out the clips the paper's
-rule removes (``study.heldout``: near-ground / crawling, retargeting-corrupted, duplicates;
+rule removes (``study.motions.heldout``: near-ground / crawling, retargeting-corrupted, duplicates;
 each listed with its reason) and rolls out the deterministic policy, with domain
 randomization, pushes and reset noise off:
 
@@ -63,8 +63,12 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from study import checkpoint, heldout, logs, metrics, motion as motion_mod, paths, peft, train
-from study.robots import DT_CONTROL
+from study import logs, paths
+from study.motions import corpus, heldout, motion as motion_mod, preview
+from study.policy import peft
+from study.rl import checkpoint, metrics, train
+from study.robots.model import DT_CONTROL
+from study.robots import model as robots_mod
 
 SETS = ("static", "lafan")
 BACKENDS = ("mujoco", "mjx")
@@ -76,7 +80,7 @@ _WARN_BAD = tuple(int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtW
                                      mujoco.mjtWarning.mjWARN_BADQACC))
 _DATA_FIELDS = ("qpos", "qvel", "xpos", "xquat", "cvel", "subtree_com", "geom_xpos")  # what observations read
 
-log = logs.module_logger("study.evaluate", "eval")
+log = logs.module_logger("study.evaluation.evaluate", "eval")
 
 
 # ============================================================================ held-out sets
@@ -88,7 +92,7 @@ def source_kind(robot, m: motion_mod.Motion, motions_dir=None) -> str:
         return "synthetic"
     root = paths.motions_dir(motions_dir)
     src = Path(m.source)
-    if robot.name in motion_mod.REAL_CLIP_ROBOTS and root is not None and src.is_file() \
+    if robot.name in corpus.REAL_CLIP_ROBOTS and root is not None and src.is_file() \
             and src.resolve().is_relative_to(root.resolve()) and not motion_mod.is_study_npz(src):
         return "real"
     return "retargeted"
@@ -97,7 +101,7 @@ def source_kind(robot, m: motion_mod.Motion, motions_dir=None) -> str:
 @dataclass(frozen=True)
 class EvalSet:
     """One held-out set: its whole clips (success), their fixed windows (window success), and the
-    clips the selection rule left out (``study.heldout``)."""
+    clips the selection rule left out (``study.motions.heldout``)."""
 
     name: str  # the set ("static", "lafan"); "<set>_synthetic" when built from synthetic clips
     clips: tuple  # Motion clips evaluated whole (each at least 2 frames)
@@ -111,14 +115,12 @@ class EvalSet:
 
 
 def _is_builtin(robot) -> bool:
-    from study import robots as robots_mod
-
     return robot.name not in robots_mod.real_names()
 
 
 def make_set(robot, name: str, motions, window_s: float = 10.0, max_clips: int | None = None,
              motions_dir=None, rule: heldout.Rule = heldout.RULE, split: str | None = None) -> EvalSet:
-    """A held-out set from clips: the selection rule (``study.heldout``), then fixed windows of
+    """A held-out set from clips: the selection rule (``study.motions.heldout``), then fixed windows of
     ``window_s``; at most ``max_clips`` windows, evenly spaced over the set so that they come
     from as many clips as possible."""
     motions = list(motions)
@@ -143,7 +145,7 @@ def make_set(robot, name: str, motions, window_s: float = 10.0, max_clips: int |
 
 def heldout_sets(robot, sets=SETS, window_s: float = 10.0, max_clips: int | None = None, motions_dir=None,
                  motions: dict | None = None, synthetic: bool = False) -> list[EvalSet]:
-    """The evaluation sets of a robot: ``motion.corpus(robot, split=set)``, filtered and cut into windows.
+    """The evaluation sets of a robot: ``corpus.load(robot, split=set)``, filtered and cut into windows.
 
     ``motions`` (set name -> list of Motion) replaces the corpus for the sets it names. A real
     robot's set that would come from synthetic clips (no real or retargeted held-out clips) is
@@ -155,14 +157,14 @@ def heldout_sets(robot, sets=SETS, window_s: float = 10.0, max_clips: int | None
         if motions is not None and s in motions:
             clips = list(motions[s])
         else:
-            if s not in motion_mod.SPLITS:
-                raise ValueError(f"unknown set {s!r}; valid: {', '.join(motion_mod.SPLITS)}")
-            clips = motion_mod.corpus(robot, split=s, motions_dir=motions_dir)
+            if s not in corpus.SPLITS:
+                raise ValueError(f"unknown set {s!r}; valid: {', '.join(corpus.SPLITS)}")
+            clips = corpus.load(robot, split=s, motions_dir=motions_dir)
             if clips and all(m.source.startswith("synthetic:") for m in clips) and not synthetic \
                     and not _is_builtin(robot):
                 raise ValueError(
                     f"{robot.name}: no real or retargeted held-out '{s}' clips (looked in the motion corpus and "
-                    f"{motion_mod.cache_dir(robot.name, s)}); build them with `study motions retarget --source g1 "
+                    f"{corpus.cache_dir(robot.name, s)}); build them with `study motions retarget --source g1 "
                     f"--target {robot.name} --split {s}`, or evaluate on synthetic clips with --synthetic")
         es = make_set(robot, s, clips, window_s, max_clips, motions_dir, split=s)
         log.info("%s/%s: %d %s clip(s) evaluated whole, %d window(s) of <= %.1f s; %d left out%s", robot.name,
@@ -481,8 +483,6 @@ def evaluate_policy(policy_path, robot: str | None = None, sets=SETS, window_s: 
     """Evaluate a policy checkpoint on the held-out sets of its target robot; one dict per set
     (``evaluate_sets``). ``max_clips`` caps the windows per set; ``synthetic`` allows synthetic
     sets for a real robot that has no held-out clips."""
-    from study import robots as robots_mod
-
     if backend not in BACKENDS:
         raise ValueError(f"backend {backend!r}; valid: {', '.join(BACKENDS)}")
     if isinstance(sets, str):
@@ -527,7 +527,7 @@ def _renderer(model: mujoco.MjModel, width: int, height: int) -> mujoco.Renderer
     try:
         return mujoco.Renderer(model, height, width)
     except Exception as e:  # the GL backend is chosen when mujoco is imported
-        raise motion_mod.RenderError(
+        raise preview.RenderError(
             f"could not create an offscreen OpenGL context (MUJOCO_GL={gl or 'unset'}): {type(e).__name__}: {e}. "
             "Set MUJOCO_GL=egl (GPU or Mesa EGL) or MUJOCO_GL=osmesa (libosmesa6) before starting") from None
 
@@ -539,7 +539,7 @@ def find_clip(robot, clip: str, motions_dir=None, splits=("static", "lafan", "tr
         return motion_mod.load(p, robot)
     seen = []
     for s in splits:
-        for m in motion_mod.corpus(robot, split=s, motions_dir=motions_dir):
+        for m in corpus.load(robot, split=s, motions_dir=motions_dir):
             if m.name == clip:
                 return m
             seen.append(f"{s}:{m.name}")
@@ -595,10 +595,8 @@ def render_video(policy_path, clip: str, out, robot: str | None = None, seconds:
 
     The rollout starts at the clip's first frame and runs to its end (``seconds`` cuts it),
     past a failure, which the label marks. Returns {"out", "frames", "failure_frame",
-    "failure_reason", "clip"}. Raises motion.RenderError when no GL context can be made.
+    "failure_reason", "clip"}. Raises preview.RenderError when no GL context can be made.
     """
-    from study import robots as robots_mod
-
     name = robot or _policy_robot(policy_path)
     r = robots_mod.load(name)
     model = copy.copy(r.mj_model)
@@ -695,7 +693,7 @@ def _cli_video(args) -> int:
         info = render_video(args.ckpt, args.clip, args.out, robot=args.robot, seconds=args.seconds,
                             backend=args.backend, width=args.width, height=args.height, fps=args.fps,
                             motions_dir=args.motions)
-    except motion_mod.RenderError as e:
+    except preview.RenderError as e:
         print(f"error: {e}", file=sys.stderr)
         return 3
     except (ValueError, RuntimeError, checkpoint.CheckpointError, motion_mod.MotionFormatError,

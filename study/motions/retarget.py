@@ -65,7 +65,7 @@ The Motion is ``motion.from_qpos(target, qpos, 50, name, source=f"retarget:{sour
 where ``clip`` is the source clip's own ``source`` (its file path), so ``motion.corpus``'s
 held-out leak check still sees where a clip came from.
 
-Cache (``retarget_corpus``, ``study motions retarget``): ``motion.cache_dir(target, split)``,
+Cache (``retarget_corpus``, ``study motions retarget``): ``corpus.cache_dir(target, split)``,
 i.e. ``results/cache/retarget/<target>/*.npz`` for ``train`` and
 ``results/cache/retarget/<target>/heldout/<static|lafan>/*.npz`` for the held-out sets, the
 layout ``motion.corpus`` reads. Files are ``<clip>__<source robot>.npz``; ``quality.csv`` and
@@ -90,9 +90,10 @@ import mujoco
 import numpy as np
 import qpsolvers
 
-from study import motion as motion_mod
-from study import robots as robots_mod
-from study.motion import FPS, Motion, qconj, qmul
+from study import quat
+from study.motions import corpus, motion as motion_mod
+from study.robots import model as robots_mod
+from study.motions.motion import FPS, Motion
 
 # Position and orientation cost of each keypoint group (the key's last word: "left_foot" -> foot).
 DEFAULT_COSTS = (
@@ -211,28 +212,6 @@ class Report:
                 f"slide {self.foot_slide_cm_s:5.2f} cm/s (src {self.source_foot_slide_cm_s:5.2f})  "
                 f"stance h {self.stance_height_cm:4.2f} cm  limits {self.limit_violations}  "
                 f"chain {self.chain_residual_m:.1e} m  IK {self.ik_fps:5.1f} fr/s{poor}")
-
-
-# ----------------------------------------------------------------------------- geometry helpers
-
-
-def _rotate(q, v):
-    """Rotate vectors v (..., 3) by unit quaternions q (..., 4), wxyz."""
-    w, u = q[..., :1], q[..., 1:]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
-
-
-def _rotate_inv(q, v):
-    return _rotate(qconj(q), v)
-
-
-def _yaw_quat(q):
-    """The heading (rotation about z) of orientations q (..., 4): from the body x axis on the floor."""
-    x = _rotate(q, np.broadcast_to([1.0, 0.0, 0.0], q.shape[:-1] + (3,)))
-    psi = np.arctan2(x[..., 1], x[..., 0])
-    z = np.zeros_like(psi)
-    return np.stack([np.cos(psi / 2), z, z, np.sin(psi / 2)], -1)
 
 
 @dataclass(frozen=True, eq=False)
@@ -427,20 +406,20 @@ def scaled_keypoints(m: Motion, source, target, settings: Settings | None = None
     keys = robots_mod.BODY_KEYS
     ix = {k: source.body_keys.index(k) for k in keys}
     P = {k: np.asarray(m.body_pos[:, ix[k]], np.float64) - [0.0, 0.0, floor] for k in keys}
-    Q = {k: motion_mod.continuous(np.asarray(m.body_quat[:, ix[k]], np.float64)) for k in keys}
+    Q = {k: quat.continuous(np.asarray(m.body_quat[:, ix[k]], np.float64)) for k in keys}
     F = m.num_frames
     out_p = {}
     out_q = {}
     for k in keys:  # orientations: the source's rotation from standing, applied to the target's standing
-        off = qmul(qconj(bs.quat[k]), bt.quat[k])
-        out_q[k] = qmul(Q[k], np.broadcast_to(off, (F, 4)))
+        off = quat.mul(quat.conj(bs.quat[k]), bt.quat[k])
+        out_q[k] = quat.mul(Q[k], np.broadcast_to(off, (F, 4)))
 
     def rigid(child, parent_pos_s, parent_quat_s, parent_pos0_s, parent_quat0_s, parent_pos_t, parent_quat_t,
               parent_pos0_t, parent_quat0_t):
-        d_s = _rotate_inv(parent_quat_s, P[child] - parent_pos_s)
-        d0_s = _rotate_inv(parent_quat0_s, bs.pos[child] - parent_pos0_s)
-        d0_t = _rotate_inv(parent_quat0_t, bt.pos[child] - parent_pos0_t)
-        return parent_pos_t + _rotate(parent_quat_t, d0_t + s * (d_s - d0_s))
+        d_s = quat.rotate_inv(parent_quat_s, P[child] - parent_pos_s)
+        d0_s = quat.rotate_inv(parent_quat0_s, bs.pos[child] - parent_pos0_s)
+        d0_t = quat.rotate_inv(parent_quat0_t, bt.pos[child] - parent_pos0_t)
+        return parent_pos_t + quat.rotate(parent_quat_t, d0_t + s * (d_s - d0_s))
 
     # Root path: the hip centre, scaled about the first frame's ground point.
     c_s = 0.5 * (P["left_hip"] + P["right_hip"])
@@ -457,7 +436,7 @@ def scaled_keypoints(m: Motion, source, target, settings: Settings | None = None
     for k in ("left_shoulder", "right_shoulder"):
         out_p[k] = rigid(k, P["torso"], Q["torso"], bs.pos["torso"], bs.quat["torso"], out_p["torso"],
                          out_q["torso"], bt.pos["torso"], bt.quat["torso"])
-    h_s, h_t = _yaw_quat(Q["pelvis"]), _yaw_quat(out_q["pelvis"])
+    h_s, h_t = quat.heading(Q["pelvis"]), quat.heading(out_q["pelvis"])
     for side in ("left", "right"):
         # Arms: the source segment's direction with the target's segment length.
         for a, b_, ratio in (("shoulder", "elbow", bt.upper_arm / bs.upper_arm),
@@ -479,7 +458,7 @@ def scaled_keypoints(m: Motion, source, target, settings: Settings | None = None
     allf = np.arange(F)
     for side_i, k in enumerate(("left_foot", "right_foot")):
         local = bt.sole_local[side_i]
-        rot = _rotate(out_q[k][:, None, :], np.broadcast_to(local, (F,) + local.shape))
+        rot = quat.rotate(out_q[k][:, None, :], np.broadcast_to(local, (F,) + local.shape))
         z_floor = bt.sole_radius - rot[..., 2].min(1)
         runs = _runs(stance_mask[:, side_i]) if stance_mask is not None and settings.stance_lock != "off" else []
         if runs:
@@ -512,15 +491,15 @@ def scaled_keypoints(m: Motion, source, target, settings: Settings | None = None
                 out_p[k] = out_p[k] - drop[:, None] * [0.0, 0.0, 1.0]
     # Knees: the triangle of the target's thigh and shank between its hip and foot targets,
     # bent the way the source's knee is (off the source's hip-foot line).
-    fwd = _rotate(h_s, np.broadcast_to([1.0, 0.0, 0.0], (F, 3)))
+    fwd = quat.rotate(h_s, np.broadcast_to([1.0, 0.0, 0.0], (F, 3)))
     for side in ("left", "right"):
         hip, knee, foot = (f"{side}_{x}" for x in ("hip", "knee", "foot"))
         i = 0 if side == "left" else 1
         out_p[knee] = _knee(out_p[hip], out_p[foot], P[hip], P[knee], P[foot], bt.thigh, bt.shank, fwd,
                             bs.knee_lateral[i], bt.knee_lateral[i])
     pos = np.stack([out_p[k] for k in keys], 1)
-    quat = np.stack([out_q[k] for k in keys], 1)
-    return pos, quat
+    rot = np.stack([out_q[k] for k in keys], 1)
+    return pos, rot
 
 
 def _smooth_max(x: np.ndarray, w: int) -> np.ndarray:
@@ -590,7 +569,7 @@ def solve_ik(target, pos: np.ndarray, quat: np.ndarray, settings: Settings | Non
     return _solve_ik(target, pos, quat, settings)[0]
 
 
-def _solve_ik(target, pos, quat, settings=None) -> tuple[np.ndarray, int]:
+def _solve_ik(target, pos, body_quat, settings=None) -> tuple[np.ndarray, int]:
     """``solve_ik`` and the number of frames taken from a restart."""
     settings = settings or Settings()
     target = _robot(target)
@@ -629,10 +608,10 @@ def _solve_ik(target, pos, quat, settings=None) -> tuple[np.ndarray, int]:
     F = pos.shape[0]
     b = _body(target)
     q0 = np.array(target.default_qpos, np.float64)
-    yaw0 = _yaw_quat(quat[0, target.body_keys.index("pelvis")])
+    yaw0 = quat.heading(body_quat[0, target.body_keys.index("pelvis")])
     q0[3:7] = yaw0
     ip = target.body_keys.index("pelvis")
-    q0[:3] = pos[0, ip] - _rotate(yaw0, b.pos["pelvis"] - target.default_qpos[:3])
+    q0[:3] = pos[0, ip] - quat.rotate(yaw0, b.pos["pelvis"] - target.default_qpos[:3])
     cfg = mink.Configuration(model, q0)
     ids = np.asarray(target.tracked_body_ids)
     wpos = np.array([costs[k.split("_")[-1]][0] for k in target.body_keys])
@@ -658,9 +637,9 @@ def _solve_ik(target, pos, quat, settings=None) -> tuple[np.ndarray, int]:
     restarts, next_try = 0, 1
     for f in range(F):
         for i, task in enumerate(tasks):
-            task.set_target(mink.SE3.from_rotation_and_translation(mink.SO3(quat[f, i]), pos[f, i]))
+            task.set_target(mink.SE3.from_rotation_and_translation(mink.SO3(body_quat[f, i]), pos[f, i]))
         for task, ci, pi in relative:
-            task.set_target(mink.SE3.from_rotation(mink.SO3(qmul(qconj(quat[f, pi]), quat[f, ci]))))
+            task.set_target(mink.SE3.from_rotation(mink.SO3(quat.mul(quat.conj(body_quat[f, pi]), body_quat[f, ci]))))
         base = tasks + [task for task, _, _ in relative] + [posture]
         warm = base
         if f > 0 and settings.smooth_cost > 0:
@@ -852,12 +831,12 @@ def retarget_motions(motions, source_robot, target_robot, out_dir, split: str = 
     held out may enter a training corpus). A clip that fails is reported and the run goes on.
     ``quality.csv`` / ``quality.json`` in ``out_dir`` are updated after every clip.
     """
-    if split not in motion_mod.SPLITS:
-        raise ValueError(f"unknown split {split!r}; valid: {', '.join(motion_mod.SPLITS)}")
+    if split not in corpus.SPLITS:
+        raise ValueError(f"unknown split {split!r}; valid: {', '.join(corpus.SPLITS)}")
     source, target = _robot(source_robot), _robot(target_robot)
     motions = list(motions)
     out_dir = Path(out_dir)
-    train_cache = motion_mod.cache_dir(target.name, "train").resolve()
+    train_cache = corpus.cache_dir(target.name, "train").resolve()
     if split == "train" or out_dir.resolve() == train_cache:
         leaked = [m.source for m in motions if _is_heldout(m.source)]
         if leaked:
@@ -892,16 +871,16 @@ def retarget_motions(motions, source_robot, target_robot, out_dir, split: str = 
 
 def retarget_corpus(source_robot, target_robot, split: str = "train", out_dir=None, force: bool = False,
                     settings: Settings | None = None, motions_dir=None, echo=None) -> list[ClipResult]:
-    """Retarget every clip of ``motion.corpus(source_robot, split)`` into the target's cache.
+    """Retarget every clip of ``corpus.load(source_robot, split)`` into the target's cache.
 
-    ``out_dir`` defaults to ``motion.cache_dir(target, split)``, the folder ``motion.corpus``
+    ``out_dir`` defaults to ``corpus.cache_dir(target, split)``, the folder ``corpus.load``
     reads for the target robot.
     """
-    if split not in motion_mod.SPLITS:
-        raise ValueError(f"unknown split {split!r}; valid: {', '.join(motion_mod.SPLITS)}")
+    if split not in corpus.SPLITS:
+        raise ValueError(f"unknown split {split!r}; valid: {', '.join(corpus.SPLITS)}")
     target = _robot(target_robot)
-    out_dir = Path(out_dir) if out_dir is not None else motion_mod.cache_dir(target.name, split)
-    motions = motion_mod.corpus(source_robot, split, motions_dir)
+    out_dir = Path(out_dir) if out_dir is not None else corpus.cache_dir(target.name, split)
+    motions = corpus.load(source_robot, split, motions_dir)
     return retarget_motions(motions, source_robot, target, out_dir, split, force, settings, echo)
 
 
@@ -910,7 +889,7 @@ def retarget_corpus(source_robot, target_robot, split: str = "train", out_dir=No
 
 def _split_of(path: Path) -> str | None:
     parts = path.resolve().as_posix()
-    for split, segs in motion_mod.SPLITS.items():
+    for split, segs in corpus.SPLITS.items():
         if "/" + "/".join(segs) + "/" in parts + "/":
             return split
     return None
@@ -944,7 +923,7 @@ def _cli_retarget(args) -> int:
         settings = Settings(stance_lock=args.stance_lock)
         if not args.paths:
             split = args.split or "train"
-            out = Path(args.out) if args.out else motion_mod.cache_dir(target.name, split)
+            out = Path(args.out) if args.out else corpus.cache_dir(target.name, split)
             print(f"retarget {source.name} -> {target.name}, split {split}, into {out}")
             results = retarget_corpus(source, target, split, out, args.force, settings, args.motions, echo=print)
         else:
@@ -960,7 +939,7 @@ def _cli_retarget(args) -> int:
                     groups.setdefault(split, []).append(fpath)
             results = []
             for split, files in groups.items():
-                out = Path(args.out) if args.out else motion_mod.cache_dir(target.name, split)
+                out = Path(args.out) if args.out else corpus.cache_dir(target.name, split)
                 print(f"retarget {source.name} -> {target.name}, split {split}, {len(files)} file(s) into {out}")
                 motions = []
                 for fpath in files:
@@ -980,16 +959,16 @@ def _cli_retarget(args) -> int:
 
 
 def register_motions_cli(ms) -> None:
-    """Add ``retarget`` to the ``study motions`` subcommands (called by motion.register_cli)."""
+    """Add ``retarget`` to the ``study motions`` subcommands (called by motions.cli.register_cli)."""
     r = ms.add_parser("retarget", help="retarget clips to another robot (scaled keypoints + IK) into the cache",
                       description="Retarget clips of --source to --target: scaled keypoints, mink IK per frame, "
                                   "grounded feet. Without paths, the whole --split of the source's corpus. Output "
-                                  "goes to the target's cache folder for the split (what motion.corpus reads), "
+                                  "goes to the target's cache folder for the split (what corpus.load reads), "
                                   "or --out.")
     r.add_argument("paths", nargs="*", metavar="CLIP_OR_FOLDER", help="motion files or folders (default: the corpus)")
     r.add_argument("--source", required=True, help="robot the clips are for")
     r.add_argument("--target", required=True, help="robot to retarget to")
-    r.add_argument("--split", choices=tuple(motion_mod.SPLITS), help="corpus split (default train; with paths: "
+    r.add_argument("--split", choices=tuple(corpus.SPLITS), help="corpus split (default train; with paths: "
                    "from where they lie, heldout/static -> static, heldout/lafan -> lafan, else train)")
     r.add_argument("--out", help="output folder (default: results/cache/retarget/<target>[/heldout/<split>])")
     r.add_argument("--force", action="store_true", help="redo clips already in the cache")

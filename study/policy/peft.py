@@ -52,9 +52,9 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from study import nets
-from study import obs as obs_mod
-from study.robots import BODY_KEYS
+from study import schema as obs_mod
+from study.policy import nets
+from study.robots.model import BODY_KEYS
 
 __all__ = [
     "METHODS",
@@ -418,7 +418,7 @@ def register_cli(subparsers) -> None:
     p.add_argument("--prefix-len", type=int, default=4)
     p.add_argument("--scope", default="S7", help=f"one of {', '.join(SCOPES)}")
     p.add_argument("--all-scopes", action="store_true", help="print S1..S9 side by side")
-    # G1 tracking task (study.obs): 29 joints, the tracked bodies of study.robots.BODY_KEYS
+    # G1 tracking task (study.schema): 29 joints, the tracked bodies of study.robots.model.BODY_KEYS
     g1 = obs_mod.dims(29, len(BODY_KEYS))
     p.add_argument("--steps", type=int, default=10, help="history length H (env.history)")
     p.add_argument("--ref-steps", type=int, default=10, help="future reference frames F (env.future_frames)")

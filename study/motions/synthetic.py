@@ -24,8 +24,9 @@ from functools import lru_cache
 import mujoco
 import numpy as np
 
-from study import motion as motion_mod
-from study.motion import FPS, qconj, qlog, qmul
+from study import quat
+from study.motions import motion as motion_mod
+from study.motions.motion import FPS
 
 KINDS = ("stand", "squat", "arm_swing", "torso_twist", "step_in_place", "walk")
 SCALES = (1.0, 0.75, 0.55, 0.4, 0.3, 0.2)  # plan intensities tried until the feet are reachable
@@ -146,7 +147,7 @@ def _rpy_quat(rpy):
     qr = np.stack([np.cos(r / 2), np.sin(r / 2), z, z], -1)
     qp = np.stack([np.cos(p / 2), z, np.sin(p / 2), z], -1)
     qy = np.stack([np.cos(y / 2), z, z, np.sin(y / 2)], -1)
-    return qmul(qy, qmul(qp, qr))
+    return quat.mul(qy, quat.mul(qp, qr))
 
 
 def _joint_ids(robot, kin, *patterns):
@@ -306,7 +307,7 @@ def _solve_legs(model, d, q, kin, tpos, tquat, jacp, jacr, iters=40):
         steps = []
         for k, leg in enumerate(kin.legs):
             ep = tpos[k] - d.xpos[leg.foot]
-            eo = qlog(qmul(tquat[k], qconj(d.xquat[leg.foot])))
+            eo = quat.log(quat.mul(tquat[k], quat.conj(d.xquat[leg.foot])))
             errs[k] = np.linalg.norm(ep)
             steps.append((leg, ep, eo))
         if it == iters or (errs.max() < 1e-6 and (last_step < 1e-7 or all(
@@ -340,7 +341,7 @@ def _realize(robot, kin, plan) -> tuple[np.ndarray, float]:
     qs[:, 3:7] = _rpy_quat(plan.rpy)
     qs[:, robot.qpos_adr[kin.upper]] = plan.upper[:, kin.upper]
     yawq = np.stack([np.cos(plan.foot_yaw / 2), 0 * plan.foot_yaw, 0 * plan.foot_yaw, np.sin(plan.foot_yaw / 2)], -1)
-    tquat = qmul(yawq, np.broadcast_to(kin.foot_quat0, yawq.shape))
+    tquat = quat.mul(yawq, np.broadcast_to(kin.foot_quat0, yawq.shape))
     tpos = kin.foot_pos0[None] + plan.feet
     worst = 0.0
     q = kin.root0.copy()

@@ -1,7 +1,7 @@
 """The paper's claims beside what this harness measured, as markdown from the parquet files.
 
 ``claims_markdown(results_dir)`` reads the sweeps under ``results_dir`` (done cells only, as
-``study.plots`` does) and writes one table per claim: each row a comparison the claim is about
+``study.report.plots`` does) and writes one table per claim: each row a comparison the claim is about
 (a transfer pair, a PEFT method), the measured values, the budget they used (iterations,
 environments, seeds, environment steps per run) and whether the measurement agrees with the
 claim. A claim whose sweep has no done cells is listed as not measured, with the sweep that
@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from study import plots
+from study.report import data
+from study.policy.peft import SCOPES
 
 
 def markers(block: str | None = None) -> tuple[str, str]:
@@ -36,7 +37,7 @@ def markers(block: str | None = None) -> tuple[str, str]:
 
 
 BEGIN, END = markers()
-FINAL_FRAC, EARLY_FRAC = plots.FINAL_FRAC, 0.25  # the figures' final window is the tables'
+FINAL_FRAC, EARLY_FRAC = data.FINAL_FRAC, 0.25  # the figures' final window is the tables'
 
 
 # ----------------------------------------------------------------------------- measurements
@@ -46,7 +47,7 @@ def _per_seed(curves: pd.DataFrame, col: str, frac: float, last: bool, stat: str
               min_rows: int = 1, across: str = "mean") -> pd.Series:
     """Per cell: ``across`` seeds (mean, or std: their sample s.d., NaN for one seed) of ``stat`` of
     ``col`` over each seed's first (or last) ``frac`` of logged iterations (at least ``min_rows``)."""
-    by_cell = plots.run_windows(curves, col, frac, last, stat, min_rows).groupby(level="cell_id")
+    by_cell = data.run_windows(curves, col, frac, last, stat, min_rows).groupby(level="cell_id")
     return by_cell.mean() if across == "mean" else by_cell.std(ddof=1)
 
 
@@ -80,7 +81,7 @@ def _budgets(cells: pd.DataFrame, curves: pd.DataFrame) -> dict[str, str]:
             for _, c in cells.iterrows()}
 
 
-def _eval_means(sw: plots.Sweep) -> pd.DataFrame | None:
+def _eval_means(sw: data.Sweep) -> pd.DataFrame | None:
     """Held-out means per (cell, set); sets built from synthetic clips are no benchmark and are left out."""
     if sw.eval is None:
         return None
@@ -96,7 +97,7 @@ def _eval_means(sw: plots.Sweep) -> pd.DataFrame | None:
 def _held(ev: pd.DataFrame | None, cid: str, fmt) -> list[str]:
     """Per held-out set: ``fmt`` of the cell's mean row (``_eval_means``), or "not evaluated"."""
     return [fmt(ev.loc[(cid, st)]) if ev is not None and (cid, st) in ev.index else "not evaluated"
-            for st in plots.HELDOUT]
+            for st in data.HELDOUT]
 
 
 def _held_value(ev: pd.DataFrame | None, cid: str, st: str, col: str) -> float:
@@ -118,7 +119,7 @@ def _seed_noise(final_sd: pd.Series, cids) -> float | None:
 # ----------------------------------------------------------------------------- sections
 
 
-def sources_section(sw: plots.Sweep) -> list[str]:
+def sources_section(sw: data.Sweep) -> list[str]:
     """Source policies: budget, final reward and episode length, held-out metrics."""
     cells, curves = sw.cells, sw.curves
     final = _per_seed(curves, "reward_total", FINAL_FRAC, last=True)
@@ -134,7 +135,7 @@ def sources_section(sw: plots.Sweep) -> list[str]:
         rows.append([c["target"], c["backbone"], budget[cid], _fmt(first.get(cid)),
                      _fmt(final.get(cid)), _fmt(ep.get(cid), 0), f"{c['wall_s']:.0f} s", *held])
     head = ["robot", "backbone", "budget", "reward it 1", "reward final", "episode len (steps)", "wall",
-            *(f"{plots.SET_NAMES[s]} success / window success / MPJPE" for s in plots.HELDOUT)]
+            *(f"{data.SET_NAMES[s]} success / window success / MPJPE" for s in data.HELDOUT)]
     return ["### Source policies (sweep `sources`)", "",
             "Trained from scratch on the robot's train clips; reward is the weighted per-step tracking "
             "reward (`reward_total`); episodes end at the paper's termination thresholds.", "",
@@ -144,7 +145,7 @@ def sources_section(sw: plots.Sweep) -> list[str]:
 def _pairs(cells: pd.DataFrame, a: str, b: str) -> list[tuple[str, str, str]]:
     """(pair, cell_id of label a, cell_id of label b) for pairs that have both (main context)."""
     out = []
-    for ctx, g in plots.contexts(cells):
+    for ctx, g in data.contexts(cells):
         la = g[g["base_label"] == a]
         lb = g[g["base_label"] == b]
         if len(la) and len(lb):
@@ -152,10 +153,10 @@ def _pairs(cells: pd.DataFrame, a: str, b: str) -> list[tuple[str, str, str]]:
     return out
 
 
-def transfer_section(sw: plots.Sweep) -> list[str]:
+def transfer_section(sw: data.Sweep) -> list[str]:
     """Claims Q1: Any2Any vs Scratch at equal budgets, in training and on held-out clips."""
     cells, curves = sw.cells, sw.curves
-    pairs = _pairs(cells, plots.ANY2ANY, plots.SCRATCH)
+    pairs = _pairs(cells, data.ANY2ANY, data.SCRATCH)
     if not pairs:
         return [f"### Any2Any vs Scratch (sweep `{sw.name}`)", "", "No pair has both methods done.", ""]
     early = _per_seed(curves, "reward_total", EARLY_FRAC, last=False)
@@ -177,11 +178,11 @@ def transfer_section(sw: plots.Sweep) -> list[str]:
         return out + ["Held-out evaluation: not run for these cells.", ""]
     rows = []
     for pair, a, s in pairs:
-        for st in plots.HELDOUT:
+        for st in data.HELDOUT:
             if (a, st) not in ev.index or (s, st) not in ev.index:
                 continue
             ea, es = ev.loc[(a, st)], ev.loc[(s, st)]
-            rows.append([pair, plots.SET_NAMES[st],
+            rows.append([pair, data.SET_NAMES[st],
                          f"{100 * ea['success_rate']:.1f} % vs {100 * es['success_rate']:.1f} %",
                          _verdict(ea["success_rate"] > es["success_rate"], ea["success_rate"] == es["success_rate"]),
                          f"{100 * ea['window_success_rate']:.1f} % vs {100 * es['window_success_rate']:.1f} %",
@@ -200,7 +201,7 @@ def transfer_section(sw: plots.Sweep) -> list[str]:
         "says which policy stays up longer.", ""]
 
 
-def peft_section(sw: plots.Sweep) -> list[str]:
+def peft_section(sw: data.Sweep) -> list[str]:
     """Claims Q2/Q3: LoRA vs aligned full FT, Prefix stability, alignment necessary."""
     cells, curves = sw.cells, sw.curves
     early = _per_seed(curves, "reward_total", EARLY_FRAC, last=False)
@@ -213,11 +214,11 @@ def peft_section(sw: plots.Sweep) -> list[str]:
     out = [f"### PEFT, alignment (sweep `{sw.name}`)", "",
            "Paper: LoRA matches aligned full fine-tuning with about 5 % of the parameters, Prefix is the "
            "least stable mechanism, and transfer without the joint-space alignment falls behind.", ""]
-    for ctx, g in plots.contexts(cells):
+    for ctx, g in data.contexts(cells):
         by = {r["base_label"]: r for _, r in g.iterrows()}
         rows = []
-        for lab, r in sorted(by.items(), key=lambda kv: plots.METHOD_ORDER.index(kv[0])
-                             if kv[0] in plots.METHOD_ORDER else 99):
+        for lab, r in sorted(by.items(), key=lambda kv: data.METHOD_ORDER.index(kv[0])
+                             if kv[0] in data.METHOD_ORDER else 99):
             cid = r["cell_id"]
             rows.append([lab, f"{r['trainable_pct']:.2f} %", _fmt(early[cid]), _fmt(final[cid]), _fmt(final_sd[cid]),
                          _fmt(per_seed_sd[cid]),
@@ -225,21 +226,21 @@ def peft_section(sw: plots.Sweep) -> list[str]:
         out += [f"{ctx['pair']}, {ctx['backbone']}: {budget[g['cell_id'].iloc[0]]}", "",
                 *_table(["method", "trainable", "early reward (first 25 %)", "final reward", "s.d. over seeds",
                          "late s.d. (last 25 %)",
-                         *(f"{plots.SET_NAMES[st]} window tracked / MPJPE mm" for st in plots.HELDOUT)], rows), ""]
+                         *(f"{data.SET_NAMES[st]} window tracked / MPJPE mm" for st in data.HELDOUT)], rows), ""]
         checks = []
-        lora, full = by.get(plots.ANY2ANY), by.get("Full FT (align)")
+        lora, full = by.get(data.ANY2ANY), by.get("Full FT (align)")
         if lora is not None and full is not None:
             a, b = final[lora["cell_id"]], final[full["cell_id"]]
             checks.append(f"LoRA matches aligned full FT (final reward within 5 %: {_fmt(a)} vs {_fmt(b)}) with "
                           f"{lora['trainable_pct']:.1f} % of the parameters: {_verdict(a >= 0.95 * b)}")
         pre = by.get("Prefix")
-        others = [r for lab, r in by.items() if lab not in ("Prefix", plots.SCRATCH)]
+        others = [r for lab, r in by.items() if lab not in ("Prefix", data.SCRATCH)]
         if pre is not None and others:
             a, b = per_seed_sd[pre["cell_id"]], max(per_seed_sd[r["cell_id"]] for r in others)
             checks.append(f"Prefix is the least stable (largest s.d. over its last 25 % of iterations): "
                           f"{_verdict(a > b, math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-12))}")
         for what, lab_a, lab_n in (("full FT", "Full FT (align)", "Full FT (no align)"),
-                                   ("LoRA", plots.ANY2ANY, "LoRA (no align)")):
+                                   ("LoRA", data.ANY2ANY, "LoRA (no align)")):
             ra, rn = by.get(lab_a), by.get(lab_n)
             if ra is not None and rn is not None:
                 a, n = final[ra["cell_id"]], final[rn["cell_id"]]
@@ -252,7 +253,7 @@ def peft_section(sw: plots.Sweep) -> list[str]:
     return out
 
 
-def data_section(sw: plots.Sweep) -> list[str]:
+def data_section(sw: data.Sweep) -> list[str]:
     """Claim Q2 (data efficiency): Any2Any above Scratch at every data fraction, on held-out
     success and MPJPE; on LAFAN (dynamic motions) Any2Any improves as data is added."""
     cells, curves = sw.cells, sw.curves
@@ -263,31 +264,31 @@ def data_section(sw: plots.Sweep) -> list[str]:
            "Paper: at 25, 50 and 100 % of the adaptation data (same iterations), Any2Any has a higher "
            "held-out success rate and lower MPJPE than Scratch at every data scale, and on LAFAN it "
            "improves as data is added. Here: both methods at each fraction of the target's train clips.", ""]
-    for ctx, g in plots.contexts(cells, vary=("data_fraction",)):
+    for ctx, g in data.contexts(cells, vary=("data_fraction",)):
         fr = {}  # data fraction -> {label: cell_id}
         for _, r in g.iterrows():
             fr.setdefault(float(r["data_fraction"]), {})[r["base_label"]] = r["cell_id"]
-        fr = {f: m for f, m in sorted(fr.items()) if plots.ANY2ANY in m and plots.SCRATCH in m}
+        fr = {f: m for f, m in sorted(fr.items()) if data.ANY2ANY in m and data.SCRATCH in m}
         if not fr:
             continue
         rows = []
         for f, m in fr.items():
-            a, s = m[plots.ANY2ANY], m[plots.SCRATCH]
+            a, s = m[data.ANY2ANY], m[data.SCRATCH]
             row = [f"{100 * f:.0f} %", f"{_fmt(final[a])} vs {_fmt(final[s])}"]
-            for st in plots.HELDOUT:
+            for st in data.HELDOUT:
                 row += [f"{100 * held(a, st, 'success_rate'):.1f} % vs {100 * held(s, st, 'success_rate'):.1f} %",
                         f"{100 * held(a, st, 'window_tracked_frac'):.1f} % vs {100 * held(s, st, 'window_tracked_frac'):.1f} %",
                         f"{held(a, st, 'mpjpe_mm'):.1f} vs {held(s, st, 'mpjpe_mm'):.1f}"]
             rows.append(row)
         head = ["data", "final reward (Any2Any vs Scratch)"]
-        for st in plots.HELDOUT:
-            head += [f"{plots.SET_NAMES[st]} success", "window tracked", "MPJPE mm"]
-        first = next(iter(fr.values()))[plots.ANY2ANY]
+        for st in data.HELDOUT:
+            head += [f"{data.SET_NAMES[st]} success", "window tracked", "MPJPE mm"]
+        first = next(iter(fr.values()))[data.ANY2ANY]
         out += [f"{ctx['pair']}, {ctx['backbone']}: {budget[first]} at each fraction", "", *_table(head, rows), ""]
 
         def every(what: str, higher: bool, value) -> str:
             """Verdict of "Any2Any better than Scratch at every fraction" on ``value(cell_id)`` (tie: all equal)."""
-            pairs = [(value(m[plots.ANY2ANY]), value(m[plots.SCRATCH])) for m in fr.values()]
+            pairs = [(value(m[data.ANY2ANY]), value(m[data.SCRATCH])) for m in fr.values()]
             if any(math.isnan(x) or math.isnan(y) for x, y in pairs):
                 return f"Any2Any {what} than Scratch at every fraction: n/a (not evaluated)"
             wins = sum((x > y) if higher else (x < y) for x, y in pairs)
@@ -296,15 +297,15 @@ def data_section(sw: plots.Sweep) -> list[str]:
                     f"({wins} of {len(pairs)})")
 
         checks = [every("has a higher final reward", True, final.__getitem__)]
-        for st in plots.HELDOUT:
-            name = plots.SET_NAMES[st]
+        for st in data.HELDOUT:
+            name = data.SET_NAMES[st]
             for what, col, higher in ((f"has a higher {name} success rate", "success_rate", True),
                                       (f"tracks a longer share of the {name} windows", "window_tracked_frac", True),
                                       (f"has a lower {name} MPJPE", "mpjpe_mm", False)):
                 checks.append(every(what, higher, lambda c, st=st, col=col: held(c, st, col)))
         lo, hi = min(fr), max(fr)
         if lo < hi:
-            a_lo, a_hi = fr[lo][plots.ANY2ANY], fr[hi][plots.ANY2ANY]
+            a_lo, a_hi = fr[lo][data.ANY2ANY], fr[hi][data.ANY2ANY]
             for col, what in (("success_rate", "success rate"), ("window_tracked_frac", "window tracked share")):
                 x, y = held(a_lo, "lafan", col), held(a_hi, "lafan", col)
                 if not (math.isnan(x) or math.isnan(y)):
@@ -316,15 +317,13 @@ def data_section(sw: plots.Sweep) -> list[str]:
 
 def _sites(scope: str) -> str:
     """"actor: backbone, prop_in, out; critic: backbone" for an injection scope S1..S9."""
-    from study.peft import SCOPES  # lazily: the figures need no jax until a scope table is drawn
-
     sites = SCOPES.get(scope)
     if sites is None:
         return "-"
     return "; ".join(f"{net}: {', '.join(s) if s else 'none'}" for net, s in sites.items())
 
 
-def scope_section(sw: plots.Sweep) -> list[str]:
+def scope_section(sw: data.Sweep) -> list[str]:
     """Claim of the scope ablation: S7 (actor backbone, proprioception input, action output and
     critic backbone) is the best injection scope, better than adapting the whole policy (S9)."""
     cells, curves = sw.cells, sw.curves
@@ -341,25 +340,25 @@ def scope_section(sw: plots.Sweep) -> list[str]:
            "Paper: S7 (LoRA on the actor backbone, proprioception input, action output and critic "
            "backbone) performs best; the best scope is on the dynamics-sensitive modules rather than "
            "the entire policy (S9). Here: every scope at the same budget, Scratch as the reference line.", ""]
-    for ctx, g in plots.contexts(cells):
+    for ctx, g in data.contexts(cells):
         sc = g[g["scope"].astype(str).str.fullmatch(r"S\d+") & (g["method"] == "lora")]
         if sc["scope"].nunique() < 2:
             continue
-        sc = sc.assign(_n=sc["scope"].map(plots._scope_num)).sort_values("_n")
+        sc = sc.assign(_n=sc["scope"].map(data.scope_number)).sort_values("_n")
         ranked = sorted(sc["cell_id"], key=lambda c: -final[c])
         rows = []
         for _, r in sc.iterrows():
             cid = r["cell_id"]
             rows.append([r["scope"], _sites(r["scope"]), f"{r['trainable_pct']:.2f} %", _fmt(early[cid]),
                          _fmt(final[cid]), _fmt(final_sd[cid]), str(ranked.index(cid) + 1), *held(cid)])
-        scratch = g[g["base_label"] == plots.SCRATCH]
+        scratch = g[g["base_label"] == data.SCRATCH]
         if len(scratch):
             cid = scratch["cell_id"].iloc[0]
-            rows.append([plots.SCRATCH, "all (trained from scratch)", f"{scratch['trainable_pct'].iloc[0]:.2f} %",
+            rows.append([data.SCRATCH, "all (trained from scratch)", f"{scratch['trainable_pct'].iloc[0]:.2f} %",
                          _fmt(early[cid]), _fmt(final[cid]), _fmt(final_sd[cid]), "-", *held(cid)])
         out += [f"{ctx['pair']}, {ctx['backbone']}: {budget[sc['cell_id'].iloc[0]]}", "",
                 *_table(["scope", "LoRA sites", "trainable", "early reward (first 25 %)", "final reward",
-                         "s.d. over seeds", "rank (final)", *(f"{plots.SET_NAMES[st]} window tracked / MPJPE mm" for st in plots.HELDOUT)],
+                         "s.d. over seeds", "rank (final)", *(f"{data.SET_NAMES[st]} window tracked / MPJPE mm" for st in data.HELDOUT)],
                         rows), ""]
         by = dict(zip(sc["scope"], sc["cell_id"]))
         checks = []
@@ -407,7 +406,7 @@ NOT_MEASURED = {
 def claims_markdown(results_dir: str | Path, shown: str = "results") -> str:
     """The Results section body: one block per measured claim, then what was not measured.
     ``shown`` is how the text names ``results_dir`` (its path from the README)."""
-    loaded = plots.load_sweeps(results_dir)
+    loaded = data.load_sweeps(results_dir)
     out, missing = [], []
     for name, what in NOT_MEASURED.items():
         sw = loaded.get(name)

@@ -1,4 +1,4 @@
-"""Reference motions: the per-robot ``Motion`` at the 50 Hz control rate, the corpus, the CLI.
+"""A reference motion: the per-robot ``Motion`` at the 50 Hz control rate, built, windowed, saved and loaded.
 
 A ``Motion`` holds the root pose, joint positions and velocities (policy order,
 motor coordinates for closed chains) and the world poses and velocities of the
@@ -8,44 +8,29 @@ on ``Motion.clipped``), resamples to 50 Hz (linear for positions and joint angle
 slerp for quaternions), solves the closed chains of robots that have them, runs
 ``mj_kinematics`` per frame, and takes finite differences for all velocities.
 
-File formats live in ``study.motion_io``; the synthetic generator in ``study.synthetic``.
-
-Corpus (``corpus``): G1 and H1 use the real clips under ``<motions>/train``,
-``heldout/static`` or ``heldout/lafan``. Every other robot uses retargeted clips from
-``results/cache/retarget/<robot>/*.npz`` (train) or
-``results/cache/retarget/<robot>/heldout/<static|lafan>/*.npz`` (written with ``save``),
-and falls back to the synthetic corpus (seed 0 for train, 1 static, 2 lafan). A
-retargeted training clip whose source lies under ``heldout/`` is refused.
+Source file formats live in ``motions.io``; a robot's corpus of clips in ``motions.corpus``.
 """
 
 from __future__ import annotations
 
-import copy
-import importlib
-import importlib.util
 import json
 import math
 import os
-import struct
-import sys
-import zlib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import mujoco
 import numpy as np
 
-from study import logs, motion_io, paths
-from study.motion_io import MotionFormatError, WrongRobotError
+from study import quat
+from study.motions import io as motion_io
+from study.motions.io import MotionFormatError, WrongRobotError
+from study.robots import model as robots
 
-FPS = 50.0  # control rate (study.robots.DT_CONTROL = 0.02 s)
-SPLITS = {"train": ("train",), "static": ("heldout", "static"), "lafan": ("heldout", "lafan")}
-SYNTH_SEED = {"train": 0, "static": 1, "lafan": 2}
-REAL_CLIP_ROBOTS = ("g1", "h1")  # robots the shared corpus has clips for
+FPS = 50.0  # control rate (study.robots.model.DT_CONTROL = 0.02 s)
 LIMIT_TOL = 1e-6  # rad; excess below this is float rounding: clipped, not reported
 FORMAT = motion_io.STUDY_FORMAT
 
-log = logs.module_logger("study.motion", "motion")
 
 
 # ----------------------------------------------------------------------------- types
@@ -151,66 +136,11 @@ ARRAY_FIELDS = ("root_pos", "root_quat", "joint_pos", "joint_vel", "body_pos", "
                 "body_ang_vel")
 
 
-# ----------------------------------------------------------------------------- quaternions (numpy, wxyz)
-
-
-def qmul(a, b):
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
-
-
-def qconj(q):
-    return q * np.array([1.0, -1.0, -1.0, -1.0])
-
-
-def qlog(q):
-    """Rotation vector (axis * angle) of unit quaternions, shortest rotation."""
-    q = np.where(q[..., :1] < 0, -q, q)
-    v = q[..., 1:]
-    s = np.linalg.norm(v, axis=-1, keepdims=True)
-    ang = 2.0 * np.arctan2(s, q[..., :1])
-    with np.errstate(invalid="ignore", divide="ignore"):
-        k = np.where(s > 1e-12, ang / np.maximum(s, 1e-300), 2.0)
-    return v * k
-
-
-def continuous(q):
-    """Flip signs along axis 0 so consecutive quaternions lie in the same hemisphere."""
-    q = np.array(q, np.float64)
-    if len(q) < 2:
-        return q
-    dots = np.sum(q[1:] * q[:-1], -1)
-    flips = np.concatenate([np.ones((1,) + dots.shape[1:]), np.cumprod(np.where(dots < 0, -1.0, 1.0), 0)], 0)
-    return q * flips[..., None]
-
-
-def slerp(q0, q1, t):
-    """Spherical interpolation between unit quaternions (shortest arc), t in [0, 1] broadcast."""
-    t = np.asarray(t, np.float64)[..., None]
-    d = np.sum(q0 * q1, -1, keepdims=True)
-    q1 = np.where(d < 0, -q1, q1)
-    d = np.clip(np.abs(d), 0.0, 1.0)
-    theta = np.arccos(d)
-    s = np.sin(theta)
-    small = s < 1e-8
-    s_safe = np.where(small, 1.0, s)
-    w0 = np.where(small, 1.0 - t, np.sin((1.0 - t) * theta) / s_safe)
-    w1 = np.where(small, t, np.sin(t * theta) / s_safe)
-    out = w0 * q0 + w1 * q1
-    return out / np.linalg.norm(out, axis=-1, keepdims=True)
-
-
 # ----------------------------------------------------------------------------- building motions
 
 
 def _robot(robot):
-    if isinstance(robot, str):
-        from study import robots
-
-        return robots.load(robot)
-    return robot
+    return robots.load(robot) if isinstance(robot, str) else robot
 
 
 def qpos_labels(model) -> tuple[str, ...]:
@@ -265,8 +195,8 @@ def resample(model, qpos: np.ndarray, fps: float, target: float = FPS) -> np.nda
     a = np.clip(s - i0, 0.0, 1.0)
     out = (1.0 - a)[:, None] * qpos[i0] + a[:, None] * qpos[i0 + 1]
     for adr in _quat_adrs(model):
-        q = continuous(qpos[:, adr:adr + 4])
-        out[:, adr:adr + 4] = slerp(q[i0], q[i0 + 1], a)
+        q = quat.continuous(qpos[:, adr:adr + 4])
+        out[:, adr:adr + 4] = quat.slerp(q[i0], q[i0 + 1], a)
     return out
 
 
@@ -310,9 +240,9 @@ def angular_velocity(q: np.ndarray, dt: float) -> np.ndarray:
     out = np.zeros(q.shape[:-1] + (3,))
     if F < 2:
         return out
-    out[1:-1] = qlog(qmul(q[2:], qconj(q[:-2]))) / (2 * dt)
-    out[0] = qlog(qmul(q[1], qconj(q[0]))) / dt
-    out[-1] = qlog(qmul(q[-1], qconj(q[-2]))) / dt
+    out[1:-1] = quat.log(quat.mul(q[2:], quat.conj(q[:-2]))) / (2 * dt)
+    out[0] = quat.log(quat.mul(q[1], quat.conj(q[0]))) / dt
+    out[-1] = quat.log(quat.mul(q[-1], quat.conj(q[-2]))) / dt
     return out
 
 
@@ -488,8 +418,8 @@ def from_qpos(robot, qpos, fps, name: str, source: str) -> Motion:
         q, extra = clip_limits(robot, q)
         report = report.merged(extra)
     dt = 1.0 / FPS
-    pos, quat = forward_kinematics(robot, q)
-    quat_c = continuous(quat)
+    pos, body_q = forward_kinematics(robot, q)
+    quat_c = quat.continuous(body_q)
     joint_pos = q[:, robot.qpos_adr]
     return Motion(
         robot=robot.name, name=name, source=source, fps=FPS, root_pos=q[:, :3].copy(), root_quat=q[:, 3:7].copy(),
@@ -659,244 +589,3 @@ def motion_files(folder) -> tuple[list[Path], list[Path]]:
         if p.is_file():
             (mine if p.suffix.lower() in motion_io.MOTION_EXTS else other).append(p)
     return mine, other
-
-
-def cache_dir(robot_name: str, split: str = "train") -> Path:
-    """Where retargeted clips of a robot are cached for a split."""
-    base = paths.RESULTS_DIR / "cache" / "retarget" / robot_name
-    return base if split == "train" else base / "heldout" / split
-
-
-def corpus(robot, split: str = "train", motions_dir=None) -> list[Motion]:
-    """The motions of ``robot`` for a split: real clips, else retargeted cache, else synthetic."""
-    if split not in SPLITS:
-        raise ValueError(f"unknown split {split!r}; valid: {', '.join(SPLITS)}")
-    robot = _robot(robot)
-    root = paths.motions_dir(motions_dir)
-    if robot.name in REAL_CLIP_ROBOTS and root is not None:
-        folder = root.joinpath(*SPLITS[split])
-        files, _ = motion_files(folder) if folder.is_dir() else ([], [])
-        out, other = [], {}
-        for p in files:
-            try:
-                out.extend(load_all(p, robot))
-            except WrongRobotError:
-                raw = motion_io.parse(p)
-                key = motion_io.robot_of(raw[0]) or "unknown"
-                other[key] = other.get(key, 0) + 1
-        skipped = ", ".join(f"{n} for {k}" for k, n in sorted(other.items())) or "none"
-        if out:
-            log.info("corpus %s/%s: %d real clips from %s (files for other robots skipped: %s)",
-                     robot.name, split, len(out), folder, skipped)
-            return out
-        log.info("corpus %s/%s: no real clips for %s in %s (files for other robots: %s)",
-                 robot.name, split, robot.name, folder, skipped)
-    cache = cache_dir(robot.name, split)
-    files = sorted(cache.glob("*.npz")) if cache.is_dir() else []
-    if files:
-        out = [load_npz(p, robot) for p in files]
-        if split == "train":
-            leaked = [m.source for m in out if "/heldout/" in m.source.replace(os.sep, "/")]
-            if leaked:
-                raise ValueError(f"{cache}: retargeted training clip(s) come from held-out sources: {leaked[:3]}")
-        log.info("corpus %s/%s: %d retargeted clips from %s", robot.name, split, len(out), cache)
-        return out
-    from study import synthetic
-
-    out = synthetic.synthetic_corpus(robot, seed=SYNTH_SEED[split])
-    why = "no motion corpus (../shared/motions)" if root is None else "no real or retargeted clips"
-    log.info("corpus %s/%s: %d synthetic clips (seed %d; %s, no %s)", robot.name, split, len(out),
-             SYNTH_SEED[split], why, cache)
-    return out
-
-
-# ----------------------------------------------------------------------------- preview
-
-
-def _png(path: Path, img: np.ndarray) -> None:
-    h, w, _ = img.shape
-    raw = b"".join(b"\x00" + img[y].tobytes() for y in range(h))
-
-    def chunk(tag, data):
-        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
-                     + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
-
-
-class RenderError(RuntimeError):
-    """No offscreen OpenGL context could be created."""
-
-
-def filmstrip(robot, motion: Motion, frames: int = 6, width: int = 320, height: int = 400) -> np.ndarray:
-    """Render ``frames`` evenly spaced frames side by side (H, frames * W, 3) uint8, offscreen."""
-    robot = _robot(robot)
-    if frames < 1 or width < 16 or height < 16:
-        raise ValueError(f"filmstrip: frames {frames} must be >= 1 and width/height >= 16 px")
-    model = copy.copy(robot.mj_model)  # own copy: the offscreen buffer size is set on it
-    model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), width)
-    model.vis.global_.offheight = max(int(model.vis.global_.offheight), height)
-    gl = os.environ.get("MUJOCO_GL", "")
-    if gl == "egl":
-        os.environ.setdefault("EGL_PLATFORM", "surfaceless")
-    try:
-        renderer = mujoco.Renderer(model, height, width)
-    except Exception as e:  # the GL backend is fixed when mujoco is imported
-        raise RenderError(f"could not create an offscreen OpenGL context (MUJOCO_GL={gl or 'unset'}): "
-                          f"{type(e).__name__}: {e}. Set MUJOCO_GL=egl (GPU or Mesa EGL) or MUJOCO_GL=osmesa "
-                          "before starting") from None
-    try:
-        d = mujoco.MjData(model)
-        cam = mujoco.MjvCamera()
-        cam.type = mujoco.mjtCamera.mjCAMERA_FREE
-        cam.distance = 1.6 * robot.height + 0.5
-        cam.azimuth, cam.elevation = 135.0, -12.0
-        idx = np.unique(np.linspace(0, motion.num_frames - 1, frames).round().astype(int))
-        tiles = []
-        for f in idx:
-            if motion.qpos is not None:
-                d.qpos[:] = motion.qpos[f]
-            else:
-                d.qpos[:] = robot.default_qpos
-                d.qpos[:3], d.qpos[3:7], d.qpos[robot.qpos_adr] = motion.root_pos[f], motion.root_quat[f], \
-                    motion.joint_pos[f]
-            mujoco.mj_forward(model, d)
-            cam.lookat[:] = [motion.root_pos[f, 0], motion.root_pos[f, 1], 0.55 * robot.height]
-            renderer.update_scene(d, cam)
-            tiles.append(renderer.render().copy())
-            tiles.append(np.full((height, 3, 3), 255, np.uint8))
-        return np.concatenate(tiles[:-1], 1)
-    finally:
-        renderer.close()
-
-
-# ----------------------------------------------------------------------------- CLI
-
-
-def _check_file(p: Path, args) -> tuple[bool, str]:
-    from study import robots
-
-    try:
-        if is_study_npz(p):
-            with np.load(p, allow_pickle=False) as z:
-                name = str(z["robot"]) if "robot" in z.files else ""
-            raws = None
-        else:
-            raws = motion_io.parse(p, args.quat_order, args.fps)
-            name = args.robot or motion_io.robot_of(raws[0])
-        name = args.robot or name
-        if not name:
-            return False, "the file does not say which robot it is for; pass --robot"
-        if name not in robots.names():
-            if raws is None:
-                return False, f"robot {name!r} is not configured (no robots/{name}.toml)"
-            r = raws[0]
-            return True, (f"{name:5s} {r.format:12s} {sum(x.frames for x in raws)} frames @ {r.fps:.2f} fps "
-                          f"({(r.frames - 1) / r.fps:.2f} s); format only: robot {name!r} is not configured "
-                          f"(no robots/{name}.toml), joints and limits not checked")
-        robot = robots.load(name)
-        motions = load_all(p, robot, args.quat_order, args.fps)
-        raws = raws or [None]
-        parts = []
-        for m, r in zip(motions, raws * len(motions) if len(raws) == 1 else raws):
-            src = (f"{r.frames} frames @ {r.fps:.2f} fps ({(r.frames - 1) / r.fps:.2f} s) -> "
-                   if r is not None else "")
-            fmt = r.format if r is not None else "study_npz"
-            notes = f" [{'; '.join(r.notes)}]" if r is not None and r.notes else ""
-            parts.append(f"{name:5s} {fmt:12s} {src}{m.num_frames} @ 50 Hz; clipped: {m.clipped.summary()}{notes}")
-        return True, " | ".join(parts)
-    except (MotionFormatError, ValueError, OSError) as e:
-        msg = str(e)
-        return False, msg.split(f"{p}: ", 1)[-1] if msg.startswith(str(p)) else msg
-
-
-def _cli_check(args) -> int:
-    files, others = [], 0
-    missing = []
-    for a in args.paths:
-        p = Path(a)
-        if p.is_dir():
-            mine, other = motion_files(p)
-            files += mine
-            others += len(other)
-        elif p.exists():
-            files.append(p)
-        else:
-            missing.append(p)
-    ok = failed = 0
-    for p in missing:
-        print(f"FAILED  {p}: no such file or folder")
-        failed += 1
-    for p in files:
-        good, msg = _check_file(p, args)
-        if good:
-            ok += 1
-            print(f"ok      {p}: {msg}")
-        else:
-            failed += 1
-            print(f"FAILED  {p}: {msg}")
-    extra = f" ({others} non-motion files skipped)" if others else ""
-    print(f"{ok} ok, {failed} failed{extra}")
-    return 1 if failed else 0
-
-
-def _cli_preview(args) -> int:
-    from study import robots
-
-    try:
-        robot = robots.load(args.robot)
-        m = load(args.clip, robot, clip=args.name)
-        img = filmstrip(robot, m, args.frames, args.width, args.height)
-    except (MotionFormatError, ValueError, RenderError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
-    _png(Path(args.out), img)
-    print(f"{args.out}: {img.shape[1]}x{img.shape[0]} px, {args.frames} frames of {m.name} ({m.duration:.2f} s)")
-    return 0
-
-
-def _cli_synth(args) -> int:
-    from study import robots, synthetic
-
-    robot = robots.load(args.robot)
-    out = Path(args.out)
-    for m in synthetic.synthetic_corpus(robot, seed=args.seed, seconds=args.seconds):
-        p = save(m, out / f"{m.name}.npz")
-        print(f"{p}: {m.num_frames} frames ({m.duration:.2f} s), clipped: {m.clipped.summary()}")
-    return 0
-
-
-def register_cli(sub) -> None:
-    p = sub.add_parser("motions", help="reference motions: check files, preview a clip, write the synthetic corpus")
-    ms = p.add_subparsers(dest="motions_command", metavar="ACTION")
-    p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
-
-    c = ms.add_parser("check", help="validate motion files or folders (recursive): one line per file and a summary")
-    c.add_argument("paths", nargs="+", help="files or folders")
-    c.add_argument("--robot", help="check against this robot (default: the robot each file is for)")
-    c.add_argument("--quat-order", choices=("xyzw", "wxyz"), help="CSV root quaternion order (default: by source)")
-    c.add_argument("--fps", type=float, help="CSV frame rate (default: by source, SOURCES.md)")
-    c.set_defaults(func=_cli_check)
-
-    v = ms.add_parser("preview", help="render a filmstrip PNG of a clip (offscreen; MUJOCO_GL=egl or osmesa)")
-    v.add_argument("clip", help="motion file")
-    v.add_argument("--robot", required=True)
-    v.add_argument("--out", required=True, help="PNG file")
-    v.add_argument("--name", help="clip name inside a multi-clip file")
-    v.add_argument("--frames", type=int, default=6)
-    v.add_argument("--width", type=int, default=320)
-    v.add_argument("--height", type=int, default=400)
-    v.set_defaults(func=_cli_preview)
-
-    s = ms.add_parser("synth", help="write the synthetic corpus of a robot as NPZ files")
-    s.add_argument("--robot", required=True)
-    s.add_argument("--out", required=True, help="output folder")
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--seconds", type=float, default=6.0, help="mean clip length")
-    s.set_defaults(func=_cli_synth)
-
-    # `study motions retarget ...` belongs to study.retarget (robot-to-robot IK); it adds its own
-    # subcommands to this group when the module exists.
-    if importlib.util.find_spec("study.retarget") is not None:
-        importlib.import_module("study.retarget").register_motions_cli(ms)

@@ -19,7 +19,7 @@ Formats (``parse`` dispatches on the extension, then on the content):
                    ``body_pos_w`` / ``body_quat_w`` (N, B, wxyz); the root is body 0.
 ``holosoma_npz``   holosoma NPZ: ``joint_pos`` is the full MuJoCo qpos (root xyz, quat wxyz,
                    joints named by ``joint_names``), ``fps``.
-``study_npz``      the harness's own layout (``study.motion.save``), recognised by its
+``study_npz``      the harness's own layout (``study.motions.motion.save``), recognised by its
                    ``format`` key.
 ``asap_pkl``       ASAP / HumanoidVerse joblib pickle ``{clip: {root_trans_offset, root_rot
                    (xyzw), dof, fps}}``; 23-DoF (G1 without wrists), 29-DoF or Oli 31-DoF.

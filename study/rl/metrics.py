@@ -40,11 +40,12 @@ namespace of their inputs, so they also work under ``jax.jit``); ``rollout_metri
 from __future__ import annotations
 
 import math
-import sys
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, fields
 
 import numpy as np
+
+from study import quat
 
 TILTS = ("gravity_z", "angle", "geodesic")
 
@@ -77,8 +78,8 @@ class Termination:
 
 PAPER = Termination()
 
-# The columns of an eval.parquet row after (sweep, cell_id, seed): study.evaluate writes them, study.sweep
-# stores them, study.plots and study.claims read them. "n_clips", "success_rate", "tracked_frac" and the
+# The columns of an eval.parquet row after (sweep, cell_id, seed): study.evaluation.evaluate writes them, study.sweep
+# stores them, study.report.plots and study.report.claims read them. "n_clips", "success_rate", "tracked_frac" and the
 # error metrics are over whole held-out clips; the window_* columns over the fixed windows cut from them.
 EVAL_COLUMNS = ("set", "n_clips", "n_left_out", "success_rate", "tracked_frac", "mpjpe_mm", "base_pos_err_cm",
                 "base_ori_err_deg", "smoothness_mm_per_frame", "n_windows", "window_success_rate",
@@ -93,85 +94,22 @@ METRIC_KEYS = (
 )
 
 
-def _xp(*arrays):
-    """jax.numpy when any input is a jax array, else numpy."""
-    if "jax" in sys.modules:
-        for a in arrays:
-            if type(a).__module__.startswith("jax"):
-                import jax.numpy as jnp
-
-                return jnp
-    return np
-
-
-def quat_conj(q):
-    """Conjugate of ``wxyz`` quaternions."""
-    xp = _xp(q)
-    q = xp.asarray(q)
-    return q * xp.asarray([1.0, -1.0, -1.0, -1.0], dtype=q.dtype)
-
-
-def quat_mul(a, b):
-    """Hamilton product of ``wxyz`` quaternions (broadcasting)."""
-    xp = _xp(a, b)
-    a, b = xp.asarray(a), xp.asarray(b)
-    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    return xp.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        axis=-1,
-    )
-
-
-def quat_angle(q_ref, q):
-    """Rotation angle (rad, in [0, pi]) of ``conj(q_ref) * q``; sign- and norm-invariant."""
-    xp = _xp(q_ref, q)
-    q_ref, q = xp.asarray(q_ref), xp.asarray(q)
-    e = quat_mul(quat_conj(q_ref), q)
-    vec = xp.sqrt(xp.sum(e[..., 1:] ** 2, axis=-1))
-    return 2.0 * xp.arctan2(vec, xp.abs(e[..., 0]))
-
-
-def gravity_z(q):
-    """z component of unit gravity (0, 0, -1) in the frame of ``wxyz`` quaternions q: ``-cos(tilt)``."""
-    xp = _xp(q)
-    q = xp.asarray(q)
-    x, y = q[..., 1], q[..., 2]
-    n2 = xp.sum(q * q, axis=-1)
-    return -(1.0 - 2.0 * (x * x + y * y) / n2)
-
-
-def gravity_in_frame(q):
-    """Unit gravity (0, 0, -1) expressed in the frame of ``wxyz`` quaternions q: ``R(q)^T g``."""
-    xp = _xp(q)
-    q = xp.asarray(q)
-    q = q / xp.sqrt(xp.sum(q * q, axis=-1, keepdims=True))
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    # third row of R(q), negated: R^T (0, 0, -1) = -(R_20, R_21, R_22)
-    return -xp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1)
-
-
 def tilt_error(ref_root_quat, root_quat, tilt: str = "gravity_z"):
     """The root orientation error the failure test compares with ``Termination.root_tilt``."""
-    xp = _xp(ref_root_quat, root_quat)
+    xp = quat.xp_of(ref_root_quat, root_quat)
     if tilt == "gravity_z":
-        return xp.abs(gravity_z(ref_root_quat) - gravity_z(root_quat))
+        return xp.abs(quat.gravity_z(ref_root_quat) - quat.gravity_z(root_quat))
     if tilt == "angle":
-        c = xp.sum(gravity_in_frame(ref_root_quat) * gravity_in_frame(root_quat), axis=-1)
+        c = xp.sum(quat.gravity_in_frame(ref_root_quat) * quat.gravity_in_frame(root_quat), axis=-1)
         return xp.arccos(xp.clip(c, -1.0, 1.0))
     if tilt == "geodesic":
-        return quat_angle(ref_root_quat, root_quat)
+        return quat.error_angle(ref_root_quat, root_quat)
     raise ValueError(f"tilt {tilt!r}; valid: {', '.join(TILTS)}")
 
 
 def failure_terms(ref_root_pos, root_pos, ref_root_quat, root_quat, ref_body_z, body_z, term: Termination = PAPER):
     """The three failure criteria per frame, as a dict of boolean arrays."""
-    xp = _xp(ref_root_pos, root_pos, ref_root_quat, root_quat, ref_body_z, body_z)
+    xp = quat.xp_of(ref_root_pos, root_pos, ref_root_quat, root_quat, ref_body_z, body_z)
     ref_root_pos, root_pos = xp.asarray(ref_root_pos), xp.asarray(root_pos)
     ref_body_z, body_z = xp.asarray(ref_body_z), xp.asarray(body_z)
     return {
@@ -256,7 +194,7 @@ def rollout_metrics(
         raise ValueError("MPJPE needs a tracked body besides the root")
     mpjpe = float(np.linalg.norm(rel_err[:, keep], axis=-1).mean()) * 1000.0
     pos = float(np.linalg.norm(root_pos[:end] - ref_root_pos[:end], axis=-1).mean()) * 100.0
-    ori = float(np.degrees(quat_angle(ref_root_quat[:end], root_quat[:end])).mean())
+    ori = float(np.degrees(quat.error_angle(ref_root_quat[:end], root_quat[:end])).mean())
     if end >= 2:
         smooth = float(np.linalg.norm(np.diff(actions[:end], axis=0), axis=-1).mean()) * 1000.0
     else:

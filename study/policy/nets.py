@@ -7,7 +7,7 @@ the linears of a site by walking ``params[net][site]``. The only top-level key t
 not a site is the Transformer's ``"embed"`` (positional and modality embeddings, no
 linears). Layer norms live inside the ``"backbone"`` subtree.
 
-Observations arrive already normalized (``study.obs``): ``steps`` = H history steps of
+Observations arrive already normalized (``study.schema``): ``steps`` = H history steps of
 proprioception / privileged state, ``ref_steps`` = F future reference frames:
 
 - actor: ``{"prop": (..., H, prop_dim), "ref": (..., F, ref_dim)}`` -> action mean

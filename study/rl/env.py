@@ -2,7 +2,7 @@
 
 Control at 50 Hz over ``Physics.substeps`` MJX steps. The policy's action is a joint
 position offset: ctrl = default_pose + action_scale * action. The observation is a dict
-of named terms (``study.obs``): proprioception and privileged state over the last
+of named terms (``study.schema``): proprioception and privileged state over the last
 ``history`` control steps, and the reference at ``future_frames`` frames of the clip
 ``future_dt`` apart, starting at the frame the robot should reach next (clamped at the
 clip's last frame). The alignment maps each joint term into the source robot's layout
@@ -29,8 +29,9 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from study import metrics, obs as obs_mod, quat, rewards
-from study.robots import DT_CONTROL, Robot
+from study import quat, schema as obs_mod
+from study.rl import metrics, rewards
+from study.robots.model import DT_CONTROL, Robot
 
 
 def pytree_dataclass(cls):
@@ -115,7 +116,7 @@ class Bank:
 
 
 def make_bank(robot: Robot, motions) -> Bank:
-    """Stack Motion clips (study.motion.Motion) into a Bank; qpos/qvel rebuilt for resets."""
+    """Stack Motion clips (study.motions.motion.Motion) into a Bank; qpos/qvel rebuilt for resets."""
     if not motions:
         raise ValueError(f"{robot.name}: no reference motions to build the bank from")
     fmax = max(m.joint_pos.shape[0] for m in motions)
@@ -401,7 +402,7 @@ class Env:
         return new_state, reward, done, truncated, out
 
     def failure(self, ref, bodies):
-        """The termination criterion (``cfg.termination``, study.metrics; strict '>')."""
+        """The termination criterion (``cfg.termination``, study.rl.metrics; strict '>')."""
         root = 0  # BODY_KEYS[0] is the pelvis / floating base
         return metrics.failure(ref["body_pos"][root], bodies["body_pos"][root], ref["body_quat"][root],
                                bodies["body_quat"][root], ref["body_pos"][:, 2], bodies["body_pos"][:, 2],

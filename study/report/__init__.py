@@ -1,0 +1,1 @@
+"""From parquet to figures and text: plots and notebooks (``plots``), the README's claims (``claims``)."""

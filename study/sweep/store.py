@@ -1,0 +1,168 @@
+"""A sweep's results folder: parquet tables rewritten atomically (``ResultStore``), the event log,
+the run folders' attempt and curve logs, and the git revision rows carry."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+import json
+import math
+import os
+import shutil
+import subprocess
+import time
+
+from study import paths
+from study.sweep.spec import CELL_COLUMNS, CURVE_COLUMNS, EVAL_COLUMNS, SweepError, _FLOAT_COLS, _INT_COLS
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _atomic_copy(src: Path, dst: Path) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp")
+    shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)
+
+
+def _read_json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        return None
+
+
+def _event(folder: Path, event: str, **kw) -> None:
+    """Append one line to <sweep>/events.jsonl (append-only; O_APPEND keeps lines whole across processes)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    line = json.dumps({"t": round(time.time(), 3), "pid": os.getpid(), "event": event, **kw}, default=str) + "\n"
+    fd = os.open(folder / "events.jsonl", os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        os.write(fd, line.encode())
+    finally:
+        os.close(fd)
+
+
+def events(folder) -> list[dict]:
+    """The events of a sweep folder (see ``_event``)."""
+    p = Path(folder) / "events.jsonl"
+    if not p.exists():
+        return []
+    return [json.loads(x) for x in p.read_text().splitlines() if x.strip()]
+
+
+def _frame(rows: list[dict], columns: Sequence[str]):
+    import pandas as pd
+
+    df = pd.DataFrame(rows, columns=list(columns))
+    for c in columns:
+        if c in _INT_COLS:
+            df[c] = pd.array([None if (v is None or (isinstance(v, float) and math.isnan(v))) else int(v)
+                              for v in df[c]], dtype="Int64")
+        elif c in _FLOAT_COLS:
+            df[c] = pd.to_numeric(df[c], errors="coerce").astype("float64")
+        elif c == "align":
+            df[c] = df[c].astype(bool)
+        else:
+            df[c] = df[c].astype(object).where(df[c].notna(), "")
+            df[c] = df[c].astype(str)
+    return df
+
+
+class ResultStore:
+    """The three parquet files of a sweep, replaced by cell_id and rewritten atomically."""
+
+    TABLES = {"cells": CELL_COLUMNS, "curves": CURVE_COLUMNS, "eval": EVAL_COLUMNS}
+
+    def __init__(self, folder: Path):
+        import pandas as pd
+
+        self.folder = Path(folder)
+        self.frames = {}
+        for t, cols in self.TABLES.items():
+            f = self.folder / f"{t}.parquet"
+            if f.exists():
+                try:
+                    df = pd.read_parquet(f)
+                except Exception as e:
+                    raise SweepError(f"{f} is unreadable ({type(e).__name__}: {e}); move it away to start over") from e
+                missing = [c for c in cols if c not in df.columns]
+                if missing:
+                    raise SweepError(f"{f}: missing columns {missing} (schema: docs/CONTRACTS.md)")
+                self.frames[t] = df[list(cols)]
+            else:
+                self.frames[t] = _frame([], cols)
+
+    def status(self) -> dict[str, dict]:
+        df = self.frames["cells"]
+        return {r["cell_id"]: r for r in df.to_dict("records")}
+
+    def eval_cells(self) -> set[tuple[str, int]]:
+        """(cell_id, seed) pairs that have evaluation rows."""
+        df = self.frames["eval"]
+        return {(c, int(s)) for c, s in zip(df["cell_id"], df["seed"])}
+
+    def update(self, cells: list[dict] | None = None, curves: list[dict] | None = None,
+               evals: list[dict] | None = None, replace_ids: Sequence[str] | None = None) -> None:
+        """Replace the rows of ``replace_ids`` (default: the ids in ``cells``) in each table given (None:
+        untouched) and write curves, then eval, then cells, each atomically."""
+        import pandas as pd
+
+        ids = set(replace_ids) if replace_ids is not None else {r["cell_id"] for r in cells or []}
+        for t, rows in (("curves", curves), ("eval", evals), ("cells", cells)):
+            if rows is None:
+                continue
+            old = self.frames[t]
+            old = old[~old["cell_id"].isin(ids)]
+            new = _frame(rows, self.TABLES[t])
+            df = pd.concat([old, new], ignore_index=True) if len(old) else new
+            if t == "curves":
+                df = df.sort_values(["cell_id", "seed", "iteration"], kind="stable").reset_index(drop=True)
+            self.frames[t] = df
+            self._write(t)
+
+    def drop(self, ids: Sequence[str]) -> None:
+        ids = set(ids)
+        for t in ("curves", "eval", "cells"):
+            self.frames[t] = self.frames[t][~self.frames[t]["cell_id"].isin(ids)].reset_index(drop=True)
+            self._write(t)
+
+    def _write(self, t: str) -> None:
+        self.folder.mkdir(parents=True, exist_ok=True)
+        path = self.folder / f"{t}.parquet"
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        self.frames[t].to_parquet(tmp, index=False)
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+
+
+def git_rev() -> str:
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=paths.PROJECT_ROOT, capture_output=True,
+                             text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=paths.PROJECT_ROOT,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+        return (rev + ("-dirty" if dirty else "")) if rev else "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def _attempts(run_dir: Path) -> list[dict]:
+    p = Path(run_dir) / "attempts.jsonl"
+    return [json.loads(x) for x in p.read_text().splitlines() if x.strip()] if p.exists() else []
+
+
+def _read_curves(run_dir: Path) -> list[dict]:
+    p = run_dir / "curves.jsonl"
+    if not p.exists():
+        return []
+    return [json.loads(x) for x in p.read_text().splitlines() if x.strip()]
