@@ -14,7 +14,6 @@ import dataclasses
 import json
 import platform
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -22,8 +21,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from study import paths
-from study.motions import corpus, motion
+from study import files, paths
+from study.motions import corpus
 from study.rl import env as env_mod, ppo, train
 from study.robots import model as robots
 
@@ -215,11 +214,7 @@ def bench_train(robot_name="g1", backbone="mlp", batches=(4096, 16384), iters=5,
 
 
 def _write(res: dict, path) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(res, indent=1))
-    tmp.replace(path)
+    path = files.write_text(path, json.dumps(res, indent=1))
     print(f"wrote {path}")
 
 

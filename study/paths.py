@@ -20,6 +20,7 @@ from pathlib import Path
 
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
 ROBOT_CONFIG_DIR = PROJECT_ROOT / "robots"
+SWEEPS_DIR = PROJECT_ROOT / "sweeps"  # the sweep files (TOML grids)
 RESULTS_DIR = Path(os.environ.get("ANY2ANY_RESULTS", PROJECT_ROOT / "results"))
 SHARED_DIR = PROJECT_ROOT.parent / "shared"
 ROBOTS_ENV = "ANY2ANY_ROBOTS"

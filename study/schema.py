@@ -1,4 +1,5 @@
-"""The observation schema: every observation term, its size and its group, defined once.
+"""The schema, defined once: every observation term (its size and group), the reward terms, and
+the columns of the parquet tables a sweep writes (docs/CONTRACTS.md).
 
 An observation is a dict of named terms with a leading time axis:
 
@@ -70,3 +71,38 @@ def to_source(obs: dict, phi, phi_action) -> dict:
     ref = jnp.concatenate([h[k] for k in REF_TERMS], -1)
     priv = jnp.concatenate([prop] + [h[k] for k in PRIV_TERMS], -1)
     return {"prop": prop, "ref": ref, "priv": priv}
+
+
+# ----------------------------------------------------------------------------- reward terms
+
+REWARD_TERMS = ("anchor_pos", "anchor_ori", "body_pos", "body_ori", "body_lin_vel", "body_ang_vel", "joint_pos",
+                "action_rate", "joint_limit")  # rl.rewards computes them; curves.parquet logs reward_<term>
+
+
+# ----------------------------------------------------------------------------- parquet columns
+
+CELL_COLUMNS = (  # cells.parquet: one row per cell
+    "sweep", "cell_id", "group_id", "source", "target", "pair", "backbone", "method", "align", "rank", "scope",
+    "data_fraction", "gpus", "gpus_used", "num_envs", "iterations", "seeds", "trainable_params", "total_params",
+    "trainable_pct", "status", "reason", "compile_s", "wall_s", "fps", "git_rev", "config_json",
+)
+CURVE_COLUMNS = (  # curves.parquet: one row per cell, seed and logged iteration
+    "sweep", "cell_id", "seed", "iteration", "env_steps", "reward_total", *(f"reward_{t}" for t in REWARD_TERMS),
+    "episode_length", "fps", "collect_s", "learn_s", "kl", "lr", "value_loss", "policy_loss", "entropy",
+)
+# An eval row's metrics (after sweep, cell_id, seed): evaluation.evaluate writes them. "n_clips", "success_rate",
+# "tracked_frac" and the error metrics are over whole held-out clips; the window_* columns over the fixed
+# windows cut from them.
+EVAL_METRIC_COLUMNS = ("set", "n_clips", "n_left_out", "success_rate", "tracked_frac", "mpjpe_mm", "base_pos_err_cm",
+                       "base_ori_err_deg", "smoothness_mm_per_frame", "n_windows", "window_success_rate",
+                       "window_tracked_frac", "window_mpjpe_mm", "backend", "source")
+EVAL_COLUMNS = ("sweep", "cell_id", "seed", *EVAL_METRIC_COLUMNS)  # eval.parquet: per cell, seed and set
+EVAL_OPTIONAL = ("backend", "source")  # read where present: results written before these columns lack them
+INT_COLUMNS = frozenset({"rank", "gpus", "gpus_used", "num_envs", "iterations", "trainable_params", "total_params",
+                         "seed", "iteration", "n_clips", "n_left_out", "n_windows"})
+FLOAT_COLUMNS = frozenset({
+    "data_fraction", "trainable_pct", "compile_s", "wall_s", "fps", "env_steps", "reward_total", "episode_length",
+    "collect_s", "learn_s", "kl", "lr", "value_loss", "policy_loss", "entropy", "success_rate", "tracked_frac",
+    "mpjpe_mm", "base_pos_err_cm", "base_ori_err_deg", "smoothness_mm_per_frame", "window_success_rate",
+    "window_tracked_frac", "window_mpjpe_mm", *(f"reward_{t}" for t in REWARD_TERMS),
+})

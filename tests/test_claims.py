@@ -43,7 +43,9 @@ def test_claims_values_by_hand(tmp_path):
             "| 60.0 % vs 75.0 % | 81.5 vs 66.5 |") in md
     assert "Any2Any has a lower LAFAN MPJPE than Scratch at every fraction: disagrees (0 of 3)" in md
     assert "on LAFAN, Any2Any's success rate rises with data (25 % -> 100 %: 42.5 % -> 52.5 %): agrees" in md
-    assert "source policies (G1 Sonic/MLP/Transformer, Oli MLP/Transformer): not measured" in md
+    assert ("- source policies (G1 Sonic/MLP/Transformer, Oli MLP/Transformer) (source policies trained from scratch: "
+            "G1 (sonic, mlp, transformer), Oli (mlp, transformer)): not measured (no done cells in `results/sources/`)"
+            in md)
     assert "results/scope/" not in md.split("### Not measured yet")[-1]  # scope has done cells
 
 
@@ -56,7 +58,7 @@ def test_readme_block_is_replaced_only_between_markers(tmp_path):
     plain.write_text("no markers\n")
     assert not claims.update_readme(plain, "x\n") and plain.read_text() == "no markers\n"
     md = claims.claims_markdown(tmp_path / "empty")
-    assert md.startswith("### Not measured yet") and md.count("not measured (no done cells") == len(claims.NOT_MEASURED) == 11
+    assert md.startswith("### Not measured yet") and md.count("not measured (no done cells") == 11  # sweeps/ but smoke
     # `study figures --readme` with no results at all still fills the block (everything not measured)
     import argparse
 
@@ -115,3 +117,26 @@ def test_data_table_ties_when_no_method_succeeds(tmp_path):
     # tracked (lafan) 0.6 + 0.05 k: LoRA 60 -> 65 %, below Scratch's 70 / 75 %
     assert "| 50 % | 2.925 vs 3.525 | 0.0 % vs 0.0 % | 70.0 % vs 80.0 % | 80.5 vs 70.5 |" in md
     assert "on LAFAN, Any2Any's window tracked share rises with data (50 % -> 100 %: 60.0 % -> 65.0 %): agrees" in md
+
+
+def test_claims_come_from_the_sweep_files(tmp_path):
+    """A sweep file's `claim` key puts it in the Results block, in claim order; a file without one
+    (smoke) is not a claim; an unknown claim is a one-line error naming the file and the valid ones."""
+    import pytest
+
+    from study import paths, sweep
+
+    real = claims.claim_sweeps()
+    assert [f.name for f in real][:3] == ["sources", "transfer", "transfer_mlp"] and "smoke" not in {f.name for f in real}
+    kinds = [f.claim for f in real]
+    assert kinds == sorted(kinds, key=sweep.spec.CLAIMS.index)
+    folder = tmp_path / "sweeps"
+    folder.mkdir()
+    text = (paths.SWEEPS_DIR / "rank.toml").read_text()
+    (folder / "mine.toml").write_text(text.replace('name = "rank"', 'name = "mine"'))
+    (folder / "smoke.toml").write_text((paths.SWEEPS_DIR / "smoke.toml").read_text())
+    md = claims.claims_markdown(tmp_path / "empty", sweeps_dir=folder)
+    assert md.count("not measured") == 1 and "- LoRA rank (" in md and "`results/mine/`" in md
+    (folder / "bad.toml").write_text(text.replace('claim = "rank"', 'claim = "speed"'))
+    with pytest.raises(sweep.SweepError, match=r"bad.toml: claim = 'speed' is not a claim of the paper; valid: sources, "):
+        claims.claim_sweeps(folder)

@@ -214,7 +214,7 @@ def test_validation_errors_list_valid_values(tmp_path, edit, match):
         sweep.load(_write(tmp_path, text))
 
 
-_LR = "ppo.adapt.lr" if "ppo.adapt.lr" in spec._LEAVES else "ppo.lr"  # the adaptation phase's learning rate
+_LR = "ppo.adapt.lr" if "ppo.adapt.lr" in spec.LEAVES else "ppo.lr"  # the adaptation phase's learning rate
 # (the line of BASE the edit follows, or replaces when it sets the same key; the line; the table the
 # message names; the message after "<file> [table]: ")
 RANGE_CASES = [
@@ -291,12 +291,12 @@ def test_range_checks_accept_the_edges(tmp_path):
 
 def test_every_numeric_setting_has_a_range():
     """A numeric Cell field added later must get its valid range in sweep.RANGES."""
-    numeric = [p for p, d in spec._LEAVES.items()
+    numeric = [p for p, d in spec.LEAVES.items()
                if d is None or isinstance(d, tuple) or (isinstance(d, (int, float)) and not isinstance(d, bool))]
     assert numeric and [p for p in numeric if p not in sweep.RANGES] == []
     for p, r in sweep.RANGES.items():  # every default is valid
-        if p in spec._LEAVES and spec._LEAVES[p] is not None:
-            assert r.ok(spec._LEAVES[p]), (p, spec._LEAVES[p])
+        if p in spec.LEAVES and spec.LEAVES[p] is not None:
+            assert r.ok(spec.LEAVES[p]), (p, spec.LEAVES[p])
 
 
 @pytest.mark.parametrize("name", sorted(EXPECTED))
@@ -362,15 +362,23 @@ def test_result_store_replaces_rows_atomically(tmp_path):
 
 
 def test_schema_matches_contract():
-    from study.report import data, plots
+    """Every parquet column of study.schema is documented in docs/CONTRACTS.md's bullet for its table,
+    and the evaluator's rows are eval.parquet rows without the identity columns."""
+    import re
 
-    assert sweep.CELL_COLUMNS == data.REQUIRED["cells"]
-    assert sweep.CURVE_COLUMNS == data.REQUIRED["curves"]
-    assert set(data.REQUIRED["eval"]) <= set(sweep.EVAL_COLUMNS)  # the figures read all but backend, source
-    # the evaluator's per-set rows are eval.parquet rows without the identity columns
+    from study import schema
     from study.evaluation import evaluate
 
-    assert sweep.EVAL_COLUMNS == ("sweep", "cell_id", "seed", *evaluate.EVAL_COLUMNS)
+    text = (ROOT / "docs" / "CONTRACTS.md").read_text()
+    for table, cols in (("cells", schema.CELL_COLUMNS), ("curves", schema.CURVE_COLUMNS), ("eval", schema.EVAL_COLUMNS)):
+        bullet = re.search(rf"^- `{table}\.parquet`(.*?)(?=^- `|^#|\Z)", text, re.S | re.M)
+        assert bullet, f"docs/CONTRACTS.md has no bullet for {table}.parquet"
+        words = set(re.findall(r"[a-z_]+", bullet.group(1)))
+        if "reward_<term>" in bullet.group(1):
+            words |= {f"reward_{t}" for t in words}
+        missing = [c for c in cols if c not in words]
+        assert not missing, f"docs/CONTRACTS.md {table}.parquet does not name the column(s) {missing}"
+    assert schema.EVAL_COLUMNS == ("sweep", "cell_id", "seed", *evaluate.EVAL_COLUMNS)
 
 
 # ----------------------------------------------------------------------------- the driver, with a stand-in trainer

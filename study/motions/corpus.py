@@ -15,7 +15,7 @@ from pathlib import Path
 from study import logs, paths
 from study.motions import io as motion_io, synthetic
 from study.motions.io import WrongRobotError
-from study.motions.motion import Motion, _robot, load_all, load_npz, motion_files
+from study.motions.motion import Motion, as_robot, load_all, load_npz, motion_files
 
 SPLITS = {"train": ("train",), "static": ("heldout", "static"), "lafan": ("heldout", "lafan")}
 SYNTH_SEED = {"train": 0, "static": 1, "lafan": 2}
@@ -34,7 +34,7 @@ def load(robot, split: str = "train", motions_dir=None) -> list[Motion]:
     """The motions of ``robot`` for a split: real clips, else retargeted cache, else synthetic."""
     if split not in SPLITS:
         raise ValueError(f"unknown split {split!r}; valid: {', '.join(SPLITS)}")
-    robot = _robot(robot)
+    robot = as_robot(robot)
     root = paths.motions_dir(motions_dir)
     if robot.name in REAL_CLIP_ROBOTS and root is not None:
         folder = root.joinpath(*SPLITS[split])

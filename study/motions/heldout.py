@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from study.motions import corpus, motion as motion_mod
+from study.motions import corpus
 
 
 @dataclass(frozen=True)

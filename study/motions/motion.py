@@ -15,14 +15,13 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import mujoco
 import numpy as np
 
-from study import quat
+from study import files, quat
 from study.motions import io as motion_io
 from study.motions.io import MotionFormatError, WrongRobotError
 from study.robots import model as robots
@@ -139,7 +138,7 @@ ARRAY_FIELDS = ("root_pos", "root_quat", "joint_pos", "joint_vel", "body_pos", "
 # ----------------------------------------------------------------------------- building motions
 
 
-def _robot(robot):
+def as_robot(robot):
     return robots.load(robot) if isinstance(robot, str) else robot
 
 
@@ -407,7 +406,7 @@ def from_qpos(robot, qpos, fps, name: str, source: str) -> Motion:
     motor and linkage joints follow the serial joints), forward kinematics per frame,
     finite-difference velocities at 50 Hz.
     """
-    robot = _robot(robot)
+    robot = as_robot(robot)
     model = robot.mj_model
     label = f"{source} ({name})" if source else name
     qpos, fps = _check_qpos(model, qpos, fps, label)
@@ -469,7 +468,7 @@ def save(motion: Motion, path, robot=None, derived: bool = True) -> Path:
     if path.suffix != ".npz":
         path = path.with_name(path.name + ".npz")
     path.parent.mkdir(parents=True, exist_ok=True)
-    robot = _robot(motion.robot if robot is None else robot)
+    robot = as_robot(motion.robot if robot is None else robot)
     if robot.name != motion.robot:
         raise ValueError(f"save: motion {motion.name!r} is for {motion.robot!r}, not {robot.name!r}")
     data = {
@@ -489,10 +488,8 @@ def save(motion: Motion, path, robot=None, derived: bool = True) -> Path:
         qpos = np.tile(robot.default_qpos, (motion.num_frames, 1))
         qpos[:, :3], qpos[:, 3:7], qpos[:, robot.qpos_adr] = motion.root_pos, motion.root_quat, motion.joint_pos
     data["qpos"] = np.asarray(qpos, np.float64)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
+    with files.atomic(path) as f:
         np.savez(f, **data)
-    os.replace(tmp, path)
     return path
 
 
@@ -539,7 +536,7 @@ def load_npz(path, robot=None) -> Motion:
         motion_io.check_finite(path, k, v, labels.get(k) if v.ndim > 1 else None)
     name = str(d["robot"])
     if robot is not None or not derived:
-        robot = _robot(robot if robot is not None else name)
+        robot = as_robot(robot if robot is not None else name)
         if name != robot.name:
             raise WrongRobotError(f"{path}: motion is for robot {name!r}, not {robot.name!r}")
         if jn != robot.joint_names or bn != robot.tracked_bodies or arrs["qpos"].shape[1] != robot.mj_model.nq:
@@ -557,7 +554,7 @@ def load_npz(path, robot=None) -> Motion:
 
 def load_all(path, robot, quat_order: str | None = None, fps: float | None = None) -> list[Motion]:
     """Every clip of a motion file as Motions for ``robot`` (format by extension and content)."""
-    robot = _robot(robot)
+    robot = as_robot(robot)
     if is_study_npz(path):
         return [load_npz(path, robot)]
     return [from_qpos(robot, q, raw.fps, raw.name, str(path))
@@ -566,7 +563,7 @@ def load_all(path, robot, quat_order: str | None = None, fps: float | None = Non
 
 def load(path, robot, clip: str | None = None, quat_order: str | None = None, fps: float | None = None) -> Motion:
     """One Motion from a file; ``clip`` picks one clip of a multi-clip pickle."""
-    robot = _robot(robot)
+    robot = as_robot(robot)
     if is_study_npz(path):
         return load_npz(path, robot)
     items = motion_io.read(path, robot, quat_order, fps)

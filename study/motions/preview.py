@@ -11,7 +11,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from study.motions.motion import Motion, _robot
+from study.motions.motion import Motion, as_robot
 
 
 def write_png(path: Path, img: np.ndarray) -> None:
@@ -32,7 +32,7 @@ class RenderError(RuntimeError):
 
 def filmstrip(robot, motion: Motion, frames: int = 6, width: int = 320, height: int = 400) -> np.ndarray:
     """Render ``frames`` evenly spaced frames side by side (H, frames * W, 3) uint8, offscreen."""
-    robot = _robot(robot)
+    robot = as_robot(robot)
     if frames < 1 or width < 16 or height < 16:
         raise ValueError(f"filmstrip: frames {frames} must be >= 1 and width/height >= 16 px")
     model = copy.copy(robot.mj_model)  # own copy: the offscreen buffer size is set on it

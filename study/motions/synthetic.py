@@ -366,7 +366,7 @@ def _realize(robot, kin, plan) -> tuple[np.ndarray, float]:
 
 def synthesize(robot, kind: str, seconds: float = 6.0, seed: int = 0) -> motion_mod.Motion:
     """One synthetic clip of ``kind`` lasting ``seconds`` (deterministic for a seed)."""
-    robot = motion_mod._robot(robot)
+    robot = motion_mod.as_robot(robot)
     if kind not in KINDS:
         raise ValueError(f"unknown synthetic motion kind {kind!r}; valid: {', '.join(KINDS)}")
     if not seconds >= 1.0:
@@ -387,7 +387,7 @@ def synthesize(robot, kind: str, seconds: float = 6.0, seed: int = 0) -> motion_
 
 def synthetic_corpus(robot, seed: int = 0, seconds: float = 6.0) -> list[motion_mod.Motion]:
     """One clip of each kind; clip lengths are drawn around ``seconds`` (x0.7 .. x1.3, at least 3 s)."""
-    robot = motion_mod._robot(robot)
+    robot = motion_mod.as_robot(robot)
     rng = np.random.default_rng(seed)
     lengths = np.round(np.maximum(3.0, seconds * rng.uniform(0.7, 1.3, len(KINDS))) * FPS) / FPS  # whole frames
     return [synthesize(robot, k, float(s), seed) for k, s in zip(KINDS, lengths)]

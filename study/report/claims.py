@@ -25,7 +25,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from study import paths, sweep
 from study.report import data
+from study.sweep.spec import CLAIMS
 from study.policy.peft import SCOPES
 
 
@@ -385,38 +387,44 @@ def scope_section(sw: data.Sweep) -> list[str]:
     return out
 
 
-SECTIONS = {"sources": sources_section, "transfer": transfer_section, "transfer_mlp": transfer_section,
-            "peft": peft_section, "peft_mlp": peft_section, "scope": scope_section, "scope_mlp": scope_section,
-            "data_fraction": data_section, "data_fraction_mlp": data_section}
-NOT_MEASURED = {
+# The claim blocks, per claim kind (sweep file key `claim`, study.sweep.spec.CLAIMS); a kind without
+# one here (rank, gpu_budget) gets a line naming its done cells and figures.
+SECTIONS = {"sources": sources_section, "transfer": transfer_section, "peft": peft_section, "scope": scope_section,
+            "data_fraction": data_section}
+CLAIM_TEXT = {  # what the paper claims, per kind: the "not measured" line names it beside the sweep's description
     "sources": "source policies (G1 Sonic/MLP/Transformer, Oli MLP/Transformer)",
     "transfer": "Any2Any vs Scratch: faster convergence, higher reward, held-out success and MPJPE",
-    "transfer_mlp": "Any2Any vs Scratch on G1 -> H1 with the MLP backbone",
     "peft": "LoRA vs aligned full FT at ~5 % of the parameters; Prefix least stable; alignment necessary",
-    "peft_mlp": "PEFT mechanisms and alignment on G1 -> H1 with the MLP backbone",
     "scope": "injection scope S1-S9 (best scope on the dynamics-sensitive modules)",
-    "scope_mlp": "injection scope S1-S9 on G1 -> H1 with the MLP backbone",
     "rank": "LoRA rank",
     "data_fraction": "data efficiency (25-100 % of the clips)",
-    "data_fraction_mlp": "data efficiency on G1 -> H1 with the MLP backbone",
     "gpu_budget": "compute budget on 1/2/4 GPUs",
 }
 
 
-def claims_markdown(results_dir: str | Path, shown: str = "results") -> str:
-    """The Results section body: one block per measured claim, then what was not measured.
-    ``shown`` is how the text names ``results_dir`` (its path from the README)."""
+def claim_sweeps(sweeps_dir: str | Path | None = None) -> list[sweep.SweepFile]:
+    """The sweep files that measure a claim of the paper (a `claim` key), in claim order, then by name."""
+    folder = Path(sweeps_dir) if sweeps_dir is not None else paths.SWEEPS_DIR
+    files = [sweep.load(p) for p in sorted(folder.glob("*.toml"))]
+    return sorted((f for f in files if f.claim), key=lambda f: (CLAIMS.index(f.claim), f.name))
+
+
+def claims_markdown(results_dir: str | Path, shown: str = "results", sweeps_dir: str | Path | None = None) -> str:
+    """The Results section body: one block per measured claim, then what was not measured, for the
+    sweep files of ``sweeps_dir`` (default ``sweeps/``) that name a claim. ``shown`` is how the text
+    names ``results_dir`` (its path from the README)."""
     loaded = data.load_sweeps(results_dir)
     out, missing = [], []
-    for name, what in NOT_MEASURED.items():
-        sw = loaded.get(name)
+    for sf in claim_sweeps(sweeps_dir):
+        sw = loaded.get(sf.name)
         if sw is None or sw.cells.empty or sw.curves is None:
-            missing.append(f"- {what}: not measured (no done cells in `{shown}/{name}/`)")
+            missing.append(f"- {CLAIM_TEXT[sf.claim]} ({sf.description}): not measured "
+                           f"(no done cells in `{shown}/{sf.name}/`)")
             continue
-        if name in SECTIONS:
-            out += SECTIONS[name](sw)
+        if sf.claim in SECTIONS:
+            out += SECTIONS[sf.claim](sw)
         else:
-            out += [f"### {name}", "", f"{len(sw.cells)} done cell(s); figures in `{shown}/figures/{name}/`.", ""]
+            out += [f"### {sf.name}", "", f"{len(sw.cells)} done cell(s); figures in `{shown}/figures/{sf.name}/`.", ""]
     if missing:
         out += ["### Not measured yet", "", *missing, ""]
     return "\n".join(out).rstrip() + "\n"

@@ -6,7 +6,7 @@ The conventions of labels, contexts and final windows are ``report.plots``' (its
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 import math
 import os
@@ -15,37 +15,17 @@ import re
 import numpy as np
 import pandas as pd
 
-from study.rl import metrics
+from study import schema
 from study.rl.rewards import RewardConfig
 from study.robots import model as robots
 
 
 TABLES = ("cells", "curves", "eval")
-TERMS = (
-    "anchor_pos",
-    "anchor_ori",
-    "body_pos",
-    "body_ori",
-    "body_lin_vel",
-    "body_ang_vel",
-    "joint_pos",
-    "action_rate",
-    "joint_limit",
-)
-REQUIRED = {
-    "cells": (
-        "sweep", "cell_id", "group_id", "source", "target", "pair", "backbone", "method",
-        "align", "rank", "scope", "data_fraction", "gpus", "gpus_used", "num_envs",
-        "iterations", "seeds", "trainable_params", "total_params", "trainable_pct", "status",
-        "reason", "compile_s", "wall_s", "fps", "git_rev", "config_json",
-    ),
-    "curves": (
-        "sweep", "cell_id", "seed", "iteration", "env_steps", "reward_total",
-        *(f"reward_{t}" for t in TERMS), "episode_length", "fps", "collect_s", "learn_s",
-        "kl", "lr", "value_loss", "policy_loss", "entropy",
-    ),
-    # backend and source are read where present (older results lack them)
-    "eval": ("sweep", "cell_id", "seed", *(c for c in metrics.EVAL_COLUMNS if c not in ("backend", "source"))),
+TERMS = schema.REWARD_TERMS
+REQUIRED = {  # the columns a table must have to be read (study.schema, the one definition)
+    "cells": schema.CELL_COLUMNS,
+    "curves": schema.CURVE_COLUMNS,
+    "eval": tuple(c for c in schema.EVAL_COLUMNS if c not in schema.EVAL_OPTIONAL),
 }
 CONTEXT = ("pair", "backbone", "data_fraction", "gpus")
 HELDOUT = ("static", "lafan")

@@ -14,7 +14,6 @@ import contextlib
 import json
 import os
 import re
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -22,6 +21,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from study import files
 
 __all__ = ["CheckpointError", "save", "load", "header", "latest", "prune", "ckpt_path", "iteration_of"]
 
@@ -135,20 +136,8 @@ def save(path, tree, config: dict, iteration: int, extra: dict | None = None) ->
         raise TypeError(f"checkpoint {path}: config/extra must be JSON serializable: {e}") from e
     arrays[META_KEY] = np.frombuffer(blob.encode("utf-8"), np.uint8)
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    with files.atomic(path) as f:
+        np.savez(f, **arrays)
     return path
 
 

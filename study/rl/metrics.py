@@ -45,7 +45,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from study import quat
+from study import quat, schema
 
 TILTS = ("gravity_z", "angle", "geodesic")
 
@@ -78,12 +78,7 @@ class Termination:
 
 PAPER = Termination()
 
-# The columns of an eval.parquet row after (sweep, cell_id, seed): study.evaluation.evaluate writes them, study.sweep
-# stores them, study.report.plots and study.report.claims read them. "n_clips", "success_rate", "tracked_frac" and the
-# error metrics are over whole held-out clips; the window_* columns over the fixed windows cut from them.
-EVAL_COLUMNS = ("set", "n_clips", "n_left_out", "success_rate", "tracked_frac", "mpjpe_mm", "base_pos_err_cm",
-                "base_ori_err_deg", "smoothness_mm_per_frame", "n_windows", "window_success_rate",
-                "window_tracked_frac", "window_mpjpe_mm", "backend", "source")
+EVAL_COLUMNS = schema.EVAL_METRIC_COLUMNS  # what evaluation.evaluate writes per row (study.schema)
 
 METRIC_KEYS = (
     "success_rate",

@@ -12,10 +12,9 @@ from dataclasses import dataclass, field, fields
 
 import jax.numpy as jnp
 
-from study import quat
+from study import quat, schema
 
-TERMS = ("anchor_pos", "anchor_ori", "body_pos", "body_ori", "body_lin_vel", "body_ang_vel", "joint_pos",
-         "action_rate", "joint_limit")
+TERMS = schema.REWARD_TERMS
 
 
 @dataclass(frozen=True)

@@ -28,12 +28,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from study import align as align_mod, schema as obs_mod
+from study import align as align_mod, files, schema as obs_mod
 from study.policy import nets, peft
 from study.rl import checkpoint, devices as devices_mod, env as env_mod, ppo, rewards
 from study.rl.env import pytree_dataclass
 from study import paths
-from study.motions import corpus, motion
+from study.motions import corpus
 from study.policy import peft as peft_mod
 from study.robots import model as robots_mod
 
@@ -663,9 +663,7 @@ def _save_run(run_dir: Path, group: Group, state, it: int, rows, with_env: bool)
                     {"cells": [c.to_dict() for c in group.cells], "env_state": with_env,
                      "task_version": TASK_VERSION}, it)
     checkpoint.prune(run_dir, keep=2)
-    tmp = run_dir / "curves.jsonl.tmp"
-    tmp.write_text("".join(json.dumps(r) + "\n" for r in rows))
-    tmp.replace(run_dir / "curves.jsonl")
+    files.write_text(run_dir / "curves.jsonl", "".join(json.dumps(r) + "\n" for r in rows))
 
 
 # ============================================================================ CLI: study pretrain / study adapt

@@ -4,6 +4,8 @@ Sweep file (TOML, validated on load; every file in ``sweeps/`` documents its own
 
     name = "scope"                 # the results folder: results/<name>/
     description = "..."
+    claim = "scope"                # optional: the paper's claim it measures (spec.CLAIMS); the README's
+                                   # Results block has one entry per sweep file with a claim
     seeds = [0, 1, 2]              # the seeds of every cell (a scale section may override)
     max_group = 27                 # optional: most runs (cell x seed) in one vmapped program
     ckpt_every = 50                # optional: iterations between checkpoints
@@ -67,7 +69,7 @@ each a fresh process) and ``slurm`` (submitit: every group its own job, ``gpus_p
 the group; ``[slurm]``/``[scale.X.slurm]`` tables go to ``update_parameters``).
 
 Results. ``results/<sweep>/{cells,curves,eval}.parquet`` as docs/CONTRACTS.md fixes them,
-rewritten atomically (temporary file, then ``os.replace``) after every group; rows are
+rewritten atomically (``study.files``) after every group; rows are
 replaced by cell_id, never appended twice. Each group trains in ``runs/<group_id>/``
 (checkpoints, ``curves.jsonl``, policies, ``result.json`` once finished, ``attempts.jsonl``,
 and ``<cell_id>.json``, the cell's resolved config, also in the ``config_json`` column).
@@ -77,8 +79,10 @@ failed ones only with ``--retry-failed``, and evaluates done cells that lack eva
 ``--time-budget`` stops cleanly (checkpoint, cells stay ``running``; exit code 3).
 
 Columns this module cannot fill from ``train.train_group`` are left empty (NaN), never
-invented: ``collect_s``/``learn_s`` (rollout and update run as one fused program) and the
-evaluation columns when ``study.evaluation.evaluate`` is absent.
+invented: ``collect_s``/``learn_s`` (rollout and update run as one fused program).
+
+Modules: ``spec`` (keys, columns, valid ranges, checks), ``plan`` (load, expand, group), ``store``
+(the results folder), ``job`` (one group: train, checkpoint, evaluate), ``driver`` (run), ``cli``.
 """
 
 from study.sweep.cli import describe, main, register_cli

@@ -13,15 +13,15 @@ import time
 
 import numpy as np
 
-from study import logs
+from study import files, logs
 from study.rl import checkpoint, train
-from study.sweep.job import _bar, run_group_job
-from study.sweep.plan import CellPlan, GroupPlan, Plan, PretrainPlan, _canon, _hash, _make_group_plan, group_cells
+from study.sweep.job import progress_bar, run_group_job
+from study.sweep.plan import CellPlan, GroupPlan, Plan, PretrainPlan, canonical, short_hash, group_plan, group_cells
 from study.sweep.spec import (
     CURVE_COLUMNS, DEFAULT_STARTUP_S, EXECUTORS, EXIT_FAILED, EXIT_INCOMPLETE, EXIT_OK, RECORD_KEYS, SweepError,
 )
 from study.sweep.store import (
-    ResultStore, _atomic_copy, _atomic_write_text, _attempts, _event, _read_curves, _read_json, git_rev,
+    ResultStore, read_attempts, log_event, read_curves, read_json, git_rev,
 )
 
 log = logs.module_logger("study.sweep", "sweep")
@@ -39,7 +39,7 @@ def _cell_row(plan: Plan, c: CellPlan, group_id: str, status: str, reason: str, 
     row = {"sweep": plan.name, "cell_id": c.cell_id, "group_id": group_id, **{k: r[k] for k in RECORD_KEYS},
            "gpus_used": None, "seeds": ",".join(map(str, c.seeds)), "trainable_params": None, "total_params": None,
            "trainable_pct": None, "status": status, "reason": reason, "compile_s": None, "wall_s": None, "fps": None,
-           "git_rev": rev, "config_json": _canon(_cell_config(plan, c, group_id))}
+           "git_rev": rev, "config_json": canonical(_cell_config(plan, c, group_id))}
     if result is not None and result.get("params"):
         p = result["params"][member_idx[0]]
         row.update(trainable_params=p["trainable"], total_params=p["total"], trainable_pct=p["pct"],
@@ -136,7 +136,7 @@ def _job_payload(plan: Plan, gp: GroupPlan, *, time_budget_s, progress, wandb_cf
     if plan.eval.get("enabled", True) and eval_members:
         eval_cfg = {k: (list(v) if isinstance(v, tuple) else v) for k, v in plan.eval.items()}
     return {"sweep": plan.name, "folder": str(plan.folder), "group_id": gp.group_id, "run_dir": str(gp.run_dir),
-            "members": members, "members_key": _hash(members, 16), "ckpt_every": plan.ckpt_every,
+            "members": members, "members_key": short_hash(members, 16), "ckpt_every": plan.ckpt_every,
             "time_budget_s": time_budget_s, "progress": progress, "wandb": wandb_cfg, "eval": eval_cfg,
             "eval_members": sorted(set(eval_members)), "mode": mode, "copy_policy_to": copy_policy_to,
             "gpus": gp.members[0].gpus, "label": label or gp.group_id, "position": position}
@@ -184,7 +184,7 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
         else:
             log.warning("%d cell(s) in %s are not in this grid (edited grid?), e.g. %s; --prune removes them",
                         len(orphans), folder / "cells.parquet", orphans[0])
-    _event(folder, "sweep_start", scale=plan.scale, executor=executor, cells=len(plan.selected),
+    log_event(folder, "sweep_start", scale=plan.scale, executor=executor, cells=len(plan.selected),
            time_budget=time_budget, file=str(plan.sweep.path))
     if plan.collapsed:
         log.info("%d grid point(s) collapsed into equal cells (settings their method ignores)", plan.collapsed)
@@ -197,7 +197,7 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
         else:
             todo.append(c)
     for c, st in skipped:
-        _event(folder, "skip", cell_id=c.cell_id, status=st)
+        log_event(folder, "skip", cell_id=c.cell_id, status=st)
     n_failed_prev = sum(1 for _, st in skipped if st in ("failed", "diverged"))
     if skipped:
         log.info("skipping %d cell(s) already done%s", sum(1 for _, s in skipped if s == "done"),
@@ -230,7 +230,7 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
             running_groups.setdefault(row["group_id"], []).append(c)
     groups, placed = [], set()
     for gid, cs in running_groups.items():
-        gp = _make_group_plan(cs, run_root)
+        gp = group_plan(cs, run_root)
         if gp.group_id == gid:
             groups.append(gp)
             placed |= {c.cell_id for c in cs}
@@ -251,7 +251,7 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
         if pre.ckpt.exists():
             _check_ckpt(pre)
             log.info("pretrained %s: reusing %s", key, pre.ckpt)
-            _event(folder, "pretrain_reuse", key=key, ckpt=str(pre.ckpt))
+            log_event(folder, "pretrain_reuse", key=key, ckpt=str(pre.ckpt))
         else:
             pre_jobs.append(pre)
 
@@ -260,7 +260,7 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
              plan.name, plan.scale, n_cells, len(groups), f" ({len(skipped)} skipped)" if skipped else "",
              len(pre_jobs), executor)
     runner = _Runner(executor, plan)
-    outer = _bar(n_cells, f"sweep {plan.name}", position=0, disable=not progress or not n_cells, unit="cell")
+    outer = progress_bar(n_cells, f"sweep {plan.name}", position=0, disable=not progress or not n_cells, unit="cell")
     failed_now: list[str] = []
     incomplete = False
     startup_obs: list[float] = []
@@ -275,7 +275,7 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
         r = remaining()
         if r is None:
             return True
-        past = [a.get("startup_s") for a in _attempts(run_dir) if a.get("startup_s")]
+        past = [a.get("startup_s") for a in read_attempts(run_dir) if a.get("startup_s")]
         est = past[-1] if past else (max(startup_obs) if startup_obs else DEFAULT_STARTUP_S)
         return r > est
 
@@ -286,13 +286,13 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
 
     def launch(kind, item):
         if kind == "pretrain":
-            gp = _make_group_plan([CellPlan(cell_id=f"pretrain-{item.robot}-{item.backbone}", index=-1, record={},
+            gp = group_plan([CellPlan(cell_id=f"pretrain-{item.robot}-{item.backbone}", index=-1, record={},
                                             cell=item.cell, seeds=(item.cell.seed,), settings={}, pretrain=None)],
                                   None)
             gp = dataclasses.replace(gp, run_dir=item.run_dir)
             log.info("pretraining %s (%d iterations, %d envs) in %s -> %s", item.key, item.cell.iterations,
                      item.cell.total_envs, item.run_dir, item.ckpt)
-            _event(folder, "pretrain_start", key=item.key, run_dir=str(item.run_dir))
+            log_event(folder, "pretrain_start", key=item.key, run_dir=str(item.run_dir))
             payload = _job_payload(plan, gp, time_budget_s=remaining(), progress=progress, wandb_cfg=None,
                                    eval_members=[], copy_policy_to=str(item.ckpt), label=f"pretrain {item.key}",
                                    position=pos)
@@ -302,9 +302,9 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
                 prev = status.get(c.cell_id, {})
                 reason = "resuming from the last checkpoint" if prev.get("status") == "running" else "started"
                 rows.append(_cell_row(plan, c, item.group_id, "running", reason, rev))
-                _atomic_write_text(item.run_dir / f"{c.cell_id}.json",
+                files.write_text(item.run_dir / f"{c.cell_id}.json",
                                    json.dumps(_cell_config(plan, c, item.group_id), indent=1))
-            _atomic_write_text(item.run_dir / "group.json", json.dumps(
+            files.write_text(item.run_dir / "group.json", json.dumps(
                 {"group_id": item.group_id, "cells": [c.cell_id for c in item.cells],
                  "member_index": [list(i) for i in item.member_index],
                  "members": [m.to_dict() for m in item.members]}, indent=1))
@@ -364,7 +364,7 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
                     if kind == "pretrain":
                         pre_state[item.key] = "incomplete"
                     log.info("time budget: not starting %s (%.0f s left)", name, remaining())
-                    _event(folder, "budget_stop", item=name)
+                    log_event(folder, "budget_stop", item=name)
                     continue
                 launch(kind, item)
             if not inflight:
@@ -388,7 +388,7 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
     finally:
         outer.close()
     n_failed = n_failed_prev + len(failed_now)
-    _event(folder, "sweep_end", failed=len(failed_now), incomplete=incomplete, wall_s=round(time.time() - t0, 2))
+    log_event(folder, "sweep_end", failed=len(failed_now), incomplete=incomplete, wall_s=round(time.time() - t0, 2))
     final = store.status()
     done = sum(1 for c in plan.selected if final.get(c.cell_id, {}).get("status") == "done")
     log.info("sweep %s: %d/%d cell(s) done, %d failed%s; results in %s (%.0f s)", plan.name, done,
@@ -410,7 +410,7 @@ def _check_ckpt(pre: PretrainPlan) -> None:
                 a, b = a[part], b[part]
         except (KeyError, TypeError):
             raise SweepError(f"{pre.ckpt}: not a policy checkpoint of this harness (no {path} in its config)")
-        if _canon(a) != _canon(b):
+        if canonical(a) != canonical(b):
             raise SweepError(f"{pre.ckpt} was trained with {path} = {a!r}, this grid needs {b!r}: move it away to "
                              f"pretrain again, or give [pretrain] ckpt another path (e.g. with {{scale}})")
 
@@ -425,7 +425,7 @@ def _ingest(plan: Plan, store: ResultStore, gp: GroupPlan, res: dict, rev: str, 
         failed_now += ids
         log.error("group %s failed: %s", gp.group_id, reason)
         return
-    curves = _read_curves(gp.run_dir)
+    curves = read_curves(gp.run_dir)
     cell_rows, curve_rows, eval_rows = [], [], []
     finished = bool(res.get("finished"))
     for c, idx in zip(gp.cells, gp.member_index):
@@ -454,14 +454,14 @@ def _ingest(plan: Plan, store: ResultStore, gp: GroupPlan, res: dict, rev: str, 
             for r in res.get("eval", {}).get(str(k), []):
                 eval_rows.append({"sweep": plan.name, "cell_id": c.cell_id, "seed": seed, **r})
         if status == "done" and c.export is not None:
-            _atomic_copy(gp.run_dir / f"policy_{idx[0]}.npz", c.export)
+            files.copy(gp.run_dir / f"policy_{idx[0]}.npz", c.export)
             log.info("cell %s: policy (seed %d) exported to %s", c.cell_id, c.seeds[0], c.export)
-            _event(plan.folder, "export", cell_id=c.cell_id, seed=c.seeds[0], path=str(c.export))
+            log_event(plan.folder, "export", cell_id=c.cell_id, seed=c.seeds[0], path=str(c.export))
         row = _cell_row(plan, c, gp.group_id, status, reason, rev, res, idx, mine)
         cell_rows.append(row)
         log.info("cell %s: %s%s", c.cell_id, status, f" ({reason})" if reason else "")
     store.update(cell_rows, curve_rows, eval_rows if finished else None, replace_ids=ids)
-    _event(plan.folder, "group_written", group_id=gp.group_id, cells=ids, finished=finished,
+    log_event(plan.folder, "group_written", group_id=gp.group_id, cells=ids, finished=finished,
            eval_rows=len(eval_rows))
 
 
@@ -472,7 +472,7 @@ def _backfill_eval(plan, store, cells, status, runner, progress, eval_members, r
         by_group.setdefault(status[c.cell_id]["group_id"], []).append(c)
     for gid, cs in by_group.items():
         run_dir = plan.folder / "runs" / gid
-        meta = _read_json(run_dir / "group.json")
+        meta = read_json(run_dir / "group.json")
         if meta is None or not (run_dir / "result.json").exists():
             log.warning("cannot evaluate %s: %s has no finished training", ", ".join(c.cell_id for c in cs), run_dir)
             continue
@@ -488,7 +488,7 @@ def _backfill_eval(plan, store, cells, status, runner, progress, eval_members, r
         log.info("evaluating %d done cell(s) of group %s", len(sub.cells), gid)
         payload = _job_payload(plan, gp, time_budget_s=remaining(), progress=progress, wandb_cfg=None,
                                eval_members=eval_members(sub), mode="eval")
-        payload["members_key"] = _hash([m.to_dict() for m in members], 16)
+        payload["members_key"] = short_hash([m.to_dict() for m in members], 16)
         res = runner.result(_wait(runner, runner.submit(payload)))
         if res.get("error"):
             log.error("evaluation of group %s failed: %s", gid, res["error"])

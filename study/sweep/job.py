@@ -15,12 +15,12 @@ import traceback
 
 import numpy as np
 
-from study import logs
+from study import files, logs
 from study.evaluation import evaluate
 from study.policy import peft
 from study.rl import devices as devices_mod, metrics, train
 from study.sweep.spec import EVAL_COLUMNS
-from study.sweep.store import _atomic_copy, _atomic_write_text, _attempts, _event, _read_json
+from study.sweep.store import read_attempts, log_event, read_json
 
 log = logs.module_logger("study.sweep", "sweep")
 
@@ -59,7 +59,7 @@ def _params(program: train.Program, cell: train.Cell) -> dict:
     return {"trainable": int(trainable), "total": int(total), "pct": 100.0 * trainable / total}
 
 
-def _bar(total, desc, position=0, initial=0, disable=False, unit="it"):
+def progress_bar(total, desc, position=0, initial=0, disable=False, unit="it"):
     from tqdm import tqdm
 
     tty = sys.stderr.isatty()
@@ -83,7 +83,7 @@ class _Wandb:
                 self.runs.append((r["member"], run))
         except Exception as e:  # logging must never stop training
             log.warning("wandb disabled for this group: %s: %s", type(e).__name__, e)
-            _event(folder, "wandb_error", error=f"{type(e).__name__}: {e}")
+            log_event(folder, "wandb_error", error=f"{type(e).__name__}: {e}")
             self.finish()
             self.runs = []
 
@@ -122,12 +122,12 @@ def run_group_job(job: dict) -> dict:
     if lock is False:
         msg = f"{run_dir} is in use by another process (a job of an earlier invocation?)"
         log.warning("group %s: %s; leaving it alone", job["group_id"], msg)
-        _event(folder, "group_busy", group_id=job["group_id"])
+        log_event(folder, "group_busy", group_id=job["group_id"])
         return {"finished": False, "interrupted": msg}
     try:
         members = [train.Cell.from_dict(d) for d in job["members"]]
         res_path = run_dir / "result.json"
-        result = _read_json(res_path)
+        result = read_json(res_path)
         if result is not None and result.get("members_key") != job["members_key"]:
             raise RuntimeError(f"{res_path} belongs to other runs than this group's; move {run_dir} away")
         if result is None or not result.get("finished"):
@@ -137,15 +137,15 @@ def run_group_job(job: dict) -> dict:
             if not result.get("finished"):
                 return result
         if job.get("copy_policy_to"):
-            _atomic_copy(run_dir / result["policies"][0], Path(job["copy_policy_to"]))
-            _event(folder, "pretrain_saved", ckpt=job["copy_policy_to"], group_id=job["group_id"])
+            files.copy(run_dir / result["policies"][0], Path(job["copy_policy_to"]))
+            log_event(folder, "pretrain_saved", ckpt=job["copy_policy_to"], group_id=job["group_id"])
         if job.get("eval") is not None:
             result = _eval_job(job, result, run_dir, folder, t_job)
         return result
     except Exception as e:
         tb = traceback.format_exc()
         log.error("group %s failed: %s\n%s", job["group_id"], e, tb)
-        _event(folder, "group_error", group_id=job["group_id"], error=f"{type(e).__name__}: {e}")
+        log_event(folder, "group_error", group_id=job["group_id"], error=f"{type(e).__name__}: {e}")
         return {"error": f"{type(e).__name__}: {e}", "traceback": tb, "finished": False}
     finally:
         if lock is not None:
@@ -178,7 +178,7 @@ def _train_job(job: dict, members, run_dir: Path, folder: Path, t_job: float) ->
     devices, note = devices_mod.devices_for(members[0])
     if note:
         log.info("group %s: %s", job["group_id"], note)
-    _event(folder, "group_start", group_id=job["group_id"], members=len(members), host=socket.gethostname(),
+    log_event(folder, "group_start", group_id=job["group_id"], members=len(members), host=socket.gethostname(),
            devices=len(devices))
     group = build_group(members, devices)
     total = max(m.iterations for m in members)
@@ -191,7 +191,7 @@ def _train_job(job: dict, members, run_dir: Path, folder: Path, t_job: float) ->
         if not first:
             first["it"] = it - 1
             first["startup_s"] = time.time() - t_job
-            bars.append(_bar(total, job.get("label", job["group_id"])[:40], position=job.get("position", 0),
+            bars.append(progress_bar(total, job.get("label", job["group_id"])[:40], position=job.get("position", 0),
                              initial=it - 1, disable=not job.get("progress", True)))
         bar = bars[0]
         bar.update(it - bar.n)
@@ -216,7 +216,7 @@ def _train_job(job: dict, members, run_dir: Path, folder: Path, t_job: float) ->
                "wall_s": out["wall_s"], "startup_s": first.get("startup_s"), "gpus_used": len(devices)}
     with open(run_dir / "attempts.jsonl", "a") as f:
         f.write(json.dumps(attempt) + "\n")
-    attempts = _attempts(run_dir)
+    attempts = read_attempts(run_dir)
     params = [_params(group.program, m) for m in members]
     result = {"group_id": job["group_id"], "members_key": job["members_key"], "finished": bool(out["finished"]),
               "iteration": int(out["iteration"]), "status": [int(s) for s in out["status"]],
@@ -224,7 +224,7 @@ def _train_job(job: dict, members, run_dir: Path, folder: Path, t_job: float) ->
               "device_note": note, "params": params, "compile_s": float(sum(a["compile_s"] for a in attempts)),
               "wall_s": float(sum(a["wall_s"] for a in attempts)), "startup_s": first.get("startup_s"),
               "eval": {}, "eval_note": ""}
-    _event(folder, "group_end" if out["finished"] else "group_stopped", group_id=job["group_id"],
+    log_event(folder, "group_end" if out["finished"] else "group_stopped", group_id=job["group_id"],
            iteration=out["iteration"], compile_s=out["compile_s"], wall_s=out["wall_s"])
     if wb is not None:
         if out["finished"]:
@@ -232,7 +232,7 @@ def _train_job(job: dict, members, run_dir: Path, folder: Path, t_job: float) ->
                 wb.summary(k, {"status": int(out["status"][k]), "trainable_pct": params[k]["pct"]})
         wb.finish()
     if out["finished"]:
-        _atomic_write_text(run_dir / "result.json", json.dumps(result, indent=1))
+        files.write_text(run_dir / "result.json", json.dumps(result, indent=1))
     return result
 
 
@@ -264,11 +264,11 @@ def _eval_job(job: dict, result: dict, run_dir: Path, folder: Path, t_job: float
         except Exception as e:
             errors[str(k)] = f"{type(e).__name__}: {e}"
             log.error("group %s: evaluation of %s failed: %s", job["group_id"], policy.name, e)
-            _event(folder, "eval_error", group_id=job["group_id"], member=k, error=errors[str(k)])
+            log_event(folder, "eval_error", group_id=job["group_id"], member=k, error=errors[str(k)])
             continue
         result["eval"][str(k)] = [{c: r.get(c) for c in want} for r in rows]
-        _event(folder, "eval_done", group_id=job["group_id"], member=k, seconds=round(time.time() - t0, 2))
-        _atomic_write_text(run_dir / "result.json", json.dumps({**result, "eval_errors": errors}, indent=1))
+        log_event(folder, "eval_done", group_id=job["group_id"], member=k, seconds=round(time.time() - t0, 2))
+        files.write_text(run_dir / "result.json", json.dumps({**result, "eval_errors": errors}, indent=1))
     result["eval_errors"] = errors
-    _atomic_write_text(run_dir / "result.json", json.dumps(result, indent=1))
+    files.write_text(run_dir / "result.json", json.dumps(result, indent=1))
     return result

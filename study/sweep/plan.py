@@ -18,8 +18,8 @@ from study import paths
 from study.policy import peft
 from study.rl import train
 from study.sweep.spec import (
-    EXPORT_FIELDS, SCALE_SPECIAL, SweepError, SweepFile, TOP_KEYS, _LEAVES, _check_eval, _check_export,
-    _check_pretrain, _check_range, _check_slurm, _check_table, _choices, _flatten, _is_axis,
+    CLAIMS, EXPORT_FIELDS, SCALE_SPECIAL, SweepError, SweepFile, TOP_KEYS, LEAVES, check_eval, check_export,
+    check_pretrain, check_range, check_slurm, check_table, valid_choices, flatten, is_axis,
 )
 
 
@@ -40,31 +40,34 @@ def load(path) -> SweepFile:
     if not (isinstance(name, str) and name and all(c.isalnum() or c in "_-" for c in name)):
         raise SweepError(f"{where}: `name` (the results folder) must be a non-empty word of letters, digits, _ or -; "
                          f"got {name!r}")
-    choices = _choices()
-    seeds = _check_range("seeds", raw.get("seeds", [0]), where)
+    claim = raw.get("claim", "")
+    if claim not in ("", *CLAIMS):
+        raise SweepError(f"{where}: claim = {claim!r} is not a claim of the paper; valid: {', '.join(CLAIMS)}")
+    choices = valid_choices()
+    seeds = check_range("seeds", raw.get("seeds", [0]), where)
     max_group = raw.get("max_group")
     if max_group is not None:
-        max_group = _check_range("max_group", max_group, where)
-    ckpt_every = _check_range("ckpt_every", raw.get("ckpt_every", 50), where)
-    export = _check_export(raw.get("export", ""), where)
+        max_group = check_range("max_group", max_group, where)
+    ckpt_every = check_range("ckpt_every", raw.get("ckpt_every", 50), where)
+    export = check_export(raw.get("export", ""), where)
 
     def table(v, what):
         if not isinstance(v, dict):
             raise SweepError(f"{where}: [{what}] must be a table")
         return v
 
-    defaults = _check_table(_flatten(table(raw.get("defaults", {}), "defaults"), f"{where} [defaults]"),
+    defaults = check_table(flatten(table(raw.get("defaults", {}), "defaults"), f"{where} [defaults]"),
                             f"{where} [defaults]", choices, axes_ok=False)
     grids = []
     if "grid" in raw:
         g = table(raw["grid"], "grid")
-        grids.append((f"{where} [grid]", _check_table(_flatten(g, f"{where} [grid]"), f"{where} [grid]", choices, True)))
+        grids.append((f"{where} [grid]", check_table(flatten(g, f"{where} [grid]"), f"{where} [grid]", choices, True)))
     inc = raw.get("include", [])
     if not (isinstance(inc, list) and all(isinstance(x, dict) for x in inc)):
         raise SweepError(f"{where}: include must be an array of tables ([[include]])")
     for i, t in enumerate(inc):
         w = f"{where} [[include]] #{i + 1}"
-        grids.append((w, _check_table(_flatten(t, w), w, choices, True)))
+        grids.append((w, check_table(flatten(t, w), w, choices, True)))
     if not grids:
         raise SweepError(f"{where}: no cells: give a [grid] table and/or [[include]] tables")
     pre = raw.get("pretrain", [])
@@ -74,9 +77,9 @@ def load(path) -> SweepFile:
     pretrain = []
     for i, t in enumerate(pre):
         w = f"{where} [pretrain]" + (f" #{i + 1}" if len(pre) > 1 else "")
-        pretrain.append(_check_pretrain(t, w, choices))
-    ev = _check_eval(table(raw.get("eval", {}), "eval"), f"{where} [eval]")
-    slurm = _check_slurm(table(raw.get("slurm", {}), "slurm"), f"{where} [slurm]")
+        pretrain.append(check_pretrain(t, w, choices))
+    ev = check_eval(table(raw.get("eval", {}), "eval"), f"{where} [eval]")
+    slurm = check_slurm(table(raw.get("slurm", {}), "slurm"), f"{where} [slurm]")
     scales_raw = table(raw.get("scale", {}), "scale")
     if not scales_raw:
         raise SweepError(f"{where}: no [scale.<name>] section (e.g. [scale.cpu] and [scale.gpu])")
@@ -90,23 +93,23 @@ def load(path) -> SweepFile:
         if pre_ckpt is not None and (not isinstance(pre_ckpt, str) or not pre_ckpt.endswith(".npz")):
             raise SweepError(f"{w}: pretrain.ckpt must be a .npz path (may use {{robot}}, {{backbone}}, {{scale}}), "
                              f"got {pre_ckpt!r}")
-        cell = _check_table(_flatten({k: v for k, v in st.items() if k not in SCALE_SPECIAL}, w), w, choices, False)
+        cell = check_table(flatten({k: v for k, v in st.items() if k not in SCALE_SPECIAL}, w), w, choices, False)
         for k in cell:
             for tw, t in [(f"{where} [defaults]", defaults)] + list(grids) + [(f"{where} [pretrain]", p) for p in pretrain]:
                 if k in t:
                     raise SweepError(f"{w}: {k} is also set in {tw.removeprefix(where).strip()}; set it in one place "
                                      f"(sizes belong in the scale sections)")
         s = {"cell": cell,
-             "seeds": _check_range("seeds", special["seeds"], w) if "seeds" in special else seeds,
-             "max_group": _check_range("max_group", special["max_group"], w) if "max_group" in special else max_group,
-             "ckpt_every": _check_range("ckpt_every", special["ckpt_every"], w) if "ckpt_every" in special
+             "seeds": check_range("seeds", special["seeds"], w) if "seeds" in special else seeds,
+             "max_group": check_range("max_group", special["max_group"], w) if "max_group" in special else max_group,
+             "ckpt_every": check_range("ckpt_every", special["ckpt_every"], w) if "ckpt_every" in special
              else ckpt_every,
-             "pretrain": _check_table(_flatten(pre_t, w, label="pretrain."), w, choices, False, label="pretrain."),
+             "pretrain": check_table(flatten(pre_t, w, label="pretrain."), w, choices, False, label="pretrain."),
              "pretrain_ckpt": pre_ckpt,
-             "eval": _check_eval(table(special.get("eval", {}), f"scale.{sname}.eval"), w, label="eval."),
-             "slurm": _check_slurm(table(special.get("slurm", {}), f"scale.{sname}.slurm"), w, label="slurm.")}
+             "eval": check_eval(table(special.get("eval", {}), f"scale.{sname}.eval"), w, label="eval."),
+             "slurm": check_slurm(table(special.get("slurm", {}), f"scale.{sname}.slurm"), w, label="slurm.")}
         scales[sname] = s
-    sf = SweepFile(path=path, name=name, description=str(raw.get("description", "")), seeds=seeds,
+    sf = SweepFile(path=path, name=name, description=str(raw.get("description", "")), claim=claim, seeds=seeds,
                    max_group=max_group, ckpt_every=ckpt_every, defaults=defaults, grids=tuple(grids),
                    pretrain=tuple(pretrain), eval=ev, slurm=slurm, scales=scales, export=export)
     for sname in scales:  # every scale must expand to valid cells
@@ -174,12 +177,12 @@ class Plan:
         return self.sweep.name
 
 
-def _canon(x) -> str:
+def canonical(x) -> str:
     return json.dumps(x, sort_keys=True, default=list, separators=(",", ":"))
 
 
-def _hash(x, n: int = 8) -> str:
-    return hashlib.sha1(_canon(x).encode()).hexdigest()[:n]
+def short_hash(x, n: int = 8) -> str:
+    return hashlib.sha1(canonical(x).encode()).hexdigest()[:n]
 
 
 def _set_path(d: dict, path: str, value) -> None:
@@ -227,7 +230,7 @@ def expand(sf: SweepFile, scale: str, results=None, only: Sequence[str] = ()) ->
     sc = sf.scales[scale]
     results = Path(results) if results is not None else paths.RESULTS_DIR
     folder = results / sf.name
-    base_dict = json.loads(_canon(dataclasses.asdict(train.Cell())))
+    base_dict = json.loads(canonical(dataclasses.asdict(train.Cell())))
 
     # pretraining runs
     pretrains: dict[str, PretrainPlan] = {}
@@ -253,7 +256,7 @@ def expand(sf: SweepFile, scale: str, results=None, only: Sequence[str] = ()) ->
             if same:  # e.g. a scale's pretrain.ckpt without {robot} or {backbone}
                 raise SweepError(f"{w}: its checkpoint {ckpt} is also {same[0]}'s; give each source its own "
                                  f"path (use {{robot}} and {{backbone}} in ckpt)")
-            h = _hash({k: v for k, v in cell.to_dict().items() if k != "source_ckpt"})
+            h = short_hash({k: v for k, v in cell.to_dict().items() if k != "source_ckpt"})
             pretrains[key] = PretrainPlan(key=key, robot=entry["robot"], backbone=bb, ckpt=ckpt, cell=cell,
                                           run_dir=results / "checkpoints" / "runs" / f"{entry['robot']}_{bb}-{h}")
 
@@ -262,8 +265,8 @@ def expand(sf: SweepFile, scale: str, results=None, only: Sequence[str] = ()) ->
     collapsed = 0
     raw_points = []
     for where, table in sf.grids:
-        axes = [(k, v) for k, v in table.items() if _is_axis(k, v)]
-        fixed = {k: v for k, v in table.items() if not _is_axis(k, v)}
+        axes = [(k, v) for k, v in table.items() if is_axis(k, v)]
+        fixed = {k: v for k, v in table.items() if not is_axis(k, v)}
         if "pair" in table and ("source" in table or "target" in table):
             raise SweepError(f"{where}: give either pair or source/target, not both")
         for combo in itertools.product(*[v for _, v in axes]):
@@ -312,7 +315,7 @@ def expand(sf: SweepFile, scale: str, results=None, only: Sequence[str] = ()) ->
                   "iterations": cell.iterations}
         ident = {"record": record, "cell": {k: v for k, v in cell.to_dict().items() if k not in ("seed", "source_ckpt")},
                  "seeds": list(sc["seeds"])}
-        h = _hash(ident)
+        h = short_hash(ident)
         if h in seen:
             collapsed += 1
             continue
@@ -361,7 +364,7 @@ def _check_compatible(pre: train.Cell, d: dict, where: str) -> None:
         a, b = p, d
         for part in path.split("."):
             a, b = a[part], b[part]
-        if _canon(a) != _canon(b):
+        if canonical(a) != canonical(b):
             raise SweepError(f"{where}: {path} = {b!r} differs from the pretrained source policy's {a!r}; "
                              f"set it in [defaults] or the scale section so both use it")
 
@@ -375,7 +378,7 @@ def _match(v, s: str) -> bool:
         except ValueError:
             return False
     if isinstance(v, (list, tuple)):
-        return s.replace(" ", "") in (_canon(list(v)), ",".join(map(str, v)))
+        return s.replace(" ", "") in (canonical(list(v)), ",".join(map(str, v)))
     return str(v) == s
 
 
@@ -389,7 +392,7 @@ def _select(cells: Sequence[CellPlan], only: Sequence[str]) -> list[CellPlan]:
             raise SweepError(f"--only {o!r}: expected KEY=VALUE")
         k, v = o.split("=", 1)
         want.setdefault(k.strip(), []).extend(x.strip() for x in v.split(","))
-    valid = ["cell_id", "source", "pair", "scope", "rank"] + [p for p in _LEAVES]
+    valid = ["cell_id", "source", "pair", "scope", "rank"] + [p for p in LEAVES]
     for k in want:
         if k not in valid:
             raise SweepError(f"--only {k}: unknown key; valid: {', '.join(sorted(set(valid)))}")
@@ -429,16 +432,16 @@ def group_cells(cells: Sequence[CellPlan], max_group: int | None = None, run_roo
             n += k
         if cur:
             chunks.append(cur)
-        out += [_make_group_plan(ch, run_root) for ch in chunks]
+        out += [group_plan(ch, run_root) for ch in chunks]
     return out
 
 
-def _make_group_plan(cells: Sequence[CellPlan], run_root=None) -> GroupPlan:
+def group_plan(cells: Sequence[CellPlan], run_root=None) -> GroupPlan:
     members, index, keys = [], [], {}
     for c in cells:
         idx = []
         for m in c.members:
-            k = _canon(m.to_dict())
+            k = canonical(m.to_dict())
             if k not in keys:
                 keys[k] = len(members)
                 members.append(m)
@@ -446,7 +449,7 @@ def _make_group_plan(cells: Sequence[CellPlan], run_root=None) -> GroupPlan:
         index.append(tuple(idx))
     m0 = members[0]
     ident = [{k: v for k, v in m.to_dict().items() if k != "source_ckpt"} for m in members]
-    gid = f"{m0.method}-{m0.target}-{m0.backbone}-k{len(members)}-{_hash(ident)}"
+    gid = f"{m0.method}-{m0.target}-{m0.backbone}-k{len(members)}-{short_hash(ident)}"
     run_dir = (Path(run_root) / gid) if run_root is not None else Path("runs") / gid
     return GroupPlan(group_id=gid, cells=tuple(cells), members=tuple(members), member_index=tuple(index),
                      run_dir=run_dir)

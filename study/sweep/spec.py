@@ -12,6 +12,7 @@ import json
 import math
 import string
 
+from study import schema
 from study.evaluation import evaluate
 from study.motions import corpus
 from study.policy import peft
@@ -19,34 +20,9 @@ from study.rl import metrics, ppo, train
 from study.robots import model as robots
 
 
-TERMS = ("anchor_pos", "anchor_ori", "body_pos", "body_ori", "body_lin_vel", "body_ang_vel", "joint_pos",
-         "action_rate", "joint_limit")
-
-
-CELL_COLUMNS = (
-    "sweep", "cell_id", "group_id", "source", "target", "pair", "backbone", "method", "align", "rank", "scope",
-    "data_fraction", "gpus", "gpus_used", "num_envs", "iterations", "seeds", "trainable_params", "total_params",
-    "trainable_pct", "status", "reason", "compile_s", "wall_s", "fps", "git_rev", "config_json",
-)
-
-
-CURVE_COLUMNS = (
-    "sweep", "cell_id", "seed", "iteration", "env_steps", "reward_total", *(f"reward_{t}" for t in TERMS),
-    "episode_length", "fps", "collect_s", "learn_s", "kl", "lr", "value_loss", "policy_loss", "entropy",
-)
-
-
-EVAL_COLUMNS = ("sweep", "cell_id", "seed", *metrics.EVAL_COLUMNS)
-
-
-_INT_COLS = {"rank", "gpus", "gpus_used", "num_envs", "iterations", "trainable_params", "total_params", "seed",
-             "iteration", "n_clips", "n_left_out", "n_windows"}
-
-
-_FLOAT_COLS = {"data_fraction", "trainable_pct", "compile_s", "wall_s", "fps", "env_steps", "reward_total",
-               "episode_length", "collect_s", "learn_s", "kl", "lr", "value_loss", "policy_loss", "entropy",
-               "success_rate", "tracked_frac", "mpjpe_mm", "base_pos_err_cm", "base_ori_err_deg", "smoothness_mm_per_frame",
-               "window_success_rate", "window_tracked_frac", "window_mpjpe_mm", *(f"reward_{t}" for t in TERMS)}
+# the results schema, defined in study.schema (named here for the sweep's readers)
+TERMS, CELL_COLUMNS, CURVE_COLUMNS, EVAL_COLUMNS = (schema.REWARD_TERMS, schema.CELL_COLUMNS, schema.CURVE_COLUMNS,
+                                                    schema.EVAL_COLUMNS)
 
 
 STATUSES = ("done", "failed", "diverged", "running")
@@ -55,7 +31,9 @@ STATUSES = ("done", "failed", "diverged", "running")
 EXECUTORS = ("inline", "local", "slurm")
 
 
-TOP_KEYS = ("name", "description", "seeds", "max_group", "ckpt_every", "export", "defaults", "grid", "include",
+# The paper's claim a sweep measures (its `claim` key): report/claims renders one block per claim, in this order.
+CLAIMS = ("sources", "transfer", "peft", "scope", "rank", "data_fraction", "gpu_budget")
+TOP_KEYS = ("name", "description", "claim", "seeds", "max_group", "ckpt_every", "export", "defaults", "grid", "include",
             "pretrain",
             "eval", "scale", "slurm")
 
@@ -111,7 +89,7 @@ def _leaf_defaults() -> tuple[dict[str, Any], set[str]]:
     return leaves, containers
 
 
-_LEAVES, _CONTAINERS = _leaf_defaults()
+LEAVES, _CONTAINERS = _leaf_defaults()
 
 
 def _show(v) -> str:
@@ -242,13 +220,13 @@ RANGES: dict[str, Range | ListRange] = {
     "ppo.gamma": _FRACTION, "ppo.lam": Range("float", 0.0, 1.0), "ppo.entropy_coef": _NONNEG,
     "ppo.value_coef": _NONNEG, "ppo.reward_scale": _POS, "ppo.lr_factor": Range("float", 1.0, lo_open=True),
     "ppo.diverge_kl": _POS, "ppo.diverge_iters": _COUNT, "ppo.diverge_value_loss": _POS,
-    **{p: _RATES[p.rsplit(".", 1)[1]] for p in _LEAVES if p.startswith("ppo.") and p.rsplit(".", 1)[1] in _RATES},
+    **{p: _RATES[p.rsplit(".", 1)[1]] for p in LEAVES if p.startswith("ppo.") and p.rsplit(".", 1)[1] in _RATES},
     # environment (study.rl.env.EnvConfig, study.rl.rewards.RewardConfig, study.rl.metrics.Termination)
     "env.history": _COUNT, "env.future_frames": _COUNT, "env.future_dt": _POS, "env.episode_s": _POS,
     "env.joint_noise": _NONNEG, "env.push_interval_s": _SPAN, "env.push_vel": _NONNEG, "env.friction_range": _SPAN,
     "env.mass_scale_range": _SPAN,
-    **{p: _REAL for p in _LEAVES if p.startswith("env.rewards.weights.")},  # penalties are negative
-    **{p: _POS for p in _LEAVES if p.startswith("env.rewards.sigma_")},
+    **{p: _REAL for p in LEAVES if p.startswith("env.rewards.weights.")},  # penalties are negative
+    **{p: _POS for p in LEAVES if p.startswith("env.rewards.sigma_")},
     **{f"env.termination.{k}": _POS for k in ("root_height", "root_tilt", "body_height")},
     # networks (study.rl.train.NetConfig)
     "net.hidden": ListRange(_COUNT, 2), "net.enc_hidden": ListRange(_COUNT, 0), "net.d_model": _COUNT,
@@ -265,7 +243,7 @@ RANGES: dict[str, Range | ListRange] = {
 }
 
 
-def _check_range(key: str, v, where: str, label: str | None = None):
+def check_range(key: str, v, where: str, label: str | None = None):
     """Check ``v`` against ``RANGES[key]``; returns it converted (ints -> floats for float settings,
     lists -> tuples). ``label`` is the name the message gives the setting (default: ``key``)."""
     r = RANGES[key]
@@ -275,12 +253,12 @@ def _check_range(key: str, v, where: str, label: str | None = None):
     return r.convert(v)
 
 
-def _choices() -> dict[str, tuple]:
+def valid_choices() -> dict[str, tuple]:
     names = tuple(robots.names())
     out = {"source": names, "target": names, "backbone": tuple(train.BACKBONES), "method": tuple(peft.METHODS),
            "align": tuple(train.ALIGN_MODES), "scope": tuple(peft.SCOPES) + (peft.NO_SCOPE,),
            "motions": tuple(corpus.SPLITS), "ppo.schedule": tuple(ppo.SCHEDULES)}
-    if "env.termination.tilt" in _LEAVES and hasattr(metrics, "TILTS"):
+    if "env.termination.tilt" in LEAVES and hasattr(metrics, "TILTS"):
         out["env.termination.tilt"] = tuple(metrics.TILTS)
     return out
 
@@ -288,7 +266,7 @@ def _choices() -> dict[str, tuple]:
 def _valid_at(prefix: str) -> list[str]:
     """The keys valid directly under ``prefix`` ('' for the top level)."""
     names = set()
-    for p in list(_LEAVES) + sorted(_CONTAINERS):
+    for p in list(LEAVES) + sorted(_CONTAINERS):
         if p.startswith(prefix):
             names.add(p[len(prefix):].split(".")[0])
     if not prefix:
@@ -296,7 +274,7 @@ def _valid_at(prefix: str) -> list[str]:
     return sorted(names)
 
 
-def _flatten(table: dict, where: str, prefix: str = "", allow: Sequence[str] = (), label: str = "") -> dict[str, Any]:
+def flatten(table: dict, where: str, prefix: str = "", allow: Sequence[str] = (), label: str = "") -> dict[str, Any]:
     """A (possibly nested) TOML table of settings -> {dotted path: value}, keys validated.
     ``label`` prefixes the keys' names in messages (``pretrain.`` in a scale section)."""
     out: dict[str, Any] = {}
@@ -308,8 +286,8 @@ def _flatten(table: dict, where: str, prefix: str = "", allow: Sequence[str] = (
             if not isinstance(v, dict):
                 raise SweepError(f"{where}: {label + p!r} is a table of settings (keys: "
                                  f"{', '.join(_valid_at(p + '.'))}); got {_show(v)}")
-            out.update(_flatten(v, where, p + ".", label=label))
-        elif p in _LEAVES or p == "pair":
+            out.update(flatten(v, where, p + ".", label=label))
+        elif p in LEAVES or p == "pair":
             if isinstance(v, dict):
                 raise SweepError(f"{where}: {label + p!r} is a single setting, not a table")
             out[p] = v
@@ -322,10 +300,10 @@ def _flatten(table: dict, where: str, prefix: str = "", allow: Sequence[str] = (
     return out
 
 
-def _is_axis(path: str, v) -> bool:
+def is_axis(path: str, v) -> bool:
     if not isinstance(v, list):
         return False
-    if isinstance(_LEAVES.get(path), tuple):  # checked values are tuples; an axis of them is a list
+    if isinstance(LEAVES.get(path), tuple):  # checked values are tuples; an axis of them is a list
         return len(v) > 0 and all(isinstance(x, (list, tuple)) for x in v)
     return True
 
@@ -340,8 +318,8 @@ def _check_value(path: str, v, where: str, choices: dict, label: str = ""):
             _check_value(side, name.strip(), where, choices, label)
         return v.replace(" ", "")
     if path in RANGES:
-        return _check_range(path, v, where, label + path)
-    d = _LEAVES[path]
+        return check_range(path, v, where, label + path)
+    d = LEAVES[path]
     bad = None
     if isinstance(d, bool):
         if not isinstance(v, bool):
@@ -373,10 +351,10 @@ def _check_value(path: str, v, where: str, choices: dict, label: str = ""):
     return v
 
 
-def _check_table(flat: dict, where: str, choices: dict, axes_ok: bool, label: str = "") -> dict:
+def check_table(flat: dict, where: str, choices: dict, axes_ok: bool, label: str = "") -> dict:
     out = {}
     for p, v in flat.items():
-        if _is_axis(p, v):
+        if is_axis(p, v):
             if not axes_ok:
                 raise SweepError(f"{where}: {label}{p} = {_show(v)} is a list (an axis); axes are only allowed in "
                                  f"[grid] and [[include]]")
@@ -408,17 +386,18 @@ class SweepFile:
     slurm: dict
     scales: dict  # name -> {"cell": flat, "seeds", "max_group", "ckpt_every", "pretrain": flat, "eval", "slurm"}
     export: str = ""  # path template: a done cell's first-seed policy is copied there (source policies)
+    claim: str = ""  # the paper's claim this sweep measures (one of CLAIMS), "" for none (smoke)
 
 
-def _check_slurm(t: dict, where: str, label: str = "") -> dict:
+def check_slurm(t: dict, where: str, label: str = "") -> dict:
     """A [slurm] table: its known numeric keys range-checked, the rest passed to submitit as they are."""
     for k, v in t.items():
         if f"slurm.{k}" in RANGES:
-            _check_range(f"slurm.{k}", v, where, label + k)
+            check_range(f"slurm.{k}", v, where, label + k)
     return t
 
 
-def _check_export(v, where: str) -> str:
+def check_export(v, where: str) -> str:
     """`export = "checkpoints/{scale}/{target}_{backbone}.npz"`: a path template of EXPORT_FIELDS."""
     if v == "":
         return ""
@@ -434,7 +413,7 @@ def _check_export(v, where: str) -> str:
     return v
 
 
-def _check_pretrain(t: dict, where: str, choices: dict) -> dict:
+def check_pretrain(t: dict, where: str, choices: dict) -> dict:
     if "robot" not in t or "backbone" not in t:
         raise SweepError(f"{where}: needs `robot` and `backbone` (and optionally ckpt, seed, or Cell settings)")
     robot = _check_value("source", t["robot"], where, choices)
@@ -445,16 +424,16 @@ def _check_pretrain(t: dict, where: str, choices: dict) -> dict:
         raise SweepError(f"{where}: ckpt must be a path (may use {{robot}}, {{backbone}}, {{scale}}), got {ckpt!r}")
     if len(bbs) > 1 and "{backbone}" not in ckpt:
         raise SweepError(f"{where}: several backbones need {{backbone}} in ckpt, got {ckpt!r}")
-    seed = _check_range("pretrain.seed", t.get("seed", 0), where, "seed")
+    seed = check_range("pretrain.seed", t.get("seed", 0), where, "seed")
     rest = {k: v for k, v in t.items() if k not in PRETRAIN_KEYS}
-    cell = _check_table(_flatten(rest, where), where, choices, False)
+    cell = check_table(flatten(rest, where), where, choices, False)
     for k in ("source", "target", "pair", "method", "backbone", "source_ckpt"):
         if k in cell:
             raise SweepError(f"{where}: {k} is fixed for pretraining (scratch on `robot`); remove it")
     return {"robot": robot, "backbones": tuple(bbs), "ckpt": ckpt, "seed": seed, "cell": cell}
 
 
-def _check_eval(t: dict, where: str, label: str = "") -> dict:
+def check_eval(t: dict, where: str, label: str = "") -> dict:
     """An [eval] table (``label`` = ``eval.`` in a scale section): sets, seeds, enabled, and
     evaluate_policy keywords, each type- and range-checked."""
     out = dict(t)
@@ -466,7 +445,7 @@ def _check_eval(t: dict, where: str, label: str = "") -> dict:
         if bad:
             raise SweepError(f"{where}: unknown evaluation set(s) {bad}; valid: {', '.join(corpus.SPLITS)}")
     if "seeds" in out:
-        out["seeds"] = _check_range("eval.seeds", out["seeds"], where, label + "seeds")
+        out["seeds"] = check_range("eval.seeds", out["seeds"], where, label + "seeds")
     if "enabled" in out and not isinstance(out["enabled"], bool):
         raise SweepError(f"{where}: {label}enabled = {_show(out['enabled'])}: must be true or false")
     kw = {k: v for k, v in out.items() if k not in ("sets", "seeds", "enabled")}
@@ -484,5 +463,5 @@ def _check_eval(t: dict, where: str, label: str = "") -> dict:
             raise SweepError(f"{where}: {label}motions_dir = {_show(kw['motions_dir'])}: must be a path (a string)")
     for k in kw:
         if f"eval.{k}" in RANGES:
-            out[k] = _check_range(f"eval.{k}", kw[k], where, label + k)
+            out[k] = check_range(f"eval.{k}", kw[k], where, label + k)
     return out

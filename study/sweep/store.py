@@ -8,39 +8,21 @@ from typing import Sequence
 import json
 import math
 import os
-import shutil
 import subprocess
 import time
 
-from study import paths
-from study.sweep.spec import CELL_COLUMNS, CURVE_COLUMNS, EVAL_COLUMNS, SweepError, _FLOAT_COLS, _INT_COLS
+from study import files, paths, schema
+from study.sweep.spec import CELL_COLUMNS, CURVE_COLUMNS, EVAL_COLUMNS, SweepError
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def _atomic_copy(src: Path, dst: Path) -> None:
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp")
-    shutil.copyfile(src, tmp)
-    os.replace(tmp, dst)
-
-
-def _read_json(path: Path):
+def read_json(path: Path):
     try:
         return json.loads(path.read_text())
     except FileNotFoundError:
         return None
 
 
-def _event(folder: Path, event: str, **kw) -> None:
+def log_event(folder: Path, event: str, **kw) -> None:
     """Append one line to <sweep>/events.jsonl (append-only; O_APPEND keeps lines whole across processes)."""
     folder.mkdir(parents=True, exist_ok=True)
     line = json.dumps({"t": round(time.time(), 3), "pid": os.getpid(), "event": event, **kw}, default=str) + "\n"
@@ -52,7 +34,7 @@ def _event(folder: Path, event: str, **kw) -> None:
 
 
 def events(folder) -> list[dict]:
-    """The events of a sweep folder (see ``_event``)."""
+    """The events of a sweep folder (see ``log_event``)."""
     p = Path(folder) / "events.jsonl"
     if not p.exists():
         return []
@@ -64,10 +46,10 @@ def _frame(rows: list[dict], columns: Sequence[str]):
 
     df = pd.DataFrame(rows, columns=list(columns))
     for c in columns:
-        if c in _INT_COLS:
+        if c in schema.INT_COLUMNS:
             df[c] = pd.array([None if (v is None or (isinstance(v, float) and math.isnan(v))) else int(v)
                               for v in df[c]], dtype="Int64")
-        elif c in _FLOAT_COLS:
+        elif c in schema.FLOAT_COLUMNS:
             df[c] = pd.to_numeric(df[c], errors="coerce").astype("float64")
         elif c == "align":
             df[c] = df[c].astype(bool)
@@ -136,13 +118,8 @@ class ResultStore:
             self._write(t)
 
     def _write(self, t: str) -> None:
-        self.folder.mkdir(parents=True, exist_ok=True)
-        path = self.folder / f"{t}.parquet"
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        self.frames[t].to_parquet(tmp, index=False)
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
+        with files.atomic(self.folder / f"{t}.parquet") as f:
+            self.frames[t].to_parquet(f, index=False)
 
 
 def git_rev() -> str:
@@ -156,12 +133,12 @@ def git_rev() -> str:
         return "unknown"
 
 
-def _attempts(run_dir: Path) -> list[dict]:
+def read_attempts(run_dir: Path) -> list[dict]:
     p = Path(run_dir) / "attempts.jsonl"
     return [json.loads(x) for x in p.read_text().splitlines() if x.strip()] if p.exists() else []
 
 
-def _read_curves(run_dir: Path) -> list[dict]:
+def read_curves(run_dir: Path) -> list[dict]:
     p = run_dir / "curves.jsonl"
     if not p.exists():
         return []
