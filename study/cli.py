@@ -20,9 +20,9 @@ COMMAND_MODULES = (
     "study.motions.cli",
     "study.align",
     "study.policy.peft",
-    "study.rl.train",
+    "study.rl.cli",
     "study.sweep",
-    "study.evaluation.evaluate",
+    "study.evaluation.cli",
     "study.report.plots",
     "study.bench",
 )

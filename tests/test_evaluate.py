@@ -18,11 +18,12 @@ import numpy as np
 import pytest
 
 from study import cli, paths
-from study.evaluation import evaluate
+from study.evaluation import evaluate, video
 from study.motions import corpus, heldout, motion, preview, synthetic
 from study.policy import nets, peft
 from study.rl import checkpoint, metrics, ppo, train
 from study.robots import model as robots
+from study.rl.cell import NetConfig
 
 WINDOW_S = 0.2  # 10 frames: 9 control steps per window
 E = 4  # one batch size for every rollout of the shared Evaluator
@@ -54,7 +55,7 @@ def policy_path(tmp_path_factory, toy, clips):
     """A policy checkpoint as train_group writes it: a fresh toy_a MLP (hidden 32, 32), its output
     layer scaled up so that the actions move the joints (about 0.1 rad) instead of holding the pose."""
     cell = train.Cell(source="toy_a", target="toy_a", backbone="mlp", num_envs=4, iterations=1,
-                      ppo=ppo.PPOConfig(num_steps=4, minibatches=2), net=train.NetConfig(hidden=(32, 32)))
+                      ppo=ppo.PPOConfig(num_steps=4, minibatches=2), net=NetConfig(hidden=(32, 32)))
     prog = train.make_train(cell, motions=[clips["stand"]])
     masks = peft.masks(cell.peft_spec)
     shapes = jax.eval_shape(prog.init, jax.random.key(0), masks, jnp.ones(prog.n_clips), prog.hp)  # traced only
@@ -87,7 +88,7 @@ def test_eval_cli_on_synthetic_heldout_sets(policy_path, tmp_path, capsys):
     whole clips (success) and windows (window success), the criterion and the selection rule printed."""
     out = tmp_path / "eval.json"
     rc = cli.main(["eval", str(policy_path), "--robot", "toy_a", "--sets", "static,lafan",
-                   "--window-s", str(WINDOW_S), "--max-clips", "3", "--out", str(out)], modules=("study.evaluation.evaluate",))
+                   "--window-s", str(WINDOW_S), "--max-clips", "3", "--out", str(out)], modules=("study.evaluation.cli",))
     text = capsys.readouterr().out
     assert rc == 0, text
     assert "success" in text and "static_synthetic" in text and "lafan_synthetic" in text
@@ -196,7 +197,7 @@ def test_video_gif(policy_path, clips, tmp_path):
 
 def test_video_without_gl_says_how_to_fix(toy):
     try:
-        mujoco_renderer = evaluate._renderer(toy.mj_model, 32, 32)
+        mujoco_renderer = video._renderer(toy.mj_model, 32, 32)
     except preview.RenderError as e:
         assert "MUJOCO_GL=egl" in str(e) and "osmesa" in str(e)
     else:

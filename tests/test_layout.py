@@ -27,9 +27,7 @@ MAX_LINES = 650  # "about 600": a module past it is split by concept
 LONGER = {
     "study/motions/retarget.py": 990,
     "study/robots/model.py": 892,
-    "study/rl/train.py": 880,
     "study/motions/io.py": 826,
-    "study/evaluation/evaluate.py": 740,
 }
 
 

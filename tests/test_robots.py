@@ -18,6 +18,7 @@ import pytest
 
 from study import align, paths
 from study.robots import model as robots, toy as toy_robots
+from study.rl.cell import NetConfig
 
 REAL = ("g1", "h1", "oli", "luna", "t1")
 TOYS = ("toy_a", "toy_b")
@@ -516,7 +517,7 @@ def test_new_robot_from_a_folder_outside_the_repo(tmp_path, monkeypatch):
     from study.rl import env as env_mod, ppo, train
 
     small = dict(num_envs=4, ppo=ppo.PPOConfig(num_steps=4, epochs=1, minibatches=2),
-                 net=train.NetConfig(hidden=(16, 16)), env=env_mod.EnvConfig(history=2, future_frames=2))
+                 net=NetConfig(hidden=(16, 16)), env=env_mod.EnvConfig(history=2, future_frames=2))
     src_clips = [synthetic.synthesize(robots.load("toy_a"), "stand", 1.0, 0)]
     src = train.make_group([train.Cell(source="toy_a", target="toy_a", **small)], motions=src_clips)
     policy = jax.device_get(train.policy_tree(src.program, jax.tree.map(lambda x: x[0], src.initial_state())))

@@ -15,9 +15,10 @@ from study.motions import synthetic
 from study.policy import nets, peft
 from study.rl import checkpoint, env as env_mod, ppo, train
 from study.robots import model as robots
+from study.rl.cell import NetConfig
 
 SMALL_PPO = ppo.PPOConfig(num_steps=8, epochs=2, minibatches=2)
-SMALL_NET = train.NetConfig(hidden=(32, 32), d_model=32, n_layers=1, n_heads=2, enc_hidden=(32,))
+SMALL_NET = NetConfig(hidden=(32, 32), d_model=32, n_layers=1, n_heads=2, enc_hidden=(32,))
 
 
 def _cell(**kw):
@@ -300,7 +301,7 @@ def test_tiny_run_learns():
     clip = [synthetic.synthesize(r, "arm_swing", 4.0, 0)]
     cell = train.Cell(source="toy_a", target="toy_a", num_envs=32, iterations=40, seed=0,
                       ppo=ppo.PPOConfig(num_steps=16, epochs=4, minibatches=2),
-                      net=train.NetConfig(hidden=(64, 64), init_std=1.0),
+                      net=NetConfig(hidden=(64, 64), init_std=1.0),
                       env=env_mod.EnvConfig(history=1, future_frames=1, randomize=False, episode_s=1.0))
     group = train.make_group([cell], motions=clip)
     _, ms = _run(group, cell.iterations)

@@ -45,44 +45,50 @@ camera that follows the reference). CLI: ``study eval`` and ``study video``.
 
 from __future__ import annotations
 
-import copy
-import dataclasses
-import json
-import math
-import os
-import shutil
-import subprocess
-import sys
 from dataclasses import dataclass
+import dataclasses
+import math
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+from mujoco import mjx
 import mujoco
 import numpy as np
-from mujoco import mjx
 
 from study import logs, paths
-from study.motions import corpus, heldout, motion as motion_mod, preview
+from study.motions import corpus, heldout, motion as motion_mod
 from study.policy import peft
 from study.rl import checkpoint, metrics, train
-from study.robots.model import DT_CONTROL
 from study.robots import model as robots_mod
-
-SETS = ("static", "lafan")
-BACKENDS = ("mujoco", "mjx")
-DEFAULT_BACKEND = "mujoco"  # the paper's sim-to-sim deployment check; MJX is the option
-EVAL_COLUMNS = metrics.EVAL_COLUMNS
-CHUNK = 50  # control steps per compiled MJX chunk (1 s)
-DEFAULT_MAX_ENVS = 1024  # windows rolled out at once when num_envs is not given
-_WARN_BAD = tuple(int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
-                                     mujoco.mjtWarning.mjWARN_BADQACC))
-_DATA_FIELDS = ("qpos", "qvel", "xpos", "xquat", "cvel", "subtree_com", "geom_xpos")  # what observations read
+from study.robots.model import DT_CONTROL
 
 log = logs.module_logger("study.evaluation.evaluate", "eval")
 
 
-# ============================================================================ held-out sets
+SETS = ("static", "lafan")
+
+
+BACKENDS = ("mujoco", "mjx")
+
+
+DEFAULT_BACKEND = "mujoco"  # the paper's sim-to-sim deployment check; MJX is the option
+
+
+EVAL_COLUMNS = metrics.EVAL_COLUMNS
+
+
+CHUNK = 50  # control steps per compiled MJX chunk (1 s)
+
+
+DEFAULT_MAX_ENVS = 1024  # windows rolled out at once when num_envs is not given
+
+
+_WARN_BAD = tuple(int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+                                     mujoco.mjtWarning.mjWARN_BADQACC))
+
+
+_DATA_FIELDS = ("qpos", "qvel", "xpos", "xquat", "cvel", "subtree_com", "geom_xpos")  # what observations read
 
 
 def source_kind(robot, m: motion_mod.Motion, motions_dir=None) -> str:
@@ -173,10 +179,7 @@ def heldout_sets(robot, sets=SETS, window_s: float = 10.0, max_clips: int | None
     return out
 
 
-# ============================================================================ the policy
-
-
-def _cell_for_eval(config: dict) -> train.Cell:
+def cell_for_eval(config: dict) -> train.Cell:
     """The training cell with randomization, pushes and reset noise off (the failure criterion kept)."""
     cfg = {k: v for k, v in config.items() if k not in ("robot", "task_version")}
     cell = train.Cell.from_dict(cfg)
@@ -210,7 +213,7 @@ class Evaluator:
         self.robot_name = trained_for
         self.config, self.iteration, self.extra = config, iteration, extra
         self.windows = tuple(windows)
-        self.cell = _cell_for_eval(config)
+        self.cell = cell_for_eval(config)
         # the policy file holds every weight act uses: the source network is passed as a value
         self.program = train.make_train(self.cell, motions=list(self.windows),
                                         source_policy={k: tree[k] for k in ("net", "log_std", "norm")})
@@ -469,7 +472,7 @@ def evaluate_sets(policy_path, sets, backend: str = DEFAULT_BACKEND, num_envs: i
     return results
 
 
-def _policy_robot(policy_path) -> str:
+def policy_robot(policy_path) -> str:
     config = checkpoint.header(policy_path)[0]
     if "target" not in config:
         raise ValueError(f"{policy_path}: checkpoint config has no cell (target robot unknown)")
@@ -486,7 +489,7 @@ def evaluate_policy(policy_path, robot: str | None = None, sets=SETS, window_s: 
         raise ValueError(f"backend {backend!r}; valid: {', '.join(BACKENDS)}")
     if isinstance(sets, str):
         sets = tuple(s for s in sets.split(",") if s)
-    name = _policy_robot(policy_path)
+    name = policy_robot(policy_path)
     if robot is not None and robot != name:
         raise ValueError(f"{policy_path}: the policy was trained for robot {name!r}, not {robot!r}; "
                          f"evaluate it with --robot {name}")
@@ -514,222 +517,3 @@ def format_table(results: list[dict]) -> str:
         for x in r.get("left_out", ()):
             lines.append(f"left out of {r['set']}: {x['clip']} ({x['reason']}: {x['detail']})")
     return "\n".join(lines)
-
-
-# ============================================================================ video
-
-
-def _renderer(model: mujoco.MjModel, width: int, height: int) -> mujoco.Renderer:
-    gl = os.environ.get("MUJOCO_GL", "")
-    if gl == "egl":
-        os.environ.setdefault("EGL_PLATFORM", "surfaceless")
-    try:
-        return mujoco.Renderer(model, height, width)
-    except Exception as e:  # the GL backend is chosen when mujoco is imported
-        raise preview.RenderError(
-            f"could not create an offscreen OpenGL context (MUJOCO_GL={gl or 'unset'}): {type(e).__name__}: {e}. "
-            "Set MUJOCO_GL=egl (GPU or Mesa EGL) or MUJOCO_GL=osmesa (libosmesa6) before starting") from None
-
-
-def find_clip(robot, clip: str, motions_dir=None, splits=("static", "lafan", "train")) -> motion_mod.Motion:
-    """A motion file, or a clip of the robot's corpus by name (held-out sets first)."""
-    p = Path(clip)
-    if p.is_file():
-        return motion_mod.load(p, robot)
-    seen = []
-    for s in splits:
-        for m in corpus.load(robot, split=s, motions_dir=motions_dir):
-            if m.name == clip:
-                return m
-            seen.append(f"{s}:{m.name}")
-    raise ValueError(f"no clip {clip!r} for {robot.name} (not a file, not in its corpus); clips: "
-                     + ", ".join(seen[:30]) + (" ..." if len(seen) > 30 else ""))
-
-
-def _label(img: np.ndarray, lines) -> np.ndarray:
-    from PIL import Image, ImageDraw
-
-    im = Image.fromarray(img)
-    draw = ImageDraw.Draw(im)
-    for i, (text, color) in enumerate(lines):
-        draw.text((6, 4 + 12 * i), text, fill=color)
-    return np.asarray(im)
-
-
-def write_frames(frames: list[np.ndarray], out, fps: float) -> Path:
-    """GIF (Pillow) or MP4 (imageio, else an ffmpeg binary)."""
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    ext = out.suffix.lower()
-    if ext == ".gif":
-        from PIL import Image
-
-        ims = [Image.fromarray(f) for f in frames]
-        ims[0].save(out, save_all=True, append_images=ims[1:], duration=int(round(1000.0 / fps)), loop=0)
-        return out
-    if ext != ".mp4":
-        raise ValueError(f"video: {out}: write .gif or .mp4")
-    try:
-        import imageio.v2 as imageio  # type: ignore
-
-        imageio.mimwrite(out, frames, fps=fps)
-        return out
-    except ImportError:
-        pass
-    ff = shutil.which("ffmpeg")
-    if ff is None:
-        raise RuntimeError(f"video: {out}: MP4 needs imageio[ffmpeg] or an ffmpeg binary; neither is installed "
-                           "(write a .gif instead)")
-    h, w, _ = frames[0].shape
-    cmd = [ff, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{w}x{h}", "-r", f"{fps:g}",
-           "-i", "-", "-pix_fmt", "yuv420p", "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2", str(out)]
-    subprocess.run(cmd, input=b"".join(np.ascontiguousarray(f).tobytes() for f in frames), check=True)
-    return out
-
-
-def render_video(policy_path, clip: str, out, robot: str | None = None, seconds: float | None = None,
-                 backend: str = "mujoco", width: int = 320, height: int = 400, fps: float = 25.0,
-                 motions_dir=None, motion: motion_mod.Motion | None = None) -> dict:
-    """Render the policy's rollout (right) beside its reference (left) to a GIF or MP4.
-
-    The rollout starts at the clip's first frame and runs to its end (``seconds`` cuts it),
-    past a failure, which the label marks. Returns {"out", "frames", "failure_frame",
-    "failure_reason", "clip"}. Raises preview.RenderError when no GL context can be made.
-    """
-    name = robot or _policy_robot(policy_path)
-    r = robots_mod.load(name)
-    model = copy.copy(r.mj_model)
-    model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), width)
-    model.vis.global_.offheight = max(int(model.vis.global_.offheight), height)
-    renderer = _renderer(model, width, height)  # fail before the rollout when there is no GL
-    try:
-        m = motion if motion is not None else find_clip(r, clip, motions_dir)
-        if seconds is not None:
-            m = m.frames(0, max(2, min(m.num_frames, int(round(seconds / DT_CONTROL)) + 1)))
-        if m.num_frames < 2:
-            raise ValueError(f"clip {m.name!r} has {m.num_frames} frame(s); a rollout needs 2")
-        ev = Evaluator(policy_path, [m], robot=name)
-        tr = ev.rollout([0], backend=backend, num_envs=1, stop_on_failure=False)[0]
-        met = ev.window_metrics(_until_failure(tr))
-        ref_q = ev.bank_np.qpos[0, :tr["steps"] + 1]
-        sim_q = np.concatenate([tr["qpos0"][None], tr["qpos"]], 0)
-        every = max(1, int(round(1.0 / (fps * DT_CONTROL))))
-        d = mujoco.MjData(model)
-        cam = mujoco.MjvCamera()
-        cam.type = mujoco.mjtCamera.mjCAMERA_FREE
-        cam.distance = 1.6 * r.height + 0.5
-        cam.azimuth, cam.elevation = 135.0, -12.0
-        frames = []
-        for f in range(0, sim_q.shape[0], every):
-            cam.lookat[:] = [ref_q[f, 0], ref_q[f, 1], 0.55 * r.height]
-            tiles = []
-            for q, title in ((ref_q[f], "reference"), (sim_q[f], f"policy ({backend})")):
-                d.qpos[:] = np.nan_to_num(q)
-                mujoco.mj_forward(model, d)
-                renderer.update_scene(d, cam)
-                lines = [(title, (255, 255, 255)), (f"t = {f * DT_CONTROL:.2f} s", (255, 255, 255))]
-                if title != "reference" and met["failure_frame"] >= 0 and f >= met["failure_frame"] + 1:
-                    lines.append((f"failed at {(met['failure_frame'] + 1) * DT_CONTROL:.2f} s "
-                                  f"({met['failure_reason']})", (255, 80, 80)))
-                tiles.append(_label(renderer.render().copy(), lines))
-            frames.append(np.concatenate([tiles[0], np.full((height, 4, 3), 255, np.uint8), tiles[1]], 1))
-    finally:
-        renderer.close()
-    path = write_frames(frames, out, 1.0 / (every * DT_CONTROL))
-    return {"out": str(path), "frames": len(frames), "failure_frame": met["failure_frame"],
-            "failure_reason": met["failure_reason"], "clip": m.name, "mpjpe_mm": met["mpjpe_mm"]}
-
-
-def _until_failure(tr: dict) -> dict:
-    """The trajectory cut at its first failing step (what an evaluation would have recorded)."""
-    f = np.flatnonzero(tr["failed"] | tr["nonfinite"])
-    if not f.size:
-        return tr
-    k = int(f[0]) + 1
-    out = dict(tr, steps=k)
-    for key in ("root_pos", "root_quat", "body_pos", "target", "qpos", "failed", "nonfinite", "ref_body_pos",
-                "ref_root_pos", "ref_root_quat"):
-        out[key] = tr[key][:k]
-    return out
-
-
-# ============================================================================ CLI
-
-
-def _criterion(results) -> str:
-    """The failure criterion the policies of ``results`` were evaluated with."""
-    config = checkpoint.header(results[0]["policy"])[0]
-    t = _cell_for_eval(config).env.termination
-    return (f"root height error > {t.root_height:g} m, root tilt ({t.tilt}) > {t.root_tilt:g}, "
-            f"any tracked body height error > {t.body_height:g} m")
-
-
-def _cli_eval(args) -> int:
-    sets = tuple(s.strip() for s in args.sets.split(",") if s.strip())
-    try:
-        results = evaluate_policy(args.ckpt, robot=args.robot, sets=sets, window_s=args.window_s,
-                                  max_clips=args.max_clips, backend=args.backend, num_envs=args.num_envs,
-                                  motions_dir=args.motions, synthetic=args.synthetic)
-    except (ValueError, checkpoint.CheckpointError, paths.AssetError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
-    r0 = results[0]
-    print(f"{args.ckpt}: robot {r0['robot']}, backend {args.backend}; success = a whole clip tracked to its end, "
-          f"window success over windows of {args.window_s:g} s")
-    print(f"failure: {_criterion(results)}")
-    print(f"clip selection: {heldout.RULE.describe()}")
-    print(format_table(results))
-    if args.out:
-        out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(results, indent=1, default=float))
-        print(f"wrote {out}")
-    return 0
-
-
-def _cli_video(args) -> int:
-    try:
-        info = render_video(args.ckpt, args.clip, args.out, robot=args.robot, seconds=args.seconds,
-                            backend=args.backend, width=args.width, height=args.height, fps=args.fps,
-                            motions_dir=args.motions)
-    except preview.RenderError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 3
-    except (ValueError, RuntimeError, checkpoint.CheckpointError, motion_mod.MotionFormatError,
-            paths.AssetError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
-    fail = (f"failed at frame {info['failure_frame'] + 1} ({info['failure_reason']})" if info["failure_frame"] >= 0
-            else "tracked to the end")
-    print(f"{info['out']}: {info['frames']} frames of {info['clip']}; {fail}")
-    return 0
-
-
-def register_cli(sub) -> None:
-    e = sub.add_parser("eval", help="evaluate a policy checkpoint on the held-out sets (paper metrics)")
-    e.add_argument("ckpt", help="policy checkpoint (policy_<k>.npz)")
-    e.add_argument("--robot", help="target robot (default: the one the policy was trained for)")
-    e.add_argument("--sets", default=",".join(SETS), help="comma list of static, lafan, train (default: %(default)s)")
-    e.add_argument("--backend", choices=BACKENDS, default=DEFAULT_BACKEND,
-                   help="simulator: mujoco (the C engine, sim-to-sim) or mjx (default: %(default)s)")
-    e.add_argument("--max-clips", type=int, help="evaluate at most N windows per set (evenly spaced; whole clips: all)")
-    e.add_argument("--synthetic", action="store_true",
-                   help="allow synthetic held-out clips for a real robot without retargeted ones (sets named *_synthetic)")
-    e.add_argument("--window-s", type=float, default=10.0, help="window length in seconds (default: %(default)s)")
-    e.add_argument("--num-envs", type=int, help="windows rolled out at once (default: all, at most 1024)")
-    e.add_argument("--motions", help="motion corpus folder (default: ANY2ANY_MOTIONS or ../shared/motions)")
-    e.add_argument("--out", help="write the results (with per-window metrics) as JSON")
-    e.set_defaults(func=_cli_eval)
-
-    v = sub.add_parser("video", help="render a policy rollout beside its reference (GIF or MP4; offscreen GL)")
-    v.add_argument("ckpt", help="policy checkpoint (policy_<k>.npz)")
-    v.add_argument("--robot", help="target robot (default: the one the policy was trained for)")
-    v.add_argument("--clip", required=True, help="motion file, or a clip name of the robot's corpus")
-    v.add_argument("--out", default="rollout.gif", help=".gif or .mp4 (default: %(default)s)")
-    v.add_argument("--seconds", type=float, help="render only the first S seconds")
-    v.add_argument("--backend", choices=BACKENDS, default="mujoco", help="simulator (default: %(default)s)")
-    v.add_argument("--width", type=int, default=320)
-    v.add_argument("--height", type=int, default=400)
-    v.add_argument("--fps", type=float, default=25.0)
-    v.add_argument("--motions", help="motion corpus folder")
-    v.set_defaults(func=_cli_video)

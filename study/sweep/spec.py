@@ -17,6 +17,7 @@ from study.evaluation import evaluate
 from study.motions import corpus
 from study.policy import peft
 from study.rl import metrics, ppo, train
+from study.rl.cell import ALIGN_MODES, BACKBONES
 from study.robots import model as robots
 
 
@@ -228,7 +229,7 @@ RANGES: dict[str, Range | ListRange] = {
     **{p: _REAL for p in LEAVES if p.startswith("env.rewards.weights.")},  # penalties are negative
     **{p: _POS for p in LEAVES if p.startswith("env.rewards.sigma_")},
     **{f"env.termination.{k}": _POS for k in ("root_height", "root_tilt", "body_height")},
-    # networks (study.rl.train.NetConfig)
+    # networks (study.rl.cell.NetConfig)
     "net.hidden": ListRange(_COUNT, 2), "net.enc_hidden": ListRange(_COUNT, 0), "net.d_model": _COUNT,
     "net.n_layers": _COUNT, "net.n_heads": _COUNT, "net.init_std": _POS,
     # the sweep file's own settings (top level or a scale section)
@@ -255,8 +256,8 @@ def check_range(key: str, v, where: str, label: str | None = None):
 
 def valid_choices() -> dict[str, tuple]:
     names = tuple(robots.names())
-    out = {"source": names, "target": names, "backbone": tuple(train.BACKBONES), "method": tuple(peft.METHODS),
-           "align": tuple(train.ALIGN_MODES), "scope": tuple(peft.SCOPES) + (peft.NO_SCOPE,),
+    out = {"source": names, "target": names, "backbone": tuple(BACKBONES), "method": tuple(peft.METHODS),
+           "align": tuple(ALIGN_MODES), "scope": tuple(peft.SCOPES) + (peft.NO_SCOPE,),
            "motions": tuple(corpus.SPLITS), "ppo.schedule": tuple(ppo.SCHEDULES)}
     if "env.termination.tilt" in LEAVES and hasattr(metrics, "TILTS"):
         out["env.termination.tilt"] = tuple(metrics.TILTS)

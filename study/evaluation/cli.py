@@ -1,0 +1,92 @@
+"""``study eval`` (held-out metrics of a policy) and ``study video`` (a rollout beside its reference)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+import sys
+
+from study import paths
+from study.evaluation.evaluate import BACKENDS, DEFAULT_BACKEND, SETS, cell_for_eval, evaluate_policy, format_table
+from study.evaluation.video import render_video
+from study.motions import heldout, motion as motion_mod, preview
+from study.rl import checkpoint
+
+
+def _criterion(results) -> str:
+    """The failure criterion the policies of ``results`` were evaluated with."""
+    config = checkpoint.header(results[0]["policy"])[0]
+    t = cell_for_eval(config).env.termination
+    return (f"root height error > {t.root_height:g} m, root tilt ({t.tilt}) > {t.root_tilt:g}, "
+            f"any tracked body height error > {t.body_height:g} m")
+
+
+def _cli_eval(args) -> int:
+    sets = tuple(s.strip() for s in args.sets.split(",") if s.strip())
+    try:
+        results = evaluate_policy(args.ckpt, robot=args.robot, sets=sets, window_s=args.window_s,
+                                  max_clips=args.max_clips, backend=args.backend, num_envs=args.num_envs,
+                                  motions_dir=args.motions, synthetic=args.synthetic)
+    except (ValueError, checkpoint.CheckpointError, paths.AssetError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    r0 = results[0]
+    print(f"{args.ckpt}: robot {r0['robot']}, backend {args.backend}; success = a whole clip tracked to its end, "
+          f"window success over windows of {args.window_s:g} s")
+    print(f"failure: {_criterion(results)}")
+    print(f"clip selection: {heldout.RULE.describe()}")
+    print(format_table(results))
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(results, indent=1, default=float))
+        print(f"wrote {out}")
+    return 0
+
+
+def _cli_video(args) -> int:
+    try:
+        info = render_video(args.ckpt, args.clip, args.out, robot=args.robot, seconds=args.seconds,
+                            backend=args.backend, width=args.width, height=args.height, fps=args.fps,
+                            motions_dir=args.motions)
+    except preview.RenderError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 3
+    except (ValueError, RuntimeError, checkpoint.CheckpointError, motion_mod.MotionFormatError,
+            paths.AssetError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    fail = (f"failed at frame {info['failure_frame'] + 1} ({info['failure_reason']})" if info["failure_frame"] >= 0
+            else "tracked to the end")
+    print(f"{info['out']}: {info['frames']} frames of {info['clip']}; {fail}")
+    return 0
+
+
+def register_cli(sub) -> None:
+    e = sub.add_parser("eval", help="evaluate a policy checkpoint on the held-out sets (paper metrics)")
+    e.add_argument("ckpt", help="policy checkpoint (policy_<k>.npz)")
+    e.add_argument("--robot", help="target robot (default: the one the policy was trained for)")
+    e.add_argument("--sets", default=",".join(SETS), help="comma list of static, lafan, train (default: %(default)s)")
+    e.add_argument("--backend", choices=BACKENDS, default=DEFAULT_BACKEND,
+                   help="simulator: mujoco (the C engine, sim-to-sim) or mjx (default: %(default)s)")
+    e.add_argument("--max-clips", type=int, help="evaluate at most N windows per set (evenly spaced; whole clips: all)")
+    e.add_argument("--synthetic", action="store_true",
+                   help="allow synthetic held-out clips for a real robot without retargeted ones (sets named *_synthetic)")
+    e.add_argument("--window-s", type=float, default=10.0, help="window length in seconds (default: %(default)s)")
+    e.add_argument("--num-envs", type=int, help="windows rolled out at once (default: all, at most 1024)")
+    e.add_argument("--motions", help="motion corpus folder (default: ANY2ANY_MOTIONS or ../shared/motions)")
+    e.add_argument("--out", help="write the results (with per-window metrics) as JSON")
+    e.set_defaults(func=_cli_eval)
+
+    v = sub.add_parser("video", help="render a policy rollout beside its reference (GIF or MP4; offscreen GL)")
+    v.add_argument("ckpt", help="policy checkpoint (policy_<k>.npz)")
+    v.add_argument("--robot", help="target robot (default: the one the policy was trained for)")
+    v.add_argument("--clip", required=True, help="motion file, or a clip name of the robot's corpus")
+    v.add_argument("--out", default="rollout.gif", help=".gif or .mp4 (default: %(default)s)")
+    v.add_argument("--seconds", type=float, help="render only the first S seconds")
+    v.add_argument("--backend", choices=BACKENDS, default="mujoco", help="simulator (default: %(default)s)")
+    v.add_argument("--width", type=int, default=320)
+    v.add_argument("--height", type=int, default=400)
+    v.add_argument("--fps", type=float, default=25.0)
+    v.add_argument("--motions", help="motion corpus folder")
+    v.set_defaults(func=_cli_video)

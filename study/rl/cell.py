@@ -1,0 +1,153 @@
+"""A training cell: one grid point of the study (robot pair, backbone, method, PEFT, alignment, sizes,
+PPO numbers), a frozen dataclass checked on construction; ``static_key`` is what changes shapes."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+import dataclasses
+import json
+
+import numpy as np
+
+from study.policy import peft
+from study.rl import env as env_mod, ppo
+
+
+BACKBONES = ("mlp", "transformer", "sonic")
+
+
+ALIGN_MODES = ("aligned", "none")
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    """Network widths by backbone (static)."""
+
+    hidden: tuple = (512, 256, 128)
+    d_model: int = 128
+    n_layers: int = 2
+    n_heads: int = 4
+    enc_hidden: tuple = (512, 256)
+    init_std: float = 0.6
+
+    @classmethod
+    def from_dict(cls, d):
+        return _from_dict(cls, d, "net")
+
+
+def _from_dict(cls, d: dict, what: str):
+    valid = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(d) - valid
+    if unknown:
+        raise ValueError(f"{what}: unknown field(s) {sorted(unknown)}; valid: {sorted(valid)}")
+    kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
+    return cls(**kw)
+
+
+_PEFT_DEFAULTS = {f.name: f.default for f in dataclasses.fields(peft.PeftSpec) if f.name != "method"}
+
+
+# Bumped whenever the task changes what a policy sees or does (observation, action units, networks):
+# a checkpoint of another version cannot be transferred or evaluated, and says so.
+TASK_VERSION = 2
+
+
+def _check_int(v, name: str, lo: int = 1) -> None:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+        raise ValueError(f"cell.{name} must be an integer >= {lo}, got {v!r}")
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One grid point of the study. ``source == target`` and method scratch is pretraining."""
+
+    source: str = "g1"
+    target: str = "g1"
+    backbone: str = "mlp"
+    method: str = "scratch"  # scratch | full | lora | adapter | prefix
+    align: str = "aligned"  # aligned | none
+    # PEFT settings, flattened into the cell; their defaults are peft.PeftSpec's (one source)
+    rank: int = _PEFT_DEFAULTS["rank"]
+    max_rank: int = _PEFT_DEFAULTS["max_rank"]
+    alpha: float = _PEFT_DEFAULTS["alpha"]
+    critic_rank: int = _PEFT_DEFAULTS["critic_rank"]
+    critic_alpha: float = _PEFT_DEFAULTS["critic_alpha"]
+    rslora: bool = _PEFT_DEFAULTS["rslora"]
+    adapter_dim: int = _PEFT_DEFAULTS["adapter_dim"]
+    prefix_len: int = _PEFT_DEFAULTS["prefix_len"]
+    scope: str = _PEFT_DEFAULTS["scope"]
+    data_fraction: float = 1.0
+    num_envs: int = 4096  # environments per GPU (the gpu_budget sweep keeps this fixed)
+    iterations: int = 100
+    seed: int = 0
+    gpus: int = 1
+    source_ckpt: str = ""  # checkpoint of the pretrained source policy (transfer cells)
+    motions: str = "train"  # corpus split for training
+    ppo: ppo.PPOConfig = field(default_factory=ppo.PPOConfig)
+    env: env_mod.EnvConfig = field(default_factory=env_mod.EnvConfig)
+    net: NetConfig = field(default_factory=NetConfig)
+
+    def __post_init__(self):
+        if self.backbone not in BACKBONES:
+            raise ValueError(f"cell.backbone {self.backbone!r}; valid: {', '.join(BACKBONES)}")
+        if self.align not in ALIGN_MODES:
+            raise ValueError(f"cell.align {self.align!r}; valid: {', '.join(ALIGN_MODES)}")
+        if self.method not in peft.METHODS:
+            raise ValueError(f"cell.method {self.method!r}; valid: {', '.join(peft.METHODS)}")
+        if isinstance(self.data_fraction, bool) or not isinstance(self.data_fraction, (int, float)) \
+                or not 0.0 < self.data_fraction <= 1.0:
+            raise ValueError(f"cell.data_fraction must be in (0, 1], got {self.data_fraction!r}")
+        for name in ("num_envs", "iterations", "gpus"):
+            _check_int(getattr(self, name), name)
+        _check_int(self.seed, "seed", lo=0)
+        if self.method != "scratch" and not self.source_ckpt:
+            raise ValueError(f"cell.method {self.method!r} needs source_ckpt (a pretrained source policy)")
+        if (self.num_envs * self.gpus * self.ppo.num_steps) % self.ppo.minibatches:
+            raise ValueError("cell.num_envs x gpus x ppo.num_steps must be divisible by ppo.minibatches")
+
+    @property
+    def peft_spec(self) -> peft.PeftSpec:
+        kw = {k: getattr(self, k) for k in _PEFT_DEFAULTS}  # the flattened PeftSpec fields
+        kw["scope"] = self.scope if self.method in peft.PEFT_METHODS else peft.NO_SCOPE
+        return peft.PeftSpec(method=self.method, **kw)
+
+    @property
+    def phase(self) -> str:
+        """``pretrain`` (scratch) or ``adapt`` (every transfer method): which PPO rates apply."""
+        return ppo.phase_of(self.method)
+
+    @property
+    def total_envs(self) -> int:
+        return self.num_envs * self.gpus
+
+    @property
+    def pair(self) -> str:
+        return f"{self.source}->{self.target}"
+
+    def static_key(self) -> tuple:
+        """Cells with equal keys share one compiled program: scope, ranks, alphas, seed, data fraction,
+        iterations and every PPO number but the rollout length and minibatch counts are data."""
+        d = dataclasses.asdict(self)
+        for k in ("rank", "alpha", "critic_rank", "critic_alpha", "scope", "seed", "data_fraction", "iterations"):
+            d.pop(k)
+        d["ppo"] = {k: d["ppo"][k] for k in ppo.STATIC_FIELDS}
+        d["peft_static"] = dataclasses.asdict(self.peft_spec.static())
+        return tuple(sorted((k, json.dumps(v, sort_keys=True, default=str)) for k, v in d.items()))
+
+    def to_dict(self) -> dict:
+        return json.loads(json.dumps(dataclasses.asdict(self), default=list))
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Cell":
+        d = dict(d)
+        valid = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - valid
+        if unknown:
+            raise ValueError(f"cell: unknown field(s) {sorted(unknown)}; valid: {sorted(valid)}")
+        if "ppo" in d and isinstance(d["ppo"], dict):
+            d["ppo"] = ppo.PPOConfig.from_dict(d["ppo"])
+        if "env" in d and isinstance(d["env"], dict):
+            d["env"] = env_mod.EnvConfig.from_dict(d["env"])
+        if "net" in d and isinstance(d["net"], dict):
+            d["net"] = NetConfig.from_dict(d["net"])
+        return cls(**d)
