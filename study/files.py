@@ -44,12 +44,6 @@ def write_text(path: str | os.PathLike, text: str) -> Path:
     return Path(path)
 
 
-def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    with atomic(path) as f:
-        f.write(data)
-    return Path(path)
-
-
 def copy(src: str | os.PathLike, dst: str | os.PathLike) -> Path:
     """Copy ``src`` to ``dst`` atomically (``dst`` is whole or absent)."""
     with open(src, "rb") as fin, atomic(dst) as fout:

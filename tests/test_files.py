@@ -12,7 +12,8 @@ def test_write_replace_and_copy(tmp_path):
     assert p.read_text() == "one"
     files.write_text(p, "two")
     assert p.read_text() == "two"
-    files.write_bytes(tmp_path / "b.bin", b"\x00\x01")
+    with files.atomic(tmp_path / "b.bin") as f:
+        f.write(b"\x00\x01")
     files.copy(tmp_path / "b.bin", tmp_path / "c.bin")
     assert (tmp_path / "c.bin").read_bytes() == b"\x00\x01"
     assert sorted(os.listdir(tmp_path)) == ["b.bin", "c.bin", "sub"] and os.listdir(tmp_path / "sub") == ["a.txt"]

@@ -89,10 +89,8 @@ from study.sweep.cli import describe, main, register_cli
 from study.sweep.driver import run
 from study.sweep.job import build_group, run_group_job
 from study.sweep.plan import CellPlan, GroupPlan, Plan, PretrainPlan, expand, group_cells, load
-from study.sweep.spec import (
-    CELL_COLUMNS, CURVE_COLUMNS, EVAL_COLUMNS, EXIT_FAILED, EXIT_INCOMPLETE, EXIT_OK, RANGES, TERMS, SweepError,
-    SweepFile,
-)
+from study.schema import CELL_COLUMNS, CURVE_COLUMNS, EVAL_COLUMNS, REWARD_TERMS as TERMS
+from study.sweep.spec import EXIT_FAILED, EXIT_INCOMPLETE, EXIT_OK, RANGES, SweepError, SweepFile
 from study.sweep.store import ResultStore, events
 
 __all__ = [

@@ -15,10 +15,11 @@ import numpy as np
 
 from study import files, logs
 from study.rl import checkpoint, train
+from study.schema import CURVE_COLUMNS
 from study.sweep.job import progress_bar, run_group_job
 from study.sweep.plan import CellPlan, GroupPlan, Plan, PretrainPlan, canonical, short_hash, group_plan, group_cells
 from study.sweep.spec import (
-    CURVE_COLUMNS, DEFAULT_STARTUP_S, EXECUTORS, EXIT_FAILED, EXIT_INCOMPLETE, EXIT_OK, RECORD_KEYS, SweepError,
+    DEFAULT_STARTUP_S, EXECUTORS, EXIT_FAILED, EXIT_INCOMPLETE, EXIT_OK, RECORD_KEYS, SweepError,
 )
 from study.sweep.store import (
     ResultStore, read_attempts, log_event, read_curves, read_json, git_rev,

@@ -19,7 +19,7 @@ from study import files, logs
 from study.evaluation import evaluate
 from study.policy import peft
 from study.rl import devices as devices_mod, metrics, train
-from study.sweep.spec import EVAL_COLUMNS
+from study.schema import EVAL_METRIC_COLUMNS
 from study.sweep.store import read_attempts, log_event, read_json
 
 log = logs.module_logger("study.sweep", "sweep")
@@ -238,7 +238,7 @@ def _train_job(job: dict, members, run_dir: Path, folder: Path, t_job: float) ->
 
 def _eval_job(job: dict, result: dict, run_dir: Path, folder: Path, t_job: float) -> dict:
     ev = job["eval"]
-    want = [c for c in EVAL_COLUMNS if c not in ("sweep", "cell_id", "seed")]
+    want = EVAL_METRIC_COLUMNS
     stored = result.get("eval", {})
 
     def complete(k) -> bool:  # rows written before a column joined the schema are evaluated again

@@ -12,7 +12,6 @@ import json
 import math
 import string
 
-from study import schema
 from study.evaluation import evaluate
 from study.motions import corpus
 from study.policy import peft
@@ -21,9 +20,6 @@ from study.rl.cell import ALIGN_MODES, BACKBONES
 from study.robots import model as robots
 
 
-# the results schema, defined in study.schema (named here for the sweep's readers)
-TERMS, CELL_COLUMNS, CURVE_COLUMNS, EVAL_COLUMNS = (schema.REWARD_TERMS, schema.CELL_COLUMNS, schema.CURVE_COLUMNS,
-                                                    schema.EVAL_COLUMNS)
 
 
 STATUSES = ("done", "failed", "diverged", "running")

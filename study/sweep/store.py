@@ -12,7 +12,8 @@ import subprocess
 import time
 
 from study import files, paths, schema
-from study.sweep.spec import CELL_COLUMNS, CURVE_COLUMNS, EVAL_COLUMNS, SweepError
+from study.schema import CELL_COLUMNS, CURVE_COLUMNS, EVAL_COLUMNS
+from study.sweep.spec import SweepError
 
 
 def read_json(path: Path):
