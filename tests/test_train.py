@@ -87,6 +87,38 @@ def _env_random_rollout(name, steps=100):
         assert np.isfinite(np.asarray(v)).all(), k
 
 
+def test_action_rate_is_taken_in_the_policys_units():
+    """A transfer's action-rate penalty is the change of its policy's own output (the source's
+    action units), not of the target's: with the target's action scale halved, one step from rest
+    with the source action a costs |a|^2 on the acting dims, where the target's units cost 4 |a|^2.
+    A scratch cell (no alignment map) keeps the robot's own units."""
+    from study import align
+
+    src = robots.load("toy_a")
+    tgt = dataclasses.replace(robots.load("toy_b"), action_scale=robots.load("toy_b").action_scale / 2)
+    al = align.make(src, tgt)
+    # source dims the alignment only permutes onto one target joint (the hips' mixing left out)
+    nz = np.abs(al.Phi_plus) > 0  # (N, T)
+    plain = [int(al.pi[j]) for j in range(al.N) if al.pi[j] >= 0 and nz[j].sum() == 1
+             and nz[:, al.pi[j]].sum() == 1 and al.Phi_plus[j, al.pi[j]] == 1.0]
+    assert len(plain) >= 10
+    a_src = np.zeros(al.T, np.float32)
+    a_src[plain] = 0.1  # 0.1 source units on each
+    a_tgt = jnp.asarray(a_src @ al.Phi_action_plus.T, jnp.float32)  # (N,) 0.2 target units on each image
+    m = synthetic.synthesize(tgt, "stand", 2.0, 0)
+    bank = env_mod.make_bank(tgt, [m])
+    cfg = env_mod.EnvConfig(history=2, future_frames=2, randomize=False)
+    costs = {}
+    for name, rate_map in (("policy", al.Phi_action), ("robot", None)):
+        env = env_mod.make_env(tgt, cfg, rate_map=rate_map)
+        state = env.reset(bank, jax.random.key(0), jnp.ones(1))
+        _, _, _, _, info = jax.jit(env.step)(bank, state, a_tgt, jnp.ones(1))
+        costs[name] = float(info["terms"]["action_rate"])
+    n = len(plain)
+    assert costs["policy"] == pytest.approx(n * 0.1 ** 2, rel=1e-4)
+    assert costs["robot"] == pytest.approx(n * 0.2 ** 2, rel=1e-4)
+
+
 # --------------------------------------------------------------------------- backbones on the env's shapes
 
 
@@ -217,6 +249,9 @@ def test_adaptation_phase_settings_and_frozen_normalizer(group2, toy_motions):
     cell = _cell(method="lora", source_ckpt="(in memory)", rank=4, critic_rank=4, max_rank=4, alpha=8.0)
     assert cell.phase == "adapt"
     g = train.make_group([cell], motions=toy_motions, source_policy=pol)
+    # its action-rate penalty is taken in the source's action units (test_action_rate_is_taken_in_the_policys_units)
+    assert g.program.env.rate_map is not None and group2.program.env.rate_map is None
+    assert train.policy_config(cell)["task_version"] == train.TASK_VERSIONS["adapt"] != train.TASK_VERSION
     st = g.initial_state()
     assert float(ppo.actor_lr(st.opt_state)[0]) == pytest.approx(5e-5)
     assert float(ppo.critic_lr(st.opt_state)[0]) == pytest.approx(1e-3)
@@ -243,6 +278,10 @@ def test_checkpoint_round_trip_and_bit_identical_resume(group2, tmp_path):
     # Resuming continues from iteration 2, keeps the earlier curve rows exactly once, says so,
     # and gives bit for bit what an uninterrupted run gives.
     said = []
+    with pytest.MonkeyPatch.context() as mp:  # a run of another task version is not resumed
+        mp.setitem(train.TASK_VERSIONS, "pretrain", train.TASK_VERSION + 1)
+        with pytest.raises(ValueError, match="task version"):
+            train.train_group(group2, tmp_path / "run", iterations=3, ckpt_every=1)
     more = train.train_group(group2, tmp_path / "run", iterations=3, ckpt_every=1, log=said.append)
     assert more["resumed_from"] == 2 and said and "resuming from iteration 2" in said[0]
     # the restored state has the fresh one's dtypes and placement: one compiled program for both calls

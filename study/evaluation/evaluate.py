@@ -59,7 +59,7 @@ import numpy as np
 from study import logs, paths
 from study.motions import corpus, heldout, motion as motion_mod
 from study.policy import peft
-from study.rl import checkpoint, metrics, train
+from study.rl import checkpoint, metrics, ppo, train
 from study.robots import model as robots_mod
 from study.robots.model import DT_CONTROL
 
@@ -202,10 +202,11 @@ class Evaluator:
                 raise ValueError(f"{self.path}: not a policy checkpoint (no {k!r}; write it with train.train_group)")
         if "target" not in config:
             raise ValueError(f"{self.path}: checkpoint config has no cell (target robot unknown)")
-        if config.get("task_version", 1) != train.TASK_VERSION:
+        want = train.TASK_VERSIONS[ppo.phase_of(config.get("method", "scratch"))]
+        if config.get("task_version", 1) != want:
             raise ValueError(f"{self.path}: policy trained on task version {config.get('task_version', 1)}; this "
-                             f"harness runs version {train.TASK_VERSION} (observation, action units or networks "
-                             "changed), so it cannot be evaluated; train it again")
+                             f"harness runs version {want} for its method (observation, action units, rewards or "
+                             "networks changed), so it cannot be evaluated; train it again")
         trained_for = config.get("robot", config["target"])
         if robot is not None and robot != trained_for:
             raise ValueError(f"{self.path}: the policy was trained for robot {trained_for!r}, not {robot!r}; "

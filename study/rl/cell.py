@@ -47,9 +47,14 @@ def _from_dict(cls, d: dict, what: str):
 _PEFT_DEFAULTS = {f.name: f.default for f in dataclasses.fields(peft.PeftSpec) if f.name != "method"}
 
 
-# Bumped whenever the task changes what a policy sees or does (observation, action units, networks):
-# a checkpoint of another version cannot be transferred or evaluated, and says so.
-TASK_VERSION = 2
+# The task's version per phase, bumped whenever the task changes what a policy sees, does or is
+# rewarded for: a checkpoint of another version cannot be transferred or evaluated, and says so.
+# pretrain 2: the paper's task (observation, failure test, actions in radians). adapt 3: as
+# pretrain 2, with the action-rate penalty taken in the policy's own output units (the source's,
+# through the alignment) instead of the target's action units, which inflated it by about
+# (scale_source / scale_target)^2 and taught transfers to end episodes early.
+TASK_VERSIONS = {"pretrain": 2, "adapt": 3}
+TASK_VERSION = TASK_VERSIONS["pretrain"]  # what a source policy (and a scratch cell) is trained on
 
 
 def _check_int(v, name: str, lo: int = 1) -> None:
@@ -115,6 +120,11 @@ class Cell:
     def phase(self) -> str:
         """``pretrain`` (scratch) or ``adapt`` (every transfer method): which PPO rates apply."""
         return ppo.phase_of(self.method)
+
+    @property
+    def task_version(self) -> int:
+        """The version of the task this cell trains (``TASK_VERSIONS`` of its phase)."""
+        return TASK_VERSIONS[self.phase]
 
     @property
     def total_envs(self) -> int:

@@ -171,6 +171,10 @@ class Env:
     robot: Robot
     cfg: EnvConfig
     model: Any  # mjx.Model
+    # (P, N) map from this robot's action units to the units of the policy's own output (a transfer
+    # cell's source, through the alignment: align.Alignment.Phi_action); the action-rate penalty is
+    # taken there, so an adapted policy pays for the changes it pretrained under. None: the identity.
+    rate_map: Any = None
 
     # ------------------------------------------------------------------ sizes
     @property
@@ -385,8 +389,8 @@ class Env:
         joint_abs = data.qpos[jnp.asarray(r.qpos_adr)]
         terms = rewards.compute(self.cfg.rewards, ref=info["ref"], robot_bodies=info["bodies"],
                                 anchor_index=r.anchor_index, joint_pos=joint_abs,
-                                ref_joint_pos=info["ref"]["joint_pos"], action=action,
-                                last_action=state.last_action, joint_pos_abs=joint_abs,
+                                ref_joint_pos=info["ref"]["joint_pos"], action=self.policy_units(action),
+                                last_action=self.policy_units(state.last_action), joint_pos_abs=joint_abs,
                                 limits=jnp.asarray(r.joint_limits, jnp.float32))
         reward = rewards.total(self.cfg.rewards, terms)
         timeout = (stepped.t >= self.max_episode_steps) | info["clip_end"]
@@ -401,6 +405,10 @@ class Env:
                "episode_length": stepped.t}
         return new_state, reward, done, truncated, out
 
+    def policy_units(self, action):
+        """An action (N,) in this robot's units -> the policy's output units (the action-rate penalty's)."""
+        return action if self.rate_map is None else self.rate_map @ action
+
     def failure(self, ref, bodies):
         """The termination criterion (``cfg.termination``, study.rl.metrics; strict '>')."""
         root = 0  # BODY_KEYS[0] is the pelvis / floating base
@@ -409,6 +417,8 @@ class Env:
                                self.cfg.termination)
 
 
-def make_env(robot: Robot, cfg: EnvConfig | None = None) -> Env:
+def make_env(robot: Robot, cfg: EnvConfig | None = None, rate_map=None) -> Env:
+    """The task on ``robot``; ``rate_map`` (P, N): see ``Env.rate_map``."""
     cfg = cfg or EnvConfig()
-    return Env(robot=robot, cfg=cfg, model=mjx.put_model(robot.mj_model))
+    rate_map = None if rate_map is None else jnp.asarray(rate_map, jnp.float32)
+    return Env(robot=robot, cfg=cfg, model=mjx.put_model(robot.mj_model), rate_map=rate_map)

@@ -32,7 +32,7 @@ from study import align as align_mod, files, schema as obs_mod
 from study.motions import corpus
 from study.policy import nets, peft
 from study.rl import checkpoint, env as env_mod, ppo, rewards
-from study.rl.cell import Cell, TASK_VERSION
+from study.rl.cell import Cell, TASK_VERSION, TASK_VERSIONS
 from study.rl.env import pytree_dataclass
 from study.robots import model as robots_mod
 
@@ -125,7 +125,8 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
     phi_action = jnp.asarray(al.Phi_action, jnp.float32)  # (T, N), action units
     phi_action_plus = jnp.asarray(al.Phi_action_plus, jnp.float32)  # (N, T), action units
     act_mask = jnp.asarray((np.abs(al.Phi_plus).sum(0) > 0).astype(np.float32))  # (T,) source dims that act
-    env = env_mod.make_env(tgt, cell.env)
+    # a transfer cell's action-rate penalty is taken in its policy's (the source's) action units
+    env = env_mod.make_env(tgt, cell.env, rate_map=None if cell.method == "scratch" else al.Phi_action)
     if motions is None:
         motions = load_motions(tgt, cell.motions)
     bank = env_mod.make_bank(tgt, motions)
@@ -425,7 +426,7 @@ def policy_tree(program: Program, state: TrainState) -> dict:
 def policy_config(cell: Cell) -> dict:
     d = cell.to_dict()
     d["robot"] = cell.target
-    d["task_version"] = TASK_VERSION
+    d["task_version"] = cell.task_version
     return d
 
 
@@ -454,7 +455,11 @@ def train_group(group: Group, run_dir, iterations: int | None = None, ckpt_every
     start_it = 0
     ck = checkpoint.latest(run_dir) if resume else None
     if ck is not None:
-        saved_env = bool(checkpoint.header(ck)[0].get("env_state", False))
+        saved = checkpoint.header(ck)[0]
+        if saved.get("task_version", 1) != group.cells[0].task_version:
+            raise ValueError(f"{ck}: a run of task version {saved.get('task_version', 1)}, this cell trains "
+                             f"version {group.cells[0].task_version}; delete {run_dir} to start it again")
+        saved_env = bool(saved.get("env_state", False))
         tree, _, start_it, _ = checkpoint.load(ck, like=jax.device_get(learner_tree(state, saved_env)))
         state = restore_learner(state, tree)
         if log is not None:
@@ -530,6 +535,6 @@ def _compiled_step(group: Group, state):
 def _save_run(run_dir: Path, group: Group, state, it: int, rows, with_env: bool) -> None:
     checkpoint.save(checkpoint.ckpt_path(run_dir, it), jax.device_get(learner_tree(state, with_env)),
                     {"cells": [c.to_dict() for c in group.cells], "env_state": with_env,
-                     "task_version": TASK_VERSION}, it)
+                     "task_version": group.cells[0].task_version}, it)
     checkpoint.prune(run_dir, keep=2)
     files.write_text(run_dir / "curves.jsonl", "".join(json.dumps(r) + "\n" for r in rows))

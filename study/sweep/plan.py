@@ -315,6 +315,8 @@ def expand(sf: SweepFile, scale: str, results=None, only: Sequence[str] = ()) ->
                   "iterations": cell.iterations}
         ident = {"record": record, "cell": {k: v for k, v in cell.to_dict().items() if k not in ("seed", "source_ckpt")},
                  "seeds": list(sc["seeds"])}
+        if cell.task_version > 2:  # ids made before the version joined the identity (all version 2) stay
+            ident["task_version"] = cell.task_version
         h = short_hash(ident)
         if h in seen:
             collapsed += 1
@@ -448,7 +450,8 @@ def group_plan(cells: Sequence[CellPlan], run_root=None) -> GroupPlan:
             idx.append(keys[k])
         index.append(tuple(idx))
     m0 = members[0]
-    ident = [{k: v for k, v in m.to_dict().items() if k != "source_ckpt"} for m in members]
+    ident = [{k: v for k, v in m.to_dict().items() if k != "source_ckpt"}
+             | ({"task_version": m.task_version} if m.task_version > 2 else {}) for m in members]
     gid = f"{m0.method}-{m0.target}-{m0.backbone}-k{len(members)}-{short_hash(ident)}"
     run_dir = (Path(run_root) / gid) if run_root is not None else Path("runs") / gid
     return GroupPlan(group_id=gid, cells=tuple(cells), members=tuple(members), member_index=tuple(index),
