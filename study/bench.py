@@ -25,6 +25,7 @@ from study import files, paths
 from study.motions import corpus
 from study.rl import env as env_mod, ppo, train
 from study.robots import model as robots
+from study.robots import config as robot_config
 
 
 def _env_info(robot=None) -> dict:
@@ -104,8 +105,8 @@ def bench_physics(robot_names, batches, steps=100, out=None, contacts: str = "de
     (``Physics(body_contacts=())``) and prints the ratio, to choose the default by it."""
     if contacts not in CONTACTS:
         raise ValueError(f"contacts {contacts!r}; valid: {', '.join(CONTACTS)}")
-    variants = {"default": [("body+feet", None)], "feet": [("feet", robots.Physics(body_contacts=()))],
-                "both": [("body+feet", None), ("feet", robots.Physics(body_contacts=()))]}[contacts]
+    variants = {"default": [("body+feet", None)], "feet": [("feet", robot_config.Physics(body_contacts=()))],
+                "both": [("body+feet", None), ("feet", robot_config.Physics(body_contacts=()))]}[contacts]
     res = {"env": _env_info(), "rows": []}
     for name in robot_names:
         for b in batches:
@@ -221,7 +222,7 @@ def _write(res: dict, path) -> None:
 def _cli(args) -> int:
     batches = [int(b) for b in args.batches.split(",")]
     if args.what == "physics":
-        names = args.robots.split(",") if args.robots else list(robots.real_names())
+        names = args.robots.split(",") if args.robots else list(robot_config.real_names())
         bench_physics(names, batches, args.steps, args.out, args.contacts)
     else:
         bench_train(args.robot, args.backbone, batches, args.iters, args.k_cells, args.out, args.num_steps, args.obs)

@@ -16,7 +16,7 @@ import importlib
 import sys
 
 COMMAND_MODULES = (
-    "study.robots.model",
+    "study.robots.cli",
     "study.motions.cli",
     "study.align",
     "study.policy.peft",
@@ -31,7 +31,7 @@ COMMAND_MODULES = (
 # (module, class) of the project's expected errors; all but AssetError (a FileNotFoundError) are
 # ValueErrors, and ValueError itself is what the config dataclasses raise on a bad value.
 EXPECTED_ERRORS = (
-    ("study.robots.model", "ConfigError"),
+    ("study.robots.config", "ConfigError"),
     ("study.paths", "AssetError"),
     ("study.motions.io", "MotionFormatError"),
     ("study.rl.checkpoint", "CheckpointError"),

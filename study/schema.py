@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import jax.numpy as jnp
+from study import quat
 
 PROP_TERMS = ("base_ang_vel", "projected_gravity", "joint_pos", "joint_vel", "last_action")
 REF_TERMS = ("ref_joint_pos", "ref_joint_vel", "ref_anchor_ori", "ref_anchor_pos")
@@ -58,8 +58,9 @@ def to_source(obs: dict, phi, phi_action) -> dict:
     """Target observation terms -> the source policy's groups ``{"prop", "ref", "priv"}``.
 
     ``obs[term]`` is ``(..., steps, size)``; ``phi`` (T, N) maps joint terms, ``phi_action``
-    (T, N) the action history. Any leading axes pass through.
+    (T, N) the action history. Any leading axes pass through; numpy or jax by input.
     """
+    xp = quat.xp_of(phi, *obs.values())
     h = {}
     for k, v in obs.items():
         if k in JOINT_TERMS:
@@ -67,9 +68,9 @@ def to_source(obs: dict, phi, phi_action) -> dict:
         elif k in ACTION_TERMS:
             v = v @ phi_action.T
         h[k] = v
-    prop = jnp.concatenate([h[k] for k in PROP_TERMS], -1)
-    ref = jnp.concatenate([h[k] for k in REF_TERMS], -1)
-    priv = jnp.concatenate([prop] + [h[k] for k in PRIV_TERMS], -1)
+    prop = xp.concatenate([h[k] for k in PROP_TERMS], -1)
+    ref = xp.concatenate([h[k] for k in REF_TERMS], -1)
+    priv = xp.concatenate([prop] + [h[k] for k in PRIV_TERMS], -1)
     return {"prop": prop, "ref": ref, "priv": priv}
 
 
@@ -77,6 +78,28 @@ def to_source(obs: dict, phi, phi_action) -> dict:
 
 REWARD_TERMS = ("anchor_pos", "anchor_ori", "body_pos", "body_ori", "body_lin_vel", "body_ang_vel", "joint_pos",
                 "action_rate", "joint_limit")  # rl.rewards computes them; curves.parquet logs reward_<term>
+# The default weight of each term (rl.rewards.RewardConfig; a sweep's rewards.weights overrides them):
+# tracking terms in [0, 1] weigh +, penalties (raw costs) weigh -.
+REWARD_WEIGHTS = {"anchor_pos": 0.5, "anchor_ori": 0.5, "body_pos": 1.0, "body_ori": 1.0, "body_lin_vel": 1.0,
+                  "body_ang_vel": 1.0, "joint_pos": 1.0, "action_rate": -0.1, "joint_limit": -10.0}
+
+# ----------------------------------------------------------------------------- the study's vocabulary
+
+# The paper's claims a sweep file can measure (its `claim` key), in the README's order.
+CLAIMS = ("sources", "transfer", "peft", "scope", "rank", "data_fraction", "gpu_budget")
+
+# The paper's injection-scope table (S1-S9): the PEFT sites of actor and critic; S7 is the Any2Any default.
+SCOPES: dict[str, dict[str, tuple[str, ...]]] = {
+    "S1": {"actor": ("backbone",), "critic": ()},
+    "S2": {"actor": ("backbone",), "critic": ("backbone",)},
+    "S3": {"actor": ("backbone", "ref_in"), "critic": ("backbone",)},
+    "S4": {"actor": ("backbone", "prop_in"), "critic": ("backbone",)},
+    "S5": {"actor": ("backbone", "out"), "critic": ("backbone",)},
+    "S6": {"actor": ("backbone",), "critic": ("backbone", "in")},
+    "S7": {"actor": ("backbone", "prop_in", "out"), "critic": ("backbone",)},
+    "S8": {"actor": ("backbone", "ref_in", "prop_in", "out"), "critic": ()},
+    "S9": {"actor": ("backbone", "ref_in", "prop_in", "out"), "critic": ("backbone", "in", "out")},
+}
 
 
 # ----------------------------------------------------------------------------- parquet columns

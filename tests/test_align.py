@@ -11,13 +11,14 @@ import pytest
 
 from study import align, paths, schema as obs_mod
 from study.robots import model as robots
+from study.robots import config as robot_config
 
 TOY_PAIRS = (("toy_a", "toy_b"), ("toy_b", "toy_a"))
 
 
 def load_or_skip(name):
     """The built robot, or a skip that says why it cannot be built here."""
-    if not (robots.config_dir() / f"{name}.toml").is_file():
+    if not (robot_config.config_dir() / f"{name}.toml").is_file():
         pytest.skip(f"robots/{name}.toml is not written yet")
     try:
         return robots.load(name)

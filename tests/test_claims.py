@@ -124,12 +124,12 @@ def test_claims_come_from_the_sweep_files(tmp_path):
     (smoke) is not a claim; an unknown claim is a one-line error naming the file and the valid ones."""
     import pytest
 
-    from study import paths, sweep
+    from study import paths, schema
 
     real = claims.claim_sweeps()
     assert [f.name for f in real][:3] == ["sources", "transfer", "transfer_mlp"] and "smoke" not in {f.name for f in real}
     kinds = [f.claim for f in real]
-    assert kinds == sorted(kinds, key=sweep.spec.CLAIMS.index)
+    assert kinds == sorted(kinds, key=schema.CLAIMS.index)
     folder = tmp_path / "sweeps"
     folder.mkdir()
     text = (paths.SWEEPS_DIR / "rank.toml").read_text()
@@ -138,5 +138,5 @@ def test_claims_come_from_the_sweep_files(tmp_path):
     md = claims.claims_markdown(tmp_path / "empty", sweeps_dir=folder)
     assert md.count("not measured") == 1 and "- LoRA rank (" in md and "`results/mine/`" in md
     (folder / "bad.toml").write_text(text.replace('claim = "rank"', 'claim = "speed"'))
-    with pytest.raises(sweep.SweepError, match=r"bad.toml: claim = 'speed' is not a claim of the paper; valid: sources, "):
+    with pytest.raises(ValueError, match=r"bad.toml: claim = 'speed' is not a claim of the paper; valid: sources, "):
         claims.claim_sweeps(folder)

@@ -20,6 +20,7 @@ import pytest
 from study import paths, quat
 from study.motions import cli as motions_cli, corpus, io as motion_io, motion, synthetic
 from study.robots import model as robots
+from study.robots import config as robot_config
 from study.motions.io import MotionFormatError, UnsafePickleError, WrongRobotError
 
 MOTIONS = paths.motions_dir()
@@ -94,7 +95,7 @@ def toy_a():
 
 def _robot_or_skip(name):
     """The built robot, or a skip that says why it cannot be built here."""
-    if name not in robots.names():
+    if name not in robot_config.names():
         pytest.skip(f"robots/{name}.toml does not exist yet (robot {name} not configured)")
     try:
         return robots.load(name)

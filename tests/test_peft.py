@@ -13,7 +13,7 @@ from jax.flatten_util import ravel_pytree
 
 from study import schema as obs_mod
 from study.policy import nets, peft
-from study.robots.model import BODY_KEYS
+from study.robots.config import BODY_KEYS
 
 # Tests compile many small programs; LLVM's optimizations cost more than they save here.
 FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}

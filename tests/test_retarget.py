@@ -16,6 +16,7 @@ import pytest
 from study import paths, quat
 from study.motions import cli as motions_cli, corpus, motion, retarget as rt, synthetic
 from study.robots import model as robots
+from study.robots import config as robot_config
 
 MOTIONS = paths.motions_dir()
 # A short real G1 clip from the training split: karate (stances with one foot hovering ~1.5 cm,
@@ -173,7 +174,7 @@ def test_report_fields(g1_walk, to_h1):
     assert 0 < rep.stance_fraction <= 1 and rep.ik_fps > 10
     assert rep.chain_residual_m == 0.0 and isinstance(rep.limit_violations, int)
     assert isinstance(rep.ik_restarts, int) and 0 <= rep.ik_restarts < rep.frames
-    assert set(rep.kp_err_by_body_m) == set(robots.BODY_KEYS)
+    assert set(rep.kp_err_by_body_m) == set(robot_config.BODY_KEYS)
     # The per-body errors average to the overall mean.
     assert np.mean(list(rep.kp_err_by_body_m.values())) == pytest.approx(rep.kp_err_mean_m, rel=1e-6)
     row = rep.row("x.npz")
@@ -186,8 +187,8 @@ def test_scaled_keypoints_identity_and_scale(toy_walk):
     # to the triangle rule's use of standing segment lengths).
     s = rt.Settings(stance_lock="off", ground=False)
     pos, quat = rt.scaled_keypoints(toy_walk, "toy_a", "toy_a", s)
-    knees = [robots.BODY_KEYS.index("left_knee"), robots.BODY_KEYS.index("right_knee")]
-    rest = [i for i in range(len(robots.BODY_KEYS)) if i not in knees]
+    knees = [robot_config.BODY_KEYS.index("left_knee"), robot_config.BODY_KEYS.index("right_knee")]
+    rest = [i for i in range(len(robot_config.BODY_KEYS)) if i not in knees]
     np.testing.assert_allclose(pos[:, rest], toy_walk.body_pos[:, rest], atol=1e-9)
     assert np.abs(pos[:, knees] - toy_walk.body_pos[:, knees]).max() < 0.01
     dots = np.abs(np.sum(quat * toy_walk.body_quat, -1))
@@ -195,7 +196,7 @@ def test_scaled_keypoints_identity_and_scale(toy_walk):
     # To the taller toy_b the hip-centre path scales by s in every axis about the first ground point.
     sc = rt.leg_scale("toy_a", "toy_b")
     pos_b, _ = rt.scaled_keypoints(toy_walk, "toy_a", "toy_b", s)
-    hips = [robots.BODY_KEYS.index("left_hip"), robots.BODY_KEYS.index("right_hip")]
+    hips = [robot_config.BODY_KEYS.index("left_hip"), robot_config.BODY_KEYS.index("right_hip")]
     c_s, c_t = toy_walk.body_pos[:, hips].mean(1), pos_b[:, hips].mean(1)
     o = np.array([c_s[0, 0], c_s[0, 1], 0.0])
     np.testing.assert_allclose(c_t, o + sc * (c_s - o), atol=2e-3)
@@ -242,7 +243,7 @@ def test_cache_layout_is_what_corpus_reads(results_dir, toy_walk):
     rows = list(csv.DictReader(open(train / "quality.csv")))
     assert [r["file"] for r in rows] == ["squat_0__toy_a.npz", "walk_0__toy_a.npz"]
     js = json.loads((train / "quality.json").read_text())
-    assert set(js[0]["kp_err_by_body_m"]) == set(robots.BODY_KEYS)
+    assert set(js[0]["kp_err_by_body_m"]) == set(robot_config.BODY_KEYS)
     # motion.corpus serves the cached clips for the target robot.
     got = corpus.load("toy_b", "train")
     assert sorted(m.name for m in got) == ["squat_0", "walk_0"]

@@ -18,6 +18,7 @@ import pytest
 
 from study import align, paths
 from study.robots import model as robots, toy as toy_robots
+from study.robots import config as robot_config
 from study.rl.cell import NetConfig
 
 REAL = ("g1", "h1", "oli", "luna", "t1")
@@ -85,9 +86,9 @@ def test_builds_in_mujoco_and_mjx(name):
     assert m.nu == r.num_joints == len(r.mjcf_joint_names) == len(r.groups)
     assert not any(m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH for g in range(m.ngeom))
     # four sole spheres per foot, and one sphere each on the pelvis, knees, elbows and hands, against the floor
-    assert m.nmesh == 0 and m.npair == 8 + len(robots.Physics().body_contacts)
-    assert m.opt.timestep * r.physics.substeps == pytest.approx(robots.DT_CONTROL)
-    assert set(r.groups) <= set(robots.GROUPS)
+    assert m.nmesh == 0 and m.npair == 8 + len(robot_config.Physics().body_contacts)
+    assert m.opt.timestep * r.physics.substeps == pytest.approx(robot_config.DT_CONTROL)
+    assert set(r.groups) <= set(robot_config.GROUPS)
     lo, hi = r.joint_limits.T
     assert np.all((lo <= r.default_joint_pos) & (r.default_joint_pos <= hi))
     assert np.all(r.kp > 0) and np.all(r.kd > 0) and np.all(r.action_scale > 0)
@@ -356,7 +357,7 @@ def test_luna_closed_chains():
     mujoco.mj_forward(m, d)
     assert _eq_residual(m, d) < 1e-6
     qadr = lambda j: m.jnt_qposadr[m.joint(j).id]  # noqa: E731
-    cfg = robots.read_config("luna")
+    cfg = robot_config.read_config("luna")
     assert d.qpos[qadr("left_ankle_pitch_joint")] == pytest.approx(cfg["default_pose"]["ankle_pitch"])
     # which serial joint each motor pair moves: close the loops with the motors fixed
     motors = {m.joint(j).id for c in r.closed_chains for j in c.motor_mjcf}
@@ -407,7 +408,7 @@ def _write_config(tmp_path, monkeypatch, src: str, new_name: str, *edits: tuple[
 
 
 def test_unknown_robot_names_file_and_valid_robots():
-    with pytest.raises(robots.ConfigError, match=r"unknown robot 'nope'.*nope\.toml.*valid robots: .*toy_a"):
+    with pytest.raises(robot_config.ConfigError, match=r"unknown robot 'nope'.*nope\.toml.*valid robots: .*toy_a"):
         robots.load("nope")
 
 
@@ -429,7 +430,7 @@ def test_missing_assets_dir_from_environment(tmp_path, monkeypatch):
 def test_missing_assets_dir_from_cli(tmp_path, capsys):
     from study import cli
 
-    rc = cli.main(["robots", "--names", "g1", "--assets", str(tmp_path / "nowhere")], modules=("study.robots.model",))
+    rc = cli.main(["robots", "--names", "g1", "--assets", str(tmp_path / "nowhere")], modules=("study.robots.cli",))
     err = capsys.readouterr().err
     assert rc != 0 and f"--assets {tmp_path / 'nowhere'}: no such directory" in err and err.count("\n") == 1
 
@@ -437,14 +438,14 @@ def test_missing_assets_dir_from_cli(tmp_path, capsys):
 def test_config_joint_absent_from_mjcf(tmp_path, monkeypatch):
     f = _write_config(tmp_path, monkeypatch, "toy_a", "bad_joint",
                       ('left_knee = ["left_knee_joint", "leg"]', 'left_knee = ["left_knee_jnt", "leg"]'))
-    with pytest.raises(robots.ConfigError) as e:
+    with pytest.raises(robot_config.ConfigError) as e:
         robots.load("bad_joint")
     assert f in str(e.value) and "joints.left_knee" in str(e.value) and "'left_knee_jnt'" in str(e.value)
 
 
 def test_mjcf_actuator_not_mapped(tmp_path, monkeypatch):
     f = _write_config(tmp_path, monkeypatch, "toy_a", "bad_unmapped", ('waist_yaw = ["waist_yaw_joint", "waist"]\n', ""))
-    with pytest.raises(robots.ConfigError) as e:
+    with pytest.raises(robot_config.ConfigError) as e:
         robots.load("bad_unmapped")
     assert f in str(e.value) and "waist_yaw_joint" in str(e.value) and "[joints]" in str(e.value)
 
@@ -458,7 +459,7 @@ def test_mjcf_actuator_not_mapped(tmp_path, monkeypatch):
 ])
 def test_bad_field_names_file_and_field(tmp_path, monkeypatch, edit, field):
     f = _write_config(tmp_path, monkeypatch, "toy_a", "bad_field", edit)
-    with pytest.raises(robots.ConfigError) as e:
+    with pytest.raises(robot_config.ConfigError) as e:
         robots.load("bad_field")
     assert f in str(e.value) and field in str(e.value)
 
@@ -473,7 +474,7 @@ def test_bad_field_names_file_and_field(tmp_path, monkeypatch, edit, field):
 ])
 def test_bad_closed_chain_config(tmp_path, monkeypatch, edit, field):
     f = _write_config(tmp_path, monkeypatch, "luna", "bad_luna", edit)
-    with pytest.raises(robots.ConfigError) as e:
+    with pytest.raises(robot_config.ConfigError) as e:
         robots.load("bad_luna")
     assert f in str(e.value) and field in str(e.value)
 
@@ -481,7 +482,7 @@ def test_bad_closed_chain_config(tmp_path, monkeypatch, edit, field):
 @pytest.mark.shared
 def test_bad_frame_parent(tmp_path, monkeypatch):
     f = _write_config(tmp_path, monkeypatch, "h1", "bad_frame", ('parent = "left_elbow_link"', 'parent = "left_forearm"'))
-    with pytest.raises(robots.ConfigError) as e:
+    with pytest.raises(robot_config.ConfigError) as e:
         robots.load("bad_frame")
     assert f in str(e.value) and "frames.left_hand_point.parent" in str(e.value) and "left_forearm" in str(e.value)
 
@@ -492,7 +493,7 @@ def test_hip_pitch_axis_pointing_right_is_an_error(tmp_path, monkeypatch):
     j = spec.joint("left_hip_pitch_joint")
     j.axis, j.range = [0, -1, 0], [-2.5, 2.5]
     f = _robot_dir(tmp_path, monkeypatch, "flipped", src="toy_a", mjcf_xml=spec.to_xml())
-    with pytest.raises(robots.ConfigError) as e:
+    with pytest.raises(robot_config.ConfigError) as e:
         robots.load("flipped")
     assert str(e.value).startswith(f"{f}: joints.left_hip_pitch: MJCF joint 'left_hip_pitch_joint' turns about")
 
@@ -503,7 +504,7 @@ def test_hip_pitch_axis_pointing_right_is_an_error(tmp_path, monkeypatch):
 def test_new_robot_from_a_folder_outside_the_repo(tmp_path, monkeypatch):
     """A config on ANY2ANY_ROBOTS builds with robots.load and aligns to a built-in source."""
     f = _robot_dir(tmp_path, monkeypatch, "newbot", src="toy_b")
-    assert "newbot" in robots.names() and "toy_a" in robots.names()  # the repo's robots/ is still searched
+    assert "newbot" in robot_config.names() and "toy_a" in robot_config.names()  # the repo's robots/ is still searched
     new = robots.load("newbot")
     assert new.name == "newbot" and new.config_file == f and new.num_joints == 20
     assert new.hip_inclination_deg == pytest.approx(20.0, abs=0.1)
@@ -530,7 +531,7 @@ def test_new_robot_from_a_folder_outside_the_repo(tmp_path, monkeypatch):
 
 def test_robot_folder_is_searched_before_the_repo(tmp_path, monkeypatch):
     f = _robot_dir(tmp_path, monkeypatch, "toy_a", src="toy_a")
-    assert robots.config_path("toy_a") == Path(f)
+    assert robot_config.config_path("toy_a") == Path(f)
     assert robots.load("toy_a").config_file == f
 
 
@@ -543,7 +544,7 @@ def test_missing_robot_folder_from_environment(tmp_path, monkeypatch):
 def test_name_must_equal_the_file_name(tmp_path, monkeypatch):
     f = _robot_dir(tmp_path, monkeypatch, "newbot")
     Path(f).rename(Path(f).with_name("otherbot.toml"))
-    with pytest.raises(robots.ConfigError) as e:
+    with pytest.raises(robot_config.ConfigError) as e:
         robots.load("otherbot")
     msg = str(e.value)
     assert msg.startswith(f"{Path(f).with_name('otherbot.toml')}: name: 'newbot'") and "valid: 'otherbot'" in msg
@@ -558,7 +559,7 @@ def test_name_must_equal_the_file_name(tmp_path, monkeypatch):
 ])
 def test_bad_field_is_one_line_naming_file_and_field(tmp_path, monkeypatch, edit, field):
     f = _write_config(tmp_path, monkeypatch, "toy_a", "bad_field", edit)
-    with pytest.raises(robots.ConfigError) as e:
+    with pytest.raises(robot_config.ConfigError) as e:
         robots.load("bad_field")
     msg = str(e.value)
     assert msg.startswith(f"{f}: {field}: ") and "; valid: " in msg and "\n" not in msg
@@ -567,7 +568,7 @@ def test_bad_field_is_one_line_naming_file_and_field(tmp_path, monkeypatch, edit
 def test_mjcf_parse_error_is_one_line(tmp_path, monkeypatch):
     _robot_dir(tmp_path, monkeypatch, "broken", mjcf_xml='<mujoco><worldbody><body name="a"><joint typo="1"/>'
                                                          "</body></worldbody></mujoco>")
-    with pytest.raises(robots.ConfigError) as e:
+    with pytest.raises(robot_config.ConfigError) as e:
         robots.load("broken")
     assert "broken.xml: MuJoCo could not parse it" in str(e.value) and "\n" not in str(e.value)
 
@@ -599,8 +600,8 @@ def test_canonical_vocabulary_covers_every_config():
         cfg = tomllib.loads(path.read_text())
         motors = {m for ch in cfg.get("closed_chain", []) for m in ch["motors"]}
         for canon, (mj, _) in cfg["joints"].items():
-            assert canon in robots.JOINT_KEYS or mj in motors, f"{path.name}: {canon}"
-        assert set(cfg["bodies"]) == set(robots.BODY_KEYS), path.name
+            assert canon in robot_config.JOINT_KEYS or mj in motors, f"{path.name}: {canon}"
+        assert set(cfg["bodies"]) == set(robot_config.BODY_KEYS), path.name
 
 
 # ----------------------------------------------------------------------------- CLI, export
@@ -611,7 +612,7 @@ def _cli(monkeypatch, capsys, argv):
 
     # Only the robots command is under test; other command modules are tested on their own.
     # (main's default binds COMMAND_MODULES when it is defined, so pass the modules explicitly.)
-    assert cli.main(argv, modules=("study.robots.model",)) == 0
+    assert cli.main(argv, modules=("study.robots.cli",)) == 0
     return capsys.readouterr().out
 
 
@@ -621,7 +622,7 @@ def test_cli_table_lists_every_robot(monkeypatch, capsys):
     lines = out.strip().splitlines()
     assert lines[0].split()[:2] == ["robot", "model"]
     rows = {ln.split()[0]: ln for ln in lines[1:]}
-    assert set(rows) == set(robots.names()) >= set(REAL) | set(TOYS)
+    assert set(rows) == set(robot_config.names()) >= set(REAL) | set(TOYS)
     assert "closed_chain" in rows["luna"] and "left_ankle, right_ankle, waist" in rows["luna"]
     assert "31 (12/14/3/2)" in rows["oli"] and "25.0" in rows["oli"] and "30.0" in rows["luna"]
     assert "19 (10/8/1/0)" in rows["h1"]
@@ -657,7 +658,7 @@ def test_cli_without_asset_folder_shows_the_builtin_robots(tmp_path, monkeypatch
     _no_asset_folder(tmp_path, monkeypatch)
     lines = _cli(monkeypatch, capsys, ["robots"]).strip().splitlines()
     assert [ln.split()[0] for ln in lines[:-1]] == ["robot", "toy_a", "toy_b"]
-    real = [n for n in robots.names() if n not in TOYS]
+    real = [n for n in robot_config.names() if n not in TOYS]
     assert lines[-1].startswith("not built, no robot asset folder") and ", ".join(real) in lines[-1]
     assert "--assets DIR or ANY2ANY_ASSETS=DIR" in lines[-1] and str(tmp_path / "no_shared" / "robots") in lines[-1]
 
@@ -694,7 +695,7 @@ def test_cli_notes_joint_names_outside_the_vocabulary(tmp_path, monkeypatch, cap
 def test_cli_vocab_prints_the_canonical_names(monkeypatch, capsys):
     out = _cli(monkeypatch, capsys, ["robots", "vocab"])
     words = set(out.split())
-    assert set(robots.JOINT_KEYS) <= words and set(robots.BODY_KEYS) <= words
+    assert set(robot_config.JOINT_KEYS) <= words and set(robot_config.BODY_KEYS) <= words
 
 
 @pytest.mark.parametrize("name", ALL)

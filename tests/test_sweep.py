@@ -30,6 +30,7 @@ from study.sweep import driver, job as sweep_job, spec
 from study.policy import peft
 from study.rl import devices
 from study.robots import model as robots
+from study.robots import config as robot_config
 
 ROOT = Path(__file__).resolve().parent.parent
 SWEEPS = ROOT / "sweeps"
@@ -193,7 +194,7 @@ def _write(tmp_path, text):
     (("[grid]", "[grid]\nlearning_rate = 1e-3"), r"unknown key 'learning_rate'; valid: .*backbone.*method.*scope"),
     (('method = "lora"', 'method = "qlora"'), r"method = 'qlora' is not valid; valid: scratch, full, lora, adapter, prefix"),
     (('scope = ["S1", "S7"]', 'scope = ["S1", "S10"]'), r"scope = 'S10' is not valid; valid: S1, S2, S3, S4, S5, S6, S7, S8, S9"),
-    (('target = "toy_b"', 'target = "atlas"'), r"target = 'atlas' is not valid; valid: " + ", ".join(robots.names())),
+    (('target = "toy_b"', 'target = "atlas"'), r"target = 'atlas' is not valid; valid: " + ", ".join(robot_config.names())),
     (("[grid]", '[grid]\nbackbone = "cnn"'), r"backbone = 'cnn' is not valid; valid: mlp, transformer, sonic"),
     (("[grid]", "[grid]\nppo.learning_rate = 1e-3"), r"unknown key 'ppo.learning_rate'; valid: .*clip.*num_steps"),
     (("[grid]", "[grid]\nseed = 3"), r"'seed' is not a grid key"),

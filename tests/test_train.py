@@ -15,6 +15,7 @@ from study.motions import synthetic
 from study.policy import nets, peft
 from study.rl import checkpoint, env as env_mod, ppo, train
 from study.robots import model as robots
+from study.rl import cell as cell_mod
 from study.rl.cell import NetConfig
 
 SMALL_PPO = ppo.PPOConfig(num_steps=8, epochs=2, minibatches=2)
@@ -117,6 +118,23 @@ def test_action_rate_is_taken_in_the_policys_units():
     n = len(plain)
     assert costs["policy"] == pytest.approx(n * 0.1 ** 2, rel=1e-4)
     assert costs["robot"] == pytest.approx(n * 0.2 ** 2, rel=1e-4)
+
+
+@pytest.mark.shared
+def test_a_real_robot_does_not_train_on_the_stand_in_corpus(tmp_path, monkeypatch):
+    """H1 without its retargeted clips while a motion corpus is present: an error naming the command
+    that builds them, not a run on synthetic clips; without any corpus the synthetic one is the default."""
+    from study import paths
+
+    monkeypatch.setattr(paths, "RESULTS_DIR", tmp_path / "results")  # no retarget cache
+    (tmp_path / "motions" / "train").mkdir(parents=True)
+    h1 = robots.load("h1")
+    with pytest.raises(ValueError, match="study motions retarget --source g1 --target h1"):
+        train.load_motions(h1, "train", motions_dir=tmp_path / "motions")
+    monkeypatch.setattr(paths, "motions_dir", lambda m=None: None)  # a fresh machine: no corpus at all
+    assert all(m.source.startswith("synthetic:") for m in train.load_motions(h1, "train"))
+    toy = train.load_motions(robots.load("toy_b"), "train", motions_dir=tmp_path / "motions")
+    assert toy and all(m.source.startswith("synthetic:") for m in toy)  # the toy robots' corpus is synthetic
 
 
 # --------------------------------------------------------------------------- backbones on the env's shapes
@@ -251,7 +269,7 @@ def test_adaptation_phase_settings_and_frozen_normalizer(group2, toy_motions):
     g = train.make_group([cell], motions=toy_motions, source_policy=pol)
     # its action-rate penalty is taken in the source's action units (test_action_rate_is_taken_in_the_policys_units)
     assert g.program.env.rate_map is not None and group2.program.env.rate_map is None
-    assert train.policy_config(cell)["task_version"] == train.TASK_VERSIONS["adapt"] != train.TASK_VERSION
+    assert train.policy_config(cell)["task_version"] == cell_mod.TASK_VERSIONS["adapt"] != train.TASK_VERSION
     st = g.initial_state()
     assert float(ppo.actor_lr(st.opt_state)[0]) == pytest.approx(5e-5)
     assert float(ppo.critic_lr(st.opt_state)[0]) == pytest.approx(1e-3)
@@ -279,7 +297,7 @@ def test_checkpoint_round_trip_and_bit_identical_resume(group2, tmp_path):
     # and gives bit for bit what an uninterrupted run gives.
     said = []
     with pytest.MonkeyPatch.context() as mp:  # a run of another task version is not resumed
-        mp.setitem(train.TASK_VERSIONS, "pretrain", train.TASK_VERSION + 1)
+        mp.setitem(cell_mod.TASK_VERSIONS, "pretrain", train.TASK_VERSION + 1)
         with pytest.raises(ValueError, match="task version"):
             train.train_group(group2, tmp_path / "run", iterations=3, ckpt_every=1)
     more = train.train_group(group2, tmp_path / "run", iterations=3, ckpt_every=1, log=said.append)

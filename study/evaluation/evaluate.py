@@ -60,8 +60,10 @@ from study import logs, paths
 from study.motions import corpus, heldout, motion as motion_mod
 from study.policy import peft
 from study.rl import checkpoint, metrics, ppo, train
+from study.rl.cell import TASK_VERSIONS
 from study.robots import model as robots_mod
-from study.robots.model import DT_CONTROL
+from study.robots import config as robot_config
+from study.robots.config import DT_CONTROL
 
 log = logs.module_logger("study.evaluation.evaluate", "eval")
 
@@ -120,7 +122,7 @@ class EvalSet:
 
 
 def _is_builtin(robot) -> bool:
-    return robot.name not in robots_mod.real_names()
+    return robot.name not in robot_config.real_names()
 
 
 def make_set(robot, name: str, motions, window_s: float = 10.0, max_clips: int | None = None,
@@ -202,7 +204,7 @@ class Evaluator:
                 raise ValueError(f"{self.path}: not a policy checkpoint (no {k!r}; write it with train.train_group)")
         if "target" not in config:
             raise ValueError(f"{self.path}: checkpoint config has no cell (target robot unknown)")
-        want = train.TASK_VERSIONS[ppo.phase_of(config.get("method", "scratch"))]
+        want = TASK_VERSIONS[ppo.phase_of(config.get("method", "scratch"))]
         if config.get("task_version", 1) != want:
             raise ValueError(f"{self.path}: policy trained on task version {config.get('task_version', 1)}; this "
                              f"harness runs version {want} for its method (observation, action units, rewards or "

@@ -14,7 +14,7 @@ import numpy as np
 from study.evaluation.evaluate import Evaluator, policy_robot
 from study.motions import corpus, motion as motion_mod, preview
 from study.robots import model as robots_mod
-from study.robots.model import DT_CONTROL
+from study.robots.config import DT_CONTROL
 
 
 def _renderer(model: mujoco.MjModel, width: int, height: int) -> mujoco.Renderer:

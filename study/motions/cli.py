@@ -14,6 +14,7 @@ from study.motions.motion import is_study_npz, load, load_all, motion_files, sav
 from study.motions.preview import RenderError, filmstrip, write_png
 from study.motions import synthetic
 from study.robots import model as robots
+from study.robots import config as robot_config
 
 
 def _check_file(p: Path, args) -> tuple[bool, str]:
@@ -28,7 +29,7 @@ def _check_file(p: Path, args) -> tuple[bool, str]:
         name = args.robot or name
         if not name:
             return False, "the file does not say which robot it is for; pass --robot"
-        if name not in robots.names():
+        if name not in robot_config.names():
             if raws is None:
                 return False, f"robot {name!r} is not configured (no robots/{name}.toml)"
             r = raws[0]

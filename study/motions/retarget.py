@@ -4,7 +4,7 @@
 it with a ``Report`` of its quality. Four steps:
 
 1. **Keypoints, scaled** (``scaled_keypoints``). The canonical tracked bodies
-   (``robots.BODY_KEYS``: pelvis, hips, knees, feet, torso, shoulders, elbows, hands) of the
+   (``robot_config.BODY_KEYS``: pelvis, hips, knees, feet, torso, shoulders, elbows, hands) of the
    source clip become targets for the target robot. Heights are first taken from the clip's
    own floor (``stance``: sources ground their clips differently, by up to a few cm).
    ``s`` = target leg length / source leg length, where leg length is the height of the hip
@@ -93,6 +93,7 @@ import qpsolvers
 from study import quat
 from study.motions import corpus, motion as motion_mod
 from study.robots import model as robots_mod
+from study.robots import config as robot_config
 from study.motions.motion import FPS, Motion
 
 # Position and orientation cost of each keypoint group (the key's last word: "left_foot" -> foot).
@@ -149,7 +150,7 @@ class Settings:
         if self.solver not in qpsolvers.available_solvers:
             raise ValueError(f"retarget: QP solver {self.solver!r} is not installed; valid: "
                              f"{', '.join(qpsolvers.available_solvers)}")
-        groups = {k.split("_")[-1] for k in robots_mod.BODY_KEYS}
+        groups = {k.split("_")[-1] for k in robot_config.BODY_KEYS}
         named = {c[0] for c in self.costs}
         if named != groups:
             raise ValueError(f"retarget: costs name groups {sorted(named)}; valid (all needed): {sorted(groups)}")
@@ -403,7 +404,7 @@ def scaled_keypoints(m: Motion, source, target, settings: Settings | None = None
     source, target = _robot(source), _robot(target)
     bs, bt = _body(source), _body(target)
     s = bt.leg / bs.leg
-    keys = robots_mod.BODY_KEYS
+    keys = robot_config.BODY_KEYS
     ix = {k: source.body_keys.index(k) for k in keys}
     P = {k: np.asarray(m.body_pos[:, ix[k]], np.float64) - [0.0, 0.0, floor] for k in keys}
     Q = {k: quat.continuous(np.asarray(m.body_quat[:, ix[k]], np.float64)) for k in keys}

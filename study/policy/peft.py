@@ -53,8 +53,9 @@ import jax
 import jax.numpy as jnp
 
 from study import schema as obs_mod
+from study.schema import SCOPES
 from study.policy import nets
-from study.robots.model import BODY_KEYS
+from study.robots.config import BODY_KEYS
 
 __all__ = [
     "METHODS",
@@ -77,19 +78,6 @@ METHODS = ("scratch", "full", "lora", "adapter", "prefix")
 PEFT_METHODS = ("lora", "adapter", "prefix")
 SITES = nets.SITES
 NO_SCOPE = "-"  # scratch and full train everything; results record their scope as "-"
-
-# The paper's injection-scope table (S1-S9); S7 is the Any2Any default.
-SCOPES: dict[str, dict[str, tuple[str, ...]]] = {
-    "S1": {"actor": ("backbone",), "critic": ()},
-    "S2": {"actor": ("backbone",), "critic": ("backbone",)},
-    "S3": {"actor": ("backbone", "ref_in"), "critic": ("backbone",)},
-    "S4": {"actor": ("backbone", "prop_in"), "critic": ("backbone",)},
-    "S5": {"actor": ("backbone", "out"), "critic": ("backbone",)},
-    "S6": {"actor": ("backbone",), "critic": ("backbone", "in")},
-    "S7": {"actor": ("backbone", "prop_in", "out"), "critic": ("backbone",)},
-    "S8": {"actor": ("backbone", "ref_in", "prop_in", "out"), "critic": ()},
-    "S9": {"actor": ("backbone", "ref_in", "prop_in", "out"), "critic": ("backbone", "in", "out")},
-}
 
 Params = dict[str, Any]
 

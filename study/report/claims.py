@@ -20,15 +20,16 @@ from __future__ import annotations
 import functools
 import math
 import re
+import tomllib
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from study import paths, sweep
+from study import paths
 from study.report import data
-from study.sweep.spec import CLAIMS
-from study.policy.peft import SCOPES
+from study.schema import CLAIMS, SCOPES
 
 
 def markers(block: str | None = None) -> tuple[str, str]:
@@ -387,7 +388,7 @@ def scope_section(sw: data.Sweep) -> list[str]:
     return out
 
 
-# The claim blocks, per claim kind (sweep file key `claim`, study.sweep.spec.CLAIMS); a kind without
+# The claim blocks, per claim kind (sweep file key `claim`, study.schema.CLAIMS); a kind without
 # one here (rank, gpu_budget) gets a line naming its done cells and figures.
 SECTIONS = {"sources": sources_section, "transfer": transfer_section, "peft": peft_section, "scope": scope_section,
             "data_fraction": data_section}
@@ -402,11 +403,36 @@ CLAIM_TEXT = {  # what the paper claims, per kind: the "not measured" line names
 }
 
 
-def claim_sweeps(sweeps_dir: str | Path | None = None) -> list[sweep.SweepFile]:
-    """The sweep files that measure a claim of the paper (a `claim` key), in claim order, then by name."""
+@dataclass(frozen=True)
+class ClaimSweep:
+    """What the Results block needs of a sweep file: its results folder, description and claim."""
+
+    path: Path
+    name: str
+    description: str
+    claim: str
+
+
+def claim_sweeps(sweeps_dir: str | Path | None = None) -> list[ClaimSweep]:
+    """The sweep files that measure a claim of the paper (a `claim` key), in claim order, then by name.
+
+    Only the three top-level keys are read (``study sweep run`` checks the rest), so a report
+    does not load the training stack."""
     folder = Path(sweeps_dir) if sweeps_dir is not None else paths.SWEEPS_DIR
-    files = [sweep.load(p) for p in sorted(folder.glob("*.toml"))]
-    return sorted((f for f in files if f.claim), key=lambda f: (CLAIMS.index(f.claim), f.name))
+    out = []
+    for p in sorted(folder.glob("*.toml")):
+        try:
+            raw = tomllib.loads(p.read_text())
+        except tomllib.TOMLDecodeError as e:
+            raise ValueError(f"{p}: not valid TOML: {e}") from None
+        claim, name, desc = raw.get("claim", ""), raw.get("name"), raw.get("description", "")
+        if claim not in ("", *CLAIMS):
+            raise ValueError(f"{p}: claim = {claim!r} is not a claim of the paper; valid: {', '.join(CLAIMS)}")
+        if claim and not (isinstance(name, str) and name):
+            raise ValueError(f"{p}: name = {name!r}; valid: the sweep's results folder, a non-empty word")
+        if claim:
+            out.append(ClaimSweep(path=p, name=name, description=str(desc), claim=claim))
+    return sorted(out, key=lambda f: (CLAIMS.index(f.claim), f.name))
 
 
 def claims_markdown(results_dir: str | Path, shown: str = "results", sweeps_dir: str | Path | None = None) -> str:

@@ -16,8 +16,7 @@ import numpy as np
 import pandas as pd
 
 from study import schema
-from study.rl.rewards import RewardConfig
-from study.robots import model as robots
+from study.robots import config as robot_config
 
 
 TABLES = ("cells", "curves", "eval")
@@ -187,7 +186,7 @@ def join_cells(df: pd.DataFrame, cells: pd.DataFrame) -> pd.DataFrame:
 
 def reward_weights(cells: pd.DataFrame) -> pd.DataFrame:
     """Reward weight of each term per cell (index cell_id, one column per term): the cell's
-    ``config_json`` (cell.env.rewards.weights) over the defaults of ``study.rl.rewards.RewardConfig``."""
+    ``config_json`` (cell.env.rewards.weights) over the defaults, ``study.schema.REWARD_WEIGHTS``."""
     import json
 
     defaults = None
@@ -199,7 +198,7 @@ def reward_weights(cells: pd.DataFrame) -> pd.DataFrame:
             cfg = {}
         w = ((cfg.get("cell") or {}).get("env") or {}).get("rewards", {}).get("weights") if isinstance(cfg, dict) else None
         if defaults is None:
-            defaults = dict(RewardConfig().weights)
+            defaults = dict(schema.REWARD_WEIGHTS)
         rows[cid] = {t: float({**defaults, **(w or {})}.get(t, math.nan)) for t in TERMS}
     return pd.DataFrame.from_dict(rows, orient="index", columns=list(TERMS))
 
@@ -207,7 +206,7 @@ def reward_weights(cells: pd.DataFrame) -> pd.DataFrame:
 def _builtin_robot(name) -> bool:
     """A built-in robot (``mjcf = "builtin:..."``): it has no clips of its own, only synthetic ones."""
     try:
-        return str(robots.read_config(str(name)).get("mjcf", "")).startswith("builtin:")
+        return str(robot_config.read_config(str(name)).get("mjcf", "")).startswith("builtin:")
     except Exception:  # an unknown robot: nothing can be said about its clips
         return False
 

@@ -31,7 +31,8 @@ from mujoco import mjx
 
 from study import quat, schema as obs_mod
 from study.rl import metrics, rewards
-from study.robots.model import DT_CONTROL, Robot
+from study.robots.config import DT_CONTROL
+from study.robots.model import Robot
 
 
 def pytree_dataclass(cls):

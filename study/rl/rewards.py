@@ -21,10 +21,7 @@ TERMS = schema.REWARD_TERMS
 class RewardConfig:
     """Weights (per term) and the sigmas of the exponential kernels (m, rad, m/s, rad/s)."""
 
-    weights: dict = field(default_factory=lambda: {
-        "anchor_pos": 0.5, "anchor_ori": 0.5, "body_pos": 1.0, "body_ori": 1.0, "body_lin_vel": 1.0,
-        "body_ang_vel": 1.0, "joint_pos": 1.0, "action_rate": -0.1, "joint_limit": -10.0,
-    })
+    weights: dict = field(default_factory=lambda: dict(schema.REWARD_WEIGHTS))
     sigma_anchor_pos: float = 0.3
     sigma_anchor_ori: float = 0.4
     sigma_body_pos: float = 0.3
@@ -71,7 +68,8 @@ def compute(cfg: RewardConfig, *, ref, robot_bodies, anchor_index, joint_pos, re
     """All terms for one environment step.
 
     ref / robot_bodies: dicts with body_pos (B, 3), body_quat (B, 4), body_lin_vel (B, 3),
-    body_ang_vel (B, 3) in world frame. Returns {term: scalar}.
+    body_ang_vel (B, 3) in world frame. action / last_action: in the policy's output units
+    (``Env.policy_units``: a transfer's source units, else the robot's). Returns {term: scalar}.
     """
     rp, rq = ref["body_pos"], ref["body_quat"]
     bp, bq = robot_bodies["body_pos"], robot_bodies["body_quat"]

@@ -28,13 +28,14 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from study import align as align_mod, files, schema as obs_mod
+from study import align as align_mod, files, paths, schema as obs_mod
 from study.motions import corpus
 from study.policy import nets, peft
 from study.rl import checkpoint, env as env_mod, ppo, rewards
-from study.rl.cell import Cell, TASK_VERSION, TASK_VERSIONS
+from study.rl.cell import Cell, TASK_VERSION
 from study.rl.env import pytree_dataclass
 from study.robots import model as robots_mod
+from study.robots import config as robot_config
 
 
 STATUS = {0: "ok", 1: "non-finite", 2: "diverged: KL", 3: "diverged: value loss"}
@@ -86,7 +87,17 @@ def clip_weights(n_clips: int, fraction: float, seed: int = 0) -> np.ndarray:
 
 
 def load_motions(robot, split: str, motions_dir=None):
-    return corpus.load(robot, split=split, motions_dir=motions_dir)
+    """A cell's training clips (``corpus.load``). A real robot whose clips would be synthetic while a
+    motion corpus is present (its retargeted clips not built yet) is an error naming the command
+    that builds them: training it on the stand-in corpus would change what every number means.
+    Without any motion corpus (a fresh machine) the synthetic corpus is the embedded default."""
+    clips = corpus.load(robot, split=split, motions_dir=motions_dir)
+    real = robot.name in robot_config.real_names()
+    if real and paths.motions_dir(motions_dir) is not None and all(m.source.startswith("synthetic:") for m in clips):
+        raise ValueError(f"{robot.name}: no real or retargeted '{split}' clips (looked in the motion corpus and "
+                         f"{corpus.cache_dir(robot.name, split)}); build them with `study motions retarget "
+                         f"--source g1 --target {robot.name}`")
+    return clips
 
 
 def load_source_policy(path, cell: Cell) -> dict:

@@ -20,7 +20,6 @@ from __future__ import annotations
 import math
 import os
 import re
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,68 +28,8 @@ import numpy as np
 
 from study import paths
 from study.robots import toy as toy_robots
-
-GROUPS = ("leg", "arm", "waist", "head")
-MODELS = ("serial", "closed_chain")
-DT_CONTROL = 0.02  # s, 50 Hz policy rate
-
-# Canonical body keys shared by every robot, so motions, rewards and metrics can
-# match bodies across embodiments. Each config maps them to its MJCF bodies.
-BODY_KEYS = (
-    "pelvis", "left_hip", "left_knee", "left_foot", "right_hip", "right_knee", "right_foot",
-    "torso", "left_shoulder", "left_elbow", "left_hand", "right_shoulder", "right_elbow", "right_hand",
-)
-
-# Canonical joint names: the keys of a config's [joints] (serial joints; a closed chain's
-# motors take free names and are matched to these through [[closed_chain]]). Joints are
-# matched across robots by equal names, so a name outside this list has no counterpart on
-# another robot and ``study align`` drops it. ``study robots vocab`` prints both lists.
-JOINT_KEYS = tuple(
-    f"{side}_{j}" for side in ("left", "right")
-    for j in ("hip_pitch", "hip_roll", "hip_yaw", "knee", "ankle_pitch", "ankle_roll")
-) + ("waist_yaw", "waist_roll", "waist_pitch", "head_yaw", "head_pitch") + tuple(
-    f"{side}_{j}" for side in ("left", "right")
-    for j in ("shoulder_pitch", "shoulder_roll", "shoulder_yaw", "elbow", "wrist_roll", "wrist_pitch", "wrist_yaw")
-)
-
-
-class ConfigError(ValueError):
-    """A robot config or model disagrees with itself or its MJCF; the message names file and field."""
-
-
-@dataclass(frozen=True)
-class Physics:
-    """Simulation settings of the built model; they move the throughput by 30 % or more."""
-
-    timestep: float = 0.005  # s
-    substeps: int = 4  # physics steps per 50 Hz control step
-    integrator: str = "euler"  # euler | implicitfast
-    iterations: int = 3
-    ls_iterations: int = 5
-    friction: float = 1.0
-    sphere_radius: float = 0.01  # m, foot contact spheres
-    # Floor contacts beyond the feet: (canonical body, sphere radius in m) at the body's origin, so
-    # knees, elbows, hands and pelvis cannot pass through the floor. () = feet only.
-    body_contacts: tuple = (("pelvis", 0.08), ("left_knee", 0.05), ("right_knee", 0.05), ("left_elbow", 0.04),
-                            ("right_elbow", 0.04), ("left_hand", 0.04), ("right_hand", 0.04))
-
-    def __post_init__(self):
-        if abs(self.timestep * self.substeps - DT_CONTROL) > 1e-9:
-            raise ConfigError(
-                f"physics: timestep {self.timestep} x substeps {self.substeps} must equal the control period {DT_CONTROL}")
-        if self.integrator not in ("euler", "implicitfast"):
-            raise ConfigError(f"physics.integrator {self.integrator!r}: valid are euler, implicitfast")
-
-
-@dataclass(frozen=True)
-class ClosedChain:
-    """A parallel linkage: ``motors`` drive ``serial`` joints through equality constraints."""
-
-    name: str
-    motors: tuple[str, ...]  # canonical names of the actuated motor joints
-    serial: tuple[str, ...]  # canonical names of the serial joints they move
-    motor_mjcf: tuple[str, ...]
-    serial_mjcf: tuple[str, ...]
+from study.robots.config import (BODY_KEYS, GROUPS, ClosedChain, ConfigError, Physics, config_path, one_line,
+                                 read_config, validate)
 
 
 @dataclass(frozen=True, eq=False)
@@ -144,122 +83,6 @@ class Robot:
 # ----------------------------------------------------------------------------- configs
 
 
-def config_dir() -> Path:
-    """The project's own config folder (robots/); ``config_dirs`` is the full search order."""
-    return paths.ROBOT_CONFIG_DIR
-
-
-def config_dirs() -> list[tuple[str, Path]]:
-    """Config folders in search order (``--robots`` / ``ANY2ANY_ROBOTS``, then robots/)."""
-    return paths.robot_config_dirs()
-
-
-def config_path(name: str) -> Path:
-    """The file of robot ``name``: the first ``<name>.toml`` in the config folders."""
-    dirs = config_dirs()
-    for _, d in dirs:
-        p = d / f"{name}.toml"
-        if p.is_file():
-            return p
-    where = "; ".join(f"{o} ({d})" for o, d in dirs)
-    raise ConfigError(f"unknown robot {name!r}: no file {name}.toml in {where}; valid robots: {', '.join(names())}")
-
-
-def names() -> tuple[str, ...]:
-    """Robots with a config in the config folders (real ones first, then the rest by name)."""
-    found = sorted({p.stem for _, d in config_dirs() for p in d.glob("*.toml")})
-    real = [n for n in ("g1", "h1", "oli", "luna", "t1") if n in found]
-    return tuple(real + [n for n in found if n not in real])
-
-
-def real_names() -> tuple[str, ...]:
-    return tuple(n for n in names() if not str(read_config(n).get("mjcf", "")).startswith("builtin:"))
-
-
-def read_config(name: str) -> dict:
-    path = config_path(name)
-    with open(path, "rb") as f:
-        try:
-            cfg = tomllib.load(f)
-        except tomllib.TOMLDecodeError as e:
-            raise ConfigError(f"{path}: {_one_line(e)}") from None
-    cfg["__file__"] = str(path)
-    return cfg
-
-
-def _one_line(e) -> str:
-    """An exception's message on one line (MuJoCo's parse errors span several)."""
-    return " ".join(str(e).split())
-
-
-_REQUIRED = ("name", "display", "family", "mjcf", "model", "anchor", "feet", "sole", "joints", "bodies")
-_KNOWN = set(_REQUIRED) | {
-    "model_note", "default_pose", "gains", "gain_override", "action_scale_factor", "closed_chain",
-    "paper", "hip_pitch_joints", "__file__", "head_top", "frames",
-}
-
-
-def _field(cfg, key, kind=None):
-    f = cfg["__file__"]
-    if key not in cfg:
-        raise ConfigError(f"{f}: missing field {key!r}")
-    v = cfg[key]
-    if kind is not None and not isinstance(v, kind):
-        raise ConfigError(f"{f}: field {key!r} must be {kind.__name__}, got {type(v).__name__}")
-    return v
-
-
-def _numbers(v, n: int) -> bool:
-    return (isinstance(v, list) and len(v) == n
-            and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v))
-
-
-def _validate(cfg: dict) -> None:
-    f = cfg["__file__"]
-    for k in _REQUIRED:
-        _field(cfg, k)
-    unknown = set(cfg) - _KNOWN
-    if unknown:
-        raise ConfigError(f"{f}: unknown field(s) {sorted(unknown)}; valid: {sorted(_KNOWN - {'__file__'})}")
-    stem = Path(f).stem
-    if cfg["name"] != stem:
-        raise ConfigError(f"{f}: name: {cfg['name']!r} differs from the file name; valid: {stem!r} "
-                          f"(a robot is looked up by its file name, so the two must agree)")
-    if not isinstance(cfg["mjcf"], str) or not cfg["mjcf"]:
-        raise ConfigError(f"{f}: mjcf: {cfg['mjcf']!r}; valid: a path to the MJCF (relative to an asset folder, "
-                          f"or absolute) or builtin:toy_a / builtin:toy_b")
-    feet = cfg["feet"]
-    if not (isinstance(feet, list) and len(feet) == 2 and all(isinstance(x, str) for x in feet)):
-        raise ConfigError(f"{f}: feet: {feet!r}; valid: [left foot body, right foot body]")
-    sole = cfg["sole"]
-    if not isinstance(sole, dict) or set(sole) != {"center", "half"}:
-        raise ConfigError(f"{f}: sole: {sole!r}; valid: {{ center = [x, y, z], half = [hx, hy] }} "
-                          f"in the left foot's body frame, m")
-    if not _numbers(sole["center"], 3):
-        raise ConfigError(f"{f}: sole.center: {sole['center']!r}; valid: 3 numbers [x, y, z] "
-                          f"(the sole's centre in the left foot's body frame, m)")
-    if not (_numbers(sole["half"], 2) and all(x > 0 for x in sole["half"])):
-        raise ConfigError(f"{f}: sole.half: {sole['half']!r}; valid: 2 positive numbers [hx, hy] "
-                          f"(half length along the foot's x, half width along its y, m)")
-    for key in ("head_top", "action_scale_factor"):
-        v = cfg.get(key, 0.0)
-        if not isinstance(v, (int, float)) or isinstance(v, bool):
-            raise ConfigError(f"{f}: {key}: {v!r}; valid: a number")
-    for pat, v in (cfg.get("default_pose") or {}).items():
-        if not isinstance(v, (int, float)) or isinstance(v, bool):
-            raise ConfigError(f"{f}: default_pose.{pat}: {v!r}; valid: a joint angle in rad")
-    if cfg["model"] not in MODELS:
-        raise ConfigError(f"{f}: field 'model' = {cfg['model']!r}; valid: {', '.join(MODELS)}")
-    for canon, spec in cfg["joints"].items():
-        if not (isinstance(spec, list) and len(spec) == 2 and spec[1] in GROUPS):
-            raise ConfigError(f"{f}: joints.{canon} must be [mjcf_joint, group] with group in {GROUPS}, got {spec!r}")
-    missing = [k for k in BODY_KEYS if k not in cfg["bodies"]]
-    if missing:
-        raise ConfigError(f"{f}: bodies is missing canonical key(s) {missing}")
-    if cfg["anchor"] not in cfg["bodies"]:
-        raise ConfigError(f"{f}: anchor {cfg['anchor']!r} is not a key of bodies")
-
-
 # ----------------------------------------------------------------------------- build
 
 
@@ -271,7 +94,7 @@ def _source_spec(cfg: dict, assets) -> tuple[mujoco.MjSpec, str]:
     try:
         return mujoco.MjSpec.from_file(str(path)), str(path)
     except Exception as e:  # mujoco's parse errors name the line; add the file
-        raise ConfigError(f"{path}: MuJoCo could not parse it: {_one_line(e)}") from None
+        raise ConfigError(f"{path}: MuJoCo could not parse it: {one_line(e)}") from None
 
 
 def _strip(spec: mujoco.MjSpec) -> None:
@@ -371,7 +194,7 @@ def build_spec(name: str, assets=None, physics: Physics | None = None) -> tuple[
     """The MjSpec transform of the upstream MJCF; returns the spec and the resolved config."""
     physics = physics or Physics()
     cfg = read_config(name)
-    _validate(cfg)
+    validate(cfg)
     f = cfg["__file__"]
     spec, src = _source_spec(cfg, assets)
     # Compile the upstream model once, meshes removed, to read actuators and armature.
@@ -380,7 +203,7 @@ def build_spec(name: str, assets=None, physics: Physics | None = None) -> tuple[
     try:
         upstream = up.compile()
     except Exception as e:
-        raise ConfigError(f"{src}: does not compile with meshes removed: {_one_line(e)}") from None
+        raise ConfigError(f"{src}: does not compile with meshes removed: {one_line(e)}") from None
     act_joints, canon_of = _mjcf_joint_info(upstream, cfg)
     canon_names = [canon_of[j] for j in act_joints]
     kp, kd = _gains(cfg, upstream, canon_names, act_joints)
@@ -676,7 +499,7 @@ def load(name: str, assets=None, physics: Physics | None = None) -> Robot:
     built = os.environ.get("ANY2ANY_BUILT")
     if built and (Path(built) / f"{name}.xml").is_file() and physics == Physics():
         cfg = read_config(name)
-        _validate(cfg)
+        validate(cfg)
         model = mujoco.MjModel.from_xml_path(str(Path(built) / f"{name}.xml"))
         cfg["_source"] = str(Path(built) / f"{name}.xml")
         robot = _finish(model, cfg, physics)
@@ -685,7 +508,7 @@ def load(name: str, assets=None, physics: Physics | None = None) -> Robot:
         try:
             model = spec.compile()
         except Exception as e:
-            raise ConfigError(f"{cfg['__file__']}: the built model does not compile: {_one_line(e)}") from None
+            raise ConfigError(f"{cfg['__file__']}: the built model does not compile: {one_line(e)}") from None
         robot = _finish(model, cfg, physics)
         _BUILT_XML[name] = spec
     _CACHE[key] = robot
@@ -738,12 +561,12 @@ def sole_from_mjcf(name: str, assets=None) -> list[dict]:
     try:
         model = spec.compile()
     except Exception as e:  # meshes missing: measure the primitive geoms, and say so
-        no_mesh = _one_line(e)
+        no_mesh = one_line(e)
         _strip_meshes(spec)
         try:
             model = spec.compile()
         except Exception as e2:
-            raise ConfigError(f"{src}: does not compile, with or without meshes: {_one_line(e2)}") from None
+            raise ConfigError(f"{src}: does not compile, with or without meshes: {one_line(e2)}") from None
     d = mujoco.MjData(model)
     mujoco.mj_kinematics(model, d)
     paired = {model.pair_geom1[i] for i in range(model.npair)} | {model.pair_geom2[i] for i in range(model.npair)}
@@ -788,104 +611,3 @@ def _is_below(model, b: int, root: int) -> bool:
 # ----------------------------------------------------------------------------- CLI
 
 
-def table(robots: list[Robot], failed: list[tuple[str, str]] = ()) -> str:
-    """The robots table; ``failed`` rows ``(name, reason)`` follow it, marked ``not built``."""
-    rows = [("robot", "model", "DoF l/a/w/h", "paper DoF", "height m", "paper", "mass kg", "paper",
-             "hip incl deg", "closed chains")]
-    for r in robots:
-        s = r.dof_split()
-        p = r.paper
-        rows.append((r.name, r.model_kind, f"{r.num_joints} ({s['leg']}/{s['arm']}/{s['waist']}/{s['head']})",
-                     str(p.get("dof", "-")), f"{r.height:.2f}", str(p.get("height", "-")), f"{r.mass:.1f}",
-                     str(p.get("mass", "-")), f"{r.hip_inclination_deg:.1f}",
-                     ", ".join(c.name for c in r.closed_chains) or "-"))
-    w = [max(len(x[i]) for x in rows) for i in range(len(rows[0]))]
-    w[0] = max([w[0]] + [len(n) for n, _ in failed])
-    lines = ["  ".join(c.ljust(w[i]) for i, c in enumerate(row)).rstrip() for row in rows]
-    lines += [f"{n.ljust(w[0])}  not built: {why}" for n, why in failed]
-    return "\n".join(lines)
-
-
-def vocabulary() -> str:
-    """The canonical joint names and body keys a config maps (``study robots vocab``)."""
-    return "\n".join([
-        "joints (keys of [joints]; a closed chain's motors take free names, their serial joints these):",
-        "  " + " ".join(JOINT_KEYS),
-        "bodies (keys of [bodies], all required):",
-        "  " + " ".join(BODY_KEYS),
-        f"groups (second entry of each [joints] value): {' '.join(GROUPS)}",
-    ])
-
-
-def _off_vocabulary(r: Robot) -> list[str]:
-    motors = {m for c in r.closed_chains for m in c.motors}
-    return [n for n in r.joint_names if n not in JOINT_KEYS and n not in motors]
-
-
-def _cli_robots(args) -> int:
-    if args.robots:
-        paths.use_robot_dir(args.robots)
-    if args.action == "vocab":
-        print(vocabulary())
-        return 0
-    if args.action == "sole":
-        if not args.names:
-            raise ConfigError("study robots sole: name the robot(s) with --names; valid robots: " + ", ".join(names()))
-        for n in args.names:
-            cur = read_config(n).get("sole")
-            for side, m in zip(("left", "right"), sole_from_mjcf(n, args.assets)):
-                c, h = (", ".join(f"{x:.4f}" for x in m["sole"][k]) for k in ("center", "half"))
-                lo, hi = m["lo"], m["hi"]
-                print(f"{n} {side} foot {m['body']}: {len(m['geoms'])} geom(s), x {lo[0]:+.4f}..{hi[0]:+.4f}, "
-                      f"y {lo[1]:+.4f}..{hi[1]:+.4f}, bottom z {lo[2]:+.4f} -> "
-                      f"sole = {{ center = [{c}], half = [{h}] }}")
-            if m["no_mesh"]:
-                print(f"{n}: meshes not loaded, primitive geoms only ({m['no_mesh']})")
-            print(f"{n} config: sole = {cur}")
-        return 0
-    if args.action == "export":
-        for n in args.names or real_names():
-            print(export(n, args.folder, args.assets))
-        return 0
-    if args.assets is not None:  # a folder named on the command line must exist (ANY2ANY_ASSETS: per row)
-        paths.check_asset_dirs(args.assets)
-    built, failed, missing_assets = [], [], []
-    for n in args.names or names():
-        try:
-            built.append(load(n, args.assets))
-        except paths.AssetError as e:
-            missing_assets.append(n)
-            failed.append((n, _one_line(e)))
-        except ConfigError as e:
-            failed.append((n, _one_line(e)))
-    no_data = not paths.asset_dirs_present(args.assets)
-    if no_data and missing_assets and len(missing_assets) == len(failed):
-        # A fresh machine: the built-in robots, and one line on where the real ones come from.
-        print(table(built))
-        where = "; ".join(f"{o} ({p})" for o, p in paths.asset_candidates(args.assets))
-        print(f"not built, no robot asset folder ({where}): {', '.join(missing_assets)}; "
-              f"point at the upstream robot files with --assets DIR or ANY2ANY_ASSETS=DIR")
-    else:
-        print(table(built, failed))
-    for r in built:
-        off = _off_vocabulary(r)
-        if off:
-            print(f"note: {r.name}: joint(s) {', '.join(off)} are not canonical names (study robots vocab); "
-                  f"study align drops them")
-    config_errors = len(failed) - len(missing_assets)
-    return 1 if config_errors or (args.names and failed) else 0
-
-
-def register_cli(sub) -> None:
-    p = sub.add_parser("robots", help="table of the robots (DoF, height, mass, hip inclination), export built "
-                                      "models, or the canonical joint/body names",
-                       description="show: one row per robot that builds, a 'not built' row with the reason for "
-                                   "the others; export: mesh-free built models; vocab: the canonical names; "
-                                   "sole: measure the feet of --names robots from their MJCF collision geoms.")
-    p.add_argument("action", nargs="?", choices=("show", "export", "vocab", "sole"), default="show")
-    p.add_argument("folder", nargs="?", default="build/robots", help="export: output folder")
-    p.add_argument("--names", nargs="*", help="robots (default: all)")
-    p.add_argument("--assets", help="folder with the upstream robot files (else ANY2ANY_ASSETS, ../shared/robots)")
-    p.add_argument("--robots", metavar="DIR",
-                   help="folder of robot configs, searched before ANY2ANY_ROBOTS and robots/")
-    p.set_defaults(func=_cli_robots)

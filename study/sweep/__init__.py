@@ -4,7 +4,7 @@ Sweep file (TOML, validated on load; every file in ``sweeps/`` documents its own
 
     name = "scope"                 # the results folder: results/<name>/
     description = "..."
-    claim = "scope"                # optional: the paper's claim it measures (spec.CLAIMS); the README's
+    claim = "scope"                # optional: the paper's claim it measures (schema.CLAIMS); the README's
                                    # Results block has one entry per sweep file with a claim
     seeds = [0, 1, 2]              # the seeds of every cell (a scale section may override)
     max_group = 27                 # optional: most runs (cell x seed) in one vmapped program

@@ -15,10 +15,11 @@ import math
 import tomllib
 
 from study import paths
+from study.schema import CLAIMS
 from study.policy import peft
 from study.rl import train
 from study.sweep.spec import (
-    CLAIMS, EXPORT_FIELDS, SCALE_SPECIAL, SweepError, SweepFile, TOP_KEYS, LEAVES, check_eval, check_export,
+    EXPORT_FIELDS, SCALE_SPECIAL, SweepError, SweepFile, TOP_KEYS, LEAVES, check_eval, check_export,
     check_pretrain, check_range, check_slurm, check_table, valid_choices, flatten, is_axis,
 )
 

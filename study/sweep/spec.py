@@ -17,7 +17,7 @@ from study.motions import corpus
 from study.policy import peft
 from study.rl import metrics, ppo, train
 from study.rl.cell import ALIGN_MODES, BACKBONES
-from study.robots import model as robots
+from study.robots import config as robot_config
 
 
 
@@ -29,7 +29,6 @@ EXECUTORS = ("inline", "local", "slurm")
 
 
 # The paper's claim a sweep measures (its `claim` key): report/claims renders one block per claim, in this order.
-CLAIMS = ("sources", "transfer", "peft", "scope", "rank", "data_fraction", "gpu_budget")
 TOP_KEYS = ("name", "description", "claim", "seeds", "max_group", "ckpt_every", "export", "defaults", "grid", "include",
             "pretrain",
             "eval", "scale", "slurm")
@@ -251,7 +250,7 @@ def check_range(key: str, v, where: str, label: str | None = None):
 
 
 def valid_choices() -> dict[str, tuple]:
-    names = tuple(robots.names())
+    names = tuple(robot_config.names())
     out = {"source": names, "target": names, "backbone": tuple(BACKBONES), "method": tuple(peft.METHODS),
            "align": tuple(ALIGN_MODES), "scope": tuple(peft.SCOPES) + (peft.NO_SCOPE,),
            "motions": tuple(corpus.SPLITS), "ppo.schedule": tuple(ppo.SCHEDULES)}
@@ -383,7 +382,7 @@ class SweepFile:
     slurm: dict
     scales: dict  # name -> {"cell": flat, "seeds", "max_group", "ckpt_every", "pretrain": flat, "eval", "slurm"}
     export: str = ""  # path template: a done cell's first-seed policy is copied there (source policies)
-    claim: str = ""  # the paper's claim this sweep measures (one of CLAIMS), "" for none (smoke)
+    claim: str = ""  # the paper's claim this sweep measures (one of schema.CLAIMS), "" for none (smoke)
 
 
 def check_slurm(t: dict, where: str, label: str = "") -> dict:
