@@ -25,7 +25,6 @@ LAYERS = (
 MAX_LINES = 650  # "about 600": a module past it is split by concept
 # Modules not yet split, each capped at its size when the cap was set, so none can grow.
 LONGER = {
-    "study/motions/retarget.py": 990,
     "study/motions/io.py": 826,
 }
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from study import paths, quat
-from study.motions import cli as motions_cli, corpus, motion, retarget as rt, synthetic
+from study.motions import cli as motions_cli, corpus, keypoints as kp, motion, retarget as rt, retarget_cache as rc, synthetic
 from study.robots import model as robots
 from study.robots import config as robot_config
 
@@ -59,7 +59,7 @@ def toy_walk():
 
 
 def _stance_soles(target, out, mask):
-    soles = rt.sole_heights(target, out.qpos)
+    soles = kp.sole_heights(target, out.qpos)
     return soles, soles[mask]
 
 
@@ -69,7 +69,7 @@ def _stance_soles(target, out, mask):
 @pytest.mark.shared
 def test_g1_to_g1_returns_the_input(g1, g1_clip):
     # Pure keypoints + IK (no stance lock, heights as given): the input comes back.
-    out, rep = rt.retarget(g1_clip, g1, rt.Settings(stance_lock="off", ground=False))
+    out, rep = rt.retarget(g1_clip, g1, kp.Settings(stance_lock="off", ground=False))
     dk = np.linalg.norm(out.body_pos - g1_clip.body_pos, axis=-1)
     dj = np.abs(out.joint_pos - g1_clip.joint_pos)
     assert rep.scale == pytest.approx(1.0)
@@ -81,7 +81,7 @@ def test_g1_to_g1_returns_the_input(g1, g1_clip):
     # Default settings: heights from the clip's floor and stance feet put on it; the horizontal
     # paths of the feet are the input's ("follow" lock, scale 1).
     out, rep = rt.retarget(g1_clip, g1)
-    mask, _, floor = rt.stance(g1, g1_clip)
+    mask, _, floor = kp.stance(g1, g1_clip)
     feet = [g1.body_keys.index("left_foot"), g1.body_keys.index("right_foot")]
     dxy = np.linalg.norm(out.body_pos[:, feet, :2] - g1_clip.body_pos[:, feet, :2], axis=-1)
     assert dxy[mask].max() < 0.01, dxy[mask].max()
@@ -98,7 +98,7 @@ def test_g1_to_g1_returns_the_input(g1, g1_clip):
 def test_g1_to_h1_keeps_feet_on_the_ground_and_inside_limits(g1, g1_walk, to_h1):
     h1 = robots.load("h1")
     out, rep = to_h1
-    mask, _, _ = rt.stance(g1, g1_walk)
+    mask, _, _ = kp.stance(g1, g1_walk)
     assert mask.any(0).all(), "both feet have stance phases in a walk"
     soles, stance = _stance_soles(h1, out, mask)
     assert stance.max() < 0.02, f"a stance foot is {100 * stance.max():.1f} cm above the floor"
@@ -109,7 +109,7 @@ def test_g1_to_h1_keeps_feet_on_the_ground_and_inside_limits(g1, g1_walk, to_h1)
     lo, hi = h1.joint_limits[:, 0], h1.joint_limits[:, 1]
     assert np.all(out.joint_pos >= lo - 1e-6) and np.all(out.joint_pos <= hi + 1e-6)
     assert rep.limit_violations == 0 and not out.clipped
-    assert rep.scale == pytest.approx(rt.leg_scale("g1", "h1"))
+    assert rep.scale == pytest.approx(kp.leg_scale("g1", "h1"))
     assert 1.2 < rep.scale < 1.45  # H1's legs are about a third longer
     assert rep.kp_err_mean_m < 0.03
     # The root path scales with the legs: H1 walks s times as far as G1.
@@ -151,7 +151,7 @@ def test_g1_to_luna_gives_consistent_closed_chains(g1_walk):
     assert np.ptp(out.qpos[:, serial], axis=0).max() > 0.05
     motors = [luna.joint_names.index(n) for n in ("left_ankle_motor_a", "left_ankle_motor_b")]
     assert np.ptp(out.joint_pos[:, motors], axis=0).max() > 0.05
-    mask, _, _ = rt.stance("g1", g1_walk)
+    mask, _, _ = kp.stance("g1", g1_walk)
     assert _stance_soles(luna, out, mask)[1].max() < 0.02
 
 
@@ -185,8 +185,8 @@ def test_report_fields(g1_walk, to_h1):
 def test_scaled_keypoints_identity_and_scale(toy_walk):
     # Same robot, no lock, heights as given: the targets are the input keypoints (the knees up
     # to the triangle rule's use of standing segment lengths).
-    s = rt.Settings(stance_lock="off", ground=False)
-    pos, quat = rt.scaled_keypoints(toy_walk, "toy_a", "toy_a", s)
+    s = kp.Settings(stance_lock="off", ground=False)
+    pos, quat = kp.scaled_keypoints(toy_walk, "toy_a", "toy_a", s)
     knees = [robot_config.BODY_KEYS.index("left_knee"), robot_config.BODY_KEYS.index("right_knee")]
     rest = [i for i in range(len(robot_config.BODY_KEYS)) if i not in knees]
     np.testing.assert_allclose(pos[:, rest], toy_walk.body_pos[:, rest], atol=1e-9)
@@ -194,8 +194,8 @@ def test_scaled_keypoints_identity_and_scale(toy_walk):
     dots = np.abs(np.sum(quat * toy_walk.body_quat, -1))
     assert dots.min() > 1 - 1e-9
     # To the taller toy_b the hip-centre path scales by s in every axis about the first ground point.
-    sc = rt.leg_scale("toy_a", "toy_b")
-    pos_b, _ = rt.scaled_keypoints(toy_walk, "toy_a", "toy_b", s)
+    sc = kp.leg_scale("toy_a", "toy_b")
+    pos_b, _ = kp.scaled_keypoints(toy_walk, "toy_a", "toy_b", s)
     hips = [robot_config.BODY_KEYS.index("left_hip"), robot_config.BODY_KEYS.index("right_hip")]
     c_s, c_t = toy_walk.body_pos[:, hips].mean(1), pos_b[:, hips].mean(1)
     o = np.array([c_s[0, 0], c_s[0, 1], 0.0])
@@ -206,7 +206,7 @@ def test_toy_retarget_without_shared_files(toy_walk):
     # The built-in robots need no upstream files: the whole pipeline, feet down, within limits.
     out, rep = rt.retarget(toy_walk, "toy_b")
     target = robots.load("toy_b")
-    mask, _, _ = rt.stance("toy_a", toy_walk)
+    mask, _, _ = kp.stance("toy_a", toy_walk)
     soles, stance = _stance_soles(target, out, mask)
     assert stance.max() < 0.02 and soles.min() > -0.005
     assert rep.limit_violations == 0 and rep.kp_err_mean_m < 0.02
@@ -215,13 +215,13 @@ def test_toy_retarget_without_shared_files(toy_walk):
 
 def test_settings_are_validated():
     with pytest.raises(ValueError, match="follow, fixed, off"):
-        rt.Settings(stance_lock="glue")
+        kp.Settings(stance_lock="glue")
     with pytest.raises(ValueError, match="daqp"):
-        rt.Settings(solver="nope")
+        kp.Settings(solver="nope")
     with pytest.raises(ValueError, match="groups"):
-        rt.Settings(costs=rt.DEFAULT_COSTS[:-1])
+        kp.Settings(costs=kp.DEFAULT_COSTS[:-1])
     with pytest.raises(ValueError, match="relative_costs"):
-        rt.Settings(relative_costs=(("hand", "hand", 1.0),))
+        kp.Settings(relative_costs=(("hand", "hand", 1.0),))
 
 
 # ----------------------------------------------------------------------------- cache, corpus, CLI
@@ -237,7 +237,7 @@ def test_cache_layout_is_what_corpus_reads(results_dir, toy_walk):
     clips = [toy_walk, synthetic.synthesize("toy_a", "squat", 2.0, 0)]
     train = corpus.cache_dir("toy_b", "train")
     assert train == results_dir / "cache" / "retarget" / "toy_b"
-    res = rt.retarget_motions(clips, "toy_a", "toy_b", train, "train")
+    res = rc.retarget_motions(clips, "toy_a", "toy_b", train, "train")
     assert [r.status for r in res] == ["ok", "ok"]
     assert sorted(p.name for p in train.glob("*.npz")) == ["squat_0__toy_a.npz", "walk_0__toy_a.npz"]
     rows = list(csv.DictReader(open(train / "quality.csv")))
@@ -249,12 +249,12 @@ def test_cache_layout_is_what_corpus_reads(results_dir, toy_walk):
     assert sorted(m.name for m in got) == ["squat_0", "walk_0"]
     assert all(m.robot == "toy_b" and m.source.startswith("retarget:toy_a:synthetic:") for m in got)
     # A second run finds them cached; force redoes them.
-    assert [r.status for r in rt.retarget_motions(clips, "toy_a", "toy_b", train, "train")] == ["cached"] * 2
-    assert [r.status for r in rt.retarget_motions(clips[:1], "toy_a", "toy_b", train, "train", force=True)] == ["ok"]
+    assert [r.status for r in rc.retarget_motions(clips, "toy_a", "toy_b", train, "train")] == ["cached"] * 2
+    assert [r.status for r in rc.retarget_motions(clips[:1], "toy_a", "toy_b", train, "train", force=True)] == ["ok"]
     # Held-out splits go to their own folders, which the training corpus does not read.
     static = corpus.cache_dir("toy_b", "static")
     assert static == train / "heldout" / "static"
-    rt.retarget_motions(clips[:1], "toy_a", "toy_b", static, "static")
+    rc.retarget_motions(clips[:1], "toy_a", "toy_b", static, "static")
     assert len(corpus.load("toy_b", "train")) == 2 and len(corpus.load("toy_b", "static")) == 1
 
 
@@ -264,11 +264,11 @@ def test_heldout_clips_never_enter_the_training_cache(results_dir, toy_walk):
     held = replace(toy_walk, source="/x/motions/heldout/lafan/clip.csv")
     train = corpus.cache_dir("toy_b", "train")
     with pytest.raises(ValueError, match="held-out"):
-        rt.retarget_motions([held], "toy_a", "toy_b", train, "train")
+        rc.retarget_motions([held], "toy_a", "toy_b", train, "train")
     with pytest.raises(ValueError, match="held-out"):  # a held-out split aimed at the training folder
-        rt.retarget_motions([held], "toy_a", "toy_b", train, "lafan")
+        rc.retarget_motions([held], "toy_a", "toy_b", train, "lafan")
     assert not list(train.glob("*.npz"))
-    res = rt.retarget_motions([held], "toy_a", "toy_b", corpus.cache_dir("toy_b", "lafan"), "lafan")
+    res = rc.retarget_motions([held], "toy_a", "toy_b", corpus.cache_dir("toy_b", "lafan"), "lafan")
     assert res[0].status == "ok"
     assert "/heldout/" in motion.load_npz(res[0].path).source  # the leak check of motion.corpus still sees it
 
@@ -305,11 +305,11 @@ def test_cache_names_keep_same_named_clips_apart(tmp_path, toy_walk):
     from dataclasses import replace
 
     other = replace(toy_walk, source="/elsewhere/walk_0.csv")  # same clip name, another source
-    a = rt.retarget_motions([toy_walk], "toy_a", "toy_b", tmp_path, "static")[0]
-    b = rt.retarget_motions([other], "toy_a", "toy_b", tmp_path, "static")[0]  # a later run, alone
+    a = rc.retarget_motions([toy_walk], "toy_a", "toy_b", tmp_path, "static")[0]
+    b = rc.retarget_motions([other], "toy_a", "toy_b", tmp_path, "static")[0]  # a later run, alone
     assert a.status == b.status == "ok" and a.path != b.path
     assert b.path.name.startswith("walk_0_") and b.path.name.endswith("__toy_a.npz")
-    again = rt.retarget_motions([toy_walk, other], "toy_a", "toy_b", tmp_path, "static")
+    again = rc.retarget_motions([toy_walk, other], "toy_a", "toy_b", tmp_path, "static")
     assert [r.status for r in again] == ["cached", "cached"] and [r.path for r in again] == [a.path, b.path]
 
 

@@ -1,18 +1,20 @@
 """The ``study motions`` command: check motion files, preview a clip, write the synthetic corpus,
-retarget clips between robots (``retarget``'s subcommands)."""
+retarget clips between robots into the cache (``retarget``, ``retarget_cache``)."""
 
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 
-from study.motions import io as motion_io, retarget, synthetic
+from study.motions import corpus, io as motion_io, motion as motion_mod, synthetic
 from study.motions.io import MotionFormatError
+from study.motions.keypoints import STANCE_LOCKS, Settings
 from study.motions.motion import is_study_npz, load, load_all, motion_files, save
 from study.motions.preview import RenderError, filmstrip, write_png
-from study.motions import synthetic
+from study.motions.retarget_cache import ClipResult, retarget_corpus, retarget_motions
 from study.robots import model as robots
 from study.robots import config as robot_config
 
@@ -133,4 +135,95 @@ def register_cli(sub) -> None:
     s.add_argument("--seconds", type=float, default=6.0, help="mean clip length")
     s.set_defaults(func=_cli_synth)
 
-    retarget.register_motions_cli(ms)  # `study motions retarget ...`: robot-to-robot IK
+    _register_retarget(ms)
+
+
+def _split_of(path: Path) -> str | None:
+    parts = path.resolve().as_posix()
+    for split, segs in corpus.SPLITS.items():
+        if "/" + "/".join(segs) + "/" in parts + "/":
+            return split
+    return None
+
+
+def _summary(results: list[ClipResult], t0: float) -> str:
+    reps = [r.report for r in results if r.status == "ok"]
+    cached = sum(r.status == "cached" for r in results)
+    failed = sum(r.status == "failed" for r in results)
+    head = f"{len(reps)} retargeted, {cached} cached, {failed} failed"
+    poor = [r.clip for r in reps if r.poor]
+    if poor:
+        head += f" ({len(poor)} poor: {', '.join(poor)})"
+    if not reps:
+        return f"{head} ({time.perf_counter() - t0:.1f} s)"
+    frames = sum(r.frames for r in reps)
+    err = sum(r.kp_err_mean_m * r.frames for r in reps) / frames
+    slide = sum(r.foot_slide_cm_s * r.frames for r in reps) / frames
+    src_slide = sum(r.source_foot_slide_cm_s * r.frames for r in reps) / frames
+    return (f"{head}; {frames} frames; kp err mean {100 * err:.2f} cm, max {100 * max(r.kp_err_max_m for r in reps):.2f}"
+            f" cm; slide {slide:.2f} cm/s (source {src_slide:.2f}); stance h max "
+            f"{max(r.stance_height_cm for r in reps):.2f} cm; limit violations {sum(r.limit_violations for r in reps)}; "
+            f"chain residual max {max(r.chain_residual_m for r in reps):.1e} m; IK "
+            f"{frames / max(sum(r.ik_seconds for r in reps), 1e-9):.1f} fr/s ({time.perf_counter() - t0:.1f} s)")
+
+
+def _cli_retarget(args) -> int:
+    t0 = time.perf_counter()
+    try:
+        source, target = robots.load(args.source), robots.load(args.target)
+        settings = Settings(stance_lock=args.stance_lock)
+        if not args.paths:
+            split = args.split or "train"
+            out = Path(args.out) if args.out else corpus.cache_dir(target.name, split)
+            print(f"retarget {source.name} -> {target.name}, split {split}, into {out}")
+            results = retarget_corpus(source, target, split, out, args.force, settings, args.motions, echo=print)
+        else:
+            groups: dict = {}
+            for a in args.paths:
+                p = Path(a)
+                if not p.exists():
+                    print(f"error: {p}: no such file or folder", file=sys.stderr)
+                    return 1
+                files = motion_mod.motion_files(p)[0] if p.is_dir() else [p]
+                for fpath in files:
+                    split = args.split or _split_of(fpath) or "train"
+                    groups.setdefault(split, []).append(fpath)
+            results = []
+            for split, files in groups.items():
+                out = Path(args.out) if args.out else corpus.cache_dir(target.name, split)
+                print(f"retarget {source.name} -> {target.name}, split {split}, {len(files)} file(s) into {out}")
+                motions = []
+                for fpath in files:
+                    try:
+                        motions.extend(motion_mod.load_all(fpath, source))
+                    except motion_mod.WrongRobotError as e:
+                        print(f"skipped {fpath}: {e}")
+                    except motion_mod.MotionFormatError as e:
+                        print(f"FAILED  {fpath}: {e}")
+                        results.append(ClipResult(fpath, "failed", error=str(e)))
+                results += retarget_motions(motions, source, target, out, split, args.force, settings, echo=print)
+    except (ValueError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    print(_summary(results, t0))
+    return 1 if any(r.status == "failed" for r in results) else 0
+
+
+def _register_retarget(ms) -> None:
+    """``study motions retarget``: robot-to-robot IK into the cache."""
+    r = ms.add_parser("retarget", help="retarget clips to another robot (scaled keypoints + IK) into the cache",
+                      description="Retarget clips of --source to --target: scaled keypoints, mink IK per frame, "
+                                  "grounded feet. Without paths, the whole --split of the source's corpus. Output "
+                                  "goes to the target's cache folder for the split (what corpus.load reads), "
+                                  "or --out.")
+    r.add_argument("paths", nargs="*", metavar="CLIP_OR_FOLDER", help="motion files or folders (default: the corpus)")
+    r.add_argument("--source", required=True, help="robot the clips are for")
+    r.add_argument("--target", required=True, help="robot to retarget to")
+    r.add_argument("--split", choices=tuple(corpus.SPLITS), help="corpus split (default train; with paths: "
+                   "from where they lie, heldout/static -> static, heldout/lafan -> lafan, else train)")
+    r.add_argument("--out", help="output folder (default: results/cache/retarget/<target>[/heldout/<split>])")
+    r.add_argument("--force", action="store_true", help="redo clips already in the cache")
+    r.add_argument("--motions", help="motion corpus folder (default: ANY2ANY_MOTIONS, ../shared/motions)")
+    r.add_argument("--stance-lock", choices=STANCE_LOCKS, default=Settings.stance_lock,
+                   help="stance feet: follow the source's (scaled) displacement, stay fixed, or no lock")
+    r.set_defaults(func=_cli_retarget)
