@@ -26,8 +26,10 @@ def shared_available() -> bool:
     return paths.have_shared_robots()
 
 
-# Module fixtures that compile or train for minutes: under pytest-xdist (`make test` runs two
-# workers) every test that uses one runs on the same worker, so each is built once.
+# Fixtures that compile or train for minutes: under pytest-xdist (`make test` runs two workers)
+# every test that uses one runs on the same worker; the costliest (smoke, results) are
+# session-scoped, since a worker that runs another module's tests in between tears a module
+# fixture down and builds it again (the smoke sweep ran twice: 190 s).
 EXPENSIVE_FIXTURES = {"smoke", "group2", "policy_path", "results"}
 
 

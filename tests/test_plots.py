@@ -111,7 +111,7 @@ def make_results(root: Path) -> Path:
     return root
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")  # built once per worker (a module fixture is rebuilt after another module's tests)
 def results(tmp_path_factory):
     return make_results(tmp_path_factory.mktemp("r") / "results")
 

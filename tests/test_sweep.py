@@ -516,7 +516,7 @@ def _env(tmp):
                 WANDB_SILENT="true", PYTHONUNBUFFERED="1")
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")  # session: a module fixture is torn down whenever its worker runs another module
 def smoke(tmp_path_factory):
     """The smoke sweep: started, SIGKILLed once its first group is written, then rerun to the end."""
     tmp = tmp_path_factory.mktemp("smoke")

@@ -62,29 +62,30 @@ def _env_random_rollout(name, steps=100):
     env = env_mod.make_env(r, env_mod.EnvConfig(history=2, future_frames=3))
     bank = env_mod.make_bank(r, [m])
     probs = jnp.ones(1)
-    keys = jax.random.split(jax.random.key(0), 2)
-    observe = jax.jit(env.observe)  # jitted: eager MJX costs 20 s more
-    state = jax.jit(jax.vmap(lambda k: env.reset(bank, k, probs)))(keys)
-    sizes = env.term_sizes()
-    for k, v in observe(state).items():
-        t = env.future if k in obs_mod.REF_TERMS else env.steps
-        assert v.shape == (2, t, sizes[k]), (k, v.shape)
 
-    @jax.jit
-    def roll(state, key):
+    @jax.jit  # reset, observe and the rollout as one program: one compilation (eager MJX costs 20 s more)
+    def run(keys, key):
+        state = jax.vmap(lambda k: env.reset(bank, k, probs))(keys)
+        first = env.observe(state)
+
         def body(s, k):
             a = jax.random.uniform(k, (2, r.num_joints), minval=-1.0, maxval=1.0)
             s, rew, done, trunc, info = jax.vmap(env.step, in_axes=(None, 0, 0, None))(bank, s, a, probs)
             return s, (rew, done, info["terms"])
-        return jax.lax.scan(body, state, jax.random.split(key, steps))
+        state, out = jax.lax.scan(body, state, jax.random.split(key, steps))
+        return first, state, out, env.observe(state)
 
-    state, (rew, done, terms) = roll(state, jax.random.key(1))
+    first, state, (rew, done, terms), last = run(jax.random.split(jax.random.key(0), 2), jax.random.key(1))
+    sizes = env.term_sizes()
+    for k, v in first.items():
+        t = env.future if k in obs_mod.REF_TERMS else env.steps
+        assert v.shape == (2, t, sizes[k]), (k, v.shape)
     assert rew.shape == (steps, 2)
     assert np.isfinite(np.asarray(rew)).all()
     assert np.isfinite(np.asarray(state.data.qpos)).all()
     for k, v in terms.items():
         assert np.isfinite(np.asarray(v)).all(), k
-    for k, v in observe(state).items():
+    for k, v in last.items():
         assert np.isfinite(np.asarray(v)).all(), k
 
 
@@ -92,7 +93,7 @@ def test_action_rate_is_taken_in_the_policys_units():
     """A transfer's action-rate penalty is the change of its policy's own output (the source's
     action units), not of the target's: with the target's action scale halved, one step from rest
     with the source action a costs |a|^2 on the acting dims, where the target's units cost 4 |a|^2.
-    A scratch cell (no alignment map) keeps the robot's own units."""
+    (A scratch cell has no alignment map: its robot's own units.)"""
     from study import align
 
     src = robots.load("toy_a")
@@ -109,15 +110,13 @@ def test_action_rate_is_taken_in_the_policys_units():
     m = synthetic.synthesize(tgt, "stand", 2.0, 0)
     bank = env_mod.make_bank(tgt, [m])
     cfg = env_mod.EnvConfig(history=2, future_frames=2, randomize=False)
-    costs = {}
-    for name, rate_map in (("policy", al.Phi_action), ("robot", None)):
-        env = env_mod.make_env(tgt, cfg, rate_map=rate_map)
-        state = env.reset(bank, jax.random.key(0), jnp.ones(1))
-        _, _, _, _, info = jax.jit(env.step)(bank, state, a_tgt, jnp.ones(1))
-        costs[name] = float(info["terms"]["action_rate"])
+    env = env_mod.make_env(tgt, cfg, rate_map=al.Phi_action)
+    state = env.reset(bank, jax.random.key(0), jnp.ones(1))  # at rest: last action 0
+    _, _, _, _, info = jax.jit(env.step)(bank, state, a_tgt, jnp.ones(1))
     n = len(plain)
-    assert costs["policy"] == pytest.approx(n * 0.1 ** 2, rel=1e-4)
-    assert costs["robot"] == pytest.approx(n * 0.2 ** 2, rel=1e-4)
+    assert float(jnp.sum(a_tgt ** 2)) == pytest.approx(n * 0.2 ** 2, rel=1e-5)  # the target's units
+    assert float(info["terms"]["action_rate"]) == pytest.approx(n * 0.1 ** 2, rel=1e-4)  # the policy's
+    assert env_mod.make_env(tgt, cfg).rate_map is None
 
 
 @pytest.mark.shared
