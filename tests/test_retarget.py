@@ -248,9 +248,16 @@ def test_cache_layout_is_what_corpus_reads(results_dir, toy_walk):
     got = corpus.load("toy_b", "train")
     assert sorted(m.name for m in got) == ["squat_0", "walk_0"]
     assert all(m.robot == "toy_b" and m.source.startswith("retarget:toy_a:synthetic:") for m in got)
-    # A second run finds them cached; force redoes them.
+    # A second run finds them cached; force redoes them, and so do other settings (never a stale clip).
     assert [r.status for r in rc.retarget_motions(clips, "toy_a", "toy_b", train, "train")] == ["cached"] * 2
     assert [r.status for r in rc.retarget_motions(clips[:1], "toy_a", "toy_b", train, "train", force=True)] == ["ok"]
+    said = []
+    other = kp.Settings(stance_lock="fixed")
+    assert [r.status for r in rc.retarget_motions(clips[:1], "toy_a", "toy_b", train, "train", settings=other,
+                                                  echo=said.append)] == ["ok"]
+    assert said[0].startswith("redo    walk_0__toy_a.npz: made with other retarget settings")
+    assert [r.status for r in rc.retarget_motions(clips[:1], "toy_a", "toy_b", train, "train",
+                                                  settings=other)] == ["cached"]
     # Held-out splits go to their own folders, which the training corpus does not read.
     static = corpus.cache_dir("toy_b", "static")
     assert static == train / "heldout" / "static"

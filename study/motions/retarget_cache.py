@@ -10,7 +10,7 @@ import csv
 import hashlib
 import json
 import re
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import mink
@@ -43,6 +43,12 @@ def cache_file(out_dir: Path, m: Motion, source_robot: str, used: set) -> Path:
         path = Path(out_dir) / f"{stem}__{source_robot}.npz"
     used.add(stem)
     return path
+
+
+def settings_digest(settings: Settings | None) -> str:
+    """A short hash of the retarget settings a clip was made with (``quality.json``'s ``settings``)."""
+    d = asdict(settings if settings is not None else Settings())
+    return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
 def _is_heldout(src: str) -> bool:
@@ -81,7 +87,8 @@ class ClipResult:
 
 def retarget_motions(motions, source_robot, target_robot, out_dir, split: str = "train", force: bool = False,
                      settings: Settings | None = None, echo=None) -> list[ClipResult]:
-    """Retarget clips into ``out_dir`` (one NPZ each; skipped when present unless ``force``).
+    """Retarget clips into ``out_dir`` (one NPZ each; a clip already there is kept unless ``force``,
+    or unless it was made with other settings than ``settings``: then it is made again, and says so).
 
     A clip whose source lies under ``heldout/`` is refused for the ``train`` split (nothing
     held out may enter a training corpus). A clip that fails is reported and the run goes on.
@@ -100,15 +107,21 @@ def retarget_motions(motions, source_robot, target_robot, out_dir, split: str = 
                              f"cannot go into the training cache {out_dir}")
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = _read_quality(out_dir)
+    digest = settings_digest(settings)
     used: set = set()
     results = []
     for m in motions:
         path = cache_file(out_dir, m, source.name, used)
         if path.is_file() and not force:
-            results.append(ClipResult(path, "cached"))
+            made_with = rows.get(path.name, {}).get("settings")
+            if made_with == digest:
+                results.append(ClipResult(path, "cached"))
+                if echo:
+                    echo(f"cached  {path.name}")
+                continue
             if echo:
-                echo(f"cached  {path.name}")
-            continue
+                echo(f"redo    {path.name}: made with " + (f"other retarget settings ({made_with} != {digest})"
+                                                            if made_with else "unrecorded retarget settings"))
         try:
             out, rep = retarget(m, target, settings, source)
         except (ValueError, RuntimeError, mink.MinkError) as e:
@@ -117,7 +130,7 @@ def retarget_motions(motions, source_robot, target_robot, out_dir, split: str = 
                 echo(f"FAILED  {path.name}: {type(e).__name__}: {e}")
             continue
         motion_mod.save(out, path, target, derived=False)  # qpos only: load_npz rebuilds the rest
-        rows[path.name] = dict(rep.row(path.name), kp_err_by_body_m=rep.kp_err_by_body_m)
+        rows[path.name] = dict(rep.row(path.name), kp_err_by_body_m=rep.kp_err_by_body_m, settings=digest)
         _write_quality(out_dir, rows)
         results.append(ClipResult(path, "ok", rep))
         if echo:
