@@ -33,7 +33,7 @@ COMMAND_MODULES = (
 EXPECTED_ERRORS = (
     ("study.robots.config", "ConfigError"),
     ("study.paths", "AssetError"),
-    ("study.motions.io", "MotionFormatError"),
+    ("study.motions.errors", "MotionFormatError"),
     ("study.rl.checkpoint", "CheckpointError"),
     ("study.sweep", "SweepError"),
 )

@@ -54,13 +54,13 @@ def fake_commands(monkeypatch):
 
 def test_expected_error_is_one_line(fake_commands, capsys):
     from study import paths, sweep
-    from study.motions import io as motion_io
+    from study.motions import errors as motion_errors
     from study.rl import checkpoint
     from study.robots import model as robots
     from study.robots import config as robot_config
 
     for exc in (robot_config.ConfigError("robots/x.toml: bad field"), paths.AssetError("robot asset 'x.xml' not found"),
-                motion_io.MotionFormatError("a.csv: bad"), checkpoint.CheckpointError("c.npz: bad"),
+                motion_errors.MotionFormatError("a.csv: bad"), checkpoint.CheckpointError("c.npz: bad"),
                 sweep.SweepError("s.toml [grid]: bad"), ValueError("first line\n  second line")):
         fake_commands.to_raise = exc
         assert cli.main(["boom"], modules=(fake_commands.__name__,)) == 2

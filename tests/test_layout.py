@@ -23,10 +23,8 @@ LAYERS = (
     ("study.cli", "study.__main__"),
 )
 MAX_LINES = 650  # "about 600": a module past it is split by concept
-# Modules not yet split, each capped at its size when the cap was set, so none can grow.
-LONGER = {
-    "study/motions/io.py": 826,
-}
+# Modules allowed past MAX_LINES, each capped at its size (none now: the last, motions/io, was split).
+LONGER: dict[str, int] = {}
 
 
 def _modules() -> dict[str, Path]:

@@ -21,7 +21,7 @@ from study import paths, quat
 from study.motions import cli as motions_cli, corpus, io as motion_io, motion, synthetic
 from study.robots import model as robots
 from study.robots import config as robot_config
-from study.motions.io import MotionFormatError, UnsafePickleError, WrongRobotError
+from study.motions.errors import MotionFormatError, UnsafePickleError, WrongRobotError
 
 MOTIONS = paths.motions_dir()
 needs_motions = pytest.mark.skipif(MOTIONS is None, reason="../shared/motions is absent (no real motion corpus)")

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from study.motions import corpus, io as motion_io, motion as motion_mod, synthetic
-from study.motions.io import MotionFormatError
+from study.motions.errors import MotionFormatError, WrongRobotError
 from study.motions.keypoints import STANCE_LOCKS, Settings
 from study.motions.motion import is_study_npz, load, load_all, motion_files, save
 from study.motions.preview import RenderError, filmstrip, write_png
@@ -196,9 +196,9 @@ def _cli_retarget(args) -> int:
                 for fpath in files:
                     try:
                         motions.extend(motion_mod.load_all(fpath, source))
-                    except motion_mod.WrongRobotError as e:
+                    except WrongRobotError as e:
                         print(f"skipped {fpath}: {e}")
-                    except motion_mod.MotionFormatError as e:
+                    except MotionFormatError as e:
                         print(f"FAILED  {fpath}: {e}")
                         results.append(ClipResult(fpath, "failed", error=str(e)))
                 results += retarget_motions(motions, source, target, out, split, args.force, settings, echo=print)

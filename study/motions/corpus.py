@@ -14,7 +14,7 @@ from pathlib import Path
 
 from study import logs, paths
 from study.motions import io as motion_io, synthetic
-from study.motions.io import WrongRobotError
+from study.motions.errors import WrongRobotError
 from study.motions.motion import Motion, as_robot, load_all, load_npz, motion_files
 
 SPLITS = {"train": ("train",), "static": ("heldout", "static"), "lafan": ("heldout", "lafan")}

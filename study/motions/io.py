@@ -31,7 +31,7 @@ Formats (``parse`` dispatches on the extension, then on the content):
                    reproduced wins, and neither matching is an error.
 =================  =========================================================================
 
-Pickles are never unpickled with ``pickle.load``: ``RestrictedUnpickler`` resolves
+Pickles are never unpickled with ``pickle.load``: ``study.motions.unpickle`` resolves
 only numpy's array/dtype/scalar reconstruction functions, a few inert builtins and
 joblib's ``NumpyArrayWrapper`` (whose raw array bytes it reads itself); any other
 global, a persistent id or a BUILD on anything but an array raises
@@ -42,19 +42,16 @@ global, a persistent id or a BUILD on anything but an array raises
 
 from __future__ import annotations
 
-import builtins
-import bz2
-import collections
 import io
-import lzma
-import pickle
 import zipfile
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
+
+from study.motions.errors import WrongRobotError, format_error
+from study.motions.unpickle import restricted_load
 
 QUAT_TOL = 1e-3  # |norm - 1| above this is an error; below it the quaternion is normalized
 # GMT pickles store un-normalized root quaternions (norms 0.961-0.997 in all four files of
@@ -63,18 +60,6 @@ QUAT_TOL = 1e-3  # |norm - 1| above this is an error; below it the quaternion is
 GMT_QUAT_TOL = 0.05
 MOTION_EXTS = (".csv", ".npz", ".pkl", ".npy")
 STUDY_FORMAT = "study.motion/1"
-
-
-class MotionFormatError(ValueError):
-    """A motion file cannot be read; the message starts with the file and gives the reason."""
-
-
-class WrongRobotError(MotionFormatError):
-    """The file is a valid motion, but for another robot (its joints do not match)."""
-
-
-class UnsafePickleError(MotionFormatError):
-    """A pickle asks for something other than numpy array reconstruction; nothing was executed."""
 
 
 # ----------------------------------------------------------------------------- joint orders
@@ -164,10 +149,6 @@ class Raw:
         return self.order.robot
 
 
-def _err(path, msg) -> MotionFormatError:
-    return MotionFormatError(f"{path}: {msg}")
-
-
 ROOT_XYZW = ("root x", "root y", "root z", "root qx", "root qy", "root qz", "root qw")  # CSV, pickles
 ROOT_WXYZ = ("root x", "root y", "root z", "root qw", "root qx", "root qy", "root qz")  # MuJoCo qpos, kimodo
 
@@ -186,17 +167,17 @@ def check_finite(path, what: str, a: np.ndarray, labels=None) -> None:
     idx = np.argwhere(bad)[0]
     msg = f"{int(bad.sum())} NaN/inf value(s) in {what}"
     if len(idx) < 2:
-        raise _err(path, f"{msg} (first at frame {idx[0]})")
+        raise format_error(path, f"{msg} (first at frame {idx[0]})")
     c = int(idx[1])
     axis = "column" if a.ndim == 2 else "index"
     if labels is None or len(labels) != a.shape[1]:
-        raise _err(path, f"{msg} (first at frame {idx[0]}, {axis} {c})")
+        raise format_error(path, f"{msg} (first at frame {idx[0]}, {axis} {c})")
     cols = [int(k) for k in np.nonzero(bad.reshape(bad.shape[0], bad.shape[1], -1).any(axis=(0, 2)))[0]]
     others = [labels[k] for k in cols if k != c]
     also = ""
     if others:
         also = "; also in " + ", ".join(others[:4]) + (f" and {len(others) - 4} more" if len(others) > 4 else "")
-    raise _err(path, f"{msg}: first at frame {idx[0]} in {labels[c]} ({axis} {c}){also}")
+    raise format_error(path, f"{msg}: first at frame {idx[0]} in {labels[c]} ({axis} {c}){also}")
 
 
 def _as_float(path, what: str, a, ndim: int, last: int | None = None, labels=None) -> np.ndarray:
@@ -205,12 +186,12 @@ def _as_float(path, what: str, a, ndim: int, last: int | None = None, labels=Non
     try:
         a = np.asarray(a, dtype=np.float64)
     except (TypeError, ValueError) as e:
-        raise _err(path, f"{what} is not numeric ({e})") from None
+        raise format_error(path, f"{what} is not numeric ({e})") from None
     if a.ndim != ndim or (last is not None and a.shape[-1] != last):
         want = f"{ndim}-D" + (f" with last axis {last}" if last is not None else "")
-        raise _err(path, f"{what} has shape {a.shape}, expected {want}")
+        raise format_error(path, f"{what} has shape {a.shape}, expected {want}")
     if a.shape[0] == 0:
-        raise _err(path, f"{what} has no frames")
+        raise format_error(path, f"{what} has no frames")
     check_finite(path, what, a, labels(a.shape) if callable(labels) else labels)
     return a
 
@@ -233,7 +214,7 @@ def unit_quat(path, q: np.ndarray, what: str = "root quaternion", tol: float = Q
     bad = np.abs(n - 1.0) > tol
     if bad.any():
         i = np.argwhere(bad)[0]
-        raise _err(path, f"non-unit {what}: norm {n[tuple(i)]:.6f} at frame {i[0]} "
+        raise format_error(path, f"non-unit {what}: norm {n[tuple(i)]:.6f} at frame {i[0]} "
                          f"({int(bad.sum())} frame(s) off by more than {tol:g})")
     return q / n[..., None]
 
@@ -242,9 +223,9 @@ def _fps(path, v) -> float:
     try:
         f = float(np.asarray(v, dtype=np.float64).reshape(-1)[0])
     except (TypeError, ValueError, IndexError):
-        raise _err(path, f"fps {v!r} is not a number") from None
+        raise format_error(path, f"fps {v!r} is not a number") from None
     if not (np.isfinite(f) and f > 0):
-        raise _err(path, f"fps {f} must be a positive finite number")
+        raise format_error(path, f"fps {f} must be a positive finite number")
     return f
 
 
@@ -274,7 +255,7 @@ def _root_quat(path, q: np.ndarray, order: str, check_other: bool = True,
         other = "wxyz" if order == "xyzw" else "xyzw"
         up, up_other = _upright(qw), _upright(_reorder(q, other) / n[:, None])
         if up < 0.3 and up_other > 0.7:
-            raise _err(path, f"root quaternion read as {order} gives a mean up-axis z of {up:.2f} "
+            raise format_error(path, f"root quaternion read as {order} gives a mean up-axis z of {up:.2f} "
                              f"(robot lying down) but {up_other:.2f} as {other}; pass quat_order={other!r} "
                              f"if the file really is {other}")
     return qw, notes
@@ -287,26 +268,26 @@ def _parse_csv(path: Path, quat_order: str | None, fps: float | None) -> list[Ra
     try:
         text = path.read_text()
     except UnicodeDecodeError:
-        raise _err(path, "not a text file (a Unitree LAFAN1 CSV is comma-separated text)") from None
+        raise format_error(path, "not a text file (a Unitree LAFAN1 CSV is comma-separated text)") from None
     lines = [ln for ln in text.splitlines() if ln.strip()]
     if not lines:
-        raise _err(path, "empty file")
+        raise format_error(path, "empty file")
     counts = np.fromiter((ln.count(",") + 1 for ln in lines), dtype=np.int64, count=len(lines))
     ncol = int(counts[0])
     bad = np.nonzero(counts != ncol)[0]
     if bad.size:
         r = int(bad[0])
-        raise _err(path, f"wrong column count: row {r + 1} has {counts[r]} columns, row 1 has {ncol} "
+        raise format_error(path, f"wrong column count: row {r + 1} has {counts[r]} columns, row 1 has {ncol} "
                          f"({bad.size} inconsistent row(s))")
     if ncol not in CSV_ORDERS:
         known = ", ".join(f"{c} ({o.name})" for c, o in CSV_ORDERS.items())
-        raise _err(path, f"wrong column count: {ncol} columns; a Unitree LAFAN1 CSV has 7 root columns "
+        raise format_error(path, f"wrong column count: {ncol} columns; a Unitree LAFAN1 CSV has 7 root columns "
                          f"plus the joints: {known}")
     order = CSV_ORDERS[ncol]
     try:
         data = np.loadtxt(lines, delimiter=",", dtype=np.float64, ndmin=2)
     except ValueError as e:
-        raise _err(path, f"non-numeric value ({e}); the format has no header row") from None
+        raise format_error(path, f"non-numeric value ({e}); the format has no header row") from None
     if quat_order is None:
         quat_order = "wxyz" if "kimodo" in str(path).lower() else "xyzw"
     root = ROOT_WXYZ if quat_order == "wxyz" else ROOT_XYZW
@@ -337,7 +318,7 @@ def _csv_fps(path: Path) -> float:
         return 60.0
     if "30hz" in s or "_30fps" in s:
         return 30.0
-    raise _err(path, "CSV motions do not store their frame rate and this path matches no source of "
+    raise format_error(path, "CSV motions do not store their frame rate and this path matches no source of "
                      "SOURCES.md (g1_moves, unitree_rl_lab_dances: 60 fps; lafan, unitree_rl_mjlab, kimodo: "
                      "30 fps); pass fps= explicitly")
 
@@ -351,10 +332,10 @@ def _open_npz(path: Path) -> dict:
             return {k: z[k] for k in z.files}
     except ValueError as e:
         if "allow_pickle" in str(e) or "Object arrays" in str(e):
-            raise _err(path, "the NPZ holds pickled object arrays; refusing to unpickle them") from None
-        raise _err(path, f"not a readable NPZ ({e})") from None
+            raise format_error(path, "the NPZ holds pickled object arrays; refusing to unpickle them") from None
+        raise format_error(path, f"not a readable NPZ ({e})") from None
     except (zipfile.BadZipFile, OSError, EOFError) as e:
-        raise _err(path, f"not a readable NPZ archive ({e})") from None
+        raise format_error(path, f"not a readable NPZ archive ({e})") from None
 
 
 def _order_from_names(path, names) -> JointOrder:
@@ -371,17 +352,17 @@ def _parse_npz(path: Path) -> list[Raw]:
     if "format" in keys:
         fmt = str(z["format"])
         if fmt != STUDY_FORMAT:
-            raise _err(path, f"NPZ format {fmt!r} is not supported; this harness writes {STUDY_FORMAT!r}")
+            raise format_error(path, f"NPZ format {fmt!r} is not supported; this harness writes {STUDY_FORMAT!r}")
         need = {"robot", "name", "fps", "qpos", "joint_names"}
         if need - keys:
-            raise _err(path, f"study motion NPZ lacks key(s) {sorted(need - keys)}")
+            raise format_error(path, f"study motion NPZ lacks key(s) {sorted(need - keys)}")
         qpos = _as_float(path, "qpos", z["qpos"], 2, labels=_qpos_labels(z["joint_names"]))
         fps = _fps(path, z["fps"])
         order = JointOrder(f"study motion ({z['robot']})", str(z["robot"]), ())
         return [Raw(str(path), str(z["name"]), "study_npz", fps, qpos[:, :3], unit_quat(path, qpos[:, 3:7]),
                     qpos[:, 7:], order, (f"robot {z['robot']}",))]
     if "joint_pos" not in keys or "fps" not in keys:
-        raise _err(path, f"unknown NPZ layout (keys {sorted(keys)}); known: study motion NPZ ('format' key), "
+        raise format_error(path, f"unknown NPZ layout (keys {sorted(keys)}); known: study motion NPZ ('format' key), "
                          "mjlab/BeyondMimic (fps, joint_pos, body_pos_w, body_quat_w), holosoma (fps, joint_pos "
                          "= qpos, joint_names)")
     fps = _fps(path, z["fps"])
@@ -390,7 +371,7 @@ def _parse_npz(path: Path) -> list[Raw]:
         names = np.asarray(z["joint_names"]).reshape(-1)
         qpos = _as_float(path, "joint_pos", jp, 2, labels=_qpos_labels(names))
         if qpos.shape[1] != 7 + names.size:
-            raise _err(path, f"holosoma NPZ: joint_pos has {qpos.shape[1]} columns, expected 7 + "
+            raise format_error(path, f"holosoma NPZ: joint_pos has {qpos.shape[1]} columns, expected 7 + "
                              f"{names.size} joint_names = {7 + names.size}")
         qw, notes = _root_quat(path, qpos[:, 3:7], "wxyz")
         return [Raw(str(path), path.stem, "holosoma_npz", fps, qpos[:, :3], qw, qpos[:, 7:],
@@ -401,225 +382,16 @@ def _parse_npz(path: Path) -> list[Raw]:
         bp = _as_float(path, "body_pos_w", z["body_pos_w"], 3, 3, labels=bodies)
         bq = _as_float(path, "body_quat_w", z["body_quat_w"], 3, 4, labels=bodies)
         if not (bp.shape[0] == bq.shape[0] == joints.shape[0]):
-            raise _err(path, f"frame counts differ: joint_pos {joints.shape[0]}, body_pos_w {bp.shape[0]}, "
+            raise format_error(path, f"frame counts differ: joint_pos {joints.shape[0]}, body_pos_w {bp.shape[0]}, "
                              f"body_quat_w {bq.shape[0]}")
         if joints.shape[1] != len(G1_29.joints):
-            raise _err(path, f"mjlab NPZ with {joints.shape[1]} joints: only the G1 29-DoF order is "
+            raise format_error(path, f"mjlab NPZ with {joints.shape[1]} joints: only the G1 29-DoF order is "
                              "documented for this format (SOURCES.md 1c)")
         qw, notes = _root_quat(path, bq[:, 0], "wxyz")
         return [Raw(str(path), path.stem, "mjlab_npz", fps, bp[:, 0], qw, joints, G1_29,
                     notes + ("root = body 0 (pelvis) of body_pos_w/body_quat_w",))]
-    raise _err(path, f"unknown NPZ layout (keys {sorted(keys)}): joint_pos without joint_names (holosoma) "
+    raise format_error(path, f"unknown NPZ layout (keys {sorted(keys)}): joint_pos without joint_names (holosoma) "
                      "or body_pos_w/body_quat_w (mjlab)")
-
-
-# ----------------------------------------------------------------------------- restricted unpickling
-
-
-def _numpy_core():
-    core = getattr(np, "_core", None)
-    if core is None:  # numpy < 2
-        core = np.core
-    return core
-
-
-def _allowed_globals() -> dict:
-    core = _numpy_core()
-    ma, nu = core.multiarray, core.numeric
-    table = {("numpy", "ndarray"): np.ndarray, ("numpy", "dtype"): np.dtype}
-    for mod in ("numpy.core", "numpy._core"):
-        table[(f"{mod}.multiarray", "_reconstruct")] = ma._reconstruct
-        table[(f"{mod}.multiarray", "scalar")] = ma.scalar
-        table[(f"{mod}.numeric", "_frombuffer")] = nu._frombuffer
-    for name in ("set", "frozenset", "complex", "slice", "bytearray"):
-        table[("builtins", name)] = table[("__builtin__", name)] = getattr(builtins, name)
-
-    table[("collections", "OrderedDict")] = collections.OrderedDict
-    table[("joblib.numpy_pickle", "NumpyArrayWrapper")] = _JoblibArrayWrapper
-    return table
-
-
-class _JoblibArrayWrapper:
-    """Stand-in for joblib's NumpyArrayWrapper: the array bytes follow it in the stream."""
-
-    def read(self, unpickler: "RestrictedUnpickler") -> np.ndarray:
-        st = self.__dict__
-        path = unpickler.path
-        sub, shape, order, dtype = st.get("subclass"), st.get("shape"), st.get("order", "C"), st.get("dtype")
-        if sub is not np.ndarray:
-            raise UnsafePickleError(f"{path}: joblib array of class {sub!r}; only numpy.ndarray is allowed")
-        if not isinstance(dtype, np.dtype) or order not in ("C", "F") or not isinstance(shape, tuple) or not all(
-                isinstance(s, int) and s >= 0 for s in shape):
-            raise _err(path, f"malformed joblib array header {st!r}")
-        if dtype.hasobject:
-            return RestrictedUnpickler(unpickler.fh, path).load()
-        if st.get("numpy_array_alignment_bytes") is not None:
-            pad = unpickler.fh.read(1)
-            if len(pad) != 1:
-                raise _err(path, "truncated joblib array (padding)")
-            unpickler.fh.read(pad[0])
-        count = int(np.prod(shape, dtype=np.int64)) if shape else 1
-        nbytes = count * dtype.itemsize
-        data = unpickler.fh.read(nbytes)
-        if len(data) != nbytes:
-            raise _err(path, f"truncated joblib array: expected {nbytes} bytes, got {len(data)}")
-        a = np.frombuffer(data, dtype=dtype, count=count).copy()
-        if order == "F":
-            return a.reshape(shape[::-1]).transpose()
-        return a.reshape(shape)
-
-
-class RestrictedUnpickler(pickle._Unpickler):
-    """Unpickle numpy arrays (plain or joblib) and plain containers; refuse everything else.
-
-    Uses the pure-Python unpickler so the BUILD and REDUCE opcodes can be checked: REDUCE
-    may only call an allowed global and BUILD may only set the state of an array, a dtype
-    or a joblib array wrapper. Nothing from the file is ever imported.
-    """
-
-    dispatch = dict(pickle._Unpickler.dispatch)
-
-    def __init__(self, fh, path):
-        super().__init__(fh)
-        self.fh, self.path = fh, str(path)
-        self._allowed = _allowed_globals()
-        self._callables = {id(v) for v in self._allowed.values()}
-
-    def find_class(self, module, name):
-        obj = self._allowed.get((module, name))
-        if obj is None:
-            raise UnsafePickleError(f"{self.path}: refusing pickle global {module}.{name}: only numpy array "
-                                    "reconstruction (and joblib's array wrapper) is allowed; nothing was executed")
-        return obj
-
-    def persistent_load(self, pid):
-        raise UnsafePickleError(f"{self.path}: refusing pickle persistent id {pid!r}")
-
-    def _load_reduce(self):
-        stack = self.stack
-        args = stack.pop()
-        func = stack[-1]
-        if id(func) not in self._callables:
-            raise UnsafePickleError(f"{self.path}: refusing to call {func!r} while unpickling")
-        stack[-1] = func(*args)
-
-    def _load_build(self):
-        stack = self.stack
-        state = stack.pop()
-        inst = stack[-1]
-        if isinstance(inst, _JoblibArrayWrapper):
-            if not isinstance(state, dict):
-                raise _err(self.path, "malformed joblib array wrapper state")
-            inst.__dict__.update(state)
-            stack[-1] = inst.read(self)
-        elif isinstance(inst, (np.ndarray, np.dtype)) and not isinstance(inst, type):
-            inst.__setstate__(state)
-        else:
-            raise UnsafePickleError(f"{self.path}: refusing to set the state of a {type(inst).__name__} object")
-
-    dispatch[pickle.REDUCE[0]] = _load_reduce
-    dispatch[pickle.BUILD[0]] = _load_build
-
-
-_MAX_DECOMPRESSED = 1 << 30
-
-
-def _is_zlib(head: bytes) -> bool:
-    """A zlib stream header (joblib's compression): deflate method, header checksum valid."""
-    return len(head) >= 2 and head[0] == 0x78 and ((head[0] << 8) | head[1]) % 31 == 0
-
-
-def _compression(head: bytes) -> str:
-    """The compression a file's first bytes announce ('' for none)."""
-    if _is_zlib(head):
-        return "zlib"
-    if head[:2] == b"\x1f\x8b":
-        return "gzip"
-    if head[:3] == b"BZh":
-        return "bz2"
-    if head[:6] == b"\xfd7zXZ\x00":
-        return "xz"
-    if head[:2] == b"\x5d\x00":
-        return "lzma"
-    if head[:4] == b"\x04\x22\x4d\x18":
-        return "lz4"
-    return ""
-
-
-def _decompress(path, data: bytes) -> bytes:
-    kind = _compression(data[:6])
-    try:
-        if kind in ("zlib", "gzip"):  # joblib zlib / gzip
-            d = zlib.decompressobj(zlib.MAX_WBITS | 32)
-            out = d.decompress(data, _MAX_DECOMPRESSED)
-        elif kind == "bz2":
-            out = bz2.BZ2Decompressor().decompress(data, _MAX_DECOMPRESSED)
-        elif kind in ("xz", "lzma"):
-            out = lzma.LZMADecompressor().decompress(data, _MAX_DECOMPRESSED)
-        elif kind == "lz4":
-            raise _err(path, "lz4-compressed joblib pickle; decompress it first (lz4 is not a dependency)")
-        else:
-            return data
-    except (zlib.error, OSError, lzma.LZMAError, EOFError) as e:
-        raise _err(path, f"corrupt {kind}-compressed pickle ({e})") from None
-    if len(out) >= _MAX_DECOMPRESSED:
-        raise _err(path, "compressed pickle expands beyond 1 GiB; refusing")
-    return out
-
-
-# What a file that is not a pickle often is instead: leading bytes -> what to call it.
-_OTHER_FORMATS = (
-    (b"PK\x03\x04", "a zip archive, perhaps an .npz"), (b"PK\x05\x06", "an empty zip archive"),
-    (b"\x93NUMPY", "a NumPy .npy array"), (b"\x89HDF\r\n\x1a\n", "an HDF5 file"),
-    (b"\x89PNG", "a PNG image"), (b"%PDF", "a PDF document"),
-)
-
-
-def _looks_like(data: bytes) -> str:
-    """A short description of bytes that are not a pickle: a known format, text, or binary data."""
-    for magic, what in _OTHER_FORMATS:
-        if data.startswith(magic):
-            return what
-    head = data[:200]
-    try:
-        text = head.decode("utf-8")
-    except UnicodeDecodeError:
-        text = None
-    if text is not None and all(ch.isprintable() or ch in "\t\r\n" for ch in text):
-        first = text.strip().splitlines()[0] if text.strip() else ""
-        return f"text: {first[:40]!r}{'...' if len(first) > 40 else ''}"
-    return f"binary data starting {data[:8]!r}"
-
-
-def restricted_load(path, data: bytes | None = None):
-    """Unpickle a (joblib or plain, optionally compressed) pickle file with ``RestrictedUnpickler``.
-
-    A file that is plainly no pickle (a known other format, or bytes without the protocol 2+
-    header that do not unpickle either) is reported as ``<file>: not a pickle file (<what it
-    looks like>)``; a pickle that breaks off or is damaged as ``not a readable pickle``."""
-    path = Path(path)
-    if data is None:
-        data = path.read_bytes()
-    if not data:
-        raise _err(path, "empty file")
-    kind = _compression(data[:6])
-    data = _decompress(path, data)
-    packed = f"{kind}-compressed " if kind else ""
-    for magic, what in _OTHER_FORMATS:
-        if data.startswith(magic):
-            raise _err(path, f"not a pickle file ({packed}{what})")
-    fh = io.BytesIO(data)
-    try:
-        obj = RestrictedUnpickler(fh, path).load()
-    except MotionFormatError:
-        raise
-    except RecursionError:
-        raise _err(path, "pickle nests too deeply") from None
-    except Exception as e:  # truncated streams, bad opcodes, bad numpy state
-        if data[:1] != pickle.PROTO:  # no protocol 2+ header and no protocol 0/1 pickle either
-            raise _err(path, f"not a pickle file ({packed}{_looks_like(data)})") from None
-        raise _err(path, f"not a readable pickle: truncated or damaged ({type(e).__name__}: {e})") from None
-    return obj
 
 
 # ----------------------------------------------------------------------------- pickles
@@ -627,7 +399,7 @@ def restricted_load(path, data: bytes | None = None):
 
 def _dof_order(path, n: int) -> JointOrder:
     if n not in DOF_ORDERS:
-        raise _err(path, f"{n} joint columns: no documented joint order "
+        raise format_error(path, f"{n} joint columns: no documented joint order "
                          f"(known: {', '.join(f'{k} = {o.name}' for k, o in DOF_ORDERS.items())})")
     return DOF_ORDERS[n]
 
@@ -635,12 +407,12 @@ def _dof_order(path, n: int) -> JointOrder:
 def _pickle_clip(path: Path, name: str, fmt: str, d: dict, pos_key: str, dof_key: str) -> Raw:
     miss = [k for k in (pos_key, "root_rot", dof_key, "fps") if k not in d]
     if miss:
-        raise _err(path, f"clip {name!r} lacks key(s) {miss} (has {sorted(map(str, d))})")
+        raise format_error(path, f"clip {name!r} lacks key(s) {miss} (has {sorted(map(str, d))})")
     pos = _as_float(path, pos_key, d[pos_key], 2, 3, labels=ROOT_XYZW[:3])
     rot = _as_float(path, "root_rot", d["root_rot"], 2, 4, labels=ROOT_XYZW[3:])
     dof = _as_float(path, dof_key, d[dof_key], 2, labels=_dof_labels)
     if not (pos.shape[0] == rot.shape[0] == dof.shape[0]):
-        raise _err(path, f"clip {name!r}: frame counts differ ({pos_key} {pos.shape[0]}, root_rot "
+        raise format_error(path, f"clip {name!r}: frame counts differ ({pos_key} {pos.shape[0]}, root_rot "
                          f"{rot.shape[0]}, {dof_key} {dof.shape[0]})")
     order = _dof_order(path, dof.shape[1])
     qw, notes = _root_quat(path, rot, "xyzw", tol=GMT_QUAT_TOL if fmt == "gmt_pkl" else QUAT_TOL)
@@ -652,19 +424,19 @@ def _pickle_clip(path: Path, name: str, fmt: str, d: dict, pos_key: str, dof_key
 def _parse_pkl(path: Path) -> list[Raw]:
     obj = restricted_load(path)
     if not isinstance(obj, dict) or not obj:
-        raise _err(path, f"pickle holds a {type(obj).__name__}, expected a motion dict")
+        raise format_error(path, f"pickle holds a {type(obj).__name__}, expected a motion dict")
     if "dof_pos" in obj and "root_pos" in obj:
         return [_pickle_clip(path, path.stem, "gmt_pkl", obj, "root_pos", "dof_pos")]
     if all(isinstance(v, dict) for v in obj.values()):
         out = []
         for name, clip in obj.items():
             if "dof" not in clip:
-                raise _err(path, f"clip {name!r} lacks key 'dof' (has {sorted(map(str, clip))}); "
+                raise format_error(path, f"clip {name!r} lacks key 'dof' (has {sorted(map(str, clip))}); "
                                  "expected an ASAP/HumanoidVerse motion")
             pos_key = "root_trans_offset" if "root_trans_offset" in clip else "root_pos"
             out.append(_pickle_clip(path, str(name), "asap_pkl", clip, pos_key, "dof"))
         return out
-    raise _err(path, f"unknown pickle layout (top-level keys {sorted(map(str, obj))[:8]}); known: GMT "
+    raise format_error(path, f"unknown pickle layout (top-level keys {sorted(map(str, obj))[:8]}); known: GMT "
                      "(fps, root_pos, root_rot, dof_pos), ASAP ({clip: {root_trans_offset, root_rot, dof, fps}})")
 
 
@@ -676,25 +448,25 @@ def _parse_npy(path: Path) -> list[Raw]:
         shape, _, dtype = (np.lib.format.read_array_header_1_0(fh) if major == 1
                            else np.lib.format.read_array_header_2_0(fh))
     except (ValueError, OSError) as e:
-        raise _err(path, f"not a .npy file ({e})") from None
+        raise format_error(path, f"not a .npy file ({e})") from None
     if not dtype.hasobject:
-        raise _err(path, f"plain {dtype} array of shape {shape}: a motion .npy (Any2Any wbt_lite_mlp) holds a "
+        raise format_error(path, f"plain {dtype} array of shape {shape}: a motion .npy (Any2Any wbt_lite_mlp) holds a "
                          "pickled dict")
     obj = restricted_load(path, data[fh.tell():])
     if isinstance(obj, np.ndarray) and obj.dtype.hasobject and obj.size == 1:
         obj = obj.reshape(()).item()
     if not isinstance(obj, dict):
-        raise _err(path, f".npy holds a {type(obj).__name__}, expected the Any2Any motion dict")
+        raise format_error(path, f".npy holds a {type(obj).__name__}, expected the Any2Any motion dict")
     need = ("dof_pos_vel", "body_states", "dof_names", "body_names")
     miss = [k for k in need if k not in obj]
     if miss:
-        raise _err(path, f"Any2Any .npy lacks key(s) {miss} (has {sorted(map(str, obj))})")
+        raise format_error(path, f"Any2Any .npy lacks key(s) {miss} (has {sorted(map(str, obj))})")
     dof_names = [str(n) for n in obj["dof_names"]]
     body_names = [str(n) for n in obj["body_names"]]
     dpv = _as_float(path, "dof_pos_vel", obj["dof_pos_vel"], 3, 2, labels=joint_labels(dof_names))
     bs = _as_float(path, "body_states", obj["body_states"], 3, 13, labels=tuple(f"body {b}" for b in body_names))
     if dpv.shape[1] != len(dof_names) or bs.shape[1] != len(body_names) or dpv.shape[0] != bs.shape[0]:
-        raise _err(path, f"shapes disagree: dof_pos_vel {dpv.shape}, {len(dof_names)} dof_names, body_states "
+        raise format_error(path, f"shapes disagree: dof_pos_vel {dpv.shape}, {len(dof_names)} dof_names, body_states "
                          f"{bs.shape}, {len(body_names)} body_names")
     notes = ()
     fps = obj.get("fps")
@@ -719,21 +491,21 @@ def parse(path, quat_order: str | None = None, fps: float | None = None) -> list
     if quat_order not in (None, "xyzw", "wxyz"):
         raise ValueError(f"quat_order {quat_order!r}: valid are None, 'xyzw', 'wxyz'")
     if not path.exists():
-        raise _err(path, "no such file")
+        raise format_error(path, "no such file")
     if not path.is_file():
-        raise _err(path, "not a file")
+        raise format_error(path, "not a file")
     ext = path.suffix.lower()
     if ext == ".csv":
         return _parse_csv(path, quat_order, fps)
     if quat_order is not None or fps is not None:
-        raise _err(path, f"quat_order/fps apply to CSV files only; {ext} files store their own")
+        raise format_error(path, f"quat_order/fps apply to CSV files only; {ext} files store their own")
     if ext == ".npz":
         return _parse_npz(path)
     if ext == ".pkl":
         return _parse_pkl(path)
     if ext == ".npy":
         return _parse_npy(path)
-    raise _err(path, f"unknown motion format {ext or '(no extension)'!r}; known: {', '.join(MOTION_EXTS)}")
+    raise format_error(path, f"unknown motion format {ext or '(no extension)'!r}; known: {', '.join(MOTION_EXTS)}")
 
 
 def _joint_table(model) -> dict:
@@ -753,7 +525,7 @@ def to_qpos(raw: Raw, robot) -> np.ndarray:
         if raw.order.robot != robot.name:
             raise WrongRobotError(f"{raw.path}: motion is for robot {raw.order.robot!r}, not {robot.name!r}")
         if raw.joints.shape[1] != model.nq - 7:
-            raise _err(raw.path, f"qpos has {raw.joints.shape[1] + 7} columns; robot {robot.name} has nq={model.nq}")
+            raise format_error(raw.path, f"qpos has {raw.joints.shape[1] + 7} columns; robot {robot.name} has nq={model.nq}")
         return np.concatenate([raw.root_pos, raw.root_quat, raw.joints], 1)
     table = _joint_table(model)
     names = [_norm(n) for n in raw.order.joints]
@@ -790,7 +562,7 @@ def _decide_quat_by_fk(raw: Raw, robot, qpos: np.ndarray) -> np.ndarray:
     names, pos = raw.body_check
     ids = [(i, model.body(n).id) for i, n in enumerate(names) if _body_id(model, n) >= 0]
     if len(ids) < 3:
-        raise _err(raw.path, f"only {len(ids)} of the file's bodies exist in robot {robot.name}; cannot decide "
+        raise format_error(raw.path, f"only {len(ids)} of the file's bodies exist in robot {robot.name}; cannot decide "
                              "the quaternion order")
     frames = np.unique(np.linspace(0, raw.frames - 1, min(raw.frames, 12)).astype(int))
     d = mujoco.MjData(model)
@@ -805,7 +577,7 @@ def _decide_quat_by_fk(raw: Raw, robot, qpos: np.ndarray) -> np.ndarray:
         errs[order] = float(np.max(e))
     best = min(errs, key=errs.get)
     if errs[best] > 0.02:
-        raise _err(raw.path, "stored body positions match forward kinematics under neither quaternion order "
+        raise format_error(raw.path, "stored body positions match forward kinematics under neither quaternion order "
                              f"(max median error xyzw {errs['xyzw']:.3f} m, wxyz {errs['wxyz']:.3f} m)")
     return raw.quat_candidates[best]
 

@@ -23,7 +23,7 @@ import numpy as np
 
 from study import files, quat
 from study.motions import io as motion_io
-from study.motions.io import MotionFormatError, WrongRobotError
+from study.motions.errors import MotionFormatError, WrongRobotError
 from study.robots import model as robots
 
 FPS = 50.0  # control rate (study.robots.model.DT_CONTROL = 0.02 s)
