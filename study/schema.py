@@ -88,6 +88,13 @@ REWARD_WEIGHTS = {"anchor_pos": 0.5, "anchor_ori": 0.5, "body_pos": 1.0, "body_o
 # The paper's claims a sweep file can measure (its `claim` key), in the README's order.
 CLAIMS = ("sources", "transfer", "peft", "scope", "rank", "data_fraction", "gpu_budget")
 
+
+def check_claim(claim, where: str, error: type[ValueError] = ValueError) -> str:
+    """A sweep file's `claim` key: one of ``CLAIMS`` or "" (no claim), else ``error`` naming ``where``."""
+    if claim not in ("", *CLAIMS):
+        raise error(f"{where}: claim = {claim!r} is not a claim of the paper; valid: {', '.join(CLAIMS)}")
+    return claim
+
 # The paper's injection-scope table (S1-S9): the PEFT sites of actor and critic; S7 is the Any2Any default.
 SCOPES: dict[str, dict[str, tuple[str, ...]]] = {
     "S1": {"actor": ("backbone",), "critic": ()},

@@ -29,7 +29,7 @@ import pandas as pd
 
 from study import paths
 from study.report import data
-from study.schema import CLAIMS, SCOPES
+from study.schema import CLAIMS, SCOPES, check_claim
 
 
 def markers(block: str | None = None) -> tuple[str, str]:
@@ -425,9 +425,7 @@ def claim_sweeps(sweeps_dir: str | Path | None = None) -> list[ClaimSweep]:
             raw = tomllib.loads(p.read_text())
         except tomllib.TOMLDecodeError as e:
             raise ValueError(f"{p}: not valid TOML: {e}") from None
-        claim, name, desc = raw.get("claim", ""), raw.get("name"), raw.get("description", "")
-        if claim not in ("", *CLAIMS):
-            raise ValueError(f"{p}: claim = {claim!r} is not a claim of the paper; valid: {', '.join(CLAIMS)}")
+        claim, name, desc = check_claim(raw.get("claim", ""), str(p)), raw.get("name"), raw.get("description", "")
         if claim and not (isinstance(name, str) and name):
             raise ValueError(f"{p}: name = {name!r}; valid: the sweep's results folder, a non-empty word")
         if claim:

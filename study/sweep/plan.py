@@ -15,7 +15,7 @@ import math
 import tomllib
 
 from study import paths
-from study.schema import CLAIMS
+from study.schema import check_claim
 from study.policy import peft
 from study.rl import train
 from study.sweep.spec import (
@@ -41,9 +41,7 @@ def load(path) -> SweepFile:
     if not (isinstance(name, str) and name and all(c.isalnum() or c in "_-" for c in name)):
         raise SweepError(f"{where}: `name` (the results folder) must be a non-empty word of letters, digits, _ or -; "
                          f"got {name!r}")
-    claim = raw.get("claim", "")
-    if claim not in ("", *CLAIMS):
-        raise SweepError(f"{where}: claim = {claim!r} is not a claim of the paper; valid: {', '.join(CLAIMS)}")
+    claim = check_claim(raw.get("claim", ""), where, SweepError)
     choices = valid_choices()
     seeds = check_range("seeds", raw.get("seeds", [0]), where)
     max_group = raw.get("max_group")
@@ -316,9 +314,7 @@ def expand(sf: SweepFile, scale: str, results=None, only: Sequence[str] = ()) ->
                   "iterations": cell.iterations}
         ident = {"record": record, "cell": {k: v for k, v in cell.to_dict().items() if k not in ("seed", "source_ckpt")},
                  "seeds": list(sc["seeds"])}
-        if cell.task_version > 2:  # ids made before the version joined the identity (all version 2) stay
-            ident["task_version"] = cell.task_version
-        h = short_hash(ident)
+        h = short_hash(_with_task_version(ident, cell))
         if h in seen:
             collapsed += 1
             continue
@@ -439,6 +435,12 @@ def group_cells(cells: Sequence[CellPlan], max_group: int | None = None, run_roo
     return out
 
 
+def _with_task_version(ident: dict, cell) -> dict:
+    """A cell's or group member's identity with the task version its cell trains. Versions up to 2
+    are left out: ids were made without the version until then, and those cells keep theirs."""
+    return ident | {"task_version": cell.task_version} if cell.task_version > 2 else ident
+
+
 def group_plan(cells: Sequence[CellPlan], run_root=None) -> GroupPlan:
     members, index, keys = [], [], {}
     for c in cells:
@@ -451,8 +453,7 @@ def group_plan(cells: Sequence[CellPlan], run_root=None) -> GroupPlan:
             idx.append(keys[k])
         index.append(tuple(idx))
     m0 = members[0]
-    ident = [{k: v for k, v in m.to_dict().items() if k != "source_ckpt"}
-             | ({"task_version": m.task_version} if m.task_version > 2 else {}) for m in members]
+    ident = [_with_task_version({k: v for k, v in m.to_dict().items() if k != "source_ckpt"}, m) for m in members]
     gid = f"{m0.method}-{m0.target}-{m0.backbone}-k{len(members)}-{short_hash(ident)}"
     run_dir = (Path(run_root) / gid) if run_root is not None else Path("runs") / gid
     return GroupPlan(group_id=gid, cells=tuple(cells), members=tuple(members), member_index=tuple(index),
