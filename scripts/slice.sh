@@ -8,15 +8,18 @@
 # bench train ARGS) or "bench-physics ARGS" (study bench physics ARGS); a bench writes its JSON
 # under RESULTS/bench unless ARGS give --out. Every sweep checkpoints and resumes, so a step cut short continues the next
 # time. After every step only the newest learner checkpoint of each run folder is kept, and OUTDIR gets
-# meta.tgz (parquet, logs, configs: everything but .npz), npz.tar.part-* (the .npz files,
-# split into 15 MB parts) and SCALE (the scale the steps ran at). Unpack with scripts/unslice.sh,
+# meta.tgz (parquet, logs, configs: everything but checkpoints), ckpt.tar.part-* (the .eqx checkpoints and
+# policies, split into 15 MB parts) and SCALE (the scale the steps ran at). Unpack with scripts/unslice.sh,
 # into results/gpu by default: it checks SCALE against the cells already there.
 #
 # Environment: SCALE (default slice), RESULTS (default results), PY (default python3),
 # WHEELS (a folder of wheels to install into /tmp/site first, for a machine without mujoco: mujoco,
-# mujoco-mjx, absl-py, etils and trimesh suffice; the viewer's glfw, pyopengl and websockets are not imported),
+# mujoco-mjx, absl-py, etils, trimesh, mink and qpsolvers (the study command imports the retarget modules)
+# suffice; the viewer's glfw, pyopengl and websockets are not imported),
 # STAGE (default build/stage: <robot>/ folders of retargeted clips copied into the cache),
-# CARRY (default build/carry: folders copied into RESULTS before the steps, e.g. a run to resume).
+# CARRY (default build/carry: folders copied into RESULTS before the steps, e.g. a run to resume),
+# PACK (a folder of scripts/pack_gpu.sh archives, unpacked into PACK_DIR, default /tmp/pack: sets PYTHONPATH,
+# ANY2ANY_BUILT, ANY2ANY_MOTIONS and STAGE; use it instead of WHEELS when the tree is large).
 set -u
 OUTDIR=$1; DEADLINE=$2; shift 2
 T0=$(date +%s); ROOT=$PWD  # the repository root (sweeps/ lives here)
@@ -25,6 +28,16 @@ STAGE=${STAGE:-build/stage}; CARRY=${CARRY:-build/carry}
 mkdir -p "$OUTDIR" "$R/cache/retarget"
 echo "$SCALE" >"$OUTDIR/SCALE"  # what unslice.sh checks the cells of the folder it unpacks into against
 export ANY2ANY_RESULTS; ANY2ANY_RESULTS=$(cd "$R" && pwd)  # the retarget cache lives under the results folder
+if [ -n "${PACK:-}" ]; then  # scripts/pack_gpu.sh's archives: Python packages, robots, motions, stage
+  P=${PACK_DIR:-/tmp/pack}; mkdir -p "$P"
+  for a in "$PACK"/*.tar.xz; do
+    tar xJf "$a" -C "$P" || { echo "slice: could not unpack $a" >&2; exit 1; }
+  done
+  export PYTHONPATH=$P/site:$PWD${PYTHONPATH:+:$PYTHONPATH}
+  if [ -d "$P/robots" ]; then export ANY2ANY_BUILT=$P/robots; fi
+  if [ -d "$P/motions" ]; then export ANY2ANY_MOTIONS=$P/motions; fi
+  if [ -d "$P/stage" ]; then STAGE=$P/stage; fi
+fi
 if [ -n "${WHEELS:-}" ]; then
   $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site "$WHEELS"/*.whl \
     || { echo "slice: could not install the wheels in $WHEELS" >&2; exit 1; }
@@ -34,19 +47,19 @@ export PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:
 for d in "$STAGE"/*/; do [ -d "$d" ] && mkdir -p "$R/cache/retarget/$(basename "$d")" && cp -r "$d". "$R/cache/retarget/$(basename "$d")/"; done
 for d in "$CARRY"/*; do [ -e "$d" ] && cp -r "$d" "$R/"; done
 pack() {  # what the steps so far wrote -> OUTDIR (after every step, so a killed call still returns them)
-  find "$R" -name 'ckpt_*.npz' -not -path '*/cache/*' -printf '%h\n' | sort -u | while read -r d; do
-    ls -1 "$d"/ckpt_*.npz | sort -V | head -n -1 | xargs -r rm -f
+  find "$R" -name 'ckpt_*.eqx' -not -path '*/cache/*' -printf '%h\n' | sort -u | while read -r d; do
+    ls -1 "$d"/ckpt_*.eqx | sort -V | head -n -1 | xargs -r rm -f
   done
   local dirs
   # every sweep's results folder (its name = "..." in sweeps/*.toml), the exported policies, the benchmarks
   # shellcheck disable=SC2046
   dirs=$(cd "$R" && ls -d $(sed -n 's/^name *= *"\(.*\)"/\1/p' "$ROOT"/sweeps/*.toml) checkpoints bench 2>/dev/null)
   [ -n "$dirs" ] || return 0
-  rm -f "$OUTDIR"/meta.tgz "$OUTDIR"/npz.tar.part-*
+  rm -f "$OUTDIR"/meta.tgz "$OUTDIR"/ckpt.tar.part-*
   # shellcheck disable=SC2086
-  tar czf "$OUTDIR/meta.tgz" --exclude='*.npz' --exclude=cache -C "$R" $dirs
+  tar czf "$OUTDIR/meta.tgz" --exclude='*.eqx' --exclude=cache -C "$R" $dirs
   # shellcheck disable=SC2086
-  (cd "$R" && find $dirs -name '*.npz' -not -path '*/cache/*' | tar cf - -T -) | split -b 15M - "$OUTDIR/npz.tar.part-"
+  (cd "$R" && find $dirs -name '*.eqx' -not -path '*/cache/*' | tar cf - -T -) | split -b 15M - "$OUTDIR/ckpt.tar.part-"
 }
 
 command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,memory.total --format=csv,noheader

@@ -76,5 +76,5 @@ EOF
 
 mkdir -p "$R"
 tar xzf "$F/meta.tgz" -C "$R"
-if ls "$F"/npz.tar.part-* >/dev/null 2>&1; then cat "$F"/npz.tar.part-* | tar xf - -C "$R"; fi
+if ls "$F"/ckpt.tar.part-* >/dev/null 2>&1; then cat "$F"/ckpt.tar.part-* | tar xf - -C "$R"; fi
 echo "unpacked $F into $R${SCALE_FILE:+ (scale $SCALE_FILE)}"

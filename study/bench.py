@@ -199,7 +199,7 @@ def bench_train(robot_name="g1", backbone="mlp", batches=(4096, 16384), iters=5,
                           ppo=ppo.PPOConfig(num_steps=num_steps))
         src = train.make_group([base], motions=motions)
         st = src.initial_state()
-        policy = jax.device_get(train.policy_tree(src.program, train._index(st, 0)))
+        policy = jax.device_get(train.policy_tree(train._index(st, 0)))
         scopes = ["S1", "S7", "S9", "S2", "S3", "S4", "S5", "S6", "S8"][:k_cells]
         cells = [dataclasses.replace(base, method="lora", scope=s, source_ckpt="(in memory)") for s in scopes]
         t_vmap, c_vmap, _ = _time_group(train.make_group(cells, motions=motions, source_policy=policy), iters)

@@ -21,6 +21,7 @@ COMMAND_MODULES = (
     "study.align",
     "study.policy.peft",
     "study.rl.cli",
+    "study.rl.policy_file",
     "study.sweep",
     "study.evaluation.cli",
     "study.report.plots",

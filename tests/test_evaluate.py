@@ -12,6 +12,7 @@ import os
 import subprocess
 import sys
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -21,7 +22,7 @@ from study import cli, paths
 from study.evaluation import evaluate, video
 from study.motions import corpus, heldout, motion, preview, synthetic
 from study.policy import nets, peft
-from study.rl import checkpoint, metrics, ppo, train
+from study.rl import checkpoint, metrics, policy_file, ppo, train
 from study.robots import model as robots
 from study.rl.cell import NetConfig
 
@@ -60,13 +61,11 @@ def policy_path(tmp_path_factory, toy, clips):
     masks = peft.masks(cell.peft_spec)
     shapes = jax.eval_shape(prog.init, jax.random.key(0), masks, jnp.ones(prog.n_clips), prog.hp)  # traced only
     net = nets.init(jax.random.key(1), prog.net_spec)
-    net["actor"]["out"]["w"] = net["actor"]["out"]["w"] * 100.0
-    tree = {"net": net,
-            "delta": peft.init(jax.random.key(2), prog.net_spec, cell.peft_spec), "masks": masks,
-            "log_std": jnp.full((toy.num_joints,), math.log(0.6), jnp.float32),
+    net = eqx.tree_at(lambda n: n.actor.out.w, net, net.actor.out.w * 100.0)
+    tree = {"net": net, "log_std": jnp.full((toy.num_joints,), math.log(0.6), jnp.float32),
             "norm": ppo.norm_init(shapes.norm["mean"])}
-    path = tmp_path_factory.mktemp("policy") / "policy_0.npz"
-    checkpoint.save(path, jax.device_get(tree), train.policy_config(cell), 1, extra={"status": 0})
+    path = tmp_path_factory.mktemp("policy") / "policy_0.eqx"
+    checkpoint.save(path, jax.device_get(tree), policy_file.config(cell), 1, extra={"status": 0})
     return path
 
 

@@ -2,6 +2,7 @@
 
 import functools
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -48,8 +49,8 @@ def test_spec_validation():
     hash(spec("sonic"))
 
 
-actor_jit = jit(nets.actor_apply, static_argnums=1)
-critic_jit = jit(nets.critic_apply, static_argnums=1)
+actor_jit = jit(lambda p, o: p.actor(o))
+critic_jit = jit(lambda p, o: p.critic(o))
 
 
 @pytest.mark.parametrize("backbone", nets.BACKBONES)
@@ -57,13 +58,13 @@ def test_shapes_jit_finite(backbone):
     s = spec(backbone)
     p = params(s)
     o_a, o_c = obs(s, (2, 3))
-    a, v = actor_jit(p, s, o_a), critic_jit(p, s, o_c)
+    a, v = actor_jit(p, o_a), critic_jit(p, o_c)
     assert a.shape == (2, 3, s.action_dim) and v.shape == (2, 3)
     assert np.all(np.isfinite(a)) and np.all(np.isfinite(v))
     assert float(jnp.std(a)) > 0 and float(jnp.std(v)) > 0
     # no batch dims at all: one observation gives the same numbers as its batched row
     one = lambda o: jax.tree_util.tree_map(lambda x: x[1, 2], o)
-    a1, v1 = actor_jit(p, s, one(o_a)), critic_jit(p, s, one(o_c))
+    a1, v1 = actor_jit(p, one(o_a)), critic_jit(p, one(o_c))
     assert a1.shape == (s.action_dim,) and v1.shape == ()
     np.testing.assert_allclose(a1, a[1, 2], rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(v1, v[1, 2], rtol=1e-5, atol=1e-6)
@@ -74,9 +75,9 @@ def test_bad_obs_shape_is_explained():
     p = params(s)
     o_a, _ = obs(s)
     with pytest.raises(ValueError, match="prop"):
-        nets.actor_apply(p, s, {"prop": o_a["prop"][..., :-1], "ref": o_a["ref"]})
+        p.actor({"prop": o_a["prop"][..., :-1], "ref": o_a["ref"]})
     with pytest.raises(ValueError, match="priv"):
-        nets.critic_apply(p, s, o_a)
+        p.critic(o_a)
 
 
 EXPECTED_LINEARS = {
@@ -100,18 +101,25 @@ def test_every_linear_has_one_site_and_apply_uses_exactly_those(backbone):
         counts[(path[0], site)] = counts.get((path[0], site), 0) + 1
     assert counts == EXPECTED_LINEARS[backbone]
 
-    # a recording hook sees each linear path exactly once per forward pass
+    # every linear, wrapped in a recorder, is called exactly once per forward pass
     p = params(s)
     seen = []
 
-    def record(path, lin, x):
-        assert lin["w"].shape[0] == x.shape[-1]
-        seen.append(path)
-        return nets.dense(lin, x)
+    class Record(eqx.Module):
+        base: nets.Linear
+        name: tuple = eqx.field(static=True)
 
+        def __call__(self, x):
+            assert self.base.w.shape[0] == x.shape[-1]
+            seen.append(self.name)
+            return self.base(x)
+
+    is_lin = lambda x: isinstance(x, nets.Linear)  # noqa: E731
+    flat, tdef = jax.tree_util.tree_flatten_with_path(p, is_leaf=is_lin)
+    recorded = jax.tree.unflatten(tdef, [Record(x, nets.name_of(q)) if is_lin(x) else x for q, x in flat])
     o_a, o_c = obs(s)
-    jax.eval_shape(lambda p: nets.actor_apply(p, s, o_a, nets.Hooks(linear=record)), p)  # traces, no compile
-    jax.eval_shape(lambda p: nets.critic_apply(p, s, o_c, nets.Hooks(linear=record)), p)
+    jax.eval_shape(lambda p: p.actor(o_a), recorded)  # traces, no compile
+    jax.eval_shape(lambda p: p.critic(o_c), recorded)
     assert sorted(seen) == sorted(sites) and len(seen) == len(set(seen))
 
 
@@ -119,15 +127,15 @@ def test_mlp_first_layer_is_linear_of_concatenated_windows():
     s = spec("mlp")
     p = params(s, 1)
     o_a, o_c = obs(s)
-    a = p["actor"]
+    a = p.actor
     x = np.concatenate([np.reshape(o_a["ref"], (4, -1)), np.reshape(o_a["prop"], (4, -1))], -1)
-    w = np.concatenate([a["ref_in"]["w"], a["prop_in"]["w"]], 0)
+    w = np.concatenate([a.ref_in.w, a.prop_in.w], 0)
     gelu = lambda z: jax.nn.gelu(z, approximate=False)
-    h = gelu(x @ w + a["ref_in"]["b"] + a["prop_in"]["b"])
-    for i in range(len(s.hidden) - 1):
-        h = gelu(h @ a["backbone"][f"l{i}"]["w"] + a["backbone"][f"l{i}"]["b"])
-    expect = h @ a["out"]["w"] + a["out"]["b"]
-    np.testing.assert_allclose(actor_jit(p, s, o_a), expect, rtol=1e-5, atol=1e-5)
+    h = gelu(x @ w + a.ref_in.b + a.prop_in.b)
+    for layer in a.backbone.layers:
+        h = gelu(h @ layer.w + layer.b)
+    expect = h @ a.out.w + a.out.b
+    np.testing.assert_allclose(actor_jit(p, o_a), expect, rtol=1e-5, atol=1e-5)
 
 
 def test_transformer_is_causal_and_reads_current_step():
@@ -136,23 +144,38 @@ def test_transformer_is_causal_and_reads_current_step():
     rng = np.random.default_rng(3)
     x = jnp.asarray(rng.standard_normal((2, 6, s.d_model)), jnp.float32)
     bump = jnp.asarray(rng.standard_normal((2, s.d_model)), jnp.float32)
-    blocks = jit(lambda x: nets._blocks(p["actor"]["backbone"], "actor", x, s, None))
+    blocks = jit(lambda x: p.actor.backbone(x))
     y, y2 = blocks(x), blocks(x.at[:, -1].add(bump))
     np.testing.assert_allclose(y[:, :-1], y2[:, :-1], rtol=1e-6, atol=1e-6)  # past tokens ignore the future
     assert not np.allclose(y[:, -1], y2[:, -1])
     # the action depends on the oldest step of the window (through attention)
     o_a, _ = obs(s)
     o_b = {"prop": o_a["prop"].at[:, 0].multiply(-1.0), "ref": o_a["ref"]}
-    assert not np.allclose(actor_jit(p, s, o_a), actor_jit(p, s, o_b))
+    assert not np.allclose(actor_jit(p, o_a), actor_jit(p, o_b))
 
 
 def test_prompt_kv_shapes():
     s = spec("transformer")
     p = params(s)
-    k, v = jax.eval_shape(lambda p: nets.prompt_kv(p, s, "actor", "prop_in", jnp.ones((3, s.prop_dim))), p)
+    k, v = jax.eval_shape(lambda p: p.actor.prompt_kv("prop_in", p.actor.prop_in, jnp.ones((3, s.prop_dim))), p)
     assert k.shape == v.shape == (s.n_layers, s.n_heads, 3, s.head_dim)
-    with pytest.raises(ValueError, match="transformer"):
-        nets.prompt_kv(p, spec("mlp"), "actor", "prop_in", jnp.ones((3, s.prop_dim)))
+    k, v = jax.eval_shape(lambda p: p.critic.prompt_kv("in", p.critic.in_, jnp.ones((3, s.priv_dim))), p)
+    assert k.shape == v.shape == (s.n_layers, s.n_heads, 3, s.head_dim)
+
+
+def test_names_are_the_first_formats_layout_and_fix_the_draw_order():
+    s = spec("transformer")
+    names = [nets.name_of(q) for q, _ in jax.tree_util.tree_flatten_with_path(params(s))[0]]
+    assert ("actor", "backbone", "l1", "fc2", "w") in names and ("critic", "in", "priv", "b") in names
+    assert ("actor", "embed", "pos") in names and ("actor", "backbone", "ln_f", "scale") in names
+    assert len(set(names)) == len(names)
+    # materialize draws in name order, whatever the order of the fields: swapping two leaves' places
+    # in the tree leaves every leaf's value with its name
+    a = nets.materialize({"b": nets.Rand((2,), 1.0), "a": (nets.Rand((3,), 1.0),)}, jax.random.key(0))
+    b = nets.materialize({"a": (nets.Rand((3,), 1.0),), "b": nets.Rand((2,), 1.0)}, jax.random.key(0))
+    np.testing.assert_array_equal(a["b"], b["b"])
+    z = np.asarray(jax.random.normal(jax.random.key(0), (5,)))
+    np.testing.assert_array_equal(a["a"][0], z[:3])  # "a/l0" sorts before "b"
 
 
 def test_fsq_grid_and_straight_through_gradient():
@@ -179,9 +202,9 @@ def test_sonic_encoder_gets_gradient_through_fsq():
     s = spec("sonic")
     p = params(s)
     o_a, _ = obs(s)
-    g = jit(jax.grad(lambda p: jnp.sum(nets.actor_apply(p, s, o_a) ** 2)))(p)
-    for path, lin in nets.iter_linears(g["actor"]["ref_in"]):
-        assert float(jnp.abs(lin["w"]).max()) > 0, path
+    g = jit(jax.grad(lambda p: jnp.sum(p.actor(o_a) ** 2)))(p)
+    for name, lin in nets.linears(g.actor.ref_in):
+        assert float(jnp.abs(lin.w).max()) > 0, name
 
 
 def test_param_count():
@@ -189,5 +212,5 @@ def test_param_count():
     p = params(s)
     # actor: ref_in (3*2)*4+4, prop_in (2*3)*4+4, backbone 4*3+3, out 3*2+2;
     # critic: in/priv (2*4)*4+4, in/ref (3*2)*4+4, backbone 15, out 3+1
-    assert nets.param_count(p["actor"]) == 28 + 28 + 15 + 8
-    assert nets.param_count(p["critic"]) == 36 + 28 + 15 + 4
+    assert nets.param_count(p.actor) == 28 + 28 + 15 + 8
+    assert nets.param_count(p.critic) == 36 + 28 + 15 + 4

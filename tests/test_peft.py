@@ -4,6 +4,7 @@ LoRA merging, parameter counts and the ``study peft`` command."""
 import argparse
 import functools
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -21,9 +22,6 @@ jit = functools.partial(jax.jit, compiler_options=FAST_COMPILE if jax.default_ba
 
 SMALL = dict(steps=3, ref_steps=2, prop_dim=7, ref_dim=5, priv_dim=9, action_dim=4, hidden=(16, 12, 8), d_model=8,
              n_layers=2, n_heads=2, enc_hidden=(12,), fsq_levels=(8, 5, 5), fsq_codes=2, prop_embed=6)
-def stack_masks(specs):
-    """The masks of several cells on a leading axis, as a vmapped group holds them."""
-    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[peft.masks(sp) for sp in specs])
 
 
 PEFT_KW = dict(rank=3, max_rank=6, alpha=6.0, critic_rank=2, critic_alpha=4.0, adapter_dim=3, prefix_len=2)
@@ -45,13 +43,23 @@ def base_params(s):
     return jit(nets.init, static_argnums=1)(jax.random.key(0), s)
 
 
-def delta_params(s, ps):
-    return _delta_params(s, ps.static().replace(rslora=False))  # init reads only shape fields
-
-
 @functools.lru_cache(maxsize=None)
-def _delta_params(s, ps):
-    return jit(peft.init, static_argnums=(1, 2))(jax.random.key(1), s, ps)
+def _adapt(s, ps):
+    """(masks) -> the base network of ``s`` adapted by ``ps`` (one compile per static spec)."""
+    f, base = jit(lambda b, m: peft.adapt(jax.random.key(1), b, ps, m)), base_params(s)
+    return lambda m: f(base, m)
+
+
+def adapted(s, ps, seed=None):
+    """The adapted network of cell ``ps`` (its delta perturbed with ``seed``, if given, so each
+    module acts); cells of one static spec get the same delta values."""
+    model = _adapt(s, ps.static())(peft.masks(ps))
+    return model if seed is None else perturb(model, seed)
+
+
+def stack(models):
+    """Several cells' networks on a leading axis, as a vmapped group holds them."""
+    return jax.tree.map(lambda *x: jnp.stack(x), *models)
 
 
 def obs(s, n=6, seed=0):
@@ -61,71 +69,71 @@ def obs(s, n=6, seed=0):
     return {"prop": f(s.steps, s.prop_dim), "ref": ref}, {"priv": f(s.steps, s.priv_dim), "ref": ref}
 
 
-def perturb(tree, seed=2, scale=0.3):
-    """Move every delta leaf off its init (in numpy: no per-shape compiles), so each module acts."""
-    leaves, treedef = jax.tree_util.tree_flatten(tree)
+def perturb(model, seed=2, scale=0.3):
+    """Move every delta leaf off its init (in numpy: no per-shape compiles)."""
     rng = np.random.default_rng(seed)
+    leaves, treedef = jax.tree_util.tree_flatten(model)
+    roles = jax.tree_util.tree_leaves(peft.roles(model))
     return treedef.unflatten([jnp.asarray(np.asarray(x) + scale * rng.standard_normal(x.shape), jnp.float32)
-                              for x in leaves])
+                              if r == "delta" else x for x, r in zip(leaves, roles)])
 
 
-def forward(base, delta, m, s, ps, o_a, o_c):
-    return peft.actor_apply(base, delta, m, s, ps, o_a), peft.critic_apply(base, delta, m, s, ps, o_c)
+def forward(model, o_a, o_c):
+    return model.actor(o_a), model.critic(o_c)
 
 
-def _loss(base, delta, m, s, ps, o_a, o_c):
-    a, v = forward(base, delta, m, s, ps, o_a, o_c)
+def _loss(model, o_a, o_c):
+    a, v = forward(model, o_a, o_c)
     return jnp.mean(jnp.square(a - 1.0)) + jnp.mean(jnp.square(v - 1.0)), (a, v)
 
 
 @functools.lru_cache(maxsize=None)
-def forwards(s, ps):
-    """One program: (base, delta, m, o_a, o_c) -> (adapted, frozen, (merged, merged params)).
+def forwards(ps):
+    """One program: (model, o_a, o_c) -> (adapted, frozen, (merged, merged network)).
 
     Adapted and frozen outputs come from one compilation, so that "exactly equal" does
     not depend on two compilations rounding alike. merged (LoRA only) runs the plain
     networks on ``merge_lora``'s weights (None for other methods).
     """
-    def plain(p, o_a, o_c):
-        return nets.actor_apply(p, s, o_a), nets.critic_apply(p, s, o_c)
-
-    def f(base, delta, m, o_a, o_c):
-        merged = peft.merge_lora(base, delta, m, ps) if ps.method == "lora" else None
-        return (forward(base, delta, m, s, ps, o_a, o_c), plain(base, o_a, o_c),
-                merged and (plain(merged, o_a, o_c), merged))
+    def f(model, o_a, o_c):
+        merged = peft.merge_lora(model) if ps.method == "lora" else None
+        return (forward(model, o_a, o_c), forward(peft.unwrap(model), o_a, o_c),
+                merged and (forward(merged, o_a, o_c), merged))
     return jit(f)
 
 
 @functools.lru_cache(maxsize=None)
-def programs(s, ps):
+def programs(ps):
     """(one, many), compiled once per static spec and shared by the tests below.
 
-    one(trainable, frozen, m, o_a, o_c) -> ((loss, (action, value)), grads). many: the
-    same vmapped over masks, plus one Adam step from a fresh state -> (loss, grads, new,
-    state). Adam runs on the raveled trainable tree: the same elementwise update, in a
-    program a fraction of the size.
+    one(trainable, frozen, o_a, o_c) -> ((loss, (action, value)), grads). many: the same
+    vmapped over cells (their networks stacked), plus one Adam step from a fresh state ->
+    (loss, grads, new, state). Adam runs on the raveled trainable tree: the same elementwise
+    update, in a program a fraction of the size.
     """
     opt = optax.adam(1e-2)
 
-    def one(trainable, frozen, m, o_a, o_c):
-        def loss(tr):
-            base, delta = peft.combine(ps, tr, frozen)
-            return _loss(base, delta, m, s, ps, o_a, o_c)
-        return jax.value_and_grad(loss, has_aux=True)(trainable)
+    def one(trainable, frozen, o_a, o_c):
+        return jax.value_and_grad(lambda tr: _loss(eqx.combine(tr, frozen), o_a, o_c), has_aux=True)(trainable)
 
-    def step(trainable, frozen, m, o_a, o_c):
-        (loss, _), g = one(trainable, frozen, m, o_a, o_c)
+    def step(trainable, frozen, o_a, o_c):
+        (loss, _), g = one(trainable, frozen, o_a, o_c)
         flat, unravel = ravel_pytree(trainable)
         state = opt.init(flat)
         updates, state = opt.update(ravel_pytree(g)[0], state, flat)
         return loss, g, unravel(optax.apply_updates(flat, updates)), state
 
-    return jit(one), jit(jax.vmap(step, in_axes=(None, None, 0, None, None)))
+    return jit(one), jit(jax.vmap(step, in_axes=(0, 0, None, None)))
+
+
+def site_of(model, net, site):
+    return getattr(getattr(model, net), nets.site_field(site))
 
 
 def site_changed(before, after, net, site):
     return any(not np.array_equal(a, b) for a, b in
-               zip(jax.tree_util.tree_leaves(before[net][site]), jax.tree_util.tree_leaves(after[net][site])))
+               zip(jax.tree_util.tree_leaves(site_of(before, net, site)),
+                   jax.tree_util.tree_leaves(site_of(after, net, site))))
 
 
 # --------------------------------------------------------------------------- specs and table
@@ -200,15 +208,14 @@ def test_untrained_modules_leave_the_network_unchanged(backbone, method):
     # two Transformer layers for prefix (per-layer prefixes), one elsewhere (faster to compile)
     s = spec(backbone) if method == "prefix" else gspec(backbone)
     ps = peft.PeftSpec(method, scope="S9", **PEFT_KW)
-    base, delta = base_params(s), delta_params(s, ps)
     o = obs(s)
-    (a, v), (a0, v0), _ = forwards(s, ps.static())(base, delta, peft.masks(ps), *o)
+    (a, v), (a0, v0), _ = forwards(ps.static())(adapted(s, ps), *o)
     # Equal up to float rounding: XLA may fuse ``x @ W + x @ A @ B`` (B = 0) in another order than
     # ``x @ W``; a module that acted at init would move the outputs by orders of magnitude more.
     np.testing.assert_allclose(a, a0, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(v, v0, rtol=1e-5, atol=1e-6)
     # and the modules do act once trained (a perturbed delta moves the outputs)
-    (a1, v1), _, _ = forwards(s, ps.static())(base, perturb(delta), peft.masks(ps), *o)
+    (a1, v1), _, _ = forwards(ps.static())(adapted(s, ps, seed=2), *o)
     assert not np.allclose(a1, a0) and not np.allclose(v1, v0)
 
 
@@ -216,14 +223,26 @@ def test_untrained_modules_leave_the_network_unchanged(backbone, method):
 def test_baselines_have_no_delta_and_train_the_base(method):
     s, ps = spec("mlp"), peft.PeftSpec(method)
     base = base_params(s)
-    assert peft.init(jax.random.key(0), s, ps) == {}
-    assert peft.hooks(base, {}, peft.masks(ps), s, ps, "actor") is None
-    trainable, frozen = peft.split(ps, base, {})
-    assert trainable is base and frozen == {}
-    assert peft.combine(ps, trainable, frozen) == (base, {})
+    assert peft.adapt(jax.random.key(0), base, ps, peft.masks(ps)) is base
+    trainable, frozen = peft.partition(base, ps)
+    assert jax.tree.structure(trainable) == jax.tree.structure(base) and jax.tree.leaves(frozen) == []
     lora = peft.PeftSpec("lora")
-    d = {"x": jnp.ones(2)}
-    assert peft.split(lora, base, d) == (d, base) and peft.combine(lora, d, base) == (base, d)
+    model = adapted(s, lora)
+    tr, fr = peft.partition(model, lora)
+    roles = jax.tree.leaves(peft.roles(model))
+    assert len(jax.tree.leaves(tr)) == roles.count("delta") > 0
+    assert len(jax.tree.leaves(fr)) == roles.count("base") + roles.count("mask")
+    assert jax.tree.structure(peft.unwrap(eqx.combine(tr, fr))) == jax.tree.structure(base)
+
+
+def test_roles_name_the_wrappers_fields():
+    s = spec("mlp")
+    model = adapted(s, peft.PeftSpec("lora", scope="S7", **PEFT_KW))
+    out = model.actor.out
+    assert isinstance(out, peft.LoRA) and isinstance(out.base, nets.Linear)
+    r = peft.roles(model).actor.out
+    assert (r.A, r.B, r.on, r.rank, r.alpha, r.base.w, r.base.b) == ("delta",) * 2 + ("mask",) * 3 + ("base",) * 2
+    assert isinstance(peft.unwrap(model).actor.out, nets.Linear)
 
 
 # --------------------------------------------------------------------------- gradient steps
@@ -235,28 +254,26 @@ def test_adam_step_touches_only_the_scope(backbone, method):
     s = gspec(backbone)
     cells = [peft.PeftSpec(method, scope=sc, **PEFT_KW) for sc in ("S7", "S9")]
     ps = cells[0].static()
-    base, delta = base_params(s), delta_params(s, ps)
-    trainable, frozen = peft.split(ps, base, delta)
-    assert trainable is delta and frozen is base
+    trainable, frozen = peft.partition(stack([adapted(s, c) for c in cells]), ps)
     # the two scopes as one vmapped program, as a sweep runs them
-    _, _, new, state = programs(s, ps)[1](trainable, frozen, stack_masks(cells), *obs(s))
+    _, _, new, state = programs(ps)[1](trainable, frozen, *obs(s))
     # optimizer state exists only for the delta: Adam's mu and nu (+ a step count)
     n_state = sum(x.size for x in jax.tree_util.tree_leaves(state)) // 2  # per cell
-    assert n_state == 2 * nets.param_count(delta) + 1
-    new = jax.device_get(new)  # index on the host: eager slicing would compile per leaf shape
+    assert n_state == 2 * nets.param_count(trainable) // 2 + 1
+    new, before = jax.device_get((new, trainable))  # index on the host: eager slicing compiles per shape
     for i, cell in enumerate(cells):
-        after = jax.tree_util.tree_map(lambda x: x[i], new)
+        after_i, before_i = (jax.tree_util.tree_map(lambda x: x[i], t) for t in (new, before))
         for net, site in ALL_SITES:
             expect = site in peft.SCOPES[cell.scope][net]
-            assert site_changed(delta, after, net, site) == expect, (cell.scope, net, site)
+            assert site_changed(before_i, after_i, net, site) == expect, (cell.scope, net, site)
 
 
 @pytest.mark.parametrize("backbone", nets.BACKBONES)
 def test_full_finetuning_moves_every_base_parameter(backbone):
     s, ps = gspec(backbone), peft.PeftSpec("full")
     base = base_params(s)
-    trainable, frozen = peft.split(ps, base, peft.init(jax.random.key(0), s, ps))
-    _, _, new, _ = programs(s, ps)[1](trainable, frozen, stack_masks([ps]), *obs(s))
+    trainable, frozen = peft.partition(stack([base]), ps)
+    _, _, new, _ = programs(ps)[1](trainable, frozen, *obs(s))
     flat_old = jax.tree_util.tree_flatten_with_path(base)[0]
     flat_new = [x[0] for x in jax.tree_util.tree_leaves(jax.device_get(new))]
     assert len(flat_old) == len(flat_new)
@@ -282,19 +299,18 @@ def test_vmapped_cells_match_one_at_a_time(backbone, method, differ, diffs):
     s = gspec(backbone)
     cells = [peft.PeftSpec(method, **{**PEFT_KW, **d}) for d in diffs]
     ps = cells[0].static()
-    base = base_params(s)
-    delta = perturb(delta_params(s, ps))
-    one, many = programs(s, ps)  # the programs of the tests above: nothing new to compile
+    models = [adapted(s, c, seed=3) for c in cells]  # the same delta values, the cells' own masks
+    one, many = programs(ps)  # the programs of the tests above: nothing new to compile
     o = obs(s)
-    lv, gv, _, _ = jax.device_get(many(delta, base, stack_masks(cells), *o))
-    singles = jax.device_get([one(delta, base, peft.masks(c), *o) for c in cells])
+    lv, gv, _, _ = jax.device_get(many(*peft.partition(stack(models), ps), *o))
+    singles = jax.device_get([one(*peft.partition(m, ps), *o) for m in models])
     assert not np.isclose(singles[0][0][0], singles[1][0][0])  # the cells do differ
     for i, ((l1, _), g1) in enumerate(singles):
         np.testing.assert_allclose(lv[i], l1, rtol=1e-5)
         jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a[i], b, rtol=1e-4, atol=1e-6), gv, g1)
         for net, site in ALL_SITES:  # masked-out sites get exactly zero gradient
             if site not in peft.SCOPES[cells[i].scope][net]:
-                assert all(not np.any(x) for x in jax.tree_util.tree_leaves(g1[net][site]))
+                assert all(not np.any(x) for x in jax.tree_util.tree_leaves(site_of(g1, net, site)))
 
 
 # --------------------------------------------------------------------------- merging and counting
@@ -305,19 +321,18 @@ def test_vmapped_cells_match_one_at_a_time(backbone, method, differ, diffs):
 def test_merged_lora_reproduces_adapted_outputs(backbone, rslora):
     s = gspec(backbone)
     ps = peft.PeftSpec("lora", scope="S9", **{**PEFT_KW, "rslora": rslora})
-    base, delta = base_params(s), perturb(delta_params(s, ps))
-    m = peft.masks(ps)
-    (a, v), _, ((am, vm), merged) = forwards(s, ps.static())(base, delta, m, *obs(s))
+    model = adapted(s, ps, seed=2)
+    (a, v), _, ((am, vm), merged) = forwards(ps.static())(model, *obs(s))
     np.testing.assert_allclose(am, a, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(vm, v, rtol=1e-5, atol=1e-5)
     # by hand for one linear: W + (alpha / r, or alpha / sqrt r) A[:, :r] B[:r]
-    d = delta["actor"]["out"]
+    d = model.actor.out
     scale = ps.alpha / (np.sqrt(ps.rank) if rslora else ps.rank)
-    expect = base["actor"]["out"]["w"] + scale * np.asarray(d["A"])[:, :ps.rank] @ np.asarray(d["B"])[:ps.rank]
-    np.testing.assert_allclose(merged["actor"]["out"]["w"], expect, rtol=1e-5, atol=1e-6)
-    np.testing.assert_array_equal(merged["actor"]["out"]["b"], base["actor"]["out"]["b"])
+    expect = d.base.w + scale * np.asarray(d.A)[:, :ps.rank] @ np.asarray(d.B)[:ps.rank]
+    np.testing.assert_allclose(merged.actor.out.w, expect, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(merged.actor.out.b, d.base.b)
     with pytest.raises(ValueError, match="LoRA"):
-        peft.merge_lora(base, delta, m, peft.PeftSpec("adapter"))
+        peft.merge_lora(adapted(s, peft.PeftSpec("adapter", **PEFT_KW)))
 
 
 TINY = dict(steps=2, ref_steps=3, prop_dim=3, ref_dim=2, priv_dim=4, action_dim=2, hidden=(4, 3))

@@ -521,7 +521,7 @@ def test_new_robot_from_a_folder_outside_the_repo(tmp_path, monkeypatch):
                  net=NetConfig(hidden=(16, 16)), env=env_mod.EnvConfig(history=2, future_frames=2))
     src_clips = [synthetic.synthesize(robots.load("toy_a"), "stand", 1.0, 0)]
     src = train.make_group([train.Cell(source="toy_a", target="toy_a", **small)], motions=src_clips)
-    policy = jax.device_get(train.policy_tree(src.program, jax.tree.map(lambda x: x[0], src.initial_state())))
+    policy = jax.device_get(train.policy_tree(jax.tree.map(lambda x: x[0], src.initial_state())))
     cell = train.Cell(source="toy_a", target="newbot", method="lora", rank=4, critic_rank=4, max_rank=4,
                       source_ckpt="(in memory)", iterations=2, **small)
     group = train.make_group([cell], motions=[synthetic.synthesize(new, "stand", 1.0, 0)], source_policy=policy)

@@ -40,7 +40,7 @@ def _cells(folder: Path, scale: str, n: int = 2) -> Path:
 
 
 def _fake_slice(tmp: Path, scale: str | None = "slice", with_scale_file: bool = True) -> Path:
-    """What slice.sh leaves in its OUTDIR: meta.tgz (a sweep folder, bench), npz parts, SCALE."""
+    """What slice.sh leaves in its OUTDIR: meta.tgz (a sweep folder, bench), checkpoint parts, SCALE."""
     src = tmp / "device_results"
     run = src / "transfer_mlp" / "runs" / "lora-h1-mlp-k2-0"
     run.mkdir(parents=True)
@@ -56,13 +56,13 @@ def _fake_slice(tmp: Path, scale: str | None = "slice", with_scale_file: bool = 
             t.add(src / name, arcname=name)
     buf = io.BytesIO()
     with tarfile.open(fileobj=buf, mode="w") as t:
-        data = b"fake npz"
-        info = tarfile.TarInfo("transfer_mlp/runs/lora-h1-mlp-k2-0/ckpt_4.npz")
+        data = b"fake eqx"
+        info = tarfile.TarInfo("transfer_mlp/runs/lora-h1-mlp-k2-0/ckpt_4.eqx")
         info.size = len(data)
         t.addfile(info, io.BytesIO(data))
     raw = buf.getvalue()
-    (out / "npz.tar.part-aa").write_bytes(raw[:1000])
-    (out / "npz.tar.part-ab").write_bytes(raw[1000:])
+    (out / "ckpt.tar.part-aa").write_bytes(raw[:1000])
+    (out / "ckpt.tar.part-ab").write_bytes(raw[1000:])
     if with_scale_file and scale is not None:
         (out / "SCALE").write_text(scale + "\n")
     return out
@@ -97,7 +97,7 @@ def test_unslice_into_results_gpu(tmp_path):
     gpu = repo / "results" / "gpu"
     assert (gpu / "transfer_mlp" / "cells.parquet").is_file()
     assert (gpu / "transfer_mlp" / "runs" / "lora-h1-mlp-k2-0" / "result.json").is_file()
-    assert (gpu / "transfer_mlp" / "runs" / "lora-h1-mlp-k2-0" / "ckpt_4.npz").read_bytes() == b"fake npz"
+    assert (gpu / "transfer_mlp" / "runs" / "lora-h1-mlp-k2-0" / "ckpt_4.eqx").read_bytes() == b"fake eqx"
     assert (gpu / "bench" / "train.json").is_file()
     assert not (gpu / "SCALE").exists()
     assert "into results/gpu (scale slice)" in r.stdout
@@ -162,3 +162,37 @@ def test_slice_records_its_scale(tmp_path):
                        capture_output=True, text=True, timeout=120)  # no steps: nothing runs or packs
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "out" / "SCALE").read_text().strip() == "slice"
+
+
+def test_pack_gpu_archives_what_a_call_carries_and_slice_unpacks_it(tmp_path):
+    """pack_gpu.sh: wheels unpacked into one site folder without MuJoCo's studio, headers and MJX's test
+    data, plus the build folders present; slice.sh with PACK unpacks them and points the paths at them."""
+    import zipfile
+
+    repo = _repo(tmp_path)
+    shutil.copy(SCRIPTS / "pack_gpu.sh", repo / "scripts")
+    (repo / "build" / "whl").mkdir(parents=True)
+    with zipfile.ZipFile(repo / "build" / "whl" / "mujoco-0-py3-none-any.whl", "w") as z:
+        for name in ("mujoco/__init__.py", "mujoco/experimental/studio.py", "mujoco/include/mujoco.h",
+                     "mujoco/mjx/__init__.py", "mujoco/mjx/test_data/humanoid.xml"):
+            z.writestr(name, "# " + name)
+    (repo / "build" / "motions" / "train").mkdir(parents=True)
+    (repo / "build" / "motions" / "train" / "walk.npz").write_bytes(b"clip")
+    env = {**os.environ, "PY": sys.executable}
+    r = subprocess.run(["bash", "scripts/pack_gpu.sh"], cwd=repo, env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.name for p in (repo / "build" / "gpu").iterdir()) == ["motions.tar.xz", "site.tar.xz"]
+    with tarfile.open(repo / "build" / "gpu" / "site.tar.xz") as t:
+        names = {n for n in t.getnames() if n.endswith((".py", ".h", ".xml"))}
+    assert names == {"site/mujoco/__init__.py", "site/mujoco/mjx/__init__.py"}
+    # slice.sh unpacks them (no steps: nothing else runs)
+    env = {**env, "SCALE": "slice", "RESULTS": str(tmp_path / "r"), "PACK": "build/gpu",
+           "PACK_DIR": str(tmp_path / "pack")}
+    r = subprocess.run(["bash", "scripts/slice.sh", str(tmp_path / "out"), "100"], cwd=repo, env=env,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "pack" / "site" / "mujoco" / "mjx" / "__init__.py").is_file()
+    assert (tmp_path / "pack" / "motions" / "train" / "walk.npz").read_bytes() == b"clip"
+    bad = subprocess.run(["bash", str(repo / "scripts" / "pack_gpu.sh"), "x"], cwd=tmp_path, env=env,
+                         capture_output=True, text=True)
+    assert bad.returncode == 1 and "no wheels in build/whl" in bad.stderr

@@ -104,7 +104,7 @@ def test_expansion_keys():
                for c in t.cells if c.record["method"] == "lora")
     assert {c.seeds for c in t.cells} == {(0, 1, 2)}
     assert set(t.pretrains) == {"g1/sonic", "oli/transformer"}
-    assert t.pretrains["g1/sonic"].ckpt == Path("/tmp/unused-results/checkpoints/gpu/g1_sonic.npz")
+    assert t.pretrains["g1/sonic"].ckpt == Path("/tmp/unused-results/checkpoints/gpu/g1_sonic.eqx")
 
     s = _plan("scope", "gpu")
     lora = [c for c in s.cells if c.record["method"] == "lora"]
@@ -205,9 +205,9 @@ def _write(tmp_path, text):
     (("[scale.cpu]", "[scale.cpu]\nspeed = 2"), r"unknown key 'speed'; valid: "),
     (('name = "t"', 'name = "t"\ncolour = 1'), r"unknown top-level key\(s\) \['colour'\]; valid: name, description"),
     (("[grid]", '[grid]\nnet.hidden = "wide"'), r'net.hidden = "wide": must be a list of at least 2 integers >= 1'),
-    (('name = "t"', 'name = "t"\nexport = "c/{robot}.npz"'), r"unknown field\(s\) \['robot'\]; valid: scale, source"),
-    (('name = "t"', 'name = "t"\nexport = "c/{target}.pt"'), r"export must be a .npz path template"),
-    (('name = "t"', 'name = "t"\nexport = "c/{target}.npz"'), r"sends cells .* to one file"),
+    (('name = "t"', 'name = "t"\nexport = "c/{robot}.eqx"'), r"unknown field\(s\) \['robot'\]; valid: scale, source"),
+    (('name = "t"', 'name = "t"\nexport = "c/{target}.pt"'), r"export must be a .eqx path template"),
+    (('name = "t"', 'name = "t"\nexport = "c/{target}.eqx"'), r"sends cells .* to one file"),
 ])
 def test_validation_errors_list_valid_values(tmp_path, edit, match):
     text = textwrap.dedent(BASE).replace(*edit, 1)
@@ -411,7 +411,7 @@ def _fake_job(calls, stop_at=None, fail=()):
         if stop_at is not None:
             return {"finished": False, "iteration": it}
         return {"finished": True, "iteration": it, "status": [0] * k, "gpus_used": 1, "compile_s": 1.0,
-                "wall_s": 2.0, "policies": [f"policy_{m}.npz" for m in range(k)], "eval": {}, "eval_note": "",
+                "wall_s": 2.0, "policies": [f"policy_{m}.eqx" for m in range(k)], "eval": {}, "eval_note": "",
                 "params": [{"trainable": 10, "total": 100, "pct": 10.0}] * k}
 
     return job
@@ -461,7 +461,7 @@ def test_export_copies_the_first_seed_policy_of_done_cells(tmp_path, monkeypatch
     """sources.toml's `export`: done cells publish their seed-0 policy where [pretrain] looks first."""
     plan = _plan("sources", results=tmp_path, only=["backbone=mlp"])
     assert {c.cell_id: c.export for c in plan.selected} == {
-        c.cell_id: tmp_path / "checkpoints" / "cpu" / f"{c.record['target']}_mlp.npz" for c in plan.selected}
+        c.cell_id: tmp_path / "checkpoints" / "cpu" / f"{c.record['target']}_mlp.eqx" for c in plan.selected}
     transfer = _plan("transfer", results=tmp_path)
     assert transfer.pretrains["g1/sonic"].ckpt == _plan("sources", results=tmp_path).cells[0].export
 
@@ -470,14 +470,14 @@ def test_export_copies_the_first_seed_policy_of_done_cells(tmp_path, monkeypatch
         stop = payload["group_id"].startswith("scratch-oli")  # this one stops at its time budget
         out = _fake_job([], stop_at=2 if stop else None)(payload)
         for m in range(k):
-            (Path(payload["run_dir"]) / f"policy_{m}.npz").write_bytes(payload["group_id"].encode())
+            (Path(payload["run_dir"]) / f"policy_{m}.eqx").write_bytes(payload["group_id"].encode())
         return out
 
     monkeypatch.setattr(driver, "run_group_job", job)
     assert sweep.run(plan, progress=False, evaluate=False) == sweep.EXIT_INCOMPLETE
-    g1 = tmp_path / "checkpoints" / "cpu" / "g1_mlp.npz"
+    g1 = tmp_path / "checkpoints" / "cpu" / "g1_mlp.eqx"
     assert g1.read_bytes().startswith(b"scratch-g1-mlp")
-    assert not (tmp_path / "checkpoints" / "cpu" / "oli_mlp.npz").exists()  # not done: nothing published
+    assert not (tmp_path / "checkpoints" / "cpu" / "oli_mlp.eqx").exists()  # not done: nothing published
     assert [e["path"] for e in sweep.events(tmp_path / "sources") if e["event"] == "export"] == [str(g1)]
 
 
@@ -629,19 +629,21 @@ def test_smoke_end_to_end(smoke):
 # ----------------------------------------------------------------------------- grouped == one by one
 
 
-TIGHT_ITERATIONS = 2  # iterations compared at 1e-4; see test_group_matches_cells_run_alone
+TIGHT_ITERATIONS = 1  # iterations compared at 1e-4; see test_group_matches_cells_run_alone
 
 
 def test_group_matches_cells_run_alone(smoke, tmp_path):
     """The smoke scratch cell's two seeds trained as one vmapped group (by the sweep) and each alone.
 
     The K=2 and K=1 programs compute the same thing but XLA tiles the batch differently, so they
-    round differently (measured: 1e-7 to 4e-6 relative in the first two iterations). Contact events
-    and terminations in later rollouts amplify rounding chaotically (from the third iteration on,
-    1e-4 to 4e-4 relative on two machines, and KL 8e-2 by the sixth), so only the first
-    TIGHT_ITERATIONS iterations are compared (within 1e-4 relative or 1e-5 absolute); they hold
-    a rollout and a full PPO update each, the second from the updated parameters. The later
-    iterations must be finite."""
+    round differently (measured: 1e-7 to 3e-6 relative in the first iteration's metrics). Adam's
+    first step turns those last-bit differences of near-zero gradients into parameter differences
+    of up to 4e-4 relative (measured, with the tests' XLA flags), and contact events and
+    terminations amplify them chaotically in the rollouts after it: the second iteration's
+    body angular-velocity reward differed by 2e-3 in one of two measured code versions and by 5e-7
+    in the other. So only the first TIGHT_ITERATIONS iterations are compared (within 1e-4 relative
+    or 1e-5 absolute): a rollout and a full PPO update, whose loss, KL and gradient norm are its
+    metrics. The later iterations must be finite."""
     from study.rl import train
 
     plan = _plan("smoke", results=smoke["results"])
@@ -749,11 +751,11 @@ def test_eval_job_reevaluates_rows_missing_a_column(tmp_path, monkeypatch):
     want = [c for c in sweep.EVAL_COLUMNS if c not in ("sweep", "cell_id", "seed")]
     full = {c: 1.0 for c in want}
     old = {c: 1.0 for c in want if c != "tracked_frac"}
-    result = {"status": [0, 0, 1], "policies": ["policy_0.npz", "policy_1.npz", "policy_2.npz"],
+    result = {"status": [0, 0, 1], "policies": ["policy_0.eqx", "policy_1.eqx", "policy_2.eqx"],
               "eval": {"0": [old], "1": [full]}}
     job = {"eval": {"sets": ["static"]}, "eval_members": [0, 1, 2], "group_id": "g"}
     out = sweep_job._eval_job(job, result, tmp_path, tmp_path, time.time())
-    assert calls == ["policy_0.npz"]  # member 1 is complete, member 2 failed in training
+    assert calls == ["policy_0.eqx"]  # member 1 is complete, member 2 failed in training
     assert out["eval"]["0"] == [{**{c: 0.5 for c in want}, "set": "static"}]
     assert out["eval"]["1"] == [full]
     assert json.loads((tmp_path / "result.json").read_text())["eval"]["0"] == out["eval"]["0"]
@@ -764,24 +766,24 @@ def test_scale_pretrain_ckpt_points_at_another_scales_source(tmp_path):
     (checkpoints/slice/), not from its own scale's pretraining."""
     res = tmp_path / "results"
     sl, cl = _plan("transfer_mlp", "slice", res), _plan("transfer_mlp", "cpu_long", res)
-    want = res / "checkpoints" / "slice" / "g1_mlp.npz"
+    want = res / "checkpoints" / "slice" / "g1_mlp.eqx"
     assert sl.pretrains["g1/mlp"].ckpt == want
-    assert cl.pretrains["g1/mlp"].ckpt == res / "checkpoints" / "cpu_long" / "g1_mlp.npz"
+    assert cl.pretrains["g1/mlp"].ckpt == res / "checkpoints" / "cpu_long" / "g1_mlp.eqx"
     src = _plan("sources", "slice", res)
     g1 = [c for c in src.cells if c.record["target"] == "g1" and c.record["backbone"] == "mlp"]
     assert [c.export for c in g1] == [want]  # what the sources sweep exports at scale slice
     lora = [c for c in sl.cells if c.record["method"] == "lora"]
     assert [c.cell.source_ckpt for c in lora] == [str(want)]
-    assert _plan("transfer_mlp", "cpu", res).pretrains["g1/mlp"].ckpt == res / "checkpoints" / "cpu" / "g1_mlp.npz"
+    assert _plan("transfer_mlp", "cpu", res).pretrains["g1/mlp"].ckpt == res / "checkpoints" / "cpu" / "g1_mlp.eqx"
     bad = (SWEEPS / "transfer_mlp.toml").read_text().replace(
-        'pretrain.ckpt = "checkpoints/slice/{robot}_{backbone}.npz"', "pretrain.ckpt = 3")
+        'pretrain.ckpt = "checkpoints/slice/{robot}_{backbone}.eqx"', "pretrain.ckpt = 3")
     (tmp_path / "bad.toml").write_text(bad)
-    with pytest.raises(sweep.SweepError, match=r"scale.slice.*pretrain.ckpt must be a .npz path"):
+    with pytest.raises(sweep.SweepError, match=r"scale.slice.*pretrain.ckpt must be a .eqx path"):
         sweep.load(tmp_path / "bad.toml")
     # two sources may not share one checkpoint path (the scale's template must name the backbone)
     two = (SWEEPS / "scope.toml").read_text().replace(
-        "pretrain.iterations = 10000", 'pretrain.iterations = 10000\npretrain.ckpt = "checkpoints/oli.npz"', 1)
+        "pretrain.iterations = 10000", 'pretrain.iterations = 10000\npretrain.ckpt = "checkpoints/oli.eqx"', 1)
     (tmp_path / "two.toml").write_text(two)
-    with pytest.raises(sweep.SweepError, match=r"\[pretrain\] oli/transformer: its checkpoint .*oli.npz is also "
+    with pytest.raises(sweep.SweepError, match=r"\[pretrain\] oli/transformer: its checkpoint .*oli.eqx is also "
                                                r"oli/mlp's"):
         sweep.load(tmp_path / "two.toml")

@@ -4,6 +4,7 @@ NaN isolation between vmapped cells, a tiny run that must learn, checkpoint roun
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
@@ -13,7 +14,7 @@ import pytest
 from study import schema as obs_mod
 from study.motions import synthetic
 from study.policy import nets, peft
-from study.rl import checkpoint, env as env_mod, ppo, train
+from study.rl import checkpoint, env as env_mod, policy_file, ppo, train
 from study.robots import model as robots
 from study.rl import cell as cell_mod
 from study.rl.cell import NetConfig
@@ -151,9 +152,8 @@ def test_backbones_on_env_observations(backbone, toy_motions):
     o = reset_observe(jax.random.key(1))  # jitted: eager MJX costs 20 s more
     norm = ppo.norm_init({"prop": (spec.steps, spec.prop_dim), "ref": (spec.ref_steps, spec.ref_dim),
                           "priv": (spec.steps, spec.priv_dim)})
-    trainable = {"net": params, "log_std": jnp.zeros(spec.action_dim)}
-    masks = peft.masks(cell.peft_spec)
-    a = jax.jit(prog.act)(trainable, {}, norm, masks, o)
+    net, frozen = peft.partition(params, cell.peft_spec)
+    a = jax.jit(prog.act)({"net": net, "log_std": jnp.zeros(spec.action_dim)}, frozen, norm, o)
     assert a.shape == (robots.load("toy_a").num_joints,)
     assert np.isfinite(np.asarray(a)).all()
 
@@ -254,10 +254,10 @@ def test_ppo_numbers_are_data_of_one_program(group2, toy_motions):
 def _trained_source(group2) -> dict:
     """Member 0 of group2 after one iteration, as a transfer cell's in-memory source policy."""
     state, _ = group2.step(group2.initial_state())
-    return jax.device_get(train.policy_tree(group2.program, jax.tree.map(lambda x: x[0], state)))
+    return jax.device_get(train.policy_tree(jax.tree.map(lambda x: x[0], state)))
 
 
-def test_adaptation_phase_settings_and_frozen_normalizer(group2, toy_motions):
+def test_adaptation_phase_settings_and_frozen_normalizer(group2, toy_motions, tmp_path):
     """A transfer cell trains with the adaptation rates (actor 5e-5, critic 1e-3, clip 0.1); a PEFT
     cell keeps the source's observation normalizer (full fine-tuning updates it, as scratch does:
     test_step_shapes_and_one_compilation)."""
@@ -268,7 +268,7 @@ def test_adaptation_phase_settings_and_frozen_normalizer(group2, toy_motions):
     g = train.make_group([cell], motions=toy_motions, source_policy=pol)
     # its action-rate penalty is taken in the source's action units (test_action_rate_is_taken_in_the_policys_units)
     assert g.program.env.rate_map is not None and group2.program.env.rate_map is None
-    assert train.policy_config(cell)["task_version"] == cell_mod.TASK_VERSIONS["adapt"] != train.TASK_VERSION
+    assert policy_file.config(cell)["task_version"] == cell_mod.TASK_VERSIONS["adapt"] != cell_mod.TASK_VERSION
     st = g.initial_state()
     assert float(ppo.actor_lr(st.opt_state)[0]) == pytest.approx(5e-5)
     assert float(ppo.critic_lr(st.opt_state)[0]) == pytest.approx(1e-3)
@@ -279,6 +279,40 @@ def test_adaptation_phase_settings_and_frozen_normalizer(group2, toy_motions):
     assert np.isfinite(np.asarray(m["reward_total"])).all()
     for x, y in zip(jax.tree.leaves(before), jax.tree.leaves(new.norm)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # The adapted policy written in the first file format (an .npz of arrays by their dict paths:
+    # net/<linear>/w, delta/<linear>/A, masks/<net>/<site>, ...) converts to the same policy.
+    pol = jax.device_get(train.policy_tree(jax.tree.map(lambda x: x[0], new)))
+    _write_v1(tmp_path / "policy_0.npz", pol, policy_file.config(cell))
+    got, cfg, it, _ = policy_file.load(policy_file.convert_v1(tmp_path / "policy_0.npz"))
+    assert cfg == json.loads(json.dumps(policy_file.config(cell))) and it == 7
+    assert jax.tree.structure(got) == jax.tree.structure(pol)
+    for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(pol)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def _write_v1(path, pol, config):
+    """A LoRA policy in the first format, written the way its writer laid it out."""
+    arrays = {}
+    is_lora = lambda x: isinstance(x, peft.LoRA)  # noqa: E731
+    for q, x in jax.tree_util.tree_flatten_with_path(pol["net"], is_leaf=is_lora)[0]:
+        name = "/".join(nets.name_of(q))
+        if not is_lora(x):  # a leaf of an un-wrapped module (none in an MLP with LoRA on every linear)
+            arrays["net/" + name] = x
+            continue
+        net, site = nets.name_of(q)[:2]
+        arrays.update({f"net/{name}/w": x.base.w, f"net/{name}/b": x.base.b, f"delta/{name}/A": x.A,
+                       f"delta/{name}/B": x.B, f"masks/{net}/{site}": x.on, f"masks/rank/{net}": x.rank,
+                       f"masks/alpha/{net}": x.alpha})
+    arrays["log_std"] = pol["log_std"]
+    for group in ("mean", "var"):
+        for k, v in pol["norm"][group].items():
+            arrays[f"norm/{group}/{k}"] = v
+    arrays["norm/count"] = pol["norm"]["count"]
+    arrays = {k: np.asarray(v) for k, v in arrays.items()}
+    leaves = {k: {"dtype": str(v.dtype), "shape": list(v.shape)} for k, v in arrays.items()}
+    meta = {"format": "study-checkpoint", "version": 1, "iteration": 7, "config": config, "extra": {},
+            "leaves": leaves}
+    np.savez(path, __meta__=np.frombuffer(json.dumps(meta).encode(), np.uint8), **arrays)
 
 
 def test_checkpoint_round_trip_and_bit_identical_resume(group2, tmp_path):
@@ -296,7 +330,7 @@ def test_checkpoint_round_trip_and_bit_identical_resume(group2, tmp_path):
     # and gives bit for bit what an uninterrupted run gives.
     said = []
     with pytest.MonkeyPatch.context() as mp:  # a run of another task version is not resumed
-        mp.setitem(cell_mod.TASK_VERSIONS, "pretrain", train.TASK_VERSION + 1)
+        mp.setitem(cell_mod.TASK_VERSIONS, "pretrain", cell_mod.TASK_VERSION + 1)
         with pytest.raises(ValueError, match="task version"):
             train.train_group(group2, tmp_path / "run", iterations=3, ckpt_every=1)
     more = train.train_group(group2, tmp_path / "run", iterations=3, ckpt_every=1, log=said.append)
@@ -313,10 +347,12 @@ def test_checkpoint_round_trip_and_bit_identical_resume(group2, tmp_path):
     for a, b in zip(jax.tree.leaves(jax.device_get(more["state"].trainable)),
                     jax.tree.leaves(jax.device_get(straight["state"].trainable))):
         np.testing.assert_array_equal(a, b)
-    # The policy file loads back into a transfer cell's source.
-    pol, pcfg, _, _ = checkpoint.load(more["policies"][0])
-    assert pcfg["robot"] == "toy_a" and pcfg["task_version"] == train.TASK_VERSION
-    assert set(pol) >= {"net", "log_std", "norm"}
+    # The policy file loads back (its skeleton rebuilt from its config) into a transfer cell's source.
+    pol, pcfg, _, _ = policy_file.load(more["policies"][0])
+    assert pcfg["robot"] == "toy_a" and pcfg["task_version"] == cell_mod.TASK_VERSION
+    assert set(pol) == {"net", "log_std", "norm"}
+    for a, b in zip(jax.tree.leaves(pol["net"]), jax.tree.leaves(jax.device_get(more["state"].trainable["net"]))):
+        np.testing.assert_array_equal(a, b[0])
 
 
 def test_data_fraction_masks_are_deterministic():

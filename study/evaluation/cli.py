@@ -64,7 +64,7 @@ def _cli_video(args) -> int:
 
 def register_cli(sub) -> None:
     e = sub.add_parser("eval", help="evaluate a policy checkpoint on the held-out sets (paper metrics)")
-    e.add_argument("ckpt", help="policy checkpoint (policy_<k>.npz)")
+    e.add_argument("ckpt", help="policy checkpoint (policy_<k>.eqx)")
     e.add_argument("--robot", help="target robot (default: the one the policy was trained for)")
     e.add_argument("--sets", default=",".join(SETS), help="comma list of static, lafan, train (default: %(default)s)")
     e.add_argument("--backend", choices=BACKENDS, default=DEFAULT_BACKEND,
@@ -79,7 +79,7 @@ def register_cli(sub) -> None:
     e.set_defaults(func=_cli_eval)
 
     v = sub.add_parser("video", help="render a policy rollout beside its reference (GIF or MP4; offscreen GL)")
-    v.add_argument("ckpt", help="policy checkpoint (policy_<k>.npz)")
+    v.add_argument("ckpt", help="policy checkpoint (policy_<k>.eqx)")
     v.add_argument("--robot", help="target robot (default: the one the policy was trained for)")
     v.add_argument("--clip", required=True, help="motion file, or a clip name of the robot's corpus")
     v.add_argument("--out", default="rollout.gif", help=".gif or .mp4 (default: %(default)s)")

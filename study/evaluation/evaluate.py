@@ -1,6 +1,6 @@
 """Deployment evaluation of a trained policy on the held-out sets (the paper's protocol), and videos.
 
-``evaluate_policy`` loads a policy checkpoint (``policy_<k>.npz`` of ``train.train_group``),
+``evaluate_policy`` loads a policy checkpoint (``policy_<k>.eqx`` of ``train.train_group``),
 takes the target robot's held-out clips (``corpus.load(robot, split="static" | "lafan")``:
 real clips for G1/H1, else the retargeted cache; synthetic clips only for the built-in toy
 robots or on request, in sets named ``<set>_synthetic``), leaves out the clips the paper's
@@ -59,7 +59,7 @@ import numpy as np
 from study import logs, paths
 from study.motions import corpus, heldout, motion as motion_mod
 from study.policy import peft
-from study.rl import checkpoint, metrics, ppo, train
+from study.rl import checkpoint, metrics, policy_file, ppo, train
 from study.rl.cell import TASK_VERSIONS
 from study.robots import model as robots_mod
 from study.robots import config as robot_config
@@ -198,12 +198,8 @@ class Evaluator:
 
     def __init__(self, policy_path, windows, robot: str | None = None):
         self.path = Path(policy_path)
-        tree, config, iteration, extra = checkpoint.load(self.path)
-        for k in ("net", "delta", "masks", "log_std", "norm"):
-            if k not in tree:
-                raise ValueError(f"{self.path}: not a policy checkpoint (no {k!r}; write it with train.train_group)")
-        if "target" not in config:
-            raise ValueError(f"{self.path}: checkpoint config has no cell (target robot unknown)")
+        config = checkpoint.header(self.path)[0]
+        policy_file.cell_of(config, self.path)  # a file without a cell fails here, naming it
         want = TASK_VERSIONS[ppo.phase_of(config.get("method", "scratch"))]
         if config.get("task_version", 1) != want:
             raise ValueError(f"{self.path}: policy trained on task version {config.get('task_version', 1)}; this "
@@ -213,18 +209,19 @@ class Evaluator:
         if robot is not None and robot != trained_for:
             raise ValueError(f"{self.path}: the policy was trained for robot {trained_for!r}, not {robot!r}; "
                              f"evaluate it with --robot {trained_for}")
+        tree, config, iteration, extra = policy_file.load(self.path)
         self.robot_name = trained_for
         self.config, self.iteration, self.extra = config, iteration, extra
         self.windows = tuple(windows)
         self.cell = cell_for_eval(config)
+        net = jax.tree.map(jnp.asarray, tree["net"])
         # the policy file holds every weight act uses: the source network is passed as a value
         self.program = train.make_train(self.cell, motions=list(self.windows),
-                                        source_policy={k: tree[k] for k in ("net", "log_std", "norm")})
-        pspec = self.cell.peft_spec
-        net, delta = jax.tree.map(jnp.asarray, tree["net"]), jax.tree.map(jnp.asarray, tree["delta"])
-        tr, fr = peft.split(pspec, net, delta)
+                                        source_policy={"net": peft.unwrap(net), "log_std": tree["log_std"],
+                                                       "norm": tree["norm"]})
+        tr, fr = peft.partition(net, self.cell.peft_spec)
         trainable = {"net": tr, "log_std": jnp.asarray(tree["log_std"])}
-        self.params = (trainable, fr, jax.tree.map(jnp.asarray, tree["norm"]), jax.tree.map(jnp.asarray, tree["masks"]))
+        self.params = (trainable, fr, jax.tree.map(jnp.asarray, tree["norm"]))
         self.env = self.program.env
         self.robot = self.env.robot
         self.bank = self.program.bank
@@ -237,8 +234,8 @@ class Evaluator:
         env, act = self.env, self.program.act
 
         def policy(params, obs):
-            trainable, frozen, norm, masks = params
-            a = jnp.clip(act(trainable, frozen, norm, masks, obs, None), -100.0, 100.0)  # as Env.step
+            trainable, frozen, norm = params
+            a = jnp.clip(act(trainable, frozen, norm, obs, None), -100.0, 100.0)  # as Env.step
             return a, env.ctrl(a)
 
         def post(bank, state, data, action, target):

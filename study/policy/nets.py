@@ -1,11 +1,11 @@
-"""Actor and critic networks (paper Sec. 3.2): MLP, causal Transformer and Sonic-style.
+"""Actor and critic networks (paper Sec. 3.2) as Equinox modules: MLP, causal Transformer, Sonic-style.
 
-Parameters are plain nested dicts of arrays, ``{"actor": {...}, "critic": {...}}``.
-Every linear layer is a dict ``{"w": (din, dout), "b": (dout,)}`` and its path starts
-``(net, site, ...)``: the second key is its injection site (``SITES``), so PEFT finds
-the linears of a site by walking ``params[net][site]``. The only top-level key that is
-not a site is the Transformer's ``"embed"`` (positional and modality embeddings, no
-linears). Layer norms live inside the ``"backbone"`` subtree.
+A policy's networks are one pytree, ``ActorCritic(actor, critic)``. A net's fields are its
+injection sites (``SITES``; the critic's "in" site is the field ``in_``) and every linear layer
+is a ``Linear`` inside its site, so PEFT (``study.policy.peft``) adapts a site by wrapping the
+linears of that subtree with modules of its own (``eqx.tree_at``), and the forward passes here do
+not know which method, if any, runs. The Transformer's ``embed`` (positional and modality
+embeddings) is a field but not a site; layer norms live inside ``backbone``.
 
 Observations arrive already normalized (``study.schema``): ``steps`` = H history steps of
 proprioception / privileged state, ``ref_steps`` = F future reference frames:
@@ -19,20 +19,22 @@ concatenation); the Transformer reads F reference tokens then H proprioception t
 (causal, the action from the last token); the Sonic-style encoder reads the F frames.
 The critic's "in" site holds two linears, ``in/priv`` and ``in/ref``.
 
-The apply functions take optional ``Hooks`` through which PEFT rewrites every linear
-call and, for the Transformer, adds extra attention terms; without hooks they are the
-plain networks. The Gaussian log-std of the policy is not part of these networks (the
-trainer keeps it beside them).
+A parameter's name (``name_of``) is its path with the containers left out:
+``actor/backbone/l0/w`` for ``actor.backbone.layers[0].w``, a wrapped linear's ``base``
+dropped. Names fix the order in which ``materialize`` draws initial values, and they are the
+layout of the dict checkpoints ``study.policy.io`` converts. The Gaussian log-std of the
+policy is not part of these networks (the trainer keeps it beside them).
 """
 
 from __future__ import annotations
 
+import abc
 import math
 import numbers
-from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
@@ -40,30 +42,39 @@ __all__ = [
     "BACKBONES",
     "SITES",
     "NetSpec",
-    "Hooks",
+    "Linear",
+    "LayerNorm",
+    "Stack",
+    "CriticIn",
+    "Block",
+    "Blocks",
+    "Embed",
+    "PromptSite",
+    "ActorCritic",
     "init",
-    "actor_apply",
-    "critic_apply",
-    "dense",
+    "site_field",
     "fsq",
+    "attend",
     "Rand",
     "materialize",
+    "name_of",
+    "linears",
     "linear_sites",
-    "iter_linears",
-    "get_path",
     "param_count",
-    "prompt_kv",
 ]
 
 BACKBONES = ("mlp", "transformer", "sonic")
 SITES = {"actor": ("backbone", "ref_in", "prop_in", "out"), "critic": ("backbone", "in", "out")}
-# Transformer actor: token order within a step is (ref, prop); index into embed["mod"].
+# Transformer actor: token order within a step is (ref, prop); index into embed.mod.
 _MODALITY = {"ref_in": 0, "prop_in": 1}
 _ACTOR_OUT_GAIN = 0.01  # small initial actions, as PPO implementations do
 _NEG = -1e30  # additive logit for masked (future) attention positions
+_CONTAINERS = ("layers", "blocks", "base")  # fields left out of a parameter's name
 
-Params = dict[str, Any]
-Path = tuple[str, ...]
+
+def site_field(site: str) -> str:
+    """The attribute of a net that holds ``site`` ("in" is a Python keyword: ``in_``)."""
+    return "in_" if site == "in" else site
 
 
 # --------------------------------------------------------------------------- spec
@@ -127,93 +138,7 @@ class NetSpec:
         return self.fsq_codes * len(self.fsq_levels)
 
 
-@dataclass(frozen=True)
-class Hooks:
-    """Optional rewrites of the plain forward pass (how PEFT injects itself).
-
-    linear(path, p, x) -> y replaces ``dense(p, x)`` for the linear at ``path``.
-    attention(net, layer, q) -> extra, with q (..., heads, T, head_dim), returns a term
-    of the same shape added to the attention output of that layer before its "o"
-    projection (Transformer only).
-    """
-
-    linear: Callable[[Path, Params, jax.Array], jax.Array] | None = None
-    attention: Callable[[str, int, jax.Array], jax.Array] | None = None
-
-
 # --------------------------------------------------------------------------- layers
-
-
-def dense(p: Params, x: jax.Array) -> jax.Array:
-    """The plain linear layer: x (..., din) @ w (din, dout) + b."""
-    return x @ p["w"] + p["b"]
-
-
-def _lin(p: Params, path: Path, x: jax.Array, hooks: Hooks | None) -> jax.Array:
-    if hooks is not None and hooks.linear is not None:
-        return hooks.linear(path, p, x)
-    return dense(p, x)
-
-
-@dataclass(frozen=True)
-class Rand:
-    """A random leaf to be filled by ``materialize``: normal(0, scale) or uniform(-scale, scale)."""
-
-    shape: tuple[int, ...]
-    scale: float
-    kind: str = "normal"
-
-
-def materialize(tree: Any, key: jax.Array) -> Any:
-    """Replace every ``Rand`` leaf of a nested dict with random values from one draw.
-
-    One ``jax.random.normal`` call for the whole tree: each separate call inlines its
-    own threefry, and a few dozen of them make init compile for seconds.
-    """
-    leaves: list[tuple[tuple, Rand]] = []
-
-    def collect(t, path):
-        if isinstance(t, Rand):
-            leaves.append((path, t))
-        elif isinstance(t, Mapping):
-            for k in sorted(t):
-                collect(t[k], path + (k,))
-
-    collect(tree, ())
-    if not leaves:
-        return tree
-    sizes = [math.prod(r.shape) for _, r in leaves]
-    flat = jax.random.normal(key, (sum(sizes),), jnp.float32)
-    # normal -> uniform(-1, 1), once for the whole draw
-    uniform = 2.0 * jax.scipy.special.ndtr(flat) - 1.0 if any(r.kind == "uniform" for _, r in leaves) else None
-    out = _copy(tree)
-    start = 0
-    for (path, r), n in zip(leaves, sizes):
-        z = (uniform if r.kind == "uniform" else flat)[start:start + n].reshape(r.shape)
-        start += n
-        node = out
-        for k in path[:-1]:
-            node = node[k]
-        node[path[-1]] = r.scale * z
-    return out
-
-
-def _copy(tree: Any) -> Any:
-    return {k: _copy(v) for k, v in tree.items()} if isinstance(tree, Mapping) else tree
-
-
-def _linear_init(din: int, dout: int, gain: float = 1.0, fan_in: int | None = None) -> Params:
-    return {"w": Rand((din, dout), gain / math.sqrt(fan_in or din)), "b": jnp.zeros((dout,), jnp.float32)}
-
-
-def _ln_init(d: int) -> Params:
-    return {"scale": jnp.ones((d,), jnp.float32), "bias": jnp.zeros((d,), jnp.float32)}
-
-
-def _layer_norm(p: Params, x: jax.Array, eps: float = 1e-5) -> jax.Array:
-    mu = jnp.mean(x, axis=-1, keepdims=True)
-    var = jnp.mean(jnp.square(x - mu), axis=-1, keepdims=True)
-    return (x - mu) * jax.lax.rsqrt(var + eps) * p["scale"] + p["bias"]
 
 
 def _gelu(x: jax.Array) -> jax.Array:
@@ -223,6 +148,50 @@ def _gelu(x: jax.Array) -> jax.Array:
 def _flat(x: jax.Array) -> jax.Array:
     """(..., steps, dim) -> (..., steps * dim)."""
     return x.reshape(x.shape[:-2] + (x.shape[-2] * x.shape[-1],))
+
+
+class Linear(eqx.Module):
+    """x (..., din) @ w (din, dout) + b (dout,)."""
+
+    w: Any
+    b: Any
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        return x @ self.w + self.b
+
+
+class LayerNorm(eqx.Module):
+    scale: Any  # (d,)
+    bias: Any  # (d,)
+
+    def __call__(self, x: jax.Array, eps: float = 1e-5) -> jax.Array:
+        mu = jnp.mean(x, axis=-1, keepdims=True)
+        var = jnp.mean(jnp.square(x - mu), axis=-1, keepdims=True)
+        return (x - mu) * jax.lax.rsqrt(var + eps) * self.scale + self.bias
+
+
+class Stack(eqx.Module):
+    """Linears with GELU after each (after the last one too unless ``act_last`` is False)."""
+
+    layers: tuple
+    act_last: bool = eqx.field(static=True, default=True)
+
+    def __call__(self, h: jax.Array) -> jax.Array:
+        for i, layer in enumerate(self.layers):
+            h = layer(h)
+            if self.act_last or i < len(self.layers) - 1:
+                h = _gelu(h)
+        return h
+
+
+class CriticIn(eqx.Module):
+    """The critic's "in" site: projections of the privileged-state and reference groups."""
+
+    priv: Any
+    ref: Any
+
+    def __call__(self, priv: jax.Array, ref: jax.Array) -> tuple[jax.Array, jax.Array]:
+        return self.priv(priv), self.ref(ref)
 
 
 def fsq(z: jax.Array, levels: tuple[int, ...]) -> jax.Array:
@@ -240,80 +209,6 @@ def fsq(z: jax.Array, levels: tuple[int, ...]) -> jax.Array:
     return rounded / jnp.floor(lv / 2.0)
 
 
-# --------------------------------------------------------------------------- init
-
-
-def _mlp_stack(widths: tuple[int, ...]) -> Params:
-    """Linears widths[i] -> widths[i+1], named l0, l1, ..."""
-    return {f"l{i}": _linear_init(widths[i], widths[i + 1]) for i in range(len(widths) - 1)}
-
-
-def _mlp_critic_init(spec: NetSpec) -> Params:
-    fan = spec.steps * spec.priv_dim + spec.ref_steps * spec.ref_dim  # one layer on the concatenation
-    return {
-        "in": {"priv": _linear_init(spec.steps * spec.priv_dim, spec.hidden[0], fan_in=fan),
-               "ref": _linear_init(spec.ref_steps * spec.ref_dim, spec.hidden[0], fan_in=fan)},
-        "backbone": _mlp_stack(spec.hidden),
-        "out": _linear_init(spec.hidden[-1], 1),
-    }
-
-
-def _blocks_init(spec: NetSpec) -> Params:
-    d, f = spec.d_model, spec.ff_mult * spec.d_model
-    out: Params = {
-        f"l{i}": {
-            "ln1": _ln_init(d),
-            "q": _linear_init(d, d),
-            "k": _linear_init(d, d),
-            "v": _linear_init(d, d),
-            "o": _linear_init(d, d),
-            "ln2": _ln_init(d),
-            "fc1": _linear_init(d, f),
-            "fc2": _linear_init(f, d),
-        }
-        for i in range(spec.n_layers)
-    }
-    out["ln_f"] = _ln_init(d)
-    return out
-
-
-def init(key: jax.Array, spec: NetSpec) -> Params:
-    """Random parameters ``{"actor": ..., "critic": ...}`` for ``spec`` (jit it: one program)."""
-    s, f, d = spec.steps, spec.ref_steps, spec.d_model
-    if spec.backbone == "mlp":
-        fan = f * spec.ref_dim + s * spec.prop_dim  # the two projections act as one layer on the concatenation
-        actor = {
-            "ref_in": _linear_init(f * spec.ref_dim, spec.hidden[0], fan_in=fan),
-            "prop_in": _linear_init(s * spec.prop_dim, spec.hidden[0], fan_in=fan),
-            "backbone": _mlp_stack(spec.hidden),
-            "out": _linear_init(spec.hidden[-1], spec.action_dim, _ACTOR_OUT_GAIN),
-        }
-        critic = _mlp_critic_init(spec)
-    elif spec.backbone == "transformer":
-        actor = {
-            "ref_in": _linear_init(spec.ref_dim, d),
-            "prop_in": _linear_init(spec.prop_dim, d),
-            "embed": {"pos": Rand((f + s, d), 0.02), "mod": Rand((2, d), 0.02)},
-            "backbone": _blocks_init(spec),
-            "out": _linear_init(d, spec.action_dim, _ACTOR_OUT_GAIN),
-        }
-        critic = {
-            "in": {"priv": _linear_init(spec.priv_dim, d), "ref": _linear_init(spec.ref_dim, d)},
-            "embed": {"pos": Rand((f + s, d), 0.02), "mod": Rand((2, d), 0.02)},
-            "backbone": _blocks_init(spec),
-            "out": _linear_init(d, 1),
-        }
-    else:  # sonic
-        actor = {
-            "ref_in": _mlp_stack((f * spec.ref_dim,) + spec.enc_hidden + (spec.code_dim,)),
-            "prop_in": _linear_init(s * spec.prop_dim, spec.prop_embed),
-            "backbone": _mlp_stack((spec.code_dim + spec.prop_embed,) + spec.hidden),
-            "out": _linear_init(spec.hidden[-1], spec.action_dim, _ACTOR_OUT_GAIN),
-        }
-        critic = _mlp_critic_init(spec)
-    return materialize({"actor": actor, "critic": critic}, key)
-
-
 # --------------------------------------------------------------------------- transformer
 
 
@@ -323,75 +218,102 @@ def _heads(x: jax.Array, n_heads: int) -> jax.Array:
     return jnp.swapaxes(x, -2, -3)
 
 
-def _block(p: Params, path: Path, x: jax.Array, spec: NetSpec, hooks: Hooks | None, layer: int):
-    """Pre-LN causal decoder block on x (..., T, d). Returns (x, k, v), k/v (..., H, T, dh)."""
-    h = _layer_norm(p["ln1"], x)
-    q = _heads(_lin(p["q"], path + ("q",), h, hooks), spec.n_heads)
-    k = _heads(_lin(p["k"], path + ("k",), h, hooks), spec.n_heads)
-    v = _heads(_lin(p["v"], path + ("v",), h, hooks), spec.n_heads)
-    t = x.shape[-2]
-    logits = jnp.einsum("...htd,...hsd->...hts", q, k) / math.sqrt(spec.head_dim)  # (..., H, T, T)
-    logits = jnp.where(jnp.tril(jnp.ones((t, t), bool)), logits, _NEG)
-    att = jnp.einsum("...hts,...hsd->...htd", jax.nn.softmax(logits, axis=-1), v)  # (..., H, T, dh)
-    if hooks is not None and hooks.attention is not None:
-        att = att + hooks.attention(path[0], layer, q)
-    att = jnp.swapaxes(att, -2, -3)
-    att = att.reshape(att.shape[:-2] + (spec.d_model,))  # (..., T, d)
-    x = x + _lin(p["o"], path + ("o",), att, hooks)
-    h = _layer_norm(p["ln2"], x)
-    x = x + _lin(p["fc2"], path + ("fc2",), _gelu(_lin(p["fc1"], path + ("fc1",), h, hooks)), hooks)
-    return x, k, v
+def attend(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
+    """Softmax attention of q (..., H, T, dh) over prefix keys and values k, v (H, P, dh)."""
+    w = jax.nn.softmax(jnp.einsum("...htd,hpd->...htp", q, k) / math.sqrt(q.shape[-1]), axis=-1)
+    return jnp.einsum("...htp,hpd->...htd", w, v)
 
 
-def _blocks(bp: Params, net: str, x: jax.Array, spec: NetSpec, hooks: Hooks | None) -> jax.Array:
-    for i in range(spec.n_layers):
-        x, _, _ = _block(bp[f"l{i}"], (net, "backbone", f"l{i}"), x, spec, hooks, i)
-    return _layer_norm(bp["ln_f"], x)
+class Block(eqx.Module):
+    """Pre-LN causal decoder block."""
+
+    ln1: LayerNorm
+    q: Any
+    k: Any
+    v: Any
+    o: Any
+    ln2: LayerNorm
+    fc1: Any
+    fc2: Any
+    n_heads: int = eqx.field(static=True)
+
+    def __call__(self, x: jax.Array, prefixes=()):
+        """x (..., T, d); prefixes: ((scale, k (H, P, dh), v), ...) whose attention terms, times
+        scale, are added to the output of this layer's attention before its "o" projection.
+        Returns (x, k, v), k and v (..., H, T, dh)."""
+        h = self.ln1(x)
+        q, k, v = (_heads(f(h), self.n_heads) for f in (self.q, self.k, self.v))
+        t, d = x.shape[-2], x.shape[-1]
+        logits = jnp.einsum("...htd,...hsd->...hts", q, k) / math.sqrt(d // self.n_heads)  # (..., H, T, T)
+        logits = jnp.where(jnp.tril(jnp.ones((t, t), bool)), logits, _NEG)
+        att = jnp.einsum("...hts,...hsd->...htd", jax.nn.softmax(logits, axis=-1), v)  # (..., H, T, dh)
+        if prefixes:
+            extra = None
+            for scale, pk, pv in prefixes:
+                term = scale * attend(q, pk, pv)
+                extra = term if extra is None else extra + term
+            att = att + extra
+        att = jnp.swapaxes(att, -2, -3)
+        att = att.reshape(att.shape[:-2] + (d,))  # (..., T, d)
+        x = x + self.o(att)
+        x = x + self.fc2(_gelu(self.fc1(self.ln2(x))))
+        return x, k, v
 
 
-def _tokens(ref: jax.Array, prop: jax.Array, emb: Params) -> jax.Array:
-    """(..., F, d) reference and (..., H, d) proprioception tokens -> (..., F + H, d), with the
-    positional and modality embeddings: ref_0 .. ref_{F-1}, prop_{t-H+1} .. prop_t."""
-    ref = ref + emb["mod"][_MODALITY["ref_in"]]
-    prop = prop + emb["mod"][_MODALITY["prop_in"]]
-    return jnp.concatenate([ref, prop], axis=-2) + emb["pos"]
+class Blocks(eqx.Module):
+    """The Transformer's decoder blocks and final layer norm (the "backbone" site)."""
+
+    blocks: tuple
+    ln_f: LayerNorm
+
+    def __call__(self, x: jax.Array, prefixes=()) -> jax.Array:
+        """x (..., T, d); prefixes: ((scale (L, ...), k (L, H, P, dh), v), ...), one entry per layer."""
+        for i, block in enumerate(self.blocks):
+            x, _, _ = block(x, tuple((s[i], k[i], v[i]) for s, k, v in prefixes))
+        return self.ln_f(x)
+
+    def kv(self, x: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Keys and values each layer computes for x (P, d) as a causal sequence of its own:
+        (L, H, P, dh) each."""
+        ks, vs = [], []
+        for block in self.blocks:
+            x, k, v = block(x)
+            ks.append(k)
+            vs.append(v)
+        return jnp.stack(ks), jnp.stack(vs)
 
 
-def _actor_tokens(a: Params, obs: Mapping[str, jax.Array], hooks: Hooks | None) -> jax.Array:
-    """Actor tokens (..., F + H, d): the future reference frames, then the proprioception history."""
-    ref = _lin(a["ref_in"], ("actor", "ref_in"), obs["ref"], hooks)
-    prop = _lin(a["prop_in"], ("actor", "prop_in"), obs["prop"], hooks)
-    return _tokens(ref, prop, a["embed"])
+class Embed(eqx.Module):
+    """Positional (F + H, d) and modality (2, d) embeddings of the Transformer's tokens."""
+
+    pos: Any
+    mod: Any
+
+    def __call__(self, ref: jax.Array, prop: jax.Array) -> jax.Array:
+        """(..., F, d) reference and (..., H, d) proprioception tokens -> (..., F + H, d):
+        ref_0 .. ref_{F-1}, prop_{t-H+1} .. prop_t."""
+        ref = ref + self.mod[_MODALITY["ref_in"]]
+        prop = prop + self.mod[_MODALITY["prop_in"]]
+        return jnp.concatenate([ref, prop], axis=-2) + self.pos
 
 
-def prompt_kv(params: Params, spec: NetSpec, net: str, site: str, tokens: jax.Array):
-    """Keys and values that learned prompt tokens present to each Transformer layer.
+class PromptSite(eqx.Module):
+    """An in-site module that also presents learned prompt tokens to the Transformer's attention
+    (PEFT prefix on a Transformer; ``study.policy.peft.Prompt``)."""
 
-    tokens (P, din) live in the input space of ``site`` (an in-site): they go through
-    that site's frozen projection (and modality embedding) and then through the frozen
-    decoder blocks as a causal sequence of their own. Because a prompt placed before
-    the window only attends to itself under a causal mask, its per-layer keys and
-    values do not depend on the observation. Returns k, v each (n_layers, H, P, dh).
-    """
-    if spec.backbone != "transformer":
-        raise ValueError(f"prompt_kv needs the transformer backbone, not {spec.backbone!r}")
-    p = params[net]
-    if net == "actor":
-        x = dense(p[site], tokens) + p["embed"]["mod"][_MODALITY[site]]  # (P, d)
-    else:  # the critic's prompts live in its privileged-state input space
-        x = dense(p[site]["priv"], tokens) + p["embed"]["mod"][_MODALITY["prop_in"]]
-    ks, vs = [], []
-    for i in range(spec.n_layers):
-        x, k, v = _block(p["backbone"][f"l{i}"], (net, "backbone", f"l{i}"), x, spec, None, i)
-        ks.append(k)
-        vs.append(v)
-    return jnp.stack(ks), jnp.stack(vs)
+    @abc.abstractmethod
+    def prompt(self, net) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """(scale (L, H, 1, 1), k (L, H, P, dh), v (L, H, P, dh)) for ``net``'s backbone."""
 
 
-# --------------------------------------------------------------------------- apply
+def _prompts(net, sites) -> tuple:
+    return tuple(m.prompt(net) for m in sites if isinstance(m, PromptSite))
 
 
-def _check(obs: Mapping[str, jax.Array], key: str, steps: int, dim: int):
+# --------------------------------------------------------------------------- nets
+
+
+def _check(obs, key: str, steps: int, dim: int):
     """obs[key] must end in (steps, dim)."""
     if key not in obs:
         raise ValueError(f"observation dict lacks {key!r}; has {sorted(obs)}")
@@ -399,84 +321,227 @@ def _check(obs: Mapping[str, jax.Array], key: str, steps: int, dim: int):
         raise ValueError(f"obs[{key!r}] must end in (steps, dim) = {(steps, dim)}, got {tuple(obs[key].shape)}")
 
 
-def _mlp_stack_apply(p: Params, path: Path, h: jax.Array, n: int, hooks, act_last: bool = True) -> jax.Array:
-    for i in range(n):
-        h = _lin(p[f"l{i}"], path + (f"l{i}",), h, hooks)
-        if act_last or i < n - 1:
-            h = _gelu(h)
-    return h
-
-
-def actor_apply(params: Params, spec: NetSpec, obs: Mapping[str, jax.Array], hooks: Hooks | None = None) -> jax.Array:
-    """Action mean (..., action_dim) from {"prop": (..., H, prop_dim), "ref": (..., F, ref_dim)}."""
+def _check_actor(spec: NetSpec, obs):
     _check(obs, "prop", spec.steps, spec.prop_dim)
     _check(obs, "ref", spec.ref_steps, spec.ref_dim)
-    a = params["actor"]
-    if spec.backbone == "mlp":
-        h = _gelu(_lin(a["ref_in"], ("actor", "ref_in"), _flat(obs["ref"]), hooks)
-                  + _lin(a["prop_in"], ("actor", "prop_in"), _flat(obs["prop"]), hooks))  # (..., hidden[0])
-        h = _mlp_stack_apply(a["backbone"], ("actor", "backbone"), h, len(spec.hidden) - 1, hooks)
-        return _lin(a["out"], ("actor", "out"), h, hooks)
-    if spec.backbone == "transformer":
-        x = _blocks(a["backbone"], "actor", _actor_tokens(a, obs, hooks), spec, hooks)  # (..., F + H, d)
-        return _lin(a["out"], ("actor", "out"), x[..., -1, :], hooks)  # current step's (prop) token
-    # sonic: motion encoder -> FSQ code; decoder on [code, projected proprioception]
-    z = _mlp_stack_apply(a["ref_in"], ("actor", "ref_in"), _flat(obs["ref"]), len(spec.enc_hidden) + 1, hooks,
-                         act_last=False)  # (..., code_dim)
-    code = fsq(z.reshape(z.shape[:-1] + (spec.fsq_codes, len(spec.fsq_levels))), spec.fsq_levels)
-    code = code.reshape(z.shape)
-    prop = _gelu(_lin(a["prop_in"], ("actor", "prop_in"), _flat(obs["prop"]), hooks))  # (..., prop_embed)
-    h = _mlp_stack_apply(a["backbone"], ("actor", "backbone"), jnp.concatenate([code, prop], -1), len(spec.hidden),
-                         hooks)
-    return _lin(a["out"], ("actor", "out"), h, hooks)
 
 
-def critic_apply(params: Params, spec: NetSpec, obs: Mapping[str, jax.Array], hooks: Hooks | None = None) -> jax.Array:
-    """Value (...,) from {"priv": (..., H, priv_dim), "ref": (..., F, ref_dim)}."""
+def _check_critic(spec: NetSpec, obs):
     _check(obs, "priv", spec.steps, spec.priv_dim)
     _check(obs, "ref", spec.ref_steps, spec.ref_dim)
-    c = params["critic"]
-    if spec.backbone == "transformer":
-        ref = _lin(c["in"]["ref"], ("critic", "in", "ref"), obs["ref"], hooks)
-        priv = _lin(c["in"]["priv"], ("critic", "in", "priv"), obs["priv"], hooks)
-        x = _blocks(c["backbone"], "critic", _tokens(ref, priv, c["embed"]), spec, hooks)  # (..., F + H, d)
-        return _lin(c["out"], ("critic", "out"), x[..., -1, :], hooks)[..., 0]
-    h = _gelu(_lin(c["in"]["priv"], ("critic", "in", "priv"), _flat(obs["priv"]), hooks)
-              + _lin(c["in"]["ref"], ("critic", "in", "ref"), _flat(obs["ref"]), hooks))
-    h = _mlp_stack_apply(c["backbone"], ("critic", "backbone"), h, len(spec.hidden) - 1, hooks)
-    return _lin(c["out"], ("critic", "out"), h, hooks)[..., 0]
+
+
+class _FlatActor(eqx.Module):
+    """The fields of the actors that read flattened windows (MLP, Sonic): its four sites."""
+
+    ref_in: Any
+    prop_in: Any
+    backbone: Any
+    out: Any
+    spec: NetSpec = eqx.field(static=True)
+
+
+class MLPActor(_FlatActor):
+    def __call__(self, obs) -> jax.Array:
+        """Action mean (..., action_dim) from {"prop": (..., H, prop_dim), "ref": (..., F, ref_dim)}."""
+        _check_actor(self.spec, obs)
+        h = _gelu(self.ref_in(_flat(obs["ref"])) + self.prop_in(_flat(obs["prop"])))  # (..., hidden[0])
+        return self.out(self.backbone(h))
+
+
+class SonicActor(_FlatActor):
+    """Motion encoder (ref_in) -> FSQ code; decoder (backbone) on [code, projected proprioception]."""
+
+    def __call__(self, obs) -> jax.Array:
+        _check_actor(self.spec, obs)
+        s = self.spec
+        z = self.ref_in(_flat(obs["ref"]))  # (..., code_dim)
+        code = fsq(z.reshape(z.shape[:-1] + (s.fsq_codes, len(s.fsq_levels))), s.fsq_levels).reshape(z.shape)
+        prop = _gelu(self.prop_in(_flat(obs["prop"])))  # (..., prop_embed)
+        return self.out(self.backbone(jnp.concatenate([code, prop], -1)))
+
+
+class TransformerActor(eqx.Module):
+    ref_in: Any
+    prop_in: Any
+    embed: Embed
+    backbone: Any
+    out: Any
+    spec: NetSpec = eqx.field(static=True)
+
+    def __call__(self, obs) -> jax.Array:
+        _check_actor(self.spec, obs)
+        tokens = self.embed(self.ref_in(obs["ref"]), self.prop_in(obs["prop"]))
+        x = self.backbone(tokens, _prompts(self, (self.ref_in, self.prop_in)))  # (..., F + H, d)
+        return self.out(x[..., -1, :])  # the current step's (prop) token
+
+    def prompt_kv(self, site: str, proj, tokens: jax.Array):
+        """Per-layer keys and values of prompt tokens (P, din) in ``site``'s input space: through
+        the site's projection ``proj`` and modality embedding, then the decoder blocks as a causal
+        sequence of their own (a prompt before the window attends only to itself, so its keys
+        and values do not depend on the observation). (L, H, P, dh) each."""
+        return self.backbone.kv(proj(tokens) + self.embed.mod[_MODALITY[site]])
+
+
+class MLPCritic(eqx.Module):
+    in_: Any
+    backbone: Any
+    out: Any
+    spec: NetSpec = eqx.field(static=True)
+
+    def __call__(self, obs) -> jax.Array:
+        """Value (...,) from {"priv": (..., H, priv_dim), "ref": (..., F, ref_dim)}."""
+        _check_critic(self.spec, obs)
+        priv, ref = self.in_(_flat(obs["priv"]), _flat(obs["ref"]))
+        return self.out(self.backbone(_gelu(priv + ref)))[..., 0]
+
+
+class TransformerCritic(eqx.Module):
+    in_: Any
+    embed: Embed
+    backbone: Any
+    out: Any
+    spec: NetSpec = eqx.field(static=True)
+
+    def __call__(self, obs) -> jax.Array:
+        _check_critic(self.spec, obs)
+        priv, ref = self.in_(obs["priv"], obs["ref"])
+        x = self.backbone(self.embed(ref, priv), _prompts(self, (self.in_,)))  # (..., F + H, d)
+        return self.out(x[..., -1, :])[..., 0]
+
+    def prompt_kv(self, site: str, proj, tokens: jax.Array):
+        """As the actor's; the critic's prompts live in its privileged-state input space."""
+        return self.backbone.kv(proj.priv(tokens) + self.embed.mod[_MODALITY["prop_in"]])
+
+
+class ActorCritic(eqx.Module):
+    actor: Any
+    critic: Any
+
+
+# --------------------------------------------------------------------------- init
+
+
+@dataclass(frozen=True)
+class Rand:
+    """A random leaf to be filled by ``materialize``: normal(0, scale) or uniform(-scale, scale)."""
+
+    shape: tuple[int, ...]
+    scale: float
+    kind: str = "normal"
+
+
+def name_of(path) -> tuple[str, ...]:
+    """A parameter's name from its pytree key path (module docstring): containers left out,
+    sequence entries as l0, l1, ..., the field ``in_`` as "in"."""
+    out = []
+    for e in path:
+        if isinstance(e, jax.tree_util.GetAttrKey):
+            if e.name not in _CONTAINERS:
+                out.append("in" if e.name == "in_" else e.name)
+        elif isinstance(e, jax.tree_util.SequenceKey):
+            out.append(f"l{e.idx}")
+        elif isinstance(e, jax.tree_util.DictKey):
+            out.append(str(e.key))
+        else:
+            out.append(str(e))
+    return tuple(out)
+
+
+def materialize(tree: Any, key: jax.Array) -> Any:
+    """Replace every ``Rand`` leaf of a pytree with random values from one draw, in name order.
+
+    One ``jax.random.normal`` call for the whole tree: each separate call inlines its
+    own threefry, and a few dozen of them make init compile for seconds.
+    """
+    is_rand = lambda x: isinstance(x, Rand)  # noqa: E731
+    flat, treedef = jax.tree_util.tree_flatten_with_path(tree, is_leaf=is_rand)
+    leaves = [x for _, x in flat]
+    order = sorted((name_of(p), i) for i, (p, x) in enumerate(flat) if is_rand(x))
+    if not order:
+        return tree
+    rands = [leaves[i] for _, i in order]
+    sizes = [math.prod(r.shape) for r in rands]
+    z_all = jax.random.normal(key, (sum(sizes),), jnp.float32)
+    # normal -> uniform(-1, 1), once for the whole draw
+    uniform = 2.0 * jax.scipy.special.ndtr(z_all) - 1.0 if any(r.kind == "uniform" for r in rands) else None
+    start = 0
+    for (_, i), r, n in zip(order, rands, sizes):
+        leaves[i] = r.scale * (uniform if r.kind == "uniform" else z_all)[start:start + n].reshape(r.shape)
+        start += n
+    return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+def _linear(din: int, dout: int, gain: float = 1.0, fan_in: int | None = None) -> Linear:
+    return Linear(w=Rand((din, dout), gain / math.sqrt(fan_in or din)), b=jnp.zeros((dout,), jnp.float32))
+
+
+def _ln(d: int) -> LayerNorm:
+    return LayerNorm(scale=jnp.ones((d,), jnp.float32), bias=jnp.zeros((d,), jnp.float32))
+
+
+def _stack(widths: tuple[int, ...], act_last: bool = True) -> Stack:
+    """Linears widths[i] -> widths[i+1]."""
+    return Stack(tuple(_linear(widths[i], widths[i + 1]) for i in range(len(widths) - 1)), act_last)
+
+
+def _mlp_critic(spec: NetSpec) -> MLPCritic:
+    fan = spec.steps * spec.priv_dim + spec.ref_steps * spec.ref_dim  # one layer on the concatenation
+    return MLPCritic(in_=CriticIn(priv=_linear(spec.steps * spec.priv_dim, spec.hidden[0], fan_in=fan),
+                                  ref=_linear(spec.ref_steps * spec.ref_dim, spec.hidden[0], fan_in=fan)),
+                     backbone=_stack(spec.hidden), out=_linear(spec.hidden[-1], 1), spec=spec)
+
+
+def _blocks(spec: NetSpec) -> Blocks:
+    d, f = spec.d_model, spec.ff_mult * spec.d_model
+    return Blocks(blocks=tuple(Block(ln1=_ln(d), q=_linear(d, d), k=_linear(d, d), v=_linear(d, d), o=_linear(d, d),
+                                     ln2=_ln(d), fc1=_linear(d, f), fc2=_linear(f, d), n_heads=spec.n_heads)
+                               for _ in range(spec.n_layers)),
+                  ln_f=_ln(d))
+
+
+def _embed(spec: NetSpec) -> Embed:
+    return Embed(pos=Rand((spec.ref_steps + spec.steps, spec.d_model), 0.02), mod=Rand((2, spec.d_model), 0.02))
+
+
+def init(key: jax.Array, spec: NetSpec) -> ActorCritic:
+    """Random networks for ``spec`` (jit it: one program)."""
+    s, f, d = spec.steps, spec.ref_steps, spec.d_model
+    if spec.backbone == "mlp":
+        fan = f * spec.ref_dim + s * spec.prop_dim  # the two projections act as one layer on the concatenation
+        actor = MLPActor(ref_in=_linear(f * spec.ref_dim, spec.hidden[0], fan_in=fan),
+                         prop_in=_linear(s * spec.prop_dim, spec.hidden[0], fan_in=fan),
+                         backbone=_stack(spec.hidden),
+                         out=_linear(spec.hidden[-1], spec.action_dim, _ACTOR_OUT_GAIN), spec=spec)
+        critic = _mlp_critic(spec)
+    elif spec.backbone == "transformer":
+        actor = TransformerActor(ref_in=_linear(spec.ref_dim, d), prop_in=_linear(spec.prop_dim, d),
+                                 embed=_embed(spec), backbone=_blocks(spec),
+                                 out=_linear(d, spec.action_dim, _ACTOR_OUT_GAIN), spec=spec)
+        critic = TransformerCritic(in_=CriticIn(priv=_linear(spec.priv_dim, d), ref=_linear(spec.ref_dim, d)),
+                                   embed=_embed(spec), backbone=_blocks(spec), out=_linear(d, 1), spec=spec)
+    else:  # sonic
+        actor = SonicActor(ref_in=_stack((f * spec.ref_dim,) + spec.enc_hidden + (spec.code_dim,), act_last=False),
+                           prop_in=_linear(s * spec.prop_dim, spec.prop_embed),
+                           backbone=_stack((spec.code_dim + spec.prop_embed,) + spec.hidden),
+                           out=_linear(spec.hidden[-1], spec.action_dim, _ACTOR_OUT_GAIN), spec=spec)
+        critic = _mlp_critic(spec)
+    return materialize(ActorCritic(actor=actor, critic=critic), key)
 
 
 # --------------------------------------------------------------------------- introspection
 
 
-def _is_linear(x: Any) -> bool:
-    return isinstance(x, Mapping) and set(x) == {"w", "b"}
+def linears(tree: Any) -> list[tuple[tuple[str, ...], Linear]]:
+    """Every (name, Linear) of a network, in tree order."""
+    flat, _ = jax.tree_util.tree_flatten_with_path(tree, is_leaf=lambda x: isinstance(x, Linear))
+    return [(name_of(p), x) for p, x in flat if isinstance(x, Linear)]
 
 
-def iter_linears(tree: Params, prefix: Path = ()) -> Iterator[tuple[Path, Params]]:
-    """All (path, linear) pairs of a parameter tree, in a stable (sorted) order."""
-    if _is_linear(tree):
-        yield prefix, tree
-        return
-    if isinstance(tree, Mapping):
-        for k in sorted(tree):
-            yield from iter_linears(tree[k], prefix + (k,))
-
-
-def get_path(tree: Params, path: Path) -> Any:
-    """tree[path[0]][path[1]]...; None where a key is missing."""
-    for k in path:
-        if not isinstance(tree, Mapping) or k not in tree:
-            return None
-        tree = tree[k]
-    return tree
-
-
-def linear_sites(spec: NetSpec) -> dict[Path, str]:
-    """{path: site} for every linear of the networks of ``spec`` (shapes only, no compute)."""
+def linear_sites(spec: NetSpec) -> dict[tuple[str, ...], str]:
+    """{name: site} for every linear of the networks of ``spec`` (shapes only, no compute)."""
     shapes = jax.eval_shape(lambda k: init(k, spec), jax.random.key(0))
-    return {path: path[1] for path, _ in iter_linears(shapes)}
+    return {name: name[1] for name, _ in linears(shapes)}
 
 
 def param_count(tree: Any) -> int:

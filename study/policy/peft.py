@@ -1,15 +1,18 @@
 """Parameter-efficient fine-tuning (paper Sec. 3.3.2 and the ablations): LoRA, Adapter,
 Prefix, plus the scratch and full fine-tuning baselines, and the injection scopes S1-S9.
 
-Design: the delta parameters cover *every* site of both networks, and which sites are
-in effect is data (``masks``): each site's contribution is multiplied by a 0/1 scope
-mask, and LoRA's rank is a 0/1 mask over ``max_rank`` columns. So cells that differ
-only in scope, rank or alpha share one compiled program and can be ``jax.vmap``-ed
-together over their masks.
+Design: ``adapt`` wraps the linears of *every* site of both networks (``study.policy.nets``)
+in a module of the method (``eqx.tree_at``), and which sites are in effect is data: each
+wrapper holds its site's 0/1 scope mask ``on``, and LoRA's rank is a 0/1 mask over
+``max_rank`` columns. So cells that differ only in scope, rank or alpha share one compiled
+program and can be ``jax.vmap``-ed together over their masks (``masks``).
+``partition`` splits an adapted network into what trains (the wrappers' own parameters;
+everything for scratch and full) and what stays frozen (the base network and the masks),
+with ``eqx.partition``; ``eqx.combine`` puts them back together.
 
 Every module starts as the identity, so the adapted policy starts as the pretrained one:
 
-- LoRA on each linear of a site: ``y = x W + b + m * s * (x A diag(r)) B`` with A
+- LoRA on each linear of a site: ``y = x W + b + on * s * (x A diag(r)) B`` with A
   (din, max_rank) random, B (max_rank, dout) zero, r the rank mask and
   ``s = alpha / sum(r)`` (``alpha / sqrt(sum(r))`` with rsLoRA). The actor and the critic
   have their own rank and alpha (the released code: actor r64 / alpha 128, critic
@@ -19,24 +22,22 @@ Every module starts as the identity, so the adapted policy starts as the pretrai
   sits on the head's input features instead. An adapter on the output itself would
   act on the 29-d action or the 1-d value, where a bottleneck is no bottleneck and the
   correction could not see the state; on the head's input it corrects the features.
-- Prefix. Transformer: "backbone" sites get learned per-layer key/value prefix tokens
-  (prefix_len per head); in-sites get learned prompt tokens in the site's input space,
-  which pass through the frozen projection and blocks (``nets.prompt_kv``); "out" gets
+- Prefix. Transformer: the "backbone" site gets learned per-layer key/value prefix tokens
+  (prefix_len per head, ``PrefixBlocks``); in-sites get learned prompt tokens in the site's
+  input space (``Prompt``), which pass through the frozen projection and blocks; "out" gets
   an additive input prefix like the MLP. Real tokens attend to the prefix in a
   separate softmax whose result is added to the attention output (the decomposed view
   of prefix tuning, He et al. 2022, without the rescaling of the real-token part):
   with value prefixes zero, and prompt gates (tanh, per layer and head) zero, it is
   exactly the pretrained network. MLP and Sonic have no token sequence to prepend to,
-  so each linear of a site gets a learned additive prefix (zero init) on its input:
-  a soft prompt in the site's input space. Through the frozen W it amounts to a shift
-  of that linear's bias confined to the row space of W, which is the MLP's analogue
-  of conditioning the input only (the paper finds prefix the weakest mechanism).
+  so each linear of a site gets a learned additive prefix (zero init) on its input
+  (``Offset``): a soft prompt in the site's input space. Through the frozen W it amounts
+  to a shift of that linear's bias confined to the row space of W, which is the MLP's
+  analogue of conditioning the input only (the paper finds prefix the weakest mechanism).
 
 Masked-out modules get exactly zero gradients; with Adam (no weight decay) they stay
-at their initial values.
-
-``apply`` functions read only the *static* fields of ``PeftSpec`` (method, max_rank,
-rslora, adapter_dim, prefix_len); rank, alpha and scope reach them through ``masks``.
+at their initial values. A wrapper's parameters are named as its linear's with their own
+field added (``actor/backbone/l0/A``; ``nets.name_of``).
 """
 
 from __future__ import annotations
@@ -45,10 +46,10 @@ import argparse
 import dataclasses
 import math
 import numbers
-from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
@@ -62,13 +63,16 @@ __all__ = [
     "PEFT_METHODS",
     "SCOPES",
     "PeftSpec",
-    "init",
+    "LoRA",
+    "Adapter",
+    "Offset",
+    "PrefixBlocks",
+    "Prompt",
     "masks",
-    "actor_apply",
-    "critic_apply",
-    "hooks",
-    "split",
-    "combine",
+    "adapt",
+    "partition",
+    "roles",
+    "unwrap",
     "merge_lora",
     "count_params",
     "register_cli",
@@ -78,8 +82,6 @@ METHODS = ("scratch", "full", "lora", "adapter", "prefix")
 PEFT_METHODS = ("lora", "adapter", "prefix")
 SITES = nets.SITES
 NO_SCOPE = "-"  # scratch and full train everything; results record their scope as "-"
-
-Params = dict[str, Any]
 
 
 # --------------------------------------------------------------------------- spec
@@ -151,61 +153,7 @@ def _active(spec: PeftSpec) -> dict[str, tuple[str, ...]]:
     return dict(SITES) if spec.scope == NO_SCOPE else SCOPES[spec.scope]
 
 
-# --------------------------------------------------------------------------- init and masks
-
-
-def _adapter_pos(site: str) -> str:
-    """Where the adapter of a linear sits: on the head's input for "out", else after the output."""
-    return "pre" if site == "out" else "post"
-
-
-def init(key: jax.Array, net_spec: nets.NetSpec, peft_spec: PeftSpec) -> Params:
-    """Delta parameters for every site of both networks (empty for scratch and full).
-
-    Layout mirrors the base tree: ``delta[net][site][...]``. LoRA and Adapter modules
-    and MLP/Sonic prefixes sit at the path of their linear; Transformer prefixes at
-    ``delta[net]["backbone"]["kv"]`` (k, v: (n_layers, H, P, dh)) and
-    ``delta[net][in_site]`` (tokens (P, din), gate (n_layers, H)).
-    """
-    if not peft_spec.is_peft:
-        return {}
-    base = jax.eval_shape(lambda k: nets.init(k, net_spec), jax.random.key(0))
-    delta: Params = {net: {site: {} for site in sites} for net, sites in SITES.items()}
-    method, r, a, n_pre = peft_spec.method, peft_spec.max_rank, peft_spec.adapter_dim, peft_spec.prefix_len
-    transformer = net_spec.backbone == "transformer"
-    for path, lin in nets.iter_linears(base):
-        site = path[1]
-        din, dout = lin["w"].shape
-        if method == "lora":
-            # the usual LoRA A init, uniform(+-1/sqrt(fan_in)); B = 0 makes the start exact
-            mod = {"A": nets.Rand((din, r), 1.0 / math.sqrt(din), "uniform"), "B": jnp.zeros((r, dout))}
-        elif method == "adapter":
-            d = din if _adapter_pos(site) == "pre" else dout
-            mod = {"down": {"w": nets.Rand((d, a), 1.0 / math.sqrt(d)), "b": jnp.zeros((a,))},
-                   "up": {"w": jnp.zeros((a, d)), "b": jnp.zeros((d,))}}
-        else:  # prefix
-            if transformer and site != "out":
-                continue  # transformer in-sites and backbone get tokens, below
-            mod = {"offset": jnp.zeros((din,))}
-        _set(delta, path, mod)
-    if method == "prefix" and transformer:
-        L, H, dh = net_spec.n_layers, net_spec.n_heads, net_spec.head_dim
-        dims = {"ref_in": net_spec.ref_dim, "prop_in": net_spec.prop_dim, "in": net_spec.priv_dim}
-        for net, sites in SITES.items():
-            delta[net]["backbone"] = {"kv": {"k": nets.Rand((L, H, n_pre, dh), 1.0), "v": jnp.zeros((L, H, n_pre, dh))}}
-            for site in (s for s in sites if s in dims):
-                # prompts live in normalized-observation space, so unit scale is in distribution
-                delta[net][site] = {"tokens": nets.Rand((n_pre, dims[site]), 1.0), "gate": jnp.zeros((L, H))}
-    return nets.materialize(delta, key)
-
-
-def _set(tree: dict, path: tuple[str, ...], value: Any):
-    for k in path[:-1]:
-        tree = tree.setdefault(k, {})
-    tree[path[-1]] = value
-
-
-def masks(peft_spec: PeftSpec) -> Params:
+def masks(peft_spec: PeftSpec) -> dict:
     """Data that selects scope, rank and alpha inside one program.
 
     ``{"actor": {site: 0/1}, "critic": {site: 0/1}, "rank": {net: (max_rank,) first `rank`
@@ -213,139 +161,227 @@ def masks(peft_spec: PeftSpec) -> Params:
     vmap cells).
     """
     active = _active(peft_spec)
-    out: Params = {net: {s: jnp.float32(s in active[net]) for s in sites} for net, sites in SITES.items()}
+    out = {net: {s: jnp.float32(s in active[net]) for s in sites} for net, sites in SITES.items()}
     ranks = {"actor": peft_spec.rank, "critic": peft_spec.critic_rank}
     out["rank"] = {n: (jnp.arange(peft_spec.max_rank) < r).astype(jnp.float32) for n, r in ranks.items()}
     out["alpha"] = {"actor": jnp.float32(peft_spec.alpha), "critic": jnp.float32(peft_spec.critic_alpha)}
     return out
 
 
-def _lora_scale(m: Params, net: str, rslora: bool) -> jax.Array:
-    n = jnp.sum(m["rank"][net])
-    return m["alpha"][net] / (jnp.sqrt(n) if rslora else n)
-
-
-# --------------------------------------------------------------------------- apply
+# --------------------------------------------------------------------------- wrappers
+# Each wrapper names its own trainable fields (DELTA) and its mask fields (MASKS); the rest of
+# its leaves belong to the wrapped, frozen module ``base``.
 
 
 def _gelu(x: jax.Array) -> jax.Array:
     return jax.nn.gelu(x, approximate=False)
 
 
-def _attend(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
-    """Softmax attention of q (..., H, T, dh) over a prefix k, v (H, P, dh)."""
-    w = jax.nn.softmax(jnp.einsum("...htd,hpd->...htp", q, k) / math.sqrt(q.shape[-1]), axis=-1)
-    return jnp.einsum("...htp,hpd->...htd", w, v)
+class LoRA(eqx.Module):
+    """``base(x) + on * s * ((x A) * rank) B`` on a linear (module docstring)."""
+
+    DELTA = ("A", "B")
+    MASKS = ("on", "rank", "alpha")
+
+    base: nets.Linear
+    A: Any  # (din, max_rank)
+    B: Any  # (max_rank, dout)
+    on: Any  # () scope mask
+    rank: Any  # (max_rank,) rank mask
+    alpha: Any  # () scale numerator
+    rslora: bool = eqx.field(static=True, default=False)
+
+    def gain(self) -> jax.Array:
+        n = jnp.sum(self.rank)
+        return self.on * (self.alpha / (jnp.sqrt(n) if self.rslora else n))
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        return self.base(x) + self.gain() * (((x @ self.A) * self.rank) @ self.B)  # (..., dout)
+
+    def merged(self) -> nets.Linear:
+        """The linear with ``on * s * A diag(rank) B`` folded into its weight."""
+        return nets.Linear(w=self.base.w + self.gain() * ((self.A * self.rank) @ self.B), b=self.base.b)
 
 
-def hooks(base: Params, delta: Params, m: Params, net_spec: nets.NetSpec, peft_spec: PeftSpec,
-          net: str) -> nets.Hooks | None:
-    """The ``nets.Hooks`` that inject ``delta`` (gated by masks ``m``) into network ``net``."""
-    method = peft_spec.method
-    if method not in PEFT_METHODS:
-        return None
+class Adapter(eqx.Module):
+    """Bottleneck residual on a linear's output (``pre`` False) or on its input ("out" sites)."""
 
-    if method == "lora":
-        def linear(path, p, x):
-            y = nets.dense(p, x)
-            d = nets.get_path(delta, path)
-            if d is None:
-                return y
-            gain = m[path[0]][path[1]] * _lora_scale(m, path[0], peft_spec.rslora)
-            return y + gain * (((x @ d["A"]) * m["rank"][path[0]]) @ d["B"])  # (..., dout)
-        return nets.Hooks(linear=linear)
+    DELTA = ("down", "up")
+    MASKS = ("on",)
 
-    if method == "adapter":
-        def linear(path, p, x):
-            d = nets.get_path(delta, path)
-            if d is None:
-                return nets.dense(p, x)
-            gate = m[path[0]][path[1]]
-            if _adapter_pos(path[1]) == "pre":
-                return nets.dense(p, x + gate * nets.dense(d["up"], _gelu(nets.dense(d["down"], x))))
-            y = nets.dense(p, x)
-            return y + gate * nets.dense(d["up"], _gelu(nets.dense(d["down"], y)))
-        return nets.Hooks(linear=linear)
+    base: nets.Linear
+    down: nets.Linear  # d -> adapter_dim
+    up: nets.Linear  # adapter_dim -> d
+    on: Any
+    pre: bool = eqx.field(static=True, default=False)
 
+    def __call__(self, x: jax.Array) -> jax.Array:
+        if self.pre:
+            return self.base(x + self.on * self.up(_gelu(self.down(x))))
+        y = self.base(x)
+        return y + self.on * self.up(_gelu(self.down(y)))
+
+
+class Offset(eqx.Module):
+    """A learned additive prefix on a linear's input (Prefix on the MLP, Sonic and "out" sites)."""
+
+    DELTA = ("offset",)
+    MASKS = ("on",)
+
+    base: nets.Linear
+    offset: Any  # (din,)
+    on: Any
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        return self.base(x + self.on * self.offset)
+
+
+class PrefixBlocks(eqx.Module):
+    """Learned per-layer key/value prefixes on the Transformer's blocks (the "backbone" site)."""
+
+    DELTA = ("k", "v")
+    MASKS = ("on",)
+
+    base: nets.Blocks
+    k: Any  # (L, H, P, dh)
+    v: Any  # (L, H, P, dh)
+    on: Any
+
+    def __call__(self, x: jax.Array, prefixes=()) -> jax.Array:
+        own = (jnp.broadcast_to(self.on, self.k.shape[:1]), self.k, self.v)
+        return self.base(x, (own,) + tuple(prefixes))
+
+    def kv(self, x: jax.Array):
+        return self.base.kv(x)
+
+
+class Prompt(nets.PromptSite):
+    """Learned prompt tokens in an in-site's input space (Prefix on a Transformer's ref_in,
+    prop_in and the critic's in); the site's own projection is unchanged."""
+
+    DELTA = ("tokens", "gate")
+    MASKS = ("on",)
+
+    base: Any  # the site's module: a Linear, or the critic's CriticIn
+    tokens: Any  # (P, din)
+    gate: Any  # (L, H), through tanh
+    on: Any
+    site: str = eqx.field(static=True, default="prop_in")
+
+    def __call__(self, *x):
+        return self.base(*x)
+
+    def prompt(self, net):
+        k, v = net.prompt_kv(self.site, self.base, self.tokens)
+        return self.on * jnp.tanh(self.gate)[..., None, None], k, v
+
+
+WRAPPERS = (LoRA, Adapter, Offset, PrefixBlocks, Prompt)
+
+
+def _is_wrapper(x) -> bool:
+    return isinstance(x, WRAPPERS)
+
+
+# --------------------------------------------------------------------------- adapt and partition
+
+
+def _wrap_linears(sub, wrap):
+    return jax.tree.map(lambda x: wrap(x) if isinstance(x, nets.Linear) else x, sub,
+                        is_leaf=lambda x: isinstance(x, nets.Linear))
+
+
+def _wrap_site(sub, net: str, site: str, spec: PeftSpec, m: dict, net_spec: nets.NetSpec):
+    on = m[net][site]
+    r, a, n_pre = spec.max_rank, spec.adapter_dim, spec.prefix_len
+    if spec.method == "lora":
+        # the usual LoRA A init, uniform(+-1/sqrt(fan_in)); B = 0 makes the start exact
+        return _wrap_linears(sub, lambda lin: LoRA(
+            base=lin, A=nets.Rand((lin.w.shape[0], r), 1.0 / math.sqrt(lin.w.shape[0]), "uniform"),
+            B=jnp.zeros((r, lin.w.shape[1])), on=on, rank=m["rank"][net], alpha=m["alpha"][net],
+            rslora=spec.rslora))
+    if spec.method == "adapter":
+        def adapter(lin):
+            pre = site == "out"  # on the head's input; elsewhere after the linear's output
+            d = lin.w.shape[0] if pre else lin.w.shape[1]
+            return Adapter(base=lin, down=nets.Linear(w=nets.Rand((d, a), 1.0 / math.sqrt(d)), b=jnp.zeros((a,))),
+                           up=nets.Linear(w=jnp.zeros((a, d)), b=jnp.zeros((d,))), on=on, pre=pre)
+        return _wrap_linears(sub, adapter)
     # prefix
-    def linear(path, p, x):
-        d = nets.get_path(delta, path)
-        if not isinstance(d, Mapping) or "offset" not in d:
-            return nets.dense(p, x)
-        return nets.dense(p, x + m[path[0]][path[1]] * d["offset"])
-
-    if net_spec.backbone != "transformer":
-        return nets.Hooks(linear=linear)
-
-    in_sites = [s for s in SITES[net] if s not in ("backbone", "out")]
-    prompts = {s: nets.prompt_kv(base, net_spec, net, s, delta[net][s]["tokens"]) for s in in_sites}
-
-    def attention(net_name, layer, q):
-        kv = delta[net_name]["backbone"]["kv"]
-        extra = m[net_name]["backbone"] * _attend(q, kv["k"][layer], kv["v"][layer])
-        for s, (k, v) in prompts.items():
-            gate = jnp.tanh(delta[net_name][s]["gate"][layer])[:, None, None]  # (H, 1, 1)
-            extra = extra + m[net_name][s] * gate * _attend(q, k[layer], v[layer])
-        return extra
-
-    return nets.Hooks(linear=linear, attention=attention)
+    if net_spec.backbone != "transformer" or site == "out":
+        return _wrap_linears(sub, lambda lin: Offset(base=lin, offset=jnp.zeros((lin.w.shape[0],)), on=on))
+    L, H, dh = net_spec.n_layers, net_spec.n_heads, net_spec.head_dim
+    if site == "backbone":
+        return PrefixBlocks(base=sub, k=nets.Rand((L, H, n_pre, dh), 1.0), v=jnp.zeros((L, H, n_pre, dh)), on=on)
+    din = {"ref_in": net_spec.ref_dim, "prop_in": net_spec.prop_dim, "in": net_spec.priv_dim}[site]
+    # prompts live in normalized-observation space, so unit scale is in distribution
+    return Prompt(base=sub, tokens=nets.Rand((n_pre, din), 1.0), gate=jnp.zeros((L, H)), on=on, site=site)
 
 
-def actor_apply(base: Params, delta: Params, m: Params, net_spec: nets.NetSpec, peft_spec: PeftSpec,
-                obs: Mapping[str, jax.Array]) -> jax.Array:
-    """Adapted action mean; equals ``nets.actor_apply(base, ...)`` for scratch and full."""
-    return nets.actor_apply(base, net_spec, obs, hooks(base, delta, m, net_spec, peft_spec, "actor"))
+def adapt(key: jax.Array, model: nets.ActorCritic, spec: PeftSpec, m: dict) -> nets.ActorCritic:
+    """``model`` with every linear (and, for a Transformer's prefix, every backbone and in-site)
+    wrapped in the method's module, gated by masks ``m`` (``masks``); unchanged for scratch and
+    full. ``key`` draws the wrappers' random initial values."""
+    if not spec.is_peft:
+        return model
+    net_spec = model.actor.spec
+    for net, sites in SITES.items():
+        for site in sites:
+            where = lambda t, net=net, site=site: getattr(getattr(t, net), nets.site_field(site))  # noqa: E731
+            model = eqx.tree_at(where, model, _wrap_site(where(model), net, site, spec, m, net_spec))
+    return nets.materialize(model, key)
 
 
-def critic_apply(base: Params, delta: Params, m: Params, net_spec: nets.NetSpec, peft_spec: PeftSpec,
-                 obs: Mapping[str, jax.Array]) -> jax.Array:
-    """Adapted value; equals ``nets.critic_apply(base, ...)`` for scratch and full."""
-    return nets.critic_apply(base, net_spec, obs, hooks(base, delta, m, net_spec, peft_spec, "critic"))
+def roles(model) -> Any:
+    """The role of every leaf of an adapted network: "delta" (a wrapper's own parameter),
+    "mask" or "base" (the wrapped network)."""
+    def of(x):
+        if not _is_wrapper(x):
+            return jax.tree.map(lambda _: "base", x)
+        fields = x.DELTA + x.MASKS
+        return eqx.tree_at(lambda w: tuple(getattr(w, n) for n in fields), jax.tree.map(lambda _: "base", x),
+                           tuple(jax.tree.map(lambda _, n=n: "delta" if n in x.DELTA else "mask", getattr(x, n))
+                                 for n in fields))
+    return jax.tree.map(of, model, is_leaf=_is_wrapper)
 
 
-# --------------------------------------------------------------------------- partition
+def partition(model, spec: PeftSpec):
+    """(trainable, frozen) halves of a network (``eqx.partition``; ``eqx.combine`` inverts it):
+    PEFT trains the wrappers' parameters, the base network and the masks stay frozen;
+    scratch and full train everything. Build the optimizer over ``trainable`` only, so
+    frozen parameters carry no state."""
+    if not spec.is_peft:
+        return eqx.partition(model, True)
+    return eqx.partition(model, jax.tree.map(lambda r: r == "delta", roles(model)))
 
 
-def split(peft_spec: PeftSpec, base: Params, delta: Params) -> tuple[Params, Params]:
-    """(trainable, frozen): the base network for scratch/full, else the delta (base frozen).
-
-    Build the optimizer over ``trainable`` only, so frozen parameters carry no state.
-    """
-    return (delta, base) if peft_spec.is_peft else (base, delta)
+def unwrap(model):
+    """The network without its PEFT wrappers: the base network they adapt."""
+    return jax.tree.map(lambda x: x.base if _is_wrapper(x) else x, model, is_leaf=_is_wrapper)
 
 
-def combine(peft_spec: PeftSpec, trainable: Params, frozen: Params) -> tuple[Params, Params]:
-    """Inverse of ``split``: (base, delta)."""
-    return (frozen, trainable) if peft_spec.is_peft else (trainable, frozen)
-
-
-def merge_lora(base: Params, delta: Params, m: Params, peft_spec: PeftSpec) -> Params:
-    """Base parameters with ``W + m * s * A diag(r) B`` folded in (for export).
-
-    The merged network, run without hooks, reproduces the LoRA-adapted outputs.
-    """
-    if not peft_spec.is_peft:
-        return base
-    if peft_spec.method != "lora":
-        raise ValueError(f"only LoRA merges into the base weights; method is {peft_spec.method!r}")
-    merged = jax.tree_util.tree_map(lambda x: x, base)  # fresh containers, shared leaves
-    for path, lin in nets.iter_linears(base):
-        d = nets.get_path(delta, path)
-        if d is None:
-            continue
-        gain = m[path[0]][path[1]] * _lora_scale(m, path[0], peft_spec.rslora)
-        _set(merged, path, {"w": lin["w"] + gain * ((d["A"] * m["rank"][path[0]]) @ d["B"]), "b": lin["b"]})
-    return merged
+def merge_lora(model):
+    """The network with every LoRA folded into its linear (for export): run without wrappers it
+    reproduces the adapted outputs. Other PEFT methods do not merge."""
+    others = [type(x).__name__ for x in jax.tree.leaves(model, is_leaf=_is_wrapper)
+              if _is_wrapper(x) and not isinstance(x, LoRA)]
+    if others:
+        raise ValueError(f"only LoRA merges into the base weights; the network has {others[0]} modules")
+    return jax.tree.map(lambda x: x.merged() if isinstance(x, LoRA) else x, model,
+                        is_leaf=lambda x: isinstance(x, LoRA))
 
 
 # --------------------------------------------------------------------------- counting
 
 
-def _added(path_site_mods: Any, method: str, rank: int, max_rank: int) -> int:
-    """Added parameters of one site's delta subtree at the effective LoRA rank."""
-    if method == "lora":
-        return sum(math.prod(x.shape) * rank // max_rank for x in jax.tree_util.tree_leaves(path_site_mods))
-    return nets.param_count(path_site_mods)
+def _site(model, net: str, site: str):
+    return getattr(getattr(model, net), nets.site_field(site))
+
+
+def _net_fields(net_module) -> tuple[str, ...]:
+    """A net's parameter fields as names ("in_" as "in")."""
+    return tuple("in" if f.name == "in_" else f.name for f in dataclasses.fields(net_module)
+                 if not f.metadata.get("static", False))
 
 
 def count_params(net_spec: nets.NetSpec, peft_spec: PeftSpec) -> dict[str, Any]:
@@ -358,20 +394,22 @@ def count_params(net_spec: nets.NetSpec, peft_spec: PeftSpec) -> dict[str, Any]:
     """
     key = jax.random.key(0)
     base = jax.eval_shape(lambda k: nets.init(k, net_spec), key)
-    delta = jax.eval_shape(lambda k: init(k, net_spec, peft_spec), key)
+    adapted = jax.eval_shape(lambda k: adapt(k, nets.init(k, net_spec), peft_spec, masks(peft_spec)), key)
     active = _active(peft_spec)
     rows = []
     for net, sites in SITES.items():
-        for site in sites + tuple(sorted(set(base[net]) - set(sites))):
+        fields = _net_fields(getattr(base, net))
+        for site in sites + tuple(sorted(set(fields) - set(sites))):
             on = site in active[net] if peft_spec.is_peft else True
             rank = peft_spec.rank if net == "actor" else peft_spec.critic_rank
-            added = _added(delta[net][site], peft_spec.method, rank, peft_spec.max_rank) \
-                if peft_spec.is_peft and on and site in delta[net] else 0
-            rows.append({
-                "net": net, "site": site, "linears": sum(1 for _ in nets.iter_linears(base[net][site])),
-                "base": nets.param_count(base[net][site]), "added": added,
-                "trainable": on,
-            })
+            added = 0
+            if peft_spec.is_peft and on:
+                sub = _site(adapted, net, site)
+                deltas = [x for x, r in zip(jax.tree.leaves(sub), jax.tree.leaves(roles(sub))) if r == "delta"]
+                scale = (lambda n: n * rank // peft_spec.max_rank) if peft_spec.method == "lora" else (lambda n: n)
+                added = sum(scale(math.prod(x.shape)) for x in deltas)
+            rows.append({"net": net, "site": site, "linears": len(nets.linears(_site(base, net, site))),
+                         "base": nets.param_count(_site(base, net, site)), "added": added, "trainable": on})
     base_total = sum(r["base"] for r in rows)
     added_total = sum(r["added"] for r in rows)
     trainable = added_total if peft_spec.is_peft else base_total

@@ -1,16 +1,21 @@
-"""Exact checkpoints: a pytree of arrays plus config, iteration and extra, in one .npz.
+"""Checkpoints: a pytree's leaves in Equinox's serialization plus a JSON header, in one ``.eqx`` file.
 
-Each leaf is stored under its key path (``params/actor/layers/0/kernel``); a JSON
-``__meta__`` entry holds the config, iteration, extra, every leaf's dtype and shape
-and the container skeleton (dict / list / tuple / None), so `load` rebuilds the
-tree without pickle. dtypes numpy cannot store natively (bfloat16 and other
-ml_dtypes) are stored as raw unsigned bits; typed PRNG keys (`jax.random.key`) as
-their key data with the implementation's name. Writes are atomic.
+A file is a magic line, one JSON header line (config, iteration, extra, every leaf's name,
+dtype and shape, the SHA-256 of the leaves) and then the leaves as
+``eqx.tree_serialise_leaves`` writes them. ``header`` reads the config without the
+arrays; ``load`` needs ``like``, a tree of the saved structure (arrays or
+``jax.ShapeDtypeStruct``: a fresh state, or a policy's skeleton built from its config), and
+checks every leaf against it before it reads one. Typed PRNG keys are stored as their key
+data by the callers (``train.learner_tree``). Writes are atomic.
+
+Files of the first format (``.npz`` archives) are recognized and refused with the command
+that converts a policy (``study convert-policy``); ``read_v1`` reads them for it.
 """
 
 from __future__ import annotations
 
-import contextlib
+import hashlib
+import io
 import json
 import os
 import re
@@ -18,99 +23,48 @@ import zipfile
 from pathlib import Path
 from typing import Any
 
+import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from study import files
 
-__all__ = ["CheckpointError", "save", "load", "header", "latest", "prune", "ckpt_path", "iteration_of"]
+__all__ = ["CheckpointError", "save", "load", "header", "latest", "prune", "ckpt_path", "iteration_of",
+           "read_v1", "SUFFIX"]
 
 FORMAT = "study-checkpoint"
-VERSION = 1
-META_KEY = "__meta__"
-ROOT_KEY = "__root__"
-CKPT_RE = re.compile(r"^ckpt_(\d+)\.npz$")
+VERSION = 2
+MAGIC = f"{FORMAT} {VERSION}\n".encode()
+SUFFIX = ".eqx"
+CKPT_RE = re.compile(r"^ckpt_(\d+)\.eqx$")
 
 
 class CheckpointError(ValueError):
-    """A checkpoint file is missing, corrupt or incomplete; the message names the file."""
+    """A checkpoint file is missing, corrupt, foreign or does not match its template; the message
+    names the file."""
 
 
 # --------------------------------------------------------------------------- names
 
 
 def ckpt_path(folder, iteration: int) -> Path:
-    """`folder/ckpt_000123.npz`."""
-    return Path(folder) / f"ckpt_{int(iteration):06d}.npz"
+    """`folder/ckpt_000123.eqx`."""
+    return Path(folder) / f"ckpt_{int(iteration):06d}{SUFFIX}"
 
 
 def iteration_of(path) -> int | None:
-    """Iteration number in a `ckpt_NNNNNN.npz` name, else None."""
+    """Iteration number in a `ckpt_NNNNNN.eqx` name, else None."""
     m = CKPT_RE.match(Path(path).name)
     return int(m.group(1)) if m else None
 
 
-def _escape(part: str) -> str:
-    return part.replace("%", "%25").replace("/", "%2F")
-
-
-def _key_name(entry) -> str:
-    if isinstance(entry, jax.tree_util.DictKey):
-        return str(entry.key)
-    if isinstance(entry, jax.tree_util.SequenceKey):
-        return str(entry.idx)
-    if isinstance(entry, jax.tree_util.GetAttrKey):
-        return entry.name
-    if isinstance(entry, jax.tree_util.FlattenedIndexKey):
-        return str(entry.key)
-    return str(entry)
+def _leaf_table(tree) -> list[list]:
+    """[[name, dtype, shape], ...] of the array leaves, in serialization order."""
+    flat, _ = jax.tree_util.tree_flatten_with_path(tree)
+    return [[jax.tree_util.keystr(p), str(np.dtype(x.dtype)), list(np.shape(x))] for p, x in flat]
 
 
 # --------------------------------------------------------------------------- save
-
-
-def _is_leaf_node(x) -> bool:
-    return jax.tree.structure(x).num_nodes == 1 and jax.tree.structure(x).num_leaves == 1
-
-
-def _encode(x, path: tuple[str, ...], arrays: dict, leaves: dict):
-    """Skeleton of `x` (JSON-able); fills `arrays` (npz name -> np.ndarray) and `leaves` (meta)."""
-    if x is None:
-        return {"t": "none"}
-    if isinstance(x, dict):
-        for k in x:
-            if not isinstance(k, str):
-                raise TypeError(f"checkpoint dict keys must be str, got {k!r} at {'/'.join(path) or '<root>'}")
-        keys = sorted(x)  # jax's order
-        return {"t": "dict", "k": keys, "c": [_encode(x[k], path + (k,), arrays, leaves) for k in keys]}
-    if isinstance(x, list) or (type(x) is tuple):
-        return {"t": type(x).__name__, "c": [_encode(v, path + (str(i),), arrays, leaves) for i, v in enumerate(x)]}
-    if not _is_leaf_node(x):
-        # any other pytree node (namedtuple, dataclass, optax state): children by key
-        kids, _ = jax.tree_util.tree_flatten_with_path(x, is_leaf=lambda y: y is not x)
-        names = [_key_name(p[0]) for p, _ in kids]
-        return {"t": "node", "type": type(x).__qualname__, "k": names,
-                "c": [_encode(v, path + (n,), arrays, leaves) for n, (_, v) in zip(names, kids)]}
-    name = "/".join(_escape(p) for p in path) or ROOT_KEY
-    if name == META_KEY or name in arrays:
-        raise ValueError(f"checkpoint key {name!r} is reserved or duplicated")
-    info: dict[str, Any] = {}
-    if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
-        info["prng"] = str(jax.random.key_impl(x))
-        x = jax.random.key_data(x)
-    a = np.asarray(x)
-    if a.dtype == object:
-        raise TypeError(f"checkpoint leaf {name!r} is not an array (got {type(x).__name__})")
-    native = a.dtype.isbuiltin == 1  # 2: a user dtype (ml_dtypes), which .npy cannot describe
-    info["dtype"] = str(a.dtype) if native else a.dtype.name
-    info["shape"] = list(a.shape)
-    if not native:  # bfloat16, float8, int4 ...: store the raw bits
-        info["bits"] = f"uint{8 * a.dtype.itemsize}"
-        a = a.view(info["bits"])
-    arrays[name] = a if a.flags.c_contiguous else a.copy(order="C")  # (ascontiguousarray makes 0-d 1-d)
-    leaves[name] = info
-    return {"t": "leaf", "k": name}
 
 
 def _json_default(o):
@@ -122,123 +76,109 @@ def _json_default(o):
 
 
 def save(path, tree, config: dict, iteration: int, extra: dict | None = None) -> Path:
-    """Write `tree` (arrays in dicts/lists/tuples/pytree nodes), the JSON-able `config`
-    and `extra` and `iteration` to `path` atomically. Returns the path."""
+    """Write `tree` (a pytree of arrays: dicts, tuples, Equinox modules, optimizer states), the
+    JSON-able `config` and `extra`, and `iteration` to `path` atomically. Returns the path."""
     path = Path(path)
-    arrays: dict[str, np.ndarray] = {}
-    leaves: dict[str, dict] = {}
-    skeleton = _encode(tree, (), arrays, leaves)
-    meta = {"format": FORMAT, "version": VERSION, "iteration": int(iteration),
-            "config": config, "extra": extra, "structure": skeleton, "leaves": leaves}
+    for p, x in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        if not hasattr(x, "dtype") or jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            raise TypeError(f"checkpoint {path}: leaf {jax.tree_util.keystr(p)} is not a plain array "
+                            f"({type(x).__name__}); store PRNG keys as jax.random.key_data")
+    body = io.BytesIO()
+    eqx.tree_serialise_leaves(body, tree)
+    blob = body.getvalue()
+    head = {"iteration": int(iteration), "config": config, "extra": extra or {}, "leaves": _leaf_table(tree),
+            "sha256": hashlib.sha256(blob).hexdigest()}
     try:
-        blob = json.dumps(meta, default=_json_default)
+        line = json.dumps(head, default=_json_default)
     except (TypeError, ValueError) as e:
         raise TypeError(f"checkpoint {path}: config/extra must be JSON serializable: {e}") from e
-    arrays[META_KEY] = np.frombuffer(blob.encode("utf-8"), np.uint8)
-
     with files.atomic(path) as f:
-        np.savez(f, **arrays)
+        f.write(MAGIC)
+        f.write(line.encode("utf-8") + b"\n")
+        f.write(blob)
     return path
 
 
 # --------------------------------------------------------------------------- load
 
 
-def _decode(node, arrays: dict, path: Path):
-    t = node.get("t")
-    if t == "none":
-        return None
-    if t == "leaf":
-        return arrays[node["k"]]
-    kids = [_decode(c, arrays, path) for c in node["c"]]
-    if t in ("dict", "node"):  # other pytree nodes come back as dicts of their children
-        return dict(zip(node["k"], kids))
-    if t == "list":
-        return kids
-    if t == "tuple":
-        return tuple(kids)
-    raise CheckpointError(f"checkpoint {path}: unknown structure node {t!r}")
-
-
-def _read_leaf(z, name: str, info: dict, path: Path):
-    if name not in z.files:
-        raise CheckpointError(f"checkpoint {path}: array {name!r} is missing")
-    a = z[name]
-    if "bits" in info:
-        if str(a.dtype) != info["bits"]:
-            raise CheckpointError(f"checkpoint {path}: {name!r} has dtype {a.dtype}, expected {info['bits']}")
-        a = a.view(jnp.dtype(info["dtype"]))
-    if str(a.dtype) != info["dtype"] and a.dtype.name != info["dtype"]:
-        raise CheckpointError(f"checkpoint {path}: {name!r} has dtype {a.dtype}, expected {info['dtype']}")
-    if list(a.shape) != list(info["shape"]):
-        raise CheckpointError(f"checkpoint {path}: {name!r} has shape {a.shape}, expected {info['shape']}")
-    if "prng" in info:
-        return jax.random.wrap_key_data(jnp.asarray(a), impl=info["prng"])
-    return a
-
-
-def _read_meta(z, path) -> dict:
-    """The ``__meta__`` header of an open checkpoint archive, checked."""
-    if META_KEY not in z.files:
-        raise CheckpointError(f"checkpoint {path} has no {META_KEY} entry (not a study checkpoint)")
-    meta = json.loads(z[META_KEY].tobytes().decode("utf-8"))
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise CheckpointError(f"checkpoint {path}: {META_KEY} is not a {FORMAT} header")
-    return meta
-
-
-_UNREADABLE = (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError, UnicodeDecodeError)
-
-
-@contextlib.contextmanager
-def _open(path):
-    """(the open archive, its checked header) of a checkpoint; a missing, corrupt or foreign file
-    raises CheckpointError naming it, also for what the caller reads inside the ``with``."""
+def _read(path, body: bool):
+    """(header dict, leaves bytes or None) of a checkpoint, checked."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
     try:
-        with np.load(path, allow_pickle=False) as z:
-            yield z, _read_meta(z, path)
+        with open(path, "rb") as f:
+            magic = f.readline()
+            if magic.startswith(b"PK"):
+                raise CheckpointError(
+                    f"checkpoint {path} is of the harness's first format (an .npz archive); convert a policy "
+                    f"with `study convert-policy {path}`, and delete a run folder whose learner checkpoints "
+                    "are of it to train that run again")
+            if magic != MAGIC:
+                raise CheckpointError(f"checkpoint {path} is not a {FORMAT} {VERSION} file")
+            head = json.loads(f.readline().decode("utf-8"))
+            blob = f.read() if body else None
     except CheckpointError:
         raise
-    except _UNREADABLE as e:
+    except (OSError, ValueError, UnicodeDecodeError) as e:
         raise CheckpointError(f"checkpoint {path} is corrupt or unreadable: {type(e).__name__}: {e}") from e
+    for field in ("iteration", "config", "extra", "leaves", "sha256"):
+        if field not in head:
+            raise CheckpointError(f"checkpoint {path}: header field {field!r} is missing")
+    if blob is not None and hashlib.sha256(blob).hexdigest() != head["sha256"]:
+        raise CheckpointError(f"checkpoint {path} is corrupt: its leaves do not match their SHA-256 "
+                              "(truncated or changed)")
+    return head, blob
 
 
 def header(path) -> tuple[dict, int, dict]:
     """(config, iteration, extra) of a checkpoint, without reading its arrays."""
-    with _open(path) as (_, meta):
-        pass
-    return meta.get("config", {}), int(meta.get("iteration", 0)), meta.get("extra", {})
+    head, _ = _read(path, body=False)
+    return head["config"], int(head["iteration"]), head["extra"]
 
 
-def load(path, like=None):
-    """Read a checkpoint -> (tree, config, iteration, extra).
+def load(path, like) -> tuple[Any, dict, int, dict]:
+    """Read a checkpoint into the structure of ``like`` -> (tree, config, iteration, extra).
 
-    Leaves come back as numpy arrays of the saved dtype and shape (typed PRNG keys as
-    jax key arrays). Containers are rebuilt as saved; other pytree nodes (namedtuples,
-    optimizer states) come back as dicts unless `like` (a tree of the same structure,
-    e.g. a fresh optimizer state) is given, whose structure is then used exactly."""
+    Every saved leaf's name, dtype and shape must be the template's; the first that differs
+    is named in the error."""
     path = Path(path)
-    with _open(path) as (z, meta):
-        for field in ("iteration", "config", "extra", "structure", "leaves"):
-            if field not in meta:
-                raise CheckpointError(f"checkpoint {path}: field {field!r} is missing from {META_KEY}")
-        arrays = {name: _read_leaf(z, name, info, path) for name, info in meta["leaves"].items()}
+    head, blob = _read(path, body=True)
+    want = _leaf_table(like)
+    got = head["leaves"]
+    if len(got) != len(want):
+        raise CheckpointError(f"checkpoint {path} has {len(got)} leaves, the template has {len(want)}")
+    for g, w in zip(got, want):
+        if list(g) != list(w):
+            raise CheckpointError(f"checkpoint {path}: leaf {g[0]} {g[1]}{tuple(g[2])} does not match the "
+                                  f"template's {w[0]} {w[1]}{tuple(w[2])}")
     try:
-        tree = _decode(meta["structure"], arrays, path)
-    except (KeyError, TypeError, AttributeError) as e:
-        raise CheckpointError(f"checkpoint {path}: structure does not match its arrays ({e})") from e
-    if like is not None:
-        got, want = jax.tree.leaves(tree), jax.tree.structure(like)
-        if len(got) != want.num_leaves:
-            raise CheckpointError(f"checkpoint {path} has {len(got)} leaves, the template has {want.num_leaves}")
-        for a, b in zip(got, jax.tree.leaves(like)):
-            if tuple(np.shape(a)) != tuple(np.shape(b)):
-                raise CheckpointError(f"checkpoint {path}: leaf shape {np.shape(a)} does not match template {np.shape(b)}")
-        tree = jax.tree.unflatten(want, got)
-    return tree, meta["config"], int(meta["iteration"]), meta["extra"]
+        tree = eqx.tree_deserialise_leaves(io.BytesIO(blob), like)
+    except (ValueError, EOFError, RuntimeError) as e:
+        raise CheckpointError(f"checkpoint {path} could not be read into its template: {e}") from e
+    return tree, head["config"], int(head["iteration"]), head["extra"]
+
+
+def read_v1(path) -> tuple[dict[str, np.ndarray], dict]:
+    """The arrays (by their "/"-joined key path) and header of a first-format ``.npz`` checkpoint."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if "__meta__" not in z.files:
+                raise CheckpointError(f"checkpoint {path} has no __meta__ entry (not a study checkpoint)")
+            meta = json.loads(z["__meta__"].tobytes().decode("utf-8"))
+            arrays = {}
+            for name, info in meta["leaves"].items():
+                a = z[name]
+                if "bits" in info:
+                    a = a.view(np.dtype(info["dtype"]))
+                arrays[name.replace("%2F", "/").replace("%25", "%")] = a
+    except CheckpointError:
+        raise
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"checkpoint {path} is not a readable first-format checkpoint: {e}") from e
+    return arrays, meta
 
 
 # --------------------------------------------------------------------------- run folders
@@ -253,8 +193,13 @@ def _ckpts(folder) -> list[tuple[int, Path]]:
 
 
 def latest(folder) -> Path | None:
-    """The `ckpt_NNNNNN.npz` of highest iteration in `folder`, or None."""
+    """The `ckpt_NNNNNN.eqx` of highest iteration in `folder`, or None. A folder holding only
+    checkpoints of the first format (`ckpt_NNNNNN.npz`) is an error naming it: a resume would
+    otherwise start the run over without saying so."""
     found = _ckpts(folder)
+    if not found and Path(folder).is_dir() and any(Path(folder).glob("ckpt_*.npz")):
+        raise CheckpointError(f"{folder}: its learner checkpoints are of the harness's first format (.npz), "
+                              "which this harness does not resume; delete the folder to train the run again")
     return found[-1][1] if found else None
 
 

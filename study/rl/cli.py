@@ -138,7 +138,7 @@ def _cmd_pretrain(args) -> int:
     except (ValueError, TypeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    out = args.out or paths.RESULTS_DIR / "checkpoints" / f"{args.robot}_{args.backbone}.npz"
+    out = args.out or paths.RESULTS_DIR / "checkpoints" / f"{args.robot}_{args.backbone}{checkpoint.SUFFIX}"
     run_dir = _run_dir_for("pretrain", f"{args.robot}_{args.backbone}", cell, args.run_dir)
     return _single_run(cell, run_dir, out, args, f"pretrain {args.robot}")
 
@@ -170,7 +170,7 @@ def _cmd_adapt(args) -> int:
     except (ValueError, TypeError, checkpoint.CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    out = args.out or paths.RESULTS_DIR / "checkpoints" / f"{cell.source}2{cell.target}_{cell.method}.npz"
+    out = args.out or paths.RESULTS_DIR / "checkpoints" / f"{cell.source}2{cell.target}_{cell.method}{checkpoint.SUFFIX}"
     run_dir = _run_dir_for("adapt", f"{cell.source}2{cell.target}_{cell.method}", cell, args.run_dir)
     return _single_run(cell, run_dir, out, args, f"adapt {cell.pair}")
 

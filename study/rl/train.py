@@ -23,6 +23,7 @@ from pathlib import Path
 import time
 from typing import Any
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -31,8 +32,8 @@ import optax
 from study import align as align_mod, files, paths, schema as obs_mod
 from study.motions import corpus
 from study.policy import nets, peft
-from study.rl import checkpoint, env as env_mod, ppo, rewards
-from study.rl.cell import Cell, TASK_VERSION
+from study.rl import checkpoint, env as env_mod, policy_file, ppo, rewards
+from study.rl.cell import Cell
 from study.rl.env import pytree_dataclass
 from study.robots import model as robots_mod
 from study.robots import config as robot_config
@@ -43,14 +44,13 @@ STATUS = {0: "ok", 1: "non-finite", 2: "diverged: KL", 3: "diverged: value loss"
 
 @pytree_dataclass
 class TrainState:
-    trainable: Any  # {"net": trainable part of the network, "log_std": (T,)}
-    frozen: Any  # frozen part of the network (empty for scratch / full)
+    trainable: Any  # {"net": trainable half of the network (peft.partition), "log_std": (T,)}
+    frozen: Any  # its frozen half: the base network and the PEFT masks (None leaves for scratch / full)
     opt_state: Any  # optax chain state; its injected hyperparameters hold the learning rates (data)
     norm: Any  # observation normalizer over {"prop", "ref", "priv"}
     env_state: Any  # batched EnvState (E, ...)
     clip_fail: jax.Array  # (C,) EMA of the failure rate per clip (adaptive sampling)
     clip_weight: jax.Array  # (C,) data-fraction mask (1 = clip used for training)
-    masks: Any  # PEFT scope and rank masks (data)
     hp: Any  # PPO numbers of the cell's phase (data)
     key: jax.Array
     iteration: jax.Array  # () int32
@@ -66,7 +66,7 @@ class Program:
     cell: Cell
     init: Any  # (key, masks, clip_weight, hp) -> TrainState
     step: Any  # TrainState -> (TrainState, metrics)
-    act: Any  # (trainable, frozen, norm, masks, obs, key|None) -> target action (deterministic if key None)
+    act: Any  # (trainable, frozen, norm, obs, key|None) -> target action (deterministic if key None)
     env: env_mod.Env
     bank: env_mod.Bank
     net_spec: nets.NetSpec
@@ -100,26 +100,13 @@ def load_motions(robot, split: str, motions_dir=None):
     return clips
 
 
-def load_source_policy(path, cell: Cell) -> dict:
-    """The source policy tree of a transfer cell, checked against the cell (robot, backbone, task)."""
-    tree, src_cfg, _, _ = checkpoint.load(path)
-    version = src_cfg.get("task_version", 1)
-    if version != TASK_VERSION:
-        raise ValueError(f"{path}: policy trained on task version {version}, this harness runs version "
-                         f"{TASK_VERSION} (observation, action units or networks changed); train the source again")
-    if src_cfg.get("target") != cell.source:
-        raise ValueError(f"{path}: policy was trained on {src_cfg.get('target')!r}, "
-                         f"but the cell's source is {cell.source!r}")
-    if src_cfg.get("backbone") != cell.backbone:
-        raise ValueError(f"{path}: backbone {src_cfg.get('backbone')!r} != cell {cell.backbone!r}")
-    return jax.tree.map(jnp.asarray, tree)
-
-
 def _labels(trainable):
     """Optimizer group of each trainable leaf: the actor's network and log-std, the critic's network."""
-    return {"net": {k: jax.tree.map(lambda _, k=k: "critic" if k == "critic" else "actor", v)
-                    for k, v in trainable["net"].items()},
+    net = trainable["net"]
+    return {"net": eqx.tree_at(lambda n: (n.actor, n.critic), jax.tree.map(lambda _: "actor", net),
+                               (jax.tree.map(lambda _: "actor", net.actor), jax.tree.map(lambda _: "critic", net.critic))),
             "log_std": "actor"}
+
 
 
 def make_train(cell: Cell, motions=None, robots_override=None, source_policy=None) -> Program:
@@ -143,11 +130,8 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
     bank = env_mod.make_bank(tgt, motions)
     n_clips = len(motions)
     t_dim = src.num_joints
-    dm = obs_mod.dims(t_dim, len(src.tracked_bodies))
     nc = cell.net
-    spec = nets.NetSpec(backbone=cell.backbone, steps=env.steps, ref_steps=env.future, prop_dim=dm.prop,
-                        ref_dim=dm.ref, priv_dim=dm.priv, action_dim=t_dim, hidden=tuple(nc.hidden),
-                        d_model=nc.d_model, n_layers=nc.n_layers, n_heads=nc.n_heads, enc_hidden=tuple(nc.enc_hidden))
+    spec = policy_file.net_spec(cell, src)
     pspec = cell.peft_spec
     E = cell.total_envs
     T = cell.ppo.num_steps
@@ -159,7 +143,8 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
 
     source_params = None
     if cell.method != "scratch":
-        source_params = source_policy if source_policy is not None else load_source_policy(cell.source_ckpt, cell)
+        source_params = source_policy if source_policy is not None else \
+            policy_file.load_source(cell.source_ckpt, cell, spec)
         source_params = jax.tree.map(jnp.asarray, source_params)
 
     # --------------------------------------------------------------- observation plumbing
@@ -167,18 +152,16 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
         """Target observation terms -> source-layout {"prop", "ref", "priv"} (any leading axes)."""
         return obs_mod.to_source(o, phi, phi_action)
 
-    def forward(trainable, frozen, masks, o):
-        base, delta = peft.combine(pspec, trainable["net"], frozen)
-        mean = peft.actor_apply(base, delta, masks, spec, pspec, {"prop": o["prop"], "ref": o["ref"]})
-        value = peft.critic_apply(base, delta, masks, spec, pspec, {"priv": o["priv"], "ref": o["ref"]})
-        return mean, value
+    def forward(trainable, frozen, o):
+        model = eqx.combine(trainable["net"], frozen)
+        return model.actor({"prop": o["prop"], "ref": o["ref"]}), model.critic({"priv": o["priv"], "ref": o["ref"]})
 
     def normalize(norm, o):
         return ppo.norm_apply(norm, o)
 
-    def act(trainable, frozen, norm, masks, o, key=None):
+    def act(trainable, frozen, norm, o, key=None):
         """Target action (N,) in the target's action units from its observation terms."""
-        mean, _ = forward(trainable, frozen, masks, normalize(norm, to_source(o)))
+        mean, _ = forward(trainable, frozen, normalize(norm, to_source(o)))
         a_src = mean if key is None else ppo.gaussian_sample(key, mean, trainable["log_std"])
         return a_src @ phi_action_plus.T
 
@@ -196,8 +179,7 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
         else:
             base = source_params["net"]
             log_std = source_params["log_std"]
-        delta = peft.init(k_peft, spec, pspec)
-        tr, fr = peft.split(pspec, base, delta)
+        tr, fr = peft.partition(peft.adapt(k_peft, base, pspec, masks), pspec)
         trainable = {"net": tr, "log_std": log_std}
         probs = _clip_probs(jnp.zeros(n_clips), clip_weight)
         env_state = jax.vmap(lambda k: env.reset(bank, k, probs))(jax.random.split(k_env, E))
@@ -208,12 +190,12 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
         opt_state = ppo.set_rates(opt.init(trainable), hp["lr"], hp["critic_lr"], hp["max_grad_norm"])
         return TrainState(trainable=trainable, frozen=fr, opt_state=opt_state, norm=norm,
                           env_state=env_state, clip_fail=jnp.zeros(n_clips), clip_weight=clip_weight,
-                          masks=masks, hp=hp, key=k_next, iteration=jnp.zeros((), jnp.int32),
+                          hp=hp, key=k_next, iteration=jnp.zeros((), jnp.int32),
                           env_steps=jnp.zeros((), jnp.float32), bad_kl=jnp.zeros((), jnp.int32),
                           status=jnp.zeros((), jnp.int32))
 
     # --------------------------------------------------------------- rollout
-    batched_forward = jax.vmap(forward, in_axes=(None, None, None, 0))
+    batched_forward = jax.vmap(forward, in_axes=(None, None, 0))
 
     def rollout(state: TrainState):
         probs = _clip_probs(state.clip_fail, state.clip_weight)
@@ -223,14 +205,14 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
             key, k_act = jax.random.split(key)
             obs_raw = jax.vmap(to_source)(env.observe(env_state))
             o = normalize(state.norm, obs_raw)
-            mean, value = batched_forward(state.trainable, state.frozen, state.masks, o)
+            mean, value = batched_forward(state.trainable, state.frozen, o)
             log_std = state.trainable["log_std"]
             a_src = ppo.gaussian_sample(k_act, mean, log_std)
             a_tgt = a_src @ phi_action_plus.T
             env_state, reward, done, trunc, info = jax.vmap(env.step, in_axes=(None, 0, 0, None))(
                 bank, env_state, a_tgt, probs)
             final = normalize(state.norm, jax.vmap(to_source)(info["final_obs"]))
-            _, final_value = batched_forward(state.trainable, state.frozen, state.masks, final)
+            _, final_value = batched_forward(state.trainable, state.frozen, final)
             tr = {"obs": o, "obs_raw": obs_raw, "actions": a_src, "mean": mean,
                   "log_std": jnp.broadcast_to(log_std, mean.shape), "log_prob": log_prob(mean, log_std, a_src),
                   "value": value, "reward": reward, "done": done.astype(jnp.float32),
@@ -240,12 +222,12 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
 
         (env_state, key), traj = jax.lax.scan(one, (state.env_state, state.key), None, length=T)
         obs_last = normalize(state.norm, jax.vmap(to_source)(env.observe(env_state)))
-        _, last_value = batched_forward(state.trainable, state.frozen, state.masks, obs_last)
+        _, last_value = batched_forward(state.trainable, state.frozen, obs_last)
         return env_state, key, traj, last_value
 
     # --------------------------------------------------------------- update
-    def loss_fn(trainable, frozen, masks, mb, hp):
-        mean, value = batched_forward(trainable, frozen, masks, mb["obs"])
+    def loss_fn(trainable, frozen, mb, hp):
+        mean, value = batched_forward(trainable, frozen, mb["obs"])
         return ppo.ppo_loss(mean, trainable["log_std"], value, mb, hp, act_mask)
 
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
@@ -260,7 +242,7 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
 
         def upd(carry, mb):
             trainable, opt_state = carry
-            (loss, m), grads = grad_fn(trainable, state.frozen, state.masks, mb, hp)
+            (loss, m), grads = grad_fn(trainable, state.frozen, mb, hp)
             gnorm = optax.tree.norm(grads)
             lr = ppo.actor_lr(opt_state)
             updates, opt_state = opt.update(grads, opt_state, trainable)
@@ -427,18 +409,10 @@ def _placed_like(template, tree):
     return jax.tree.map(lambda t, x: jax.device_put(jnp.asarray(x, t.dtype), t.sharding), template, tree)
 
 
-def policy_tree(program: Program, state: TrainState) -> dict:
-    """What a deployed or transferred policy needs: the base network, PEFT delta, masks, std, normalizer."""
-    base, delta = peft.combine(program.cell.peft_spec, state.trainable["net"], state.frozen)
-    return {"net": base, "delta": delta, "masks": state.masks, "log_std": state.trainable["log_std"],
+def policy_tree(state: TrainState) -> dict:
+    """What a deployed or transferred policy needs: the (adapted) networks, the std, the normalizer."""
+    return {"net": eqx.combine(state.trainable["net"], state.frozen), "log_std": state.trainable["log_std"],
             "norm": state.norm}
-
-
-def policy_config(cell: Cell) -> dict:
-    d = cell.to_dict()
-    d["robot"] = cell.target
-    d["task_version"] = cell.task_version
-    return d
 
 
 def _index(tree, i):
@@ -514,8 +488,8 @@ def train_group(group: Group, run_dir, iterations: int | None = None, ckpt_every
     # their checkpoint records); the same call again resumes and overwrites them at the end.
     if finished or it > start_it:
         for k, c in enumerate(cells):
-            p = run_dir / f"policy_{k}.npz"
-            checkpoint.save(p, jax.device_get(policy_tree(group.program, _index(state, k))), policy_config(c),
+            p = run_dir / f"policy_{k}{checkpoint.SUFFIX}"
+            checkpoint.save(p, jax.device_get(policy_tree(_index(state, k))), policy_file.config(c),
                             it, extra={"status": int(status[k]), "status_reason": STATUS.get(int(status[k]), "?")})
             policies.append(str(p))
     return {"curves": rows, "compile_s": compile_s, "wall_s": time.time() - t_start, "status": status,

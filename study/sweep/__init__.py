@@ -9,7 +9,7 @@ Sweep file (TOML, validated on load; every file in ``sweeps/`` documents its own
     seeds = [0, 1, 2]              # the seeds of every cell (a scale section may override)
     max_group = 27                 # optional: most runs (cell x seed) in one vmapped program
     ckpt_every = 50                # optional: iterations between checkpoints
-    export = "checkpoints/{scale}/{target}_{backbone}.npz"   # optional: where a done cell's
+    export = "checkpoints/{scale}/{target}_{backbone}.eqx"   # optional: where a done cell's
                                    # first-seed policy is copied (fields: scale, source, target,
                                    # backbone, method); sources.toml publishes source policies so
                                    # the transfer sweeps' [pretrain] finds them
@@ -30,7 +30,7 @@ Sweep file (TOML, validated on load; every file in ``sweeps/`` documents its own
     [pretrain]                     # or [[pretrain]]: source policies the transfer cells need
     robot = "oli"
     backbone = ["mlp", "transformer"]
-    # ckpt = "checkpoints/{scale}/{robot}_{backbone}.npz"   (the default; relative to results)
+    # ckpt = "checkpoints/{scale}/{robot}_{backbone}.eqx"   (the default; relative to results)
 
     [eval]                         # held-out evaluation after training (study.evaluation.evaluate.evaluate_policy)
     sets = ["static", "lafan"]     # other keys are evaluate_policy keywords (window_s, max_clips, ...)
@@ -40,7 +40,7 @@ Sweep file (TOML, validated on load; every file in ``sweeps/`` documents its own
     iterations = 300
     ppo.num_steps = 24
     pretrain.iterations = 20000    # pretrain.* only for the pretraining runs, eval.* for [eval]
-    # pretrain.ckpt = "checkpoints/cpu_long/{robot}_{backbone}.npz"   (this scale's sources, if not [pretrain]'s)
+    # pretrain.ckpt = "checkpoints/cpu_long/{robot}_{backbone}.eqx"   (this scale's sources, if not [pretrain]'s)
     [scale.cpu]
     num_envs = 8
     iterations = 4

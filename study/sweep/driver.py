@@ -402,7 +402,7 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
 
 def _check_ckpt(pre: PretrainPlan) -> None:
     """A present source checkpoint must match the network the grid asks for."""
-    _, cfg, _, _ = checkpoint.load(pre.ckpt)
+    cfg = checkpoint.header(pre.ckpt)[0]
     want = pre.cell.to_dict()
     for path in ("target", "backbone", "net", "env.history"):
         a, b = cfg, want
@@ -455,7 +455,7 @@ def _ingest(plan: Plan, store: ResultStore, gp: GroupPlan, res: dict, rev: str, 
             for r in res.get("eval", {}).get(str(k), []):
                 eval_rows.append({"sweep": plan.name, "cell_id": c.cell_id, "seed": seed, **r})
         if status == "done" and c.export is not None:
-            files.copy(gp.run_dir / f"policy_{idx[0]}.npz", c.export)
+            files.copy(gp.run_dir / f"policy_{idx[0]}{checkpoint.SUFFIX}", c.export)
             log.info("cell %s: policy (seed %d) exported to %s", c.cell_id, c.seeds[0], c.export)
             log_event(plan.folder, "export", cell_id=c.cell_id, seed=c.seeds[0], path=str(c.export))
         row = _cell_row(plan, c, gp.group_id, status, reason, rev, res, idx, mine)

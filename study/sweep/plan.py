@@ -89,8 +89,8 @@ def load(path) -> SweepFile:
         special = {k: st[k] for k in SCALE_SPECIAL if k in st}
         pre_t = dict(table(special.get("pretrain", {}), f"scale.{sname}.pretrain"))
         pre_ckpt = pre_t.pop("ckpt", None)  # where this scale's sources live, e.g. another scale's exports
-        if pre_ckpt is not None and (not isinstance(pre_ckpt, str) or not pre_ckpt.endswith(".npz")):
-            raise SweepError(f"{w}: pretrain.ckpt must be a .npz path (may use {{robot}}, {{backbone}}, {{scale}}), "
+        if pre_ckpt is not None and (not isinstance(pre_ckpt, str) or not pre_ckpt.endswith(".eqx")):
+            raise SweepError(f"{w}: pretrain.ckpt must be a .eqx path (may use {{robot}}, {{backbone}}, {{scale}}), "
                              f"got {pre_ckpt!r}")
         cell = check_table(flatten({k: v for k, v in st.items() if k not in SCALE_SPECIAL}, w), w, choices, False)
         for k in cell:

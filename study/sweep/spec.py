@@ -43,7 +43,7 @@ PRETRAIN_KEYS = ("robot", "backbone", "ckpt", "seed")
 EXPORT_FIELDS = ("scale", "source", "target", "backbone", "method")  # what an `export` path may use
 
 
-DEFAULT_CKPT = "checkpoints/{scale}/{robot}_{backbone}.npz"  # per scale: a CPU-scale source never shadows a GPU one
+DEFAULT_CKPT = "checkpoints/{scale}/{robot}_{backbone}.eqx"  # per scale: a CPU-scale source never shadows a GPU one
 
 
 RECORD_KEYS = ("source", "target", "pair", "backbone", "method", "align", "rank", "scope", "data_fraction", "gpus",
@@ -394,11 +394,11 @@ def check_slurm(t: dict, where: str, label: str = "") -> dict:
 
 
 def check_export(v, where: str) -> str:
-    """`export = "checkpoints/{scale}/{target}_{backbone}.npz"`: a path template of EXPORT_FIELDS."""
+    """`export = "checkpoints/{scale}/{target}_{backbone}.eqx"`: a path template of EXPORT_FIELDS."""
     if v == "":
         return ""
-    if not isinstance(v, str) or not v.endswith(".npz"):
-        raise SweepError(f"{where}: export must be a .npz path template, got {v!r}")
+    if not isinstance(v, str) or not v.endswith(".eqx"):
+        raise SweepError(f"{where}: export must be a .eqx path template, got {v!r}")
     try:
         fields = {f for _, f, _, _ in string.Formatter().parse(v) if f is not None}
     except ValueError as e:

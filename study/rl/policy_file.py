@@ -1,0 +1,158 @@
+"""Policy files: what a trained cell leaves (its adapted networks, action std and observation
+normalizer) in one checkpoint (``study.rl.checkpoint``), the skeleton a file is read into, rebuilt
+from the file's own config, and the converter of policies of the first file format.
+
+A policy tree is ``{"net": nets.ActorCritic (with the PEFT wrappers of its method), "log_std":
+(A,), "norm": ppo normalizer over {"prop", "ref", "priv"}}``; the file's config is the cell
+(``Cell.to_dict``) plus ``robot`` and ``task_version``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from study import schema as obs_mod
+from study.policy import nets, peft
+from study.rl import checkpoint, ppo
+from study.rl.cell import Cell, TASK_VERSION
+from study.robots import model as robots_mod
+
+__all__ = ["net_spec", "like", "config", "cell_of", "skeleton", "load", "load_source", "convert_v1", "register_cli"]
+
+
+def net_spec(cell: Cell, source) -> nets.NetSpec:
+    """The networks' shapes: the cell's sizes on the source robot's observation and action layout
+    (the networks act in the source's joint space)."""
+    dm = obs_mod.dims(source.num_joints, len(source.tracked_bodies))
+    nc = cell.net
+    return nets.NetSpec(backbone=cell.backbone, steps=cell.env.history, ref_steps=cell.env.future_frames,
+                        prop_dim=dm.prop, ref_dim=dm.ref, priv_dim=dm.priv, action_dim=source.num_joints,
+                        hidden=tuple(nc.hidden), d_model=nc.d_model, n_layers=nc.n_layers, n_heads=nc.n_heads,
+                        enc_hidden=tuple(nc.enc_hidden))
+
+
+def like(spec: nets.NetSpec, pspec: peft.PeftSpec | None = None) -> dict:
+    """The skeleton (structure, shapes and dtypes; no values) of a policy of these networks adapted
+    by ``pspec`` (None: the plain networks of a source policy)."""
+    def build(key):
+        model = nets.init(key, spec)
+        if pspec is not None:
+            model = peft.adapt(key, model, pspec, peft.masks(pspec))
+        groups = {"prop": (spec.steps, spec.prop_dim), "ref": (spec.ref_steps, spec.ref_dim),
+                  "priv": (spec.steps, spec.priv_dim)}
+        return {"net": model, "log_std": jnp.zeros((spec.action_dim,), jnp.float32), "norm": ppo.norm_init(groups)}
+    return jax.eval_shape(build, jax.random.key(0))
+
+
+def config(cell: Cell) -> dict:
+    """A policy file's config: the cell, the robot it acts on and its task version."""
+    d = cell.to_dict()
+    d["robot"] = cell.target
+    d["task_version"] = cell.task_version
+    return d
+
+
+def cell_of(cfg: dict, path) -> Cell:
+    """The cell of a policy file's config; a config that is not a cell is an error naming the file."""
+    if "target" not in cfg:
+        raise ValueError(f"{path}: checkpoint config has no cell (target robot unknown)")
+    try:
+        return Cell.from_dict({k: v for k, v in cfg.items() if k not in ("robot", "task_version")})
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{path}: checkpoint config is not a cell: {e}") from e
+
+
+def skeleton(cell: Cell, source=None) -> dict:
+    """The skeleton of the policy file ``cell`` leaves (``source``: its source Robot, loaded if None)."""
+    source = robots_mod.load(cell.source) if source is None else source
+    return like(net_spec(cell, source), cell.peft_spec)
+
+
+def load(path) -> tuple[dict, dict, int, dict]:
+    """A policy file -> (policy tree, config, iteration, extra), its skeleton rebuilt from its config."""
+    cfg = checkpoint.header(path)[0]
+    return checkpoint.load(path, like=skeleton(cell_of(cfg, path)))
+
+
+# --------------------------------------------------------------------------- first-format files
+
+
+def _v1_name(role: str, name: tuple[str, ...], backbone: str) -> str:
+    """Where a leaf of the networks (by ``nets.name_of`` and ``peft.roles``) was in a first-format policy."""
+    if role == "base":
+        return "net/" + "/".join(name)
+    if role == "mask":
+        net, site, field = name[0], name[1], name[-1]
+        return f"masks/{net}/{site}" if field == "on" else f"masks/{field}/{net}"
+    if backbone == "transformer" and len(name) == 3 and name[1] == "backbone" and name[2] in ("k", "v"):
+        name = name[:2] + ("kv",) + name[2:]  # the key/value prefix lived under backbone/kv
+    return "delta/" + "/".join(name)
+
+
+def convert_v1(src, dst=None, source=None) -> Path:
+    """Write the first-format policy ``src`` (``policy_<k>.npz``, ``<robot>_<backbone>.npz``) in this
+    format at ``dst`` (default: beside it, ``.eqx``); values and config unchanged. Returns ``dst``."""
+    src = Path(src)
+    dst = src.with_suffix(checkpoint.SUFFIX) if dst is None else Path(dst)
+    arrays, meta = checkpoint.read_v1(src)
+    if not any(k.startswith("net/") for k in arrays):
+        raise checkpoint.CheckpointError(f"checkpoint {src} holds no policy networks (a learner checkpoint? "
+                                         "those are not converted: train the run again)")
+    cfg = meta.get("config", {})
+    cell = cell_of(cfg, src)
+    tmpl = skeleton(cell, source)
+    roles = jax.tree.leaves(peft.roles(tmpl["net"]))
+    net_leaves = jax.tree_util.tree_flatten_with_path(tmpl["net"])[0]
+    names = [_v1_name(r, nets.name_of(p), cell.backbone) for (p, _), r in zip(net_leaves, roles)]
+    rest = jax.tree_util.tree_flatten_with_path({k: v for k, v in tmpl.items() if k != "net"})[0]
+    names += ["/".join(nets.name_of(p)) for p, _ in rest]
+    want = [x for _, x in net_leaves] + [x for _, x in rest]
+    leaves = []
+    for name, w in zip(names, want):
+        if name not in arrays:
+            raise checkpoint.CheckpointError(f"checkpoint {src}: array {name!r} of the policy is missing")
+        a = arrays[name]
+        if a.shape != w.shape or a.dtype != w.dtype:
+            raise checkpoint.CheckpointError(f"checkpoint {src}: {name!r} is {a.dtype}{a.shape}, the policy of its "
+                                             f"config needs {w.dtype}{w.shape}")
+        leaves.append(np.asarray(a))
+    tree = {"net": jax.tree.unflatten(jax.tree.structure(tmpl["net"]), leaves[:len(net_leaves)]),
+            **jax.tree.unflatten(jax.tree.structure({k: v for k, v in tmpl.items() if k != "net"}),
+                                 leaves[len(net_leaves):])}
+    return checkpoint.save(dst, tree, cfg, int(meta.get("iteration", 0)), extra=meta.get("extra") or {})
+
+
+def register_cli(subparsers) -> None:
+    """``study convert-policy``: first-format policy files to this format."""
+    p = subparsers.add_parser("convert-policy", help="convert policy files of the first format (.npz) to .eqx",
+                              description="Rewrite first-format policy files (.npz) as .eqx files beside them "
+                                          "(values and config unchanged; the .npz is kept).")
+    p.add_argument("paths", nargs="+", help="policy files (.npz)")
+    p.set_defaults(func=_cmd_convert)
+
+
+def _cmd_convert(args: argparse.Namespace) -> int:
+    for path in args.paths:  # a bad file ends the command with one line (study.cli's expected errors)
+        print(f"{path} -> {convert_v1(path)}")
+    return 0
+
+
+def load_source(path, cell: Cell, spec: nets.NetSpec) -> dict:
+    """The source policy of a transfer cell, read into the plain networks of ``spec`` after its
+    config is checked against the cell (task version, robot, backbone)."""
+    src_cfg = checkpoint.header(path)[0]
+    version = src_cfg.get("task_version", 1)
+    if version != TASK_VERSION:
+        raise ValueError(f"{path}: policy trained on task version {version}, this harness runs version "
+                         f"{TASK_VERSION} (observation, action units or networks changed); train the source again")
+    if src_cfg.get("target") != cell.source:
+        raise ValueError(f"{path}: policy was trained on {src_cfg.get('target')!r}, "
+                         f"but the cell's source is {cell.source!r}")
+    if src_cfg.get("backbone") != cell.backbone:
+        raise ValueError(f"{path}: backbone {src_cfg.get('backbone')!r} != cell {cell.backbone!r}")
+    return jax.tree.map(jnp.asarray, checkpoint.load(path, like=like(spec))[0])
