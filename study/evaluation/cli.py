@@ -16,7 +16,7 @@ from study.rl import checkpoint
 def _criterion(results) -> str:
     """The failure criterion the policies of ``results`` were evaluated with."""
     config = checkpoint.header(results[0]["policy"])[0]
-    t = cell_for_eval(config).env.termination
+    t = cell_for_eval(config, results[0]["policy"]).env.termination
     return (f"root height error > {t.root_height:g} m, root tilt ({t.tilt}) > {t.root_tilt:g}, "
             f"any tracked body height error > {t.body_height:g} m")
 

@@ -181,10 +181,10 @@ def heldout_sets(robot, sets=SETS, window_s: float = 10.0, max_clips: int | None
     return out
 
 
-def cell_for_eval(config: dict) -> train.Cell:
-    """The training cell with randomization, pushes and reset noise off (the failure criterion kept)."""
-    cfg = {k: v for k, v in config.items() if k not in ("robot", "task_version")}
-    cell = train.Cell.from_dict(cfg)
+def cell_for_eval(config: dict, path) -> train.Cell:
+    """The training cell of a policy file's config (``path``: the file, named by its errors) with
+    randomization, pushes and reset noise off (the failure criterion kept)."""
+    cell = policy_file.cell_of(config, path)
     env = dataclasses.replace(cell.env, randomize=False, joint_noise=0.0)
     return dataclasses.replace(cell, env=env)
 
@@ -199,7 +199,7 @@ class Evaluator:
     def __init__(self, policy_path, windows, robot: str | None = None):
         self.path = Path(policy_path)
         config = checkpoint.header(self.path)[0]
-        policy_file.cell_of(config, self.path)  # a file without a cell fails here, naming it
+        self.cell = cell_for_eval(config, self.path)  # a file without a cell fails here, naming it
         want = TASK_VERSIONS[ppo.phase_of(config.get("method", "scratch"))]
         if config.get("task_version", 1) != want:
             raise ValueError(f"{self.path}: policy trained on task version {config.get('task_version', 1)}; this "
@@ -209,11 +209,11 @@ class Evaluator:
         if robot is not None and robot != trained_for:
             raise ValueError(f"{self.path}: the policy was trained for robot {trained_for!r}, not {robot!r}; "
                              f"evaluate it with --robot {trained_for}")
-        tree, config, iteration, extra = policy_file.load(self.path)
+        # the skeleton's shapes do not depend on the evaluation's noise settings
+        tree, config, iteration, extra = checkpoint.load(self.path, like=policy_file.skeleton(self.cell))
         self.robot_name = trained_for
         self.config, self.iteration, self.extra = config, iteration, extra
         self.windows = tuple(windows)
-        self.cell = cell_for_eval(config)
         net = jax.tree.map(jnp.asarray, tree["net"])
         # the policy file holds every weight act uses: the source network is passed as a value
         self.program = train.make_train(self.cell, motions=list(self.windows),

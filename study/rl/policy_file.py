@@ -109,7 +109,8 @@ def convert_v1(src, dst=None, source=None) -> Path:
     roles = jax.tree.leaves(peft.roles(tmpl["net"]))
     net_leaves = jax.tree_util.tree_flatten_with_path(tmpl["net"])[0]
     names = [_v1_name(r, nets.name_of(p), cell.backbone) for (p, _), r in zip(net_leaves, roles)]
-    rest = jax.tree_util.tree_flatten_with_path({k: v for k, v in tmpl.items() if k != "net"})[0]
+    others = {k: v for k, v in tmpl.items() if k != "net"}  # log_std, norm: named by their dict paths
+    rest = jax.tree_util.tree_flatten_with_path(others)[0]
     names += ["/".join(nets.name_of(p)) for p, _ in rest]
     want = [x for _, x in net_leaves] + [x for _, x in rest]
     leaves = []
@@ -122,8 +123,7 @@ def convert_v1(src, dst=None, source=None) -> Path:
                                              f"config needs {w.dtype}{w.shape}")
         leaves.append(np.asarray(a))
     tree = {"net": jax.tree.unflatten(jax.tree.structure(tmpl["net"]), leaves[:len(net_leaves)]),
-            **jax.tree.unflatten(jax.tree.structure({k: v for k, v in tmpl.items() if k != "net"}),
-                                 leaves[len(net_leaves):])}
+            **jax.tree.unflatten(jax.tree.structure(others), leaves[len(net_leaves):])}
     return checkpoint.save(dst, tree, cfg, int(meta.get("iteration", 0)), extra=meta.get("extra") or {})
 
 

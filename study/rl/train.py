@@ -103,10 +103,9 @@ def load_motions(robot, split: str, motions_dir=None):
 def _labels(trainable):
     """Optimizer group of each trainable leaf: the actor's network and log-std, the critic's network."""
     net = trainable["net"]
-    return {"net": eqx.tree_at(lambda n: (n.actor, n.critic), jax.tree.map(lambda _: "actor", net),
-                               (jax.tree.map(lambda _: "actor", net.actor), jax.tree.map(lambda _: "critic", net.critic))),
+    return {"net": nets.ActorCritic(actor=jax.tree.map(lambda _: "actor", net.actor),
+                                    critic=jax.tree.map(lambda _: "critic", net.critic)),
             "log_std": "actor"}
-
 
 
 def make_train(cell: Cell, motions=None, robots_override=None, source_policy=None) -> Program:
