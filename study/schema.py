@@ -127,6 +127,10 @@ EVAL_METRIC_COLUMNS = ("set", "n_clips", "n_left_out", "success_rate", "tracked_
                        "base_ori_err_deg", "smoothness_mm_per_frame", "n_windows", "window_success_rate",
                        "window_tracked_frac", "window_mpjpe_mm", "backend", "source")
 EVAL_COLUMNS = ("sweep", "cell_id", "seed", *EVAL_METRIC_COLUMNS)  # eval.parquet: per cell, seed and set
+# progress.parquet: held-out metrics of a run at an iteration its policy file was written (runs that stop and
+# resume across calls are evaluated between calls: `study sweep progress`). train_s is the wall time of the
+# training attempts up to that iteration (compile included), on gpus_used devices (0: the CPU).
+PROGRESS_COLUMNS = ("sweep", "cell_id", "seed", "iteration", "env_steps", "train_s", "gpus_used", *EVAL_METRIC_COLUMNS)
 EVAL_OPTIONAL = ("backend", "source")  # read where present: results written before these columns lack them
 INT_COLUMNS = frozenset({"rank", "gpus", "gpus_used", "num_envs", "iterations", "trainable_params", "total_params",
                          "seed", "iteration", "n_clips", "n_left_out", "n_windows"})
@@ -134,5 +138,5 @@ FLOAT_COLUMNS = frozenset({
     "data_fraction", "trainable_pct", "compile_s", "wall_s", "fps", "env_steps", "reward_total", "episode_length",
     "collect_s", "learn_s", "kl", "lr", "value_loss", "policy_loss", "entropy", "success_rate", "tracked_frac",
     "mpjpe_mm", "base_pos_err_cm", "base_ori_err_deg", "smoothness_mm_per_frame", "window_success_rate",
-    "window_tracked_frac", "window_mpjpe_mm", *(f"reward_{t}" for t in REWARD_TERMS),
+    "window_tracked_frac", "window_mpjpe_mm", "train_s", *(f"reward_{t}" for t in REWARD_TERMS),
 })

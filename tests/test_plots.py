@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from study.report import data, figures, plots
+from study.report import canvas, data, figures, plots, progress
 
 ROOT = Path(__file__).resolve().parent.parent
 TERMS = data.TERMS
@@ -108,7 +108,27 @@ def make_results(root: Path) -> Path:
     _write(root, "gpu_budget", gp)
     rk = [_cell("rank", next(i), rank=r) for r in (4, 16)]
     _write(root, "rank", rk)
+    so = _cell("sources", next(i), pair="g1->g1", backbone="mlp", method="scratch", align=False, rank=0, scope="-",
+               status="running")
+    (root / "sources").mkdir()
+    pd.DataFrame([so]).to_parquet(root / "sources" / "cells.parquet")
+    pd.DataFrame(_progress(so)).to_parquet(root / "sources" / "progress.parquet")
     return root
+
+
+PROGRESS_ITS = (100, 200, 300)
+
+
+def _progress(cell):
+    """A running source evaluated at three iterations (study sweep progress): success rises."""
+    rows = []
+    for it in PROGRESS_ITS:
+        for j, s in enumerate(("static", "lafan")):
+            r = _eval(cell, 0, sets=(s,))[0]
+            r.update(iteration=it, env_steps=it * 4096 * 24.0, train_s=0.6 * it, gpus_used=1,
+                     success_rate=it / 1000 - 0.1 * j, window_success_rate=it / 500 - 0.1 * j)
+            rows.append(r)
+    return rows
 
 
 @pytest.fixture(scope="session")  # built once per worker (a module fixture is rebuilt after another module's tests)
@@ -120,14 +140,14 @@ def _render_keeping_figures(results, out, sweeps=None, kinds=None):
     """``plots.figures`` (or, with ``kinds``, ``figures.render`` of those kinds), keeping each saved
     Figure by (sweep, file stem): what a figure shows is read off its axes."""
     figs = {}
-    save = figures._save
+    save = canvas.save
 
     def keep(fig, folder, stem, tight=False):
         figs[(Path(folder).name, stem)] = fig
         return save(fig, folder, stem, tight)
 
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(figures, "_save", keep)
+        mp.setattr(canvas, "save", keep)
         if kinds is None:
             out = plots.figures(results, out, sweeps)
         else:
@@ -157,7 +177,10 @@ def test_labels_and_loading(results):
     assert set(sw.curves["cell_id"]) == set(sw.cells["cell_id"])
     sc = data.load_sweep(results, "scope")
     assert {"Any2Any (LoRA) S1", "Any2Any (LoRA) S5", "Any2Any (LoRA) S7", "Scratch"} == set(sc.cells["label"])
-    assert data.find_sweeps(results) == ["data_fraction", "gpu_budget", "peft", "rank", "scope", "transfer"]
+    assert data.find_sweeps(results) == ["data_fraction", "gpu_budget", "peft", "rank", "scope", "sources", "transfer"]
+    so = data.load_sweep(results, "sources")
+    assert so.cells.empty and so.curves is None and len(so.progress) == 2 * len(PROGRESS_ITS)
+    assert set(so.progress["status"]) == {"running"} and set(so.progress["base_label"]) == {"Scratch"}
     with pytest.raises(ValueError):
         data.method_label("lorax", True)
 
@@ -178,9 +201,10 @@ def test_figures_written(results, rendered):
     assert ("rank", "rank_oli-luna") in names
     for a in rendered.artifacts:
         exts = {p.suffix for p in a.paths}
-        assert exts == ({".md", ".tex"} if a.kind == "cost" else {".png", ".pdf"})
+        assert exts == {"cost": {".md", ".tex"}, "progress": {".png", ".pdf", ".md"}}.get(a.kind, {".png", ".pdf"})
+    assert ("sources", "progress") in names  # drawn although no cell of that sweep is done
     # Absent data is reported, not drawn; figures a grid does not call for are not listed.
-    assert rendered.skipped == ["radar [peft]: no eval.parquet"]
+    assert rendered.skipped == ["radar [peft]: no eval.parquet", "sources: no done cells (1 in cells.parquet)"]
     assert not any(a.sweep == "peft" and a.kind == "radar" for a in rendered.artifacts)
 
 
@@ -194,6 +218,33 @@ def test_readme(results, rendered):
             assert f"]({rel})" in text and (results / rel).is_file()
     assert "4 of 5 cells done" in text and "failed (nan loss)" in text
     assert "## Not rendered" in text and "radar [peft]: no eval.parquet" in text
+
+
+def test_progress_plots_each_evaluation_against_env_steps_and_gpu_minutes(figs, results):
+    fig = figs[("sources", "progress")]
+    axes = _axes(fig)  # rows: window success, whole-clip success, window MPJPE; columns: env-steps, minutes
+    static = [ln for ln in axes[0].get_lines() if "OMOMO" in (ln.get_label() or "")]
+    assert len(static) == 1
+    x, y = static[0].get_data()
+    np.testing.assert_allclose(x, [it * 4096 * 24 / 1e6 for it in PROGRESS_ITS])
+    np.testing.assert_allclose(y, [100 * it / 500 for it in PROGRESS_ITS])
+    x_min, _ = axes[1].get_lines()[0].get_data()
+    np.testing.assert_allclose(x_min, [0.6 * it / 60 for it in PROGRESS_ITS])  # train_s x 1 GPU, in minutes
+    assert axes[1].get_xlabel() == "" and axes[-1].get_xlabel().startswith("GPU-minutes")
+    table = (results / "figures" / "sources" / "progress.md").read_text().splitlines()
+    assert len(table) == 2 + 2 * len(PROGRESS_ITS)
+    assert any(r.startswith("| g1->g1 mlp Scratch | OMOMO (static) | 300 | 29.5M | 3.0 | 30.0 % | 60.0 % |")
+               for r in table)
+
+
+def test_device_minutes_label_what_the_minutes_count():
+    prog = pd.DataFrame({"train_s": [120.0, 60.0], "gpus_used": [2, 2]})
+    m, label = progress.device_minutes(prog)
+    np.testing.assert_allclose(m, [4.0, 2.0])  # wall seconds x GPUs / 60
+    assert label.startswith("GPU-minutes")
+    assert progress.device_minutes(prog.assign(gpus_used=0))[1].startswith("CPU minutes")
+    np.testing.assert_allclose(progress.device_minutes(prog.assign(gpus_used=0))[0], [2.0, 1.0])
+    assert progress.device_minutes(prog.assign(gpus_used=[0, 1]))[1].startswith("device-minutes")
 
 
 def _numbers(line):
@@ -277,7 +328,7 @@ def test_saved_figures_are_byte_identical_across_runs(tmp_path):
     for run in range(2):
         fig, ax = plt.subplots()
         ax.plot([1.0, 2.0, 4.0])
-        digests.append([p.read_bytes() for p in figures._save(fig, tmp_path / str(run), "curve")])
+        digests.append([p.read_bytes() for p in canvas.save(fig, tmp_path / str(run), "curve")])
         plt.close(fig)
         time.sleep(1.1)  # a date with one-second resolution would differ
     assert digests[0] == digests[1]

@@ -371,15 +371,19 @@ def test_schema_matches_contract():
     from study.evaluation import evaluate
 
     text = (ROOT / "docs" / "CONTRACTS.md").read_text()
-    for table, cols in (("cells", schema.CELL_COLUMNS), ("curves", schema.CURVE_COLUMNS), ("eval", schema.EVAL_COLUMNS)):
+    for table, cols in (("cells", schema.CELL_COLUMNS), ("curves", schema.CURVE_COLUMNS), ("eval", schema.EVAL_COLUMNS),
+                        ("progress", schema.PROGRESS_COLUMNS)):
         bullet = re.search(rf"^- `{table}\.parquet`(.*?)(?=^- `|^#|\Z)", text, re.S | re.M)
         assert bullet, f"docs/CONTRACTS.md has no bullet for {table}.parquet"
         words = set(re.findall(r"[a-z_]+", bullet.group(1)))
         if "reward_<term>" in bullet.group(1):
             words |= {f"reward_{t}" for t in words}
+        if "the `eval.parquet` metric columns" in bullet.group(1):
+            words |= set(schema.EVAL_METRIC_COLUMNS)
         missing = [c for c in cols if c not in words]
         assert not missing, f"docs/CONTRACTS.md {table}.parquet does not name the column(s) {missing}"
     assert schema.EVAL_COLUMNS == ("sweep", "cell_id", "seed", *evaluate.EVAL_COLUMNS)
+    assert schema.PROGRESS_COLUMNS[-len(schema.EVAL_METRIC_COLUMNS):] == schema.EVAL_METRIC_COLUMNS
 
 
 # ----------------------------------------------------------------------------- the driver, with a stand-in trainer
@@ -624,6 +628,59 @@ def test_smoke_end_to_end(smoke):
     kinds = {a.kind for a in out.artifacts}
     assert {"curves", "scope", "radar", "data_fraction", "cost"} <= kinds, out.skipped
     print(f"\nsmoke sweep: first run killed after {smoke['t_kill']:.0f} s, rerun {smoke['t_rerun']:.0f} s")
+
+
+def test_progress_evaluates_running_runs_and_copies_done_ones(smoke, tmp_path):
+    """`study sweep progress` on the smoke results: a done run's rows are its eval rows; a run marked
+    running is evaluated from its policy file, which gives the same numbers (the same policy), at that
+    file's iteration, with the env-steps and training time of its curves and attempts; a second call
+    adds nothing."""
+    import shutil
+
+    from study import schema
+    from study.rl import checkpoint
+    from study.sweep import progress
+
+    res = tmp_path / "results"
+    shutil.copytree(smoke["results"], res, ignore=shutil.ignore_patterns("ckpt_*", "_submitit", "wandb"))
+    folder = res / "smoke"
+    cells = pd.read_parquet(folder / "cells.parquet")
+    running = cells["cell_id"].iloc[0]
+    cells.loc[cells["cell_id"] == running, "status"] = "running"
+    cells.to_parquet(folder / "cells.parquet")
+    plan = _plan("smoke", results=res)
+    said = []
+    assert progress.record(plan, log=said.append) == 2 * len(cells)  # seed 0 (eval.seeds) on two sets per cell
+    assert sum("evaluated" in x for x in said) == 1 and sum("copied" in x for x in said) == len(cells) - 1
+    prog = pd.read_parquet(folder / "progress.parquet")
+    assert tuple(prog.columns) == schema.PROGRESS_COLUMNS
+    ev = pd.read_parquet(folder / "eval.parquet")
+    metrics = ["success_rate", "tracked_frac", "mpjpe_mm", "window_success_rate", "window_mpjpe_mm", "n_windows"]
+    key = ["cell_id", "seed", "set"]
+    both = prog.merge(ev, on=key, suffixes=("", "_eval"))
+    assert len(both) == len(prog)
+    for m in metrics:
+        np.testing.assert_allclose(both[m].astype(float), both[f"{m}_eval"].astype(float), rtol=1e-6, err_msg=m)
+    row = cells.set_index("cell_id").loc[running]
+    mine = prog[prog["cell_id"] == running]
+    run_dir = folder / "runs" / row["group_id"]
+    meta = json.loads((run_dir / "group.json").read_text())
+    k = dict(zip(meta["cells"], meta["member_index"]))[running][0]  # seed 0's member
+    assert set(mine["iteration"]) == {checkpoint.header(run_dir / f"policy_{k}.eqx")[1]} == {6}
+    assert set(mine["env_steps"]) == {6 * 8 * 8}  # 6 iterations x 8 envs x 8 steps
+    wall = sum(json.loads(x)["wall_s"] for x in (run_dir / "attempts.jsonl").read_text().splitlines())
+    np.testing.assert_allclose(mine["train_s"], wall)
+    assert progress.record(plan, log=said.append) == 0
+
+
+def test_train_seconds_count_the_attempts_up_to_an_iteration():
+    from study.sweep.progress import train_seconds
+
+    attempts = [{"to": 100, "wall_s": 30.0, "gpus_used": 1}, {"to": 250, "wall_s": 45.0, "gpus_used": 2},
+                {"to": 400, "wall_s": 60.0, "gpus_used": 1}]
+    assert train_seconds(attempts, 250) == (75.0, 2)
+    assert train_seconds(attempts, 400) == (135.0, 2)
+    assert train_seconds(attempts, 99) == (0.0, 0)
 
 
 # ----------------------------------------------------------------------------- grouped == one by one

@@ -19,12 +19,13 @@ from study import schema
 from study.robots import config as robot_config
 
 
-TABLES = ("cells", "curves", "eval")
+TABLES = ("cells", "curves", "eval", "progress")
 TERMS = schema.REWARD_TERMS
 REQUIRED = {  # the columns a table must have to be read (study.schema, the one definition)
     "cells": schema.CELL_COLUMNS,
     "curves": schema.CURVE_COLUMNS,
     "eval": tuple(c for c in schema.EVAL_COLUMNS if c not in schema.EVAL_OPTIONAL),
+    "progress": tuple(c for c in schema.PROGRESS_COLUMNS if c not in schema.EVAL_OPTIONAL),
 }
 CONTEXT = ("pair", "backbone", "data_fraction", "gpus")
 HELDOUT = ("static", "lafan")
@@ -50,7 +51,7 @@ RADAR_AXES = (  # column, name, unit, higher is better
     ("base_ori_err_deg", "Base ori. err.", "deg", False),
     ("smoothness_mm_per_frame", "Smoothness", "mm/frame", False),
 )
-KINDS = ("radar", "curves", "data_fraction", "gpu_budget", "scope", "peft", "rank", "cost")
+KINDS = ("radar", "curves", "data_fraction", "gpu_budget", "scope", "peft", "rank", "cost", "progress")
 
 
 # ----------------------------------------------------------------------------- data
@@ -58,7 +59,9 @@ KINDS = ("radar", "curves", "data_fraction", "gpu_budget", "scope", "peft", "ran
 
 @dataclass(frozen=True)
 class Sweep:
-    """One sweep's tables, restricted to done cells, with ``label`` added to ``cells``."""
+    """One sweep's tables, restricted to done cells, with ``label`` added to ``cells``; ``progress``
+    (held-out metrics at the iterations a run was evaluated, any status) has the cell's pair, backbone,
+    method label and status joined."""
 
     name: str
     path: Path
@@ -67,6 +70,7 @@ class Sweep:
     eval: pd.DataFrame | None
     n_cells: int  # all rows of cells.parquet, any status
     not_done: pd.DataFrame | None = None  # cell_id, status, reason of the other cells
+    progress: pd.DataFrame | None = None
 
 
 def method_label(method: str, align: bool) -> str:
@@ -147,6 +151,11 @@ def load_sweep(results_dir: str | os.PathLike, name: str) -> Sweep:
         tables[t] = df
     cells = tables["cells"]
     n_cells = len(cells)
+    prog = tables["progress"]
+    if prog is not None and len(prog):
+        who = _add_labels(cells)[["cell_id", "pair", "backbone", "base_label", "status"]]
+        prog = prog.merge(who, on="cell_id", how="inner").sort_values(["cell_id", "seed", "set", "iteration"])
+    prog = prog.reset_index(drop=True) if prog is not None and len(prog) else None
     not_done = cells.loc[cells["status"] != "done", ["cell_id", "status", "reason"]].reset_index(drop=True)
     cells = _add_labels(cells[cells["status"] == "done"].reset_index(drop=True))
     done = set(cells["cell_id"])
@@ -164,7 +173,7 @@ def load_sweep(results_dir: str | os.PathLike, name: str) -> Sweep:
             ev["source"] = ev["source"] if "source" in ev.columns else None
             ev.loc[syn, "source"] = "synthetic"
             tables["eval"] = ev
-    return Sweep(name, folder, cells, tables["curves"], tables["eval"], n_cells, not_done)
+    return Sweep(name, folder, cells, tables["curves"], tables["eval"], n_cells, not_done, prog)
 
 
 # Sweeps that are checks of the pipeline, not results: rendered only when named (`--sweep smoke`).

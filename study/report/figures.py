@@ -1,12 +1,12 @@
 """The paper's figures, each drawn from a ``Sweep`` by its renderer (radar, curves, data fraction,
-GPU budget, scope, PEFT, rank, cost); ``render`` draws those a sweep has data for and names the rest.
+GPU budget, scope, PEFT, rank, cost; the held-out progress of runs between calls is
+``report.progress``'s); ``render`` draws those a sweep has data for and names the rest.
 
 Conventions: ``report.plots``' docstring."""
 
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 import math
 import os
@@ -20,67 +20,15 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
-from study import paths
 from study.report.data import (
     ANY2ANY, COLORS, FINAL_FRAC, HELDOUT, KINDS, RADAR_AXES, SCRATCH, Sweep, TERMS, seed_band, final_stats,
     format_key, join_cells, ordered_labels, to_pct, scope_number, seed_count, context_slug, context_title,
     contexts, heldout_source, reward_weights, set_name,
 )
+from study.report import canvas
+from study.report.canvas import Artifact, Rendered
+from study.report.progress import progress
 from study.report.tables import cost_table, table_latex, table_markdown
-
-
-# ----------------------------------------------------------------------------- output
-
-
-@dataclass
-class Artifact:
-    """One rendered figure or table."""
-
-    kind: str
-    sweep: str
-    name: str
-    paths: list[Path]
-    caption: str
-    table_md: str | None = None
-
-
-@dataclass
-class Rendered:
-    """What a render produced, and what was skipped and why."""
-
-    artifacts: list[Artifact] = field(default_factory=list)
-    skipped: list[str] = field(default_factory=list)
-
-    def paths(self) -> list[Path]:
-        return [p for a in self.artifacts for p in a.paths]
-
-    def images(self) -> list[Path]:
-        return [p for p in self.paths() if p.suffix == ".png"]
-
-    def summary(self) -> str:
-        lines = [f"{a.kind:13s} {a.paths[0]}  {a.caption}" for a in self.artifacts]
-        lines += [f"skipped       {s}" for s in self.skipped]
-        return "\n".join(lines) if lines else "nothing rendered"
-
-
-class FigureList(list):
-    """``list[Path]`` of written files, with ``skipped`` reasons and ``artifacts``."""
-
-    skipped: list[str]
-    artifacts: list[Artifact]
-
-
-def _save(fig: Figure, out: Path, stem: str, tight: bool = False) -> list[Path]:
-    out.mkdir(parents=True, exist_ok=True)
-    written = []
-    for ext in ("png", "pdf"):
-        p = out / f"{stem}.{ext}"
-        # no creation date in the PDF: the same parquet renders the same bytes (committed figures
-        # change only when their data does)
-        fig.savefig(p, dpi=120 if ext == "png" else None, bbox_inches="tight" if tight else None,
-                    metadata={"CreationDate": None} if ext == "pdf" else None)
-        written.append(p)
-    return written
 
 
 def _color(label: str, base: str, variants: list[str]) -> str:
@@ -168,7 +116,7 @@ def radar(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
             fig.text(0.5, -0.02, "each axis: ratio to the best method (outer ring = best, outward is better); "
                      "raw values in legend order", ha="center", fontsize=6)
             stem = f"radar_{context_slug(ctx, sw.cells)}_{s}"
-            paths_ = _save(fig, out_dir / sw.name, stem, tight=True)
+            paths_ = canvas.save(fig, out_dir / sw.name, stem, tight=True)
             a2a = labels.index(next(l for l in labels if l.startswith(ANY2ANY)))
             scr = labels.index(SCRATCH)
             cap = (
@@ -260,7 +208,7 @@ def curves(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
                      "penalties as their negative contribution weight x term)", fontsize=10)
         fig.tight_layout()
         stem = f"curves_{context_slug(ctx, sw.cells)}"
-        paths_ = _save(fig, out_dir / sw.name, stem)
+        paths_ = canvas.save(fig, out_dir / sw.name, stem)
         last = int(sub["iteration"].max())
         pens = [t for t in TERMS if panels.get(f"reward_{t}", ("",))[0].startswith("contrib_")]
         cap = (f"Total and per-term rewards vs iteration on {context_title(ctx, sw.cells)} ({seed_count(sub)} seeds; "
@@ -326,7 +274,7 @@ def data_fraction(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
         fig.suptitle(f"Data efficiency, {context_title(ctx, sw.cells)} ({held}, mean +/- std over seeds)", fontsize=10)
         fig.tight_layout()
         stem = f"data_fraction_{context_slug(ctx, sw.cells)}"
-        paths_ = _save(fig, out_dir / sw.name, stem)
+        paths_ = canvas.save(fig, out_dir / sw.name, stem)
         rendered.artifacts.append(Artifact("data_fraction", sw.name, stem, paths_,
                                            "Held-out metrics vs data fraction: " + "; ".join(bits) + "."))
 
@@ -382,7 +330,7 @@ def gpu_budget(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
         fig.suptitle(f"Compute budget, {context_title(ctx, sw.cells)}", fontsize=10)
         fig.tight_layout()
         stem = f"gpu_budget_{context_slug(ctx, sw.cells)}"
-        paths_ = _save(fig, out_dir / sw.name, stem)
+        paths_ = canvas.save(fig, out_dir / sw.name, stem)
         rendered.artifacts.append(Artifact("gpu_budget", sw.name, stem, paths_,
                                            "Total reward per GPU count (" + ", ".join(format_key(c) for c in counts)
                                            + ") and throughput: " + "; ".join(bits) + "."))
@@ -469,7 +417,7 @@ def scope(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
         fig.suptitle(f"LoRA injection scope, {context_title(ctx, sw.cells)} (mean +/- std over seeds)", fontsize=10)
         fig.tight_layout()
         stem = f"scope_{context_slug(ctx, sw.cells)}"
-        paths_ = _save(fig, out_dir / sw.name, stem)
+        paths_ = canvas.save(fig, out_dir / sw.name, stem)
         best_j = tab["reward_joint_pos"].idxmax()
         best_t = tab["reward_total"].idxmax()
         cap = (f"Final joint-pos and total reward per injection scope ({', '.join(keys)}) on {context_title(ctx, sw.cells)}: "
@@ -508,7 +456,7 @@ def peft(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
         fig.suptitle(f"Alignment and PEFT ablation, {context_title(ctx, sw.cells)} (mean +/- std over seeds)", fontsize=10)
         fig.tight_layout()
         stem = f"peft_{context_slug(ctx, sw.cells)}"
-        paths_ = _save(fig, out_dir / sw.name, stem)
+        paths_ = canvas.save(fig, out_dir / sw.name, stem)
         cap = ("Joint-pos and total reward curves; final total reward " +
                ", ".join(f"{l} {final_stats(sub[sub['label'] == l], 'reward_total')[0]:.3g}" for l in order) +
                f" on {context_title(ctx, sw.cells)}.")
@@ -566,7 +514,7 @@ def rank(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
         fig.suptitle(f"LoRA rank, {context_title(ctx, sw.cells)} (trainable % annotated)", fontsize=10)
         fig.tight_layout()
         stem = f"rank_{context_slug(ctx, sw.cells)}"
-        paths_ = _save(fig, out_dir / sw.name, stem)
+        paths_ = canvas.save(fig, out_dir / sw.name, stem)
         rendered.artifacts.append(Artifact("rank", sw.name, stem, paths_, "Final rewards vs LoRA rank: " + "; ".join(bits) + "."))
 
 
@@ -598,13 +546,14 @@ def cost(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
 
 
 RENDERERS = {"radar": radar, "curves": curves, "data_fraction": data_fraction, "gpu_budget": gpu_budget,
-             "scope": scope, "peft": peft, "rank": rank, "cost": cost}
+             "scope": scope, "peft": peft, "rank": rank, "cost": cost, "progress": progress}
 
 
 def _is_scope(c: pd.DataFrame) -> pd.Series:
     return c["scope"].astype(str).str.fullmatch(r"S\d+")
 
 
+ANY_STATUS = ("progress",)  # kinds drawn for cells that are not done
 APPLIES = {  # does the sweep's grid call for this figure (cells only)
     "radar": lambda c: any({ANY2ANY, SCRATCH} <= set(g["base_label"]) for _, g in contexts(c)),
     "curves": lambda c: len(c) > 0,
@@ -614,6 +563,7 @@ APPLIES = {  # does the sweep's grid call for this figure (cells only)
     "peft": lambda c: any(len(set(g["base_label"]) - {SCRATCH}) > 1 for _, g in contexts(c)),
     "rank": lambda c: c.loc[c["method"] == "lora", "rank"].nunique() > 1,
     "cost": lambda c: any(g["label"].nunique() > 1 for _, g in contexts(c)),
+    "progress": lambda c: True,  # the renderer checks its table, which holds cells of any status
 }
 NEEDS = {
     "radar": f"done {ANY2ANY} and Scratch cells of one setting with eval on static/lafan",
@@ -624,6 +574,7 @@ NEEDS = {
     "peft": "two or more adapted methods (lora/adapter/prefix/full) of one setting, with curves",
     "rank": "done LoRA cells at two or more ranks, with curves",
     "cost": "two or more methods of one setting, with curves",
+    "progress": "progress.parquet rows (study sweep progress)",
 }
 
 
@@ -639,9 +590,8 @@ def render(sweeps: dict[str, Sweep], out_dir: str | os.PathLike, kinds: Iterable
     for name, sw in sweeps.items():
         if sw.cells.empty:
             out.skipped.append(f"{name}: no done cells ({sw.n_cells} in cells.parquet)")
-            continue
         for k in kinds:
-            if APPLIES[k](sw.cells):
+            if (k in ANY_STATUS or not sw.cells.empty) and APPLIES[k](sw.cells):
                 RENDERERS[k](sw, Path(out_dir), out)
     made = {a.kind for a in out.artifacts}
     out.skipped += [f"{k}: no sweep has {NEEDS[k]}" for k in kinds if k not in made and sweeps]

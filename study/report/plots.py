@@ -50,7 +50,8 @@ import pandas as pd
 from study import paths
 from study.report import claims
 from study.report.data import CONTEXT, RADAR_AXES, Sweep, join_cells, seed_count, find_sweeps, load_sweeps
-from study.report.figures import FigureList, Rendered, render
+from study.report.canvas import FigureList, Rendered
+from study.report.figures import render
 
 
 def show(sweeps: dict[str, Sweep], out_dir: str | os.PathLike, kinds: Iterable[str]) -> Rendered:

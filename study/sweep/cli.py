@@ -1,5 +1,5 @@
-"""``study sweep run|show FILE --scale S`` (and ``python -m study.sweep``): run a plan, or print its
-cells and groups with their status."""
+"""``study sweep run|show|progress FILE --scale S`` (and ``python -m study.sweep``): run a plan, print
+its cells and groups with their status, or evaluate its runs between calls (``study.sweep.progress``)."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import sys
 
 from study import paths
 from study.sweep.driver import run
+from study.sweep import progress
 from study.sweep.plan import GroupPlan, Plan, expand, group_cells, load
 from study.sweep.spec import EXECUTORS, SweepError
 from study.sweep.store import ResultStore
@@ -73,6 +74,19 @@ def _cmd_run(args) -> int:
         return 2
 
 
+def _cmd_progress(args) -> int:
+    try:
+        plan = expand(load(args.file), args.scale, args.results, args.only or ())
+        n = progress.record(plan)
+    except SweepError as e:
+        if getattr(args, "debug", False):
+            raise
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"{plan.folder / 'progress.parquet'}: {n} row(s) added")
+    return 0
+
+
 def _cmd_show(args) -> int:
     try:
         sf = load(args.file)
@@ -89,7 +103,7 @@ def _cmd_show(args) -> int:
 def register_cli(subparsers) -> None:
     """``study sweep run FILE --scale ...`` and ``study sweep show FILE --scale ...``."""
     p = subparsers.add_parser("sweep", help="run or show a sweep grid (sweeps/*.toml)")
-    sp = p.add_subparsers(dest="sweep_command", metavar="{run,show}")
+    sp = p.add_subparsers(dest="sweep_command", metavar="{run,show,progress}")
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("file", help="sweep file (sweeps/<name>.toml)")
     common.add_argument("--scale", required=True,
@@ -111,11 +125,14 @@ def register_cli(subparsers) -> None:
     r.set_defaults(func=_cmd_run)
     s = sp.add_parser("show", parents=[common], help="print the expanded cells and groups")
     s.set_defaults(func=_cmd_show)
+    g = sp.add_parser("progress", parents=[common],
+                      help="evaluate running and done runs at their policy files' iterations (progress.parquet)")
+    g.set_defaults(func=_cmd_progress)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m study.sweep run|show ...`` (the same commands as ``study sweep``)."""
+    """``python -m study.sweep run|show|progress ...`` (the same commands as ``study sweep``)."""
     parser = argparse.ArgumentParser(prog="study")
     sub = parser.add_subparsers(dest="command")
     register_cli(sub)

@@ -12,7 +12,7 @@ import subprocess
 import time
 
 from study import files, paths, schema
-from study.schema import CELL_COLUMNS, CURVE_COLUMNS, EVAL_COLUMNS
+from study.schema import CELL_COLUMNS, CURVE_COLUMNS, EVAL_COLUMNS, PROGRESS_COLUMNS
 from study.sweep.spec import SweepError
 
 
@@ -61,9 +61,10 @@ def _frame(rows: list[dict], columns: Sequence[str]):
 
 
 class ResultStore:
-    """The three parquet files of a sweep, replaced by cell_id and rewritten atomically."""
+    """The parquet files of a sweep, replaced by cell_id (progress: by cell, seed, iteration and set) and
+    rewritten atomically."""
 
-    TABLES = {"cells": CELL_COLUMNS, "curves": CURVE_COLUMNS, "eval": EVAL_COLUMNS}
+    TABLES = {"cells": CELL_COLUMNS, "curves": CURVE_COLUMNS, "eval": EVAL_COLUMNS, "progress": PROGRESS_COLUMNS}
 
     def __init__(self, folder: Path):
         import pandas as pd
@@ -93,6 +94,25 @@ class ResultStore:
         df = self.frames["eval"]
         return {(c, int(s)) for c, s in zip(df["cell_id"], df["seed"])}
 
+    def progress_keys(self) -> set[tuple[str, int, int]]:
+        """(cell_id, seed, iteration) triples that have progress rows."""
+        df = self.frames["progress"]
+        return {(c, int(s), int(i)) for c, s, i in zip(df["cell_id"], df["seed"], df["iteration"])}
+
+    def add_progress(self, rows: list[dict]) -> None:
+        """Add progress rows, replacing those of the same cell, seed, iteration and set."""
+        import pandas as pd
+
+        if not rows:
+            return
+        key = ["cell_id", "seed", "iteration", "set"]
+        new = _frame(rows, PROGRESS_COLUMNS)
+        old = self.frames["progress"]
+        old = old[~old.set_index(key).index.isin(new.set_index(key).index)]
+        df = pd.concat([old, new], ignore_index=True) if len(old) else new
+        self.frames["progress"] = df.sort_values(key, kind="stable").reset_index(drop=True)
+        self._write("progress")
+
     def update(self, cells: list[dict] | None = None, curves: list[dict] | None = None,
                evals: list[dict] | None = None, replace_ids: Sequence[str] | None = None) -> None:
         """Replace the rows of ``replace_ids`` (default: the ids in ``cells``) in each table given (None:
@@ -114,7 +134,9 @@ class ResultStore:
 
     def drop(self, ids: Sequence[str]) -> None:
         ids = set(ids)
-        for t in ("curves", "eval", "cells"):
+        for t in ("curves", "eval", "progress", "cells"):
+            if t == "progress" and not (self.folder / "progress.parquet").exists():
+                continue  # only `study sweep progress` starts that table
             self.frames[t] = self.frames[t][~self.frames[t]["cell_id"].isin(ids)].reset_index(drop=True)
             self._write(t)
 

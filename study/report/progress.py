@@ -1,0 +1,87 @@
+"""The progress figure: held-out metrics of runs at the iterations ``study sweep progress``
+evaluated them, against env-steps and training time (runs that resume across calls, any status)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+import numpy as np
+import pandas as pd
+from matplotlib.figure import Figure
+
+from study.report import canvas
+from study.report.canvas import Artifact, Rendered
+from study.report.data import Sweep, heldout_source, set_name
+
+
+PROGRESS_METRICS = (  # column, y label, scale
+    ("window_success_rate", "window success (%)", 100.0),
+    ("success_rate", "whole-clip success (%)", 100.0),
+    ("window_mpjpe_mm", "window MPJPE (mm)", 1.0),
+)
+SET_MARKERS = {"static": "o", "lafan": "s"}
+
+
+def device_minutes(prog: pd.DataFrame) -> tuple[np.ndarray, str]:
+    """Training time of progress rows in minutes, and its axis label: GPU-minutes (wall x GPUs) where
+    every row trained on GPUs, CPU wall minutes where none did, device-minutes for a mix."""
+    gpus = prog["gpus_used"].fillna(0).to_numpy(np.float64)
+    minutes = prog["train_s"].to_numpy(np.float64) * np.maximum(gpus, 1.0) / 60.0
+    label = ("GPU-minutes" if (gpus > 0).all() else "CPU minutes (wall)" if (gpus == 0).all()
+             else "device-minutes (GPU-minutes, or CPU wall minutes)")
+    return minutes, label + " of training, compile included"
+
+
+def progress(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
+    """Held-out success and MPJPE at the iterations each run was evaluated (``study sweep progress``),
+    against env-steps and training time: the runs that resume across calls, any status."""
+    prog = sw.progress
+    if prog is None:
+        return
+    minutes, tlabel = device_minutes(prog)
+    prog = prog.assign(minutes=minutes)
+    fig = Figure(figsize=(9.0, 2.6 * len(PROGRESS_METRICS)))
+    axes = fig.subplots(len(PROGRESS_METRICS), 2, squeeze=False)
+    runs = list(prog.groupby(["cell_id", "seed"], sort=True))
+    colors = matplotlib.colormaps["tab10"]
+    bits, rows_md = [], []
+    seeds = prog.groupby("cell_id")["seed"].nunique()
+    for n, ((cid, seed), run) in enumerate(runs):
+        r0 = run.iloc[0]
+        name = f"{r0['pair']} {r0['backbone']} {r0['base_label']}" + (f" seed {seed}" if seeds[cid] > 1 else "")
+        for s, d in run.groupby("set", sort=False):
+            d = d.sort_values("iteration")
+            lab = f"{name}, {set_name(s, heldout_source(d))}"
+            for i, (col, ylabel, scale) in enumerate(PROGRESS_METRICS):
+                for j, x in enumerate((d["env_steps"] / 1e6, d["minutes"])):
+                    axes[i, j].plot(x, scale * d[col], color=colors(n % 10), marker=SET_MARKERS.get(s, "^"),
+                                    ls="-" if s == "static" else "--", label=lab if (i, j) == (0, 0) else None)
+            last = d.iloc[-1]
+            bits.append(f"{lab} at iteration {int(last['iteration'])} ({last['env_steps'] / 1e6:.1f}M env-steps, "
+                        f"{last['minutes']:.1f} min): window success {100 * last['window_success_rate']:.0f} %, "
+                        f"whole clips {100 * last['success_rate']:.0f} %")
+            rows_md += [f"| {name} | {set_name(s, heldout_source(d))} | {int(r.iteration)} | {r.env_steps / 1e6:.1f}M "
+                        f"| {r.minutes:.1f} | {100 * r.success_rate:.1f} % | {100 * r.window_success_rate:.1f} % "
+                        f"| {r.mpjpe_mm:.0f} | {r.base_pos_err_cm:.1f} | {r.base_ori_err_deg:.1f} "
+                        f"| {r.smoothness_mm_per_frame:.0f} |" for r in d.itertuples()]
+    for i, (_, ylabel, scale) in enumerate(PROGRESS_METRICS):
+        for j, xlabel in enumerate(("env-steps (millions)", tlabel)):
+            ax = axes[i, j]
+            ax.set_xlim(left=0.0)  # from the start of training
+            if scale == 100.0:
+                ax.set_ylim(-3.0, 103.0)
+            ax.set_ylabel(ylabel, fontsize=8)
+            ax.tick_params(labelsize=7)
+            if i == len(PROGRESS_METRICS) - 1:
+                ax.set_xlabel(xlabel, fontsize=8)
+    axes[0, 0].legend(fontsize=6)
+    fig.suptitle(f"Held-out metrics during training [{sw.name}] (study sweep progress)", fontsize=10)
+    fig.tight_layout()
+    paths_ = canvas.save(fig, out_dir / sw.name, "progress")
+    head = ("| run | held-out set | iteration | env-steps | minutes | success | window success | MPJPE mm "
+            "| base pos. cm | base ori. deg | smoothness mm/frame |\n" + "|---" * 11 + "|\n")
+    md = out_dir / sw.name / "progress.md"
+    md.write_text(head + "\n".join(rows_md) + "\n")
+    rendered.artifacts.append(Artifact("progress", sw.name, "progress", [*paths_, md],
+                                       f"Held-out metrics during training ({tlabel}): " + "; ".join(bits) + "."))
