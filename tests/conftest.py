@@ -33,7 +33,10 @@ def shared_available() -> bool:
 EXPENSIVE_FIXTURES = {"smoke", "group2", "policy_path", "results"}
 
 
-@pytest.hookimpl(tryfirst=True)  # before xdist's own hook, which reads the groups
+# pytest-xdist 3.9 reads the groups once collection is finished; 3.8 wrote them into the test ids,
+# which pytest 9.2 no longer lets a plugin change, so every group was split over the workers and the
+# smoke sweep was built on both (225 s twice on a clean clone).
+@pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
     for item in items:
         if EXPENSIVE_FIXTURES & set(getattr(item, "fixturenames", ())):
