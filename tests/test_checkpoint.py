@@ -160,3 +160,23 @@ def test_latest_and_prune(tmp_path):
     (old / "ckpt_000010.npz").write_bytes(b"PK")
     with pytest.raises(ck.CheckpointError, match="old: its learner checkpoints are of the harness's first format"):
         ck.latest(old)
+
+
+def test_source_mismatch_names_the_first_field_that_differs():
+    from study.rl import policy_file
+    from study.rl.cell import TASK_VERSION
+
+    want = {"target": "g1", "backbone": "mlp", "net": {"hidden": [512, 256], "d_model": 128},
+            "env": {"history": 10, "future_frames": 10}}
+    cfg = {**json.loads(json.dumps(want)), "task_version": TASK_VERSION}
+    fields = ("target", "backbone", "net.hidden", "env.history", "env.future_frames")
+    assert policy_file.source_mismatch(cfg, want, fields) is None
+    assert policy_file.source_mismatch(cfg, {**want, "net": {"hidden": (512, 256)}}, fields) is None  # tuple == list
+    assert policy_file.source_mismatch({**cfg, "target": "h1"}, want, fields) == \
+        "trained with target = 'h1', where 'g1' is asked for"
+    assert policy_file.source_mismatch({**cfg, "env": {"history": 5, "future_frames": 1}}, want, fields) == \
+        "trained with env.history = 5, where 10 is asked for"  # the first of the fields, in their order
+    assert policy_file.source_mismatch({k: v for k, v in cfg.items() if k != "task_version"}, want, fields) \
+        .startswith("trained on task version 1,")
+    assert policy_file.source_mismatch({**cfg, "net": [1]}, want, fields) == \
+        "not a policy file of this harness (no net.hidden in its config)"

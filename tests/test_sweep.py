@@ -391,10 +391,10 @@ def test_schema_matches_contract():
 
 def _fake_source(plan):
     """A stand-in for the pretrained toy_a policy: the checkpoint config is all the driver reads."""
-    from study.rl import checkpoint
+    from study.rl import checkpoint, policy_file
 
     for pre in plan.pretrains.values():
-        checkpoint.save(pre.ckpt, {"net": np.zeros(1, np.float32)}, {**pre.cell.to_dict(), "robot": pre.robot}, 6)
+        checkpoint.save(pre.ckpt, {"net": np.zeros(1, np.float32)}, policy_file.config(pre.cell), 6)
 
 
 def _fake_job(calls, stop_at=None, fail=()):
@@ -498,6 +498,28 @@ def test_scale_mismatch_and_prune(tmp_path, monkeypatch):
     cells = pd.read_parquet(tmp_path / "smoke" / "cells.parquet")
     assert sorted(cells["cell_id"]) == sorted(c.cell_id for c in cpu.cells)
     assert {json.loads(c)["scale"] for c in cells["config_json"]} == {"cpu"}
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda c: c.update(task_version=1), "trained on task version 1, this harness runs version"),
+    (lambda c: c["net"].update(hidden=[32, 32]), r"trained with net = .*'hidden': \[32, 32\]"),
+    (lambda c: c["env"].update(future_frames=3), "trained with env.future_frames = 3, where 10 is asked for"),
+    (lambda c: c.pop("backbone"), r"not a policy file of this harness \(no backbone in its config\)"),
+])
+def test_a_present_source_that_cannot_serve_is_refused_before_anything_runs(tmp_path, monkeypatch, edit, message):
+    from study.rl import checkpoint, policy_file
+
+    plan = _plan("smoke", results=tmp_path)
+    calls = []
+    monkeypatch.setattr(driver, "run_group_job", _fake_job(calls))
+    for pre in plan.pretrains.values():
+        cfg = policy_file.config(pre.cell)
+        edit(cfg)
+        checkpoint.save(pre.ckpt, {"net": np.zeros(1, np.float32)}, cfg, 6)
+    with pytest.raises(sweep.SweepError, match=message) as e:
+        sweep.run(plan, progress=False, evaluate=False)
+    assert str(e.value).startswith(str(pre.ckpt)) and "move it away to pretrain again" in str(e.value)
+    assert calls == []
 
 
 # ----------------------------------------------------------------------------- the smoke sweep, killed and rerun

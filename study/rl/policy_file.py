@@ -10,6 +10,7 @@ A policy tree is ``{"net": nets.ActorCritic (with the PEFT wrappers of its metho
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 import jax
@@ -22,7 +23,8 @@ from study.rl import checkpoint, ppo
 from study.rl.cell import Cell, TASK_VERSION
 from study.robots import model as robots_mod
 
-__all__ = ["net_spec", "like", "config", "cell_of", "skeleton", "load", "load_source", "convert_v1", "register_cli"]
+__all__ = ["net_spec", "like", "config", "cell_of", "skeleton", "load", "source_mismatch", "load_source", "convert_v1",
+           "register_cli"]
 
 
 def net_spec(cell: Cell, source) -> nets.NetSpec:
@@ -142,17 +144,33 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     return 0
 
 
+# The settings a source policy's networks are shaped by (``net_spec``), as dotted paths of a cell's dict.
+SHAPE_FIELDS = ("backbone", "net.hidden", "net.d_model", "net.n_layers", "net.n_heads", "net.enc_hidden",
+                "env.history", "env.future_frames")
+
+
+def source_mismatch(cfg: dict, want: dict, fields=("target", *SHAPE_FIELDS)) -> str | None:
+    """Why a policy file's config ``cfg`` cannot serve where ``want`` (a cell's dict) is asked for:
+    its task version, or the first of ``fields`` (dotted paths) that differs; None when it can."""
+    version = cfg.get("task_version", 1)
+    if version != TASK_VERSION:
+        return (f"trained on task version {version}, this harness runs version {TASK_VERSION} "
+                "(observation, action units or networks changed)")
+    for field in fields:
+        a, b = cfg, want
+        for part in field.split("."):
+            if not isinstance(a, dict) or part not in a:
+                return f"not a policy file of this harness (no {field} in its config)"
+            a, b = a[part], b[part]
+        if json.dumps(a, sort_keys=True, default=list) != json.dumps(b, sort_keys=True, default=list):  # tuple == list
+            return f"trained with {field} = {a!r}, where {b!r} is asked for"
+    return None
+
+
 def load_source(path, cell: Cell, spec: nets.NetSpec) -> dict:
     """The source policy of a transfer cell, read into the plain networks of ``spec`` after its
-    config is checked against the cell (task version, robot, backbone)."""
-    src_cfg = checkpoint.header(path)[0]
-    version = src_cfg.get("task_version", 1)
-    if version != TASK_VERSION:
-        raise ValueError(f"{path}: policy trained on task version {version}, this harness runs version "
-                         f"{TASK_VERSION} (observation, action units or networks changed); train the source again")
-    if src_cfg.get("target") != cell.source:
-        raise ValueError(f"{path}: policy was trained on {src_cfg.get('target')!r}, "
-                         f"but the cell's source is {cell.source!r}")
-    if src_cfg.get("backbone") != cell.backbone:
-        raise ValueError(f"{path}: backbone {src_cfg.get('backbone')!r} != cell {cell.backbone!r}")
+    config is checked against the cell (``source_mismatch``: task version, robot, network shapes)."""
+    why = source_mismatch(checkpoint.header(path)[0], {**cell.to_dict(), "target": cell.source})
+    if why is not None:
+        raise ValueError(f"{path}: {why}; train the source again, or give the cell another")
     return jax.tree.map(jnp.asarray, checkpoint.load(path, like=like(spec))[0])

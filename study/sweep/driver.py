@@ -14,7 +14,7 @@ import time
 import numpy as np
 
 from study import files, logs
-from study.rl import checkpoint, train
+from study.rl import checkpoint, policy_file, train
 from study.schema import CURVE_COLUMNS
 from study.sweep.job import progress_bar, run_group_job
 from study.sweep.plan import CellPlan, GroupPlan, Plan, PretrainPlan, canonical, short_hash, group_plan, group_cells
@@ -401,19 +401,13 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
 
 
 def _check_ckpt(pre: PretrainPlan) -> None:
-    """A present source checkpoint must match the network the grid asks for."""
-    cfg = checkpoint.header(pre.ckpt)[0]
-    want = pre.cell.to_dict()
-    for path in ("target", "backbone", "net", "env.history"):
-        a, b = cfg, want
-        try:
-            for part in path.split("."):
-                a, b = a[part], b[part]
-        except (KeyError, TypeError):
-            raise SweepError(f"{pre.ckpt}: not a policy checkpoint of this harness (no {path} in its config)")
-        if canonical(a) != canonical(b):
-            raise SweepError(f"{pre.ckpt} was trained with {path} = {a!r}, this grid needs {b!r}: move it away to "
-                             f"pretrain again, or give [pretrain] ckpt another path (e.g. with {{scale}})")
+    """A present source checkpoint must be of this task version and the network the grid asks for
+    (the pretraining cell's net as a whole, the shapes and the robot)."""
+    why = policy_file.source_mismatch(checkpoint.header(pre.ckpt)[0], pre.cell.to_dict(),
+                                      ("target", "net", *policy_file.SHAPE_FIELDS))
+    if why is not None:
+        raise SweepError(f"{pre.ckpt}: {why}: move it away to pretrain again, or give [pretrain] ckpt another "
+                         "path (e.g. with {scale})")
 
 
 def _ingest(plan: Plan, store: ResultStore, gp: GroupPlan, res: dict, rev: str, failed_now: list) -> None:
