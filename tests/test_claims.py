@@ -43,9 +43,15 @@ def test_claims_values_by_hand(tmp_path):
             "| 60.0 % vs 75.0 % | 81.5 vs 66.5 |") in md
     assert "Any2Any has a lower LAFAN MPJPE than Scratch at every fraction: disagrees (0 of 3)" in md
     assert "on LAFAN, Any2Any's success rate rises with data (25 % -> 100 %: 42.5 % -> 52.5 %): agrees" in md
-    assert ("- source policies (G1 Sonic/MLP/Transformer, Oli MLP/Transformer) (source policies trained from scratch: "
-            "G1 (sonic, mlp, transformer), Oli (mlp, transformer)): not measured (no done cells in `results/sources/`)"
-            in md)
+    # sources: no done cell, one running cell evaluated at iterations 100, 200, 300 (test_plots._progress):
+    # static success it / 1000, window success it / 500; 4096 envs x 24 steps an iteration; 0.6 s an iteration
+    # on one GPU
+    running = md.split("### Running: source policies (G1 Sonic/MLP/Transformer, Oli MLP/Transformer) "
+                       "(sweep `sources`)")[1].split("###")[0]
+    assert "minutes: GPU-minutes of training, compile included" in running
+    assert "| g1->g1 mlp Scratch | OMOMO (static) | 300 | 29.5M | 3.0 | 30.0 % | 60.0 % |" in running
+    assert "| g1->g1 mlp Scratch | LAFAN | 100 | 9.8M | 1.0 | 0.0 % | 10.0 % |" in running
+    assert "`results/sources/`" not in md  # neither "not measured" nor anything else
     assert "results/scope/" not in md.split("### Not measured yet")[-1]  # scope has done cells
 
 

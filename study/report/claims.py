@@ -28,7 +28,7 @@ import numpy as np
 import pandas as pd
 
 from study import paths
-from study.report import data
+from study.report import data, progress
 from study.schema import CLAIMS, SCOPES, check_claim
 
 
@@ -441,6 +441,9 @@ def claims_markdown(results_dir: str | Path, shown: str = "results", sweeps_dir:
     out, missing = [], []
     for sf in claim_sweeps(sweeps_dir):
         sw = loaded.get(sf.name)
+        if sw is not None and sw.cells.empty and sw.progress is not None:
+            out += running_section(sf, sw, shown)
+            continue
         if sw is None or sw.cells.empty or sw.curves is None:
             missing.append(f"- {CLAIM_TEXT[sf.claim]} ({sf.description}): not measured "
                            f"(no done cells in `{shown}/{sf.name}/`)")
@@ -452,6 +455,16 @@ def claims_markdown(results_dir: str | Path, shown: str = "results", sweeps_dir:
     if missing:
         out += ["### Not measured yet", "", *missing, ""]
     return "\n".join(out).rstrip() + "\n"
+
+
+def running_section(sf: ClaimSweep, sw: data.Sweep, shown: str) -> list[str]:
+    """A claim whose sweep has no done cell yet but running ones evaluated between calls: their
+    held-out metrics so far (``report.progress``)."""
+    md, tlabel = progress.table(sw)
+    return [f"### Running: {CLAIM_TEXT[sf.claim]} (sweep `{sf.name}`)", "",
+            f"No cell is done yet. Held-out metrics of the running cells at the iterations evaluated so far "
+            f"(`study sweep progress`; minutes: {tlabel}; figure `{shown}/figures/{sf.name}/progress.png`):", "",
+            md.rstrip("\n"), ""]
 
 
 def update_readme(readme: str | Path, body: str, block: str | None = None) -> bool:

@@ -33,38 +33,54 @@ def device_minutes(prog: pd.DataFrame) -> tuple[np.ndarray, str]:
     return minutes, label + " of training, compile included"
 
 
-def progress(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
-    """Held-out success and MPJPE at the iterations each run was evaluated (``study sweep progress``),
-    against env-steps and training time: the runs that resume across calls, any status."""
-    prog = sw.progress
-    if prog is None:
-        return
-    minutes, tlabel = device_minutes(prog)
-    prog = prog.assign(minutes=minutes)
-    fig = Figure(figsize=(9.0, 2.6 * len(PROGRESS_METRICS)))
-    axes = fig.subplots(len(PROGRESS_METRICS), 2, squeeze=False)
-    runs = list(prog.groupby(["cell_id", "seed"], sort=True))
-    colors = matplotlib.colormaps["tab10"]
-    bits, rows_md = [], []
+def runs(prog: pd.DataFrame):
+    """(run name, held-out set name, that set's rows by iteration) of each run and set of a progress
+    table with ``minutes`` added; a run is a cell, and its seed where the cell has several."""
     seeds = prog.groupby("cell_id")["seed"].nunique()
-    for n, ((cid, seed), run) in enumerate(runs):
+    for (cid, seed), run in prog.groupby(["cell_id", "seed"], sort=True):
         r0 = run.iloc[0]
         name = f"{r0['pair']} {r0['backbone']} {r0['base_label']}" + (f" seed {seed}" if seeds[cid] > 1 else "")
         for s, d in run.groupby("set", sort=False):
-            d = d.sort_values("iteration")
-            lab = f"{name}, {set_name(s, heldout_source(d))}"
-            for i, (col, ylabel, scale) in enumerate(PROGRESS_METRICS):
-                for j, x in enumerate((d["env_steps"] / 1e6, d["minutes"])):
-                    axes[i, j].plot(x, scale * d[col], color=colors(n % 10), marker=SET_MARKERS.get(s, "^"),
-                                    ls="-" if s == "static" else "--", label=lab if (i, j) == (0, 0) else None)
-            last = d.iloc[-1]
-            bits.append(f"{lab} at iteration {int(last['iteration'])} ({last['env_steps'] / 1e6:.1f}M env-steps, "
-                        f"{last['minutes']:.1f} min): window success {100 * last['window_success_rate']:.0f} %, "
-                        f"whole clips {100 * last['success_rate']:.0f} %")
-            rows_md += [f"| {name} | {set_name(s, heldout_source(d))} | {int(r.iteration)} | {r.env_steps / 1e6:.1f}M "
-                        f"| {r.minutes:.1f} | {100 * r.success_rate:.1f} % | {100 * r.window_success_rate:.1f} % "
-                        f"| {r.mpjpe_mm:.0f} | {r.base_pos_err_cm:.1f} | {r.base_ori_err_deg:.1f} "
-                        f"| {r.smoothness_mm_per_frame:.0f} |" for r in d.itertuples()]
+            yield name, set_name(s, heldout_source(d)), d.sort_values("iteration")
+
+
+def table(sw: Sweep) -> tuple[str, str]:
+    """The progress table in markdown (a row per run, set and evaluated iteration, the deployment
+    metrics), and what its minutes count (``device_minutes``)."""
+    minutes, tlabel = device_minutes(sw.progress)
+    prog = sw.progress.assign(minutes=minutes)
+    lines = ["| run | held-out set | iteration | env-steps | minutes | success | window success | MPJPE mm "
+             "| base pos. cm | base ori. deg | smoothness mm/frame |", "|---" * 11 + "|"]
+    for name, sname, d in runs(prog):
+        lines += [f"| {name} | {sname} | {int(r.iteration)} | {r.env_steps / 1e6:.1f}M | {r.minutes:.1f} "
+                  f"| {100 * r.success_rate:.1f} % | {100 * r.window_success_rate:.1f} % | {r.mpjpe_mm:.0f} "
+                  f"| {r.base_pos_err_cm:.1f} | {r.base_ori_err_deg:.1f} | {r.smoothness_mm_per_frame:.0f} |"
+                  for r in d.itertuples()]
+    return "\n".join(lines) + "\n", tlabel
+
+
+def progress(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
+    """Held-out success and MPJPE at the iterations each run was evaluated (``study sweep progress``),
+    against env-steps and training time: the runs that resume across calls, any status."""
+    if sw.progress is None:
+        return
+    minutes, tlabel = device_minutes(sw.progress)
+    prog = sw.progress.assign(minutes=minutes)
+    fig = Figure(figsize=(9.0, 2.6 * len(PROGRESS_METRICS)))
+    axes = fig.subplots(len(PROGRESS_METRICS), 2, squeeze=False)
+    colors = matplotlib.colormaps["tab10"]
+    bits, names = [], []
+    for name, sname, d in runs(prog):
+        names += [name] if name not in names else []
+        lab, color = f"{name}, {sname}", colors(names.index(name) % 10)
+        for i, (col, ylabel, scale) in enumerate(PROGRESS_METRICS):
+            for j, x in enumerate((d["env_steps"] / 1e6, d["minutes"])):
+                axes[i, j].plot(x, scale * d[col], color=color, marker=SET_MARKERS.get(d["set"].iloc[0], "^"),
+                                ls="-" if d["set"].iloc[0] == "static" else "--", label=lab if (i, j) == (0, 0) else None)
+        last = d.iloc[-1]
+        bits.append(f"{lab} at iteration {int(last['iteration'])} ({last['env_steps'] / 1e6:.1f}M env-steps, "
+                    f"{last['minutes']:.1f} min): window success {100 * last['window_success_rate']:.0f} %, "
+                    f"whole clips {100 * last['success_rate']:.0f} %")
     for i, (_, ylabel, scale) in enumerate(PROGRESS_METRICS):
         for j, xlabel in enumerate(("env-steps (millions)", tlabel)):
             ax = axes[i, j]
@@ -79,9 +95,7 @@ def progress(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
     fig.suptitle(f"Held-out metrics during training [{sw.name}] (study sweep progress)", fontsize=10)
     fig.tight_layout()
     paths_ = canvas.save(fig, out_dir / sw.name, "progress")
-    head = ("| run | held-out set | iteration | env-steps | minutes | success | window success | MPJPE mm "
-            "| base pos. cm | base ori. deg | smoothness mm/frame |\n" + "|---" * 11 + "|\n")
     md = out_dir / sw.name / "progress.md"
-    md.write_text(head + "\n".join(rows_md) + "\n")
+    md.write_text(table(sw)[0])
     rendered.artifacts.append(Artifact("progress", sw.name, "progress", [*paths_, md],
                                        f"Held-out metrics during training ({tlabel}): " + "; ".join(bits) + "."))
