@@ -51,6 +51,7 @@ def test_claims_values_by_hand(tmp_path):
     assert "minutes: GPU-minutes of training, compile included" in running
     assert "| g1->g1 mlp Scratch | OMOMO (static) | 300 | 29.5M | 3.0 | 30.0 % | 60.0 % |" in running
     assert "| g1->g1 mlp Scratch | LAFAN | 100 | 9.8M | 1.0 | 0.0 % | 10.0 % |" in running
+    assert "- g1->g1 mlp Scratch: continue: window success LAFAN 50 %, OMOMO (static) 60 % (stop at 80 %" in running
     assert "`results/sources/`" not in md  # neither "not measured" nor anything else
     assert "results/scope/" not in md.split("### Not measured yet")[-1]  # scope has done cells
 

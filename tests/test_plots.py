@@ -461,3 +461,18 @@ def test_rendered_pdfs_are_byte_identical(results, rendered, tmp_path):
     first = {(p.parent.name, p.name): p for p in rendered if p.suffix == ".pdf"}
     for p in pdfs:
         assert p.read_bytes() == first[(p.parent.name, p.name)].read_bytes(), p.name
+
+
+@pytest.mark.parametrize("static, lafan, verdict", [
+    ([0.5, 0.8, 0.9], [0.4, 0.7, 0.8], "stop: window success LAFAN 80 %, OMOMO (static) 90 %, at least 80 %"),
+    ([0.5, 0.8, 0.9], [0.4, 0.7, 0.79], "continue: window success LAFAN 79 %, OMOMO (static) 90 %"),
+    # LAFAN's best before the last two evaluations is 0.6; they reach 0.6 and 0.5: no rise there, but
+    # static rises (0.7 -> 0.75): continue
+    ([0.5, 0.7, 0.7, 0.75], [0.3, 0.6, 0.6, 0.5], "continue:"),
+    ([0.5, 0.7, 0.7, 0.7], [0.3, 0.6, 0.6, 0.5], "stop: window success LAFAN 50 %, OMOMO (static) 70 %, no rise"),
+    ([0.5, 0.7], [0.3, 0.3], "continue:"),  # two evaluations: nothing before them to compare with
+])
+def test_stop_rule_of_the_source_step(static, lafan, verdict):
+    rows = [{"set": s, "iteration": 100 * (i + 1), "window_success_rate": v}
+            for s, vals in (("static", static), ("lafan", lafan)) for i, v in enumerate(vals)]
+    assert progress.stop_rule(pd.DataFrame(rows)).startswith(verdict)

@@ -461,10 +461,11 @@ def running_section(sf: ClaimSweep, sw: data.Sweep, shown: str) -> list[str]:
     """A claim whose sweep has no done cell yet but running ones evaluated between calls: their
     held-out metrics so far (``report.progress``)."""
     md, tlabel = progress.table(sw)
+    rule = [f"- {name}: {progress.stop_rule(run)}" for name, run in progress.runs_by_name(sw.progress)]
     return [f"### Running: {CLAIM_TEXT[sf.claim]} (sweep `{sf.name}`)", "",
             f"No cell is done yet. Held-out metrics of the running cells at the iterations evaluated so far "
             f"(`study sweep progress`; minutes: {tlabel}; figure `{shown}/figures/{sf.name}/progress.png`):", "",
-            md.rstrip("\n"), ""]
+            md.rstrip("\n"), "", *(rule if sf.claim == "sources" else []), ""]
 
 
 def update_readme(readme: str | Path, body: str, block: str | None = None) -> bool:

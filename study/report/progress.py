@@ -33,15 +33,38 @@ def device_minutes(prog: pd.DataFrame) -> tuple[np.ndarray, str]:
     return minutes, label + " of training, compile included"
 
 
-def runs(prog: pd.DataFrame):
-    """(run name, held-out set name, that set's rows by iteration) of each run and set of a progress
-    table with ``minutes`` added; a run is a cell, and its seed where the cell has several."""
+def runs_by_name(prog: pd.DataFrame):
+    """(run name, its rows) of each run of a progress table: a run is a cell, and its seed where the
+    cell has several."""
     seeds = prog.groupby("cell_id")["seed"].nunique()
     for (cid, seed), run in prog.groupby(["cell_id", "seed"], sort=True):
         r0 = run.iloc[0]
-        name = f"{r0['pair']} {r0['backbone']} {r0['base_label']}" + (f" seed {seed}" if seeds[cid] > 1 else "")
+        yield f"{r0['pair']} {r0['backbone']} {r0['base_label']}" + (f" seed {seed}" if seeds[cid] > 1 else ""), run
+
+
+def runs(prog: pd.DataFrame):
+    """(run name, held-out set name, that set's rows by iteration) of each run and set."""
+    for name, run in runs_by_name(prog):
         for s, d in run.groupby("set", sort=False):
             yield name, set_name(s, heldout_source(d)), d.sort_values("iteration")
+
+
+STOP_SUCCESS = 0.8  # GPU queue step 2's rule: train until window success reaches this on every held-out set,
+STOP_FLAT = 2      # or has not risen for this many evaluations (one a call) in a row
+
+
+def stop_rule(prog: pd.DataFrame) -> str:
+    """The stopping rule of a source run (one cell and seed, every set it was evaluated on): stop once
+    its window success is ``STOP_SUCCESS`` on every set, or once the last ``STOP_FLAT`` evaluations
+    raised it on no set above its best before them; else continue."""
+    by = {s: d.sort_values("iteration")["window_success_rate"].to_numpy() for s, d in prog.groupby("set")}
+    last = ", ".join(f"{set_name(s)} {100 * v[-1]:.0f} %" for s, v in sorted(by.items()))
+    if all(v[-1] >= STOP_SUCCESS for v in by.values()):
+        return f"stop: window success {last}, at least {100 * STOP_SUCCESS:.0f} % on every set"
+    if all(len(v) > STOP_FLAT and v[-STOP_FLAT:].max() <= v[:-STOP_FLAT].max() for v in by.values()):
+        return f"stop: window success {last}, no rise on any set over the last {STOP_FLAT} evaluations"
+    return (f"continue: window success {last} (stop at {100 * STOP_SUCCESS:.0f} % on every set, or after "
+            f"{STOP_FLAT} evaluations without a rise)")
 
 
 def table(sw: Sweep) -> tuple[str, str]:
