@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from typing import Sequence
 import argparse
+import functools
 import os
 import sys
 
@@ -60,48 +61,47 @@ def describe(plan: Plan, groups: Sequence[GroupPlan] | None = None) -> str:
     return "\n".join(lines)
 
 
+def _one_line_errors(cmd):
+    """A sweep command that a SweepError ends with one line and exit 2 (``study --debug``: the traceback)."""
+    @functools.wraps(cmd)
+    def wrapped(args) -> int:
+        try:
+            return cmd(args)
+        except SweepError as e:
+            if getattr(args, "debug", False):
+                raise
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+    return wrapped
+
+
+def _plan(args) -> Plan:
+    return expand(load(args.file), args.scale, args.results, args.only or ())
+
+
+@_one_line_errors
 def _cmd_run(args) -> int:
-    try:
-        sf = load(args.file)
-        plan = expand(sf, args.scale, args.results, args.only or ())
-        return run(plan, retry_failed=args.retry_failed, time_budget=args.time_budget, executor=args.executor,
-                   use_wandb=args.wandb, wandb_project=args.wandb_project, progress=not args.no_progress,
-                   prune=args.prune, evaluate=not args.no_eval)
-    except SweepError as e:
-        if getattr(args, "debug", False):  # study --debug: the traceback
-            raise
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    return run(_plan(args), retry_failed=args.retry_failed, time_budget=args.time_budget, executor=args.executor,
+               use_wandb=args.wandb, wandb_project=args.wandb_project, progress=not args.no_progress,
+               prune=args.prune, evaluate=not args.no_eval)
 
 
+@_one_line_errors
 def _cmd_progress(args) -> int:
-    try:
-        plan = expand(load(args.file), args.scale, args.results, args.only or ())
-        n = progress.record(plan)
-    except SweepError as e:
-        if getattr(args, "debug", False):
-            raise
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    plan = _plan(args)
+    n = progress.record(plan)
     print(f"{plan.folder / 'progress.parquet'}: {n} row(s) added")
     return 0
 
 
+@_one_line_errors
 def _cmd_show(args) -> int:
-    try:
-        sf = load(args.file)
-        plan = expand(sf, args.scale, args.results, args.only or ())
-    except SweepError as e:
-        if getattr(args, "debug", False):
-            raise
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(describe(plan))
+    print(describe(_plan(args)))
     return 0
 
 
 def register_cli(subparsers) -> None:
-    """``study sweep run FILE --scale ...`` and ``study sweep show FILE --scale ...``."""
+    """``study sweep run|show|progress FILE --scale ...``."""
     p = subparsers.add_parser("sweep", help="run or show a sweep grid (sweeps/*.toml)")
     sp = p.add_subparsers(dest="sweep_command", metavar="{run,show,progress}")
     common = argparse.ArgumentParser(add_help=False)
