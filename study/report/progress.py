@@ -67,11 +67,20 @@ def stop_rule(prog: pd.DataFrame) -> str:
             f"{STOP_FLAT} evaluations without a rise)")
 
 
+def _timed(sw: Sweep) -> tuple[pd.DataFrame, str]:
+    """The sweep's progress rows with ``minutes`` (``device_minutes``) added, and what they count."""
+    minutes, tlabel = device_minutes(sw.progress)
+    return sw.progress.assign(minutes=minutes), tlabel
+
+
 def table(sw: Sweep) -> tuple[str, str]:
     """The progress table in markdown (a row per run, set and evaluated iteration, the deployment
     metrics), and what its minutes count (``device_minutes``)."""
-    minutes, tlabel = device_minutes(sw.progress)
-    prog = sw.progress.assign(minutes=minutes)
+    prog, tlabel = _timed(sw)
+    return _markdown(prog), tlabel
+
+
+def _markdown(prog: pd.DataFrame) -> str:
     lines = ["| run | held-out set | iteration | env-steps | minutes | success | window success | MPJPE mm "
              "| base pos. cm | base ori. deg | smoothness mm/frame |", "|---" * 11 + "|"]
     for name, sname, d in runs(prog):
@@ -79,7 +88,7 @@ def table(sw: Sweep) -> tuple[str, str]:
                   f"| {100 * r.success_rate:.1f} % | {100 * r.window_success_rate:.1f} % | {r.mpjpe_mm:.0f} "
                   f"| {r.base_pos_err_cm:.1f} | {r.base_ori_err_deg:.1f} | {r.smoothness_mm_per_frame:.0f} |"
                   for r in d.itertuples()]
-    return "\n".join(lines) + "\n", tlabel
+    return "\n".join(lines) + "\n"
 
 
 def progress(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
@@ -87,8 +96,7 @@ def progress(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
     against env-steps and training time: the runs that resume across calls, any status."""
     if sw.progress is None:
         return
-    minutes, tlabel = device_minutes(sw.progress)
-    prog = sw.progress.assign(minutes=minutes)
+    prog, tlabel = _timed(sw)
     fig = Figure(figsize=(9.0, 2.6 * len(PROGRESS_METRICS)))
     axes = fig.subplots(len(PROGRESS_METRICS), 2, squeeze=False)
     colors = matplotlib.colormaps["tab10"]
@@ -119,6 +127,6 @@ def progress(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
     fig.tight_layout()
     paths_ = canvas.save(fig, out_dir / sw.name, "progress")
     md = out_dir / sw.name / "progress.md"
-    md.write_text(table(sw)[0])
+    md.write_text(_markdown(prog))
     rendered.artifacts.append(Artifact("progress", sw.name, "progress", [*paths_, md],
                                        f"Held-out metrics during training ({tlabel}): " + "; ".join(bits) + "."))
