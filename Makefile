@@ -7,7 +7,7 @@ SCALE   ?= gpu
 export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.jax_cache
 
 .PHONY: install test smoke figures bench bench-physics export-robots \
-        sweep-sources sweep-scope sweep-transfer sweep-transfer-mlp sweep-scope-mlp sweep-peft-mlp sweep-peft sweep-data sweep-data-mlp sweep-gpu sweep-rank clean
+        sweep-sources sweep-scope sweep-transfer sweep-transfer-mlp sweep-scope-mlp sweep-peft-mlp sweep-peft sweep-data sweep-data-mlp sweep-gpu sweep-rank sweep-rank-mlp clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -64,6 +64,8 @@ sweep-gpu:
 	$(STUDY) sweep run sweeps/gpu_budget.toml --scale $(SCALE)
 sweep-rank:
 	$(STUDY) sweep run sweeps/rank.toml --scale $(SCALE)
+sweep-rank-mlp:  # make sweep-rank-mlp SCALE=cpu_long: the LoRA rank study on G1 -> H1 (MLP; not timed)
+	$(STUDY) sweep run sweeps/rank_mlp.toml --scale $(SCALE)
 
 clean:
 	rm -rf $(VENV) build .jax_cache

@@ -4,7 +4,9 @@
 #   scripts/slice.sh OUTDIR DEADLINE_S "STEP" ["STEP" ...]
 #
 # STEP is "SWEEP KEY=VAL ..." (study sweep run sweeps/SWEEP.toml --scale $SCALE --only KEY=VAL ...,
-# with --time-budget set to what is left of DEADLINE_S, training only), "bench ARGS" (study
+# with --time-budget set to what is left of DEADLINE_S, training only, and --no-pretrain: a step whose
+# sources are not present ends at once, so an unfinished source step is never followed by a second
+# source trained inside a transfer step; PRETRAIN=1 lets a step pretrain them), "bench ARGS" (study
 # bench train ARGS) or "bench-physics ARGS" (study bench physics ARGS); a bench writes its JSON
 # under RESULTS/bench unless ARGS give --out. Every sweep checkpoints and resumes, so a step cut short continues the next
 # time. After every step only the newest learner checkpoint of each run folder is kept, and OUTDIR gets
@@ -12,7 +14,7 @@
 # policies, split into 15 MB parts) and SCALE (the scale the steps ran at). Unpack with scripts/unslice.sh,
 # into results/gpu by default: it checks SCALE against the cells already there.
 #
-# Environment: SCALE (default slice), RESULTS (default results), PY (default python3),
+# Environment: SCALE (default slice), PRETRAIN (default 0), RESULTS (default results), PY (default python3),
 # WHEELS (a folder of wheels to install into /tmp/site first, for a machine without mujoco: mujoco,
 # mujoco-mjx, absl-py, etils, trimesh, mink and qpsolvers (the study command imports the retarget modules)
 # suffice; the viewer's glfw, pyopengl and websockets are not imported),
@@ -24,6 +26,7 @@ set -u
 OUTDIR=$1; DEADLINE=$2; shift 2
 T0=$(date +%s); ROOT=$PWD  # the repository root (sweeps/ lives here)
 SCALE=${SCALE:-slice}; R=${RESULTS:-results}; PY=${PY:-python3}
+NOPRE=--no-pretrain; [ "${PRETRAIN:-0}" = 1 ] && NOPRE=
 STAGE=${STAGE:-build/stage}; CARRY=${CARRY:-build/carry}
 mkdir -p "$OUTDIR" "$R/cache/retarget"
 echo "$SCALE" >"$OUTDIR/SCALE"  # what unslice.sh checks the cells of the folder it unpacks into against
@@ -74,8 +77,9 @@ for step in "$@"; do
     timeout "$LEFT" $PY -m study bench $kind $args 2>&1 | tee -a "$OUTDIR/log.txt"
   else
     only=(); for kv in $args; do only+=(--only "$kv"); done
+    # shellcheck disable=SC2086
     $PY -m study sweep run "sweeps/$what.toml" --scale "$SCALE" --results "$R" "${only[@]}" \
-      --time-budget "$LEFT" --no-eval --no-progress 2>&1 | tee -a "$OUTDIR/log.txt"
+      --time-budget "$LEFT" --no-eval --no-progress $NOPRE 2>&1 | tee -a "$OUTDIR/log.txt"
   fi
   echo "== $(date +%T) '$step' exit ${PIPESTATUS[0]}"
   pack

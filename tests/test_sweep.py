@@ -47,9 +47,11 @@ EXPECTED = {
     "rank": {"cpu": (10, 10, 2, 2), "gpu": (10, 30, 2, 2)},
     "sources": {"cpu": (5, 5, 5, 0), "slice": (5, 5, 5, 0), "gpu": (5, 5, 5, 0)},
     "transfer_mlp": {"cpu": (2, 2, 2, 1), "cpu_long": (2, 4, 2, 1), "slice": (2, 6, 2, 1), "gpu": (2, 6, 2, 1)},
-    "data_fraction_mlp": {"cpu": (6, 6, 2, 1), "cpu_long": (6, 12, 2, 1), "gpu": (6, 18, 6, 1)},
-    "peft_mlp": {"cpu": (7, 7, 7, 1), "cpu_long": (7, 14, 7, 1), "gpu": (7, 21, 7, 1)},
-    "scope_mlp": {"cpu": (10, 10, 2, 1), "cpu_long": (10, 20, 2, 1), "slice": (10, 20, 2, 1), "gpu": (10, 30, 2, 1)},
+    "data_fraction_mlp": {"cpu": (6, 6, 2, 1), "cpu_long": (6, 12, 2, 1), "slice": (6, 18, 2, 1),
+                          "gpu": (6, 18, 6, 1)},
+    "peft_mlp": {"cpu": (7, 7, 7, 1), "cpu_long": (7, 14, 7, 1), "slice": (7, 21, 7, 1), "gpu": (7, 21, 7, 1)},
+    "scope_mlp": {"cpu": (10, 10, 2, 1), "cpu_long": (10, 20, 2, 1), "slice": (10, 30, 2, 1), "gpu": (10, 30, 2, 1)},
+    "rank_mlp": {"cpu": (6, 6, 2, 1), "cpu_long": (6, 12, 2, 1), "slice": (6, 18, 2, 1), "gpu": (6, 18, 2, 1)},
 }
 CURVE_METRICS = ("reward_total", *(f"reward_{t}" for t in sweep.TERMS), "episode_length", "kl", "lr",
                  "value_loss", "policy_loss", "entropy")
@@ -838,6 +840,35 @@ def test_eval_job_reevaluates_rows_missing_a_column(tmp_path, monkeypatch):
     assert out["eval"]["0"] == [{**{c: 0.5 for c in want}, "set": "static"}]
     assert out["eval"]["1"] == [full]
     assert json.loads((tmp_path / "result.json").read_text())["eval"]["0"] == out["eval"]["0"]
+
+
+def test_no_pretrain_stops_before_anything_runs_when_a_source_is_missing(tmp_path, monkeypatch):
+    """--no-pretrain (every slice.sh step): a missing source ends the step in one line, writing nothing;
+    a present one runs as usual."""
+    plan = _plan("smoke", results=tmp_path)
+    calls = []
+    monkeypatch.setattr(driver, "run_group_job", _fake_job(calls))
+    with pytest.raises(sweep.SweepError, match=r"smoke.toml: source\(s\) not present and pretraining is off "
+                                               r"\(--no-pretrain\): toy_a/mlp at .*toy_a_mlp.eqx"):
+        sweep.run(plan, progress=False, evaluate=False, pretrain=False)
+    assert calls == [] and not (tmp_path / "smoke").exists()
+    _fake_source(plan)
+    assert sweep.run(plan, progress=False, evaluate=False, pretrain=False) == sweep.EXIT_OK and len(calls) == 2
+    for pre in plan.pretrains.values():  # done cells need no source: a rerun without it is fine
+        pre.ckpt.unlink()
+    assert sweep.run(plan, progress=False, evaluate=False, pretrain=False) == sweep.EXIT_OK and len(calls) == 2
+
+
+def test_every_slice_transfer_reads_a_source_the_sources_sweep_exports():
+    """A GPU call's steps never pretrain: every [pretrain] source of a sweep at scale slice is a
+    policy sources.toml exports at scale slice (GPU queue steps 2 and 8)."""
+    res = Path("/tmp/unused-results")
+    exports = {c.export for c in _plan("sources", "slice", res).cells}
+    for name in sorted(EXPECTED):
+        if "slice" not in EXPECTED[name] or name == "sources":
+            continue
+        for key, pre in _plan(name, "slice", res).pretrains.items():
+            assert pre.ckpt in exports, f"{name}.toml [scale.slice] {key}: {pre.ckpt} is not a sources export"
 
 
 def test_scale_pretrain_ckpt_points_at_another_scales_source(tmp_path):

@@ -76,7 +76,9 @@ and ``<cell_id>.json``, the cell's resolved config, also in the ``config_json`` 
 ``events.jsonl`` beside the parquet files logs every start, skip, finish and failure.
 Rerunning skips done cells, resumes running ones from their last checkpoint, retries
 failed ones only with ``--retry-failed``, and evaluates done cells that lack evaluation.
-``--time-budget`` stops cleanly (checkpoint, cells stay ``running``; exit code 3).
+``--time-budget`` stops cleanly (checkpoint, cells stay ``running``; exit code 3). ``--no-pretrain``
+ends the run before anything is written if a source the cells need is absent (GPU slices: sources
+come from ``sources.toml``, never from a transfer sweep's own pretraining).
 
 Columns this module cannot fill from ``train.train_group`` are left empty (NaN), never
 invented: ``collect_s``/``learn_s`` (rollout and update run as one fused program).

@@ -83,7 +83,7 @@ def _plan(args) -> Plan:
 def _cmd_run(args) -> int:
     return run(_plan(args), retry_failed=args.retry_failed, time_budget=args.time_budget, executor=args.executor,
                use_wandb=args.wandb, wandb_project=args.wandb_project, progress=not args.no_progress,
-               prune=args.prune, evaluate=not args.no_eval)
+               prune=args.prune, evaluate=not args.no_eval, pretrain=not args.no_pretrain)
 
 
 @_one_line_errors
@@ -121,6 +121,8 @@ def register_cli(subparsers) -> None:
     r.add_argument("--wandb-project", default=os.environ.get("WANDB_PROJECT", "any2any"))
     r.add_argument("--no-progress", action="store_true", help="no progress bars")
     r.add_argument("--no-eval", action="store_true", help="skip the held-out evaluation")
+    r.add_argument("--no-pretrain", action="store_true",
+                   help="stop (one line, nothing run) if a source the cells need is not present, instead of pretraining it")
     r.add_argument("--prune", action="store_true", help="delete result rows of cells that are not in the grid")
     r.set_defaults(func=_cmd_run)
     s = sp.add_parser("show", parents=[common], help="print the expanded cells and groups")

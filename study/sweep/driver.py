@@ -157,16 +157,33 @@ def _wandb_cfg(plan: Plan, gp: GroupPlan, enabled: bool, project: str) -> dict |
     return {"project": project, "group": plan.name, "runs": runs}
 
 
+def _missing_sources(plan: Plan, retry_failed: bool) -> list:
+    """The pretraining runs whose source file is absent and that a selected cell this run would train needs."""
+    status = ResultStore(plan.folder).status()
+    ended = ("done",) if retry_failed else ("done", "failed", "diverged")
+    keys = sorted({c.pretrain for c in plan.selected
+                   if c.pretrain and status.get(c.cell_id, {}).get("status") not in ended})
+    return [plan.pretrains[k] for k in keys if not plan.pretrains[k].ckpt.exists()]
+
+
 def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = None, executor: str = "inline",
         use_wandb: bool = False, wandb_project: str = "any2any", progress: bool = True, prune: bool = False,
-        evaluate: bool = True) -> int:
+        evaluate: bool = True, pretrain: bool = True) -> int:
     """Run (or continue) a sweep. Returns 0 when every selected cell is done, 1 when some failed,
-    3 when stopped by the time budget with work left (run again to continue)."""
+    3 when stopped by the time budget with work left (run again to continue). ``pretrain=False``
+    stops with a SweepError, before anything runs, if a source the cells need is not present
+    (a GPU slice step after an unfinished source step must not start a second source)."""
     if executor not in EXECUTORS:
         raise SweepError(f"--executor {executor!r}; valid: {', '.join(EXECUTORS)}")
     t0 = time.time()
     deadline = None if time_budget is None else t0 + float(time_budget)
     folder = plan.folder
+    if not pretrain:
+        missing = _missing_sources(plan, retry_failed)
+        if missing:
+            raise SweepError(f"{plan.sweep.path}: source(s) not present and pretraining is off (--no-pretrain): "
+                             + "; ".join(f"{p.key} at {p.ckpt}" for p in missing)
+                             + " (train them first: sweeps/sources.toml at this scale exports them there)")
     folder.mkdir(parents=True, exist_ok=True)
     store = ResultStore(folder)
     rev = git_rev()
@@ -255,7 +272,6 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
             log_event(folder, "pretrain_reuse", key=key, ckpt=str(pre.ckpt))
         else:
             pre_jobs.append(pre)
-
     n_cells = sum(len(g.cells) for g in groups)
     log.info("sweep %s (scale %s): %d cell(s) to run in %d group(s)%s; %d pretraining run(s); executor %s",
              plan.name, plan.scale, n_cells, len(groups), f" ({len(skipped)} skipped)" if skipped else "",
