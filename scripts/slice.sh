@@ -9,12 +9,13 @@
 # source trained inside a transfer step; PRETRAIN=1 lets a step pretrain them), "bench ARGS" (study
 # bench train ARGS) or "bench-physics ARGS" (study bench physics ARGS); a bench writes its JSON
 # under RESULTS/bench unless ARGS give --out. Every sweep checkpoints and resumes, so a step cut short continues the next
-# time. After every step only the newest learner checkpoint of each run folder is kept, and OUTDIR gets
-# meta.tgz (parquet, logs, configs: everything but checkpoints), ckpt.tar.part-* (the .eqx checkpoints and
-# policies, split into 15 MB parts) and SCALE (the scale the steps ran at). Unpack with scripts/unslice.sh,
+# time. After every step OUTDIR gets meta.tgz (parquet, logs, configs: everything but checkpoints),
+# ckpt.tar.part-* (the .eqx checkpoints and policies scripts/slice_select.py keeps: the newest learner
+# checkpoint of each unfinished run, none of a finished one, within what a call returns; a file left
+# behind is named in log.txt), split into 15 MiB parts, and SCALE (the scale the steps ran at). Unpack with scripts/unslice.sh,
 # into results/gpu by default: it checks SCALE against the cells already there.
 #
-# Environment: SCALE (default slice), PRETRAIN (default 0), RESULTS (default results), PY (default python3),
+# Environment: SCALE (default slice), PRETRAIN (default 0), RETURN_MIB (default 64: what a call returns), RESULTS (default results), PY (default python3),
 # WHEELS (a folder of wheels to install into /tmp/site first, for a machine without mujoco: mujoco,
 # mujoco-mjx, absl-py, etils, trimesh, mink and qpsolvers (the study command imports the retarget modules)
 # suffice; the viewer's glfw, pyopengl and websockets are not imported),
@@ -50,10 +51,7 @@ export PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:
 for d in "$STAGE"/*/; do [ -d "$d" ] && mkdir -p "$R/cache/retarget/$(basename "$d")" && cp -r "$d". "$R/cache/retarget/$(basename "$d")/"; done
 for d in "$CARRY"/*; do [ -e "$d" ] && cp -r "$d" "$R/"; done
 pack() {  # what the steps so far wrote -> OUTDIR (after every step, so a killed call still returns them)
-  find "$R" -name 'ckpt_*.eqx' -not -path '*/cache/*' -printf '%h\n' | sort -u | while read -r d; do
-    ls -1 "$d"/ckpt_*.eqx | sort -V | head -n -1 | xargs -r rm -f
-  done
-  local dirs
+  local dirs cap
   # every sweep's results folder (its name = "..." in sweeps/*.toml), the exported policies, the benchmarks
   # shellcheck disable=SC2046
   dirs=$(cd "$R" && ls -d $(sed -n 's/^name *= *"\(.*\)"/\1/p' "$ROOT"/sweeps/*.toml) checkpoints bench 2>/dev/null)
@@ -61,8 +59,17 @@ pack() {  # what the steps so far wrote -> OUTDIR (after every step, so a killed
   rm -f "$OUTDIR"/meta.tgz "$OUTDIR"/ckpt.tar.part-*
   # shellcheck disable=SC2086
   tar czf "$OUTDIR/meta.tgz" --exclude='*.eqx' --exclude=cache -C "$R" $dirs
+  # what comes back of a call: RETURN_MIB (default 64) in all; the checkpoints get what the other files
+  # leave, less 2 MiB for the log still to come (scripts/slice_select.py: which files, in which order)
+  cap=$(( ${RETURN_MIB:-64} * 1048576 - $(cat "$OUTDIR"/meta.tgz "$OUTDIR"/log.txt "$OUTDIR"/SCALE 2>/dev/null | wc -c) - 2097152 ))
   # shellcheck disable=SC2086
-  (cd "$R" && find $dirs -name '*.eqx' -not -path '*/cache/*' | tar cf - -T -) | split -b 15M - "$OUTDIR/ckpt.tar.part-"
+  if ! $PY "$ROOT/scripts/slice_select.py" "$R" "$cap" $dirs >"$OUTDIR/.keep" 2> >(tee -a "$OUTDIR/log.txt" >&2); then
+    echo "slice: scripts/slice_select.py failed; packing every checkpoint" | tee -a "$OUTDIR/log.txt"
+    # shellcheck disable=SC2086
+    (cd "$R" && find $dirs -name '*.eqx' -not -path '*/cache/*') >"$OUTDIR/.keep"
+  fi
+  [ -s "$OUTDIR/.keep" ] && (cd "$R" && tar cf - -T "$OUTDIR/.keep") | split -b 15M - "$OUTDIR/ckpt.tar.part-"
+  rm -f "$OUTDIR/.keep"
 }
 
 command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,memory.total --format=csv,noheader

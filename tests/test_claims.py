@@ -65,7 +65,7 @@ def test_readme_block_is_replaced_only_between_markers(tmp_path):
     plain.write_text("no markers\n")
     assert not claims.update_readme(plain, "x\n") and plain.read_text() == "no markers\n"
     md = claims.claims_markdown(tmp_path / "empty")
-    assert md.startswith("### Not measured yet") and md.count("not measured (no done cells") == 11  # sweeps/ but smoke
+    assert md.startswith("### Not measured yet") and md.count("not measured (no done cells") == 12  # sweeps/ but smoke
     # `study figures --readme` with no results at all still fills the block (everything not measured)
     import argparse
 

@@ -288,6 +288,48 @@ def test_adaptation_phase_settings_and_frozen_normalizer(group2, toy_motions, tm
     assert jax.tree.structure(got) == jax.tree.structure(pol)
     for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(pol)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    _check_peft_file_names_its_source(tmp_path, pol, cell, _trained_source(group2))
+    # its learner checkpoint leaves the frozen half out (initial_state rebuilds it); a resume from it
+    # gives bit for bit the uninterrupted run
+    train.train_group(g, tmp_path / "run", iterations=2, ckpt_every=1)
+    ck = checkpoint.latest(tmp_path / "run")
+    assert checkpoint.header(ck)[0]["frozen"] == "rebuilt"
+    assert not [p for p, _ in jax.tree_util.tree_flatten_with_path(checkpoint.load(
+        ck, like=jax.device_get(train.learner_tree(g.initial_state())))[0])[0] if "frozen" in str(p)]
+    more = train.train_group(g, tmp_path / "run", iterations=3, ckpt_every=1)
+    straight = train.train_group(g, tmp_path / "straight", iterations=3, ckpt_every=10)
+    assert more["resumed_from"] == 2
+    for a, b in zip(jax.tree.leaves(jax.device_get(train.policy_tree(more["state"]))),
+                    jax.tree.leaves(jax.device_get(train.policy_tree(straight["state"])))):
+        np.testing.assert_array_equal(a, b)
+
+
+def _check_peft_file_names_its_source(tmp_path, pol, cell, source_pol):
+    """A PEFT cell's policy file holds its trained half and the digest of the frozen half, which
+    `read` rebuilds from the source file, bit for bit; a missing or changed source is refused."""
+    src = checkpoint.save(tmp_path / "src" / "toy_a_mlp.eqx", source_pol, policy_file.config(_cell()), 1)
+    on_file = dataclasses.replace(cell, source_ckpt=str(src))
+    full = policy_file.save(tmp_path / "full.eqx", pol, cell, 7)  # "(in memory)": no file to name
+    part = policy_file.save(tmp_path / "runs" / "g" / "policy_0.eqx", pol, on_file, 7, extra={"status": 0})
+    ref = checkpoint.header(part)[2]["frozen"]
+    assert ref["source"] == "../../src/toy_a_mlp.eqx" and "frozen" not in checkpoint.header(full)[2]
+    assert part.stat().st_size < 0.7 * full.stat().st_size
+    for path, c in ((full, cell), (part, on_file)):
+        got, cfg, it, extra = policy_file.read(path, c)
+        assert it == 7 and jax.tree.structure(got) == jax.tree.structure(pol)
+        for x, y in zip(jax.tree.leaves(got), jax.tree.leaves(pol)):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert policy_file.load(part)[3]["status"] == 0
+    # a changed source: its rebuild is not what was trained
+    changed = jax.tree.map(lambda x: x + 1.0 if x.dtype == np.float32 and x.ndim == 2 else x, source_pol)
+    checkpoint.save(src, changed, policy_file.config(_cell()), 1)
+    with pytest.raises(checkpoint.CheckpointError, match=r"policy_0.eqx: its source .*toy_a_mlp.eqx does not "
+                                                         r"give the frozen weights it was trained with"):
+        policy_file.read(part, on_file)
+    src.unlink()
+    with pytest.raises(checkpoint.CheckpointError, match=r"policy_0.eqx: holds the weights its training changed; "
+                                                         r".*toy_a_mlp.eqx .*does not exist"):
+        policy_file.read(part, on_file)
 
 
 def _write_v1(path, pol, config):

@@ -210,7 +210,7 @@ class Evaluator:
             raise ValueError(f"{self.path}: the policy was trained for robot {trained_for!r}, not {robot!r}; "
                              f"evaluate it with --robot {trained_for}")
         # the skeleton's shapes do not depend on the evaluation's noise settings
-        tree, config, iteration, extra = checkpoint.load(self.path, like=policy_file.skeleton(self.cell))
+        tree, config, iteration, extra = policy_file.read(self.path, self.cell)
         self.robot_name = trained_for
         self.config, self.iteration, self.extra = config, iteration, extra
         self.windows = tuple(windows)

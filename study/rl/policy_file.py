@@ -10,9 +10,12 @@ A policy tree is ``{"net": nets.ActorCritic (with the PEFT wrappers of its metho
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
+import os
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -23,8 +26,8 @@ from study.rl import checkpoint, ppo
 from study.rl.cell import Cell, TASK_VERSION
 from study.robots import model as robots_mod
 
-__all__ = ["net_spec", "like", "config", "cell_of", "skeleton", "load", "source_mismatch", "load_source", "convert_v1",
-           "register_cli"]
+__all__ = ["net_spec", "like", "config", "cell_of", "skeleton", "load", "save", "read", "source_mismatch",
+           "load_source", "convert_v1", "register_cli"]
 
 
 def net_spec(cell: Cell, source) -> nets.NetSpec:
@@ -78,7 +81,71 @@ def skeleton(cell: Cell, source=None) -> dict:
 def load(path) -> tuple[dict, dict, int, dict]:
     """A policy file -> (policy tree, config, iteration, extra), its skeleton rebuilt from its config."""
     cfg = checkpoint.header(path)[0]
-    return checkpoint.load(path, like=skeleton(cell_of(cfg, path)))
+    return read(path, cell_of(cfg, path))
+
+
+# --------------------------------------------------------------------------- files of PEFT cells
+# A PEFT cell trains its wrappers; its base network and masks stay the source policy's. Its file
+# holds what training changed (wrappers, std, normalizer) and names where the rest comes from:
+# extra["frozen"] = {"source": the source file relative to the policy file, "digest": SHA-256 of
+# the frozen leaves}. A LoRA run's file is then ~1 MB, not ~11 (a GPU call's runs must come back
+# in 64 MiB); `read` rebuilds the frozen half from the source, the way training did, and refuses
+# a source whose rebuild is not bit for bit what was trained.
+
+
+def _digest(frozen) -> str:
+    """SHA-256 of a tree's array leaves (dtype, shape and bytes, in tree order)."""
+    h = hashlib.sha256()
+    for x in jax.tree.leaves(frozen):
+        a = np.ascontiguousarray(np.asarray(x))
+        h.update(f"{a.dtype}{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _frozen_from_source(source_path, cell: Cell, spec: nets.NetSpec):
+    """The frozen half of ``cell``'s adapted networks built from the source file, as training builds it."""
+    src = load_source(source_path, cell, spec)
+    adapted = peft.adapt(jax.random.key(0), src["net"], cell.peft_spec, peft.masks(cell.peft_spec))
+    return jax.tree.map(np.asarray, peft.partition(adapted, cell.peft_spec)[1])
+
+
+def save(path, tree: dict, cell: Cell, iteration: int, extra: dict | None = None) -> Path:
+    """Write the policy ``tree`` of ``cell``. A PEFT cell whose source is a file stores its trained
+    half and a reference to that file (see above); any other cell stores every weight."""
+    path = Path(path)
+    extra = dict(extra or {})
+    src = Path(cell.source_ckpt) if cell.source_ckpt else None
+    if not cell.peft_spec.is_peft or src is None or not src.is_file():
+        return checkpoint.save(path, tree, config(cell), iteration, extra=extra)
+    trainable, frozen = peft.partition(tree["net"], cell.peft_spec)
+    extra["frozen"] = {"source": os.path.relpath(src.resolve(), path.parent.resolve()), "digest": _digest(frozen)}
+    return checkpoint.save(path, {**tree, "net": trainable}, config(cell), iteration, extra=extra)
+
+
+def read(path, cell: Cell) -> tuple[dict, dict, int, dict]:
+    """A policy file of ``cell`` -> (policy tree with every weight, config, iteration, extra)."""
+    path = Path(path)
+    skel = skeleton(cell)
+    frozen_ref = checkpoint.header(path)[2].get("frozen")
+    if frozen_ref is None:
+        return checkpoint.load(path, like=skel)
+    tr_like, _ = peft.partition(skel["net"], cell.peft_spec)
+    tree, cfg, it, extra = checkpoint.load(path, like={**skel, "net": tr_like})
+    near = path.parent / frozen_ref["source"]
+    candidates = [near] + ([Path(cell.source_ckpt)] if cell.source_ckpt else [])
+    found = next((c for c in candidates if c.is_file()), None)
+    if found is None:
+        raise checkpoint.CheckpointError(
+            f"{path}: holds the weights its training changed; the frozen rest is its source policy's, "
+            f"{near} (or {cell.source_ckpt}), which does not exist: put the source there")
+    source = robots_mod.load(cell.source)
+    frozen = _frozen_from_source(found, cell, net_spec(cell, source))
+    if _digest(frozen) != frozen_ref["digest"]:
+        raise checkpoint.CheckpointError(
+            f"{path}: its source {found} does not give the frozen weights it was trained with (digest "
+            "differs): the source file was changed or replaced since")
+    return {**tree, "net": eqx.combine(tree["net"], frozen)}, cfg, it, extra
 
 
 # --------------------------------------------------------------------------- first-format files

@@ -354,8 +354,13 @@ def make_group(cells, motions=None, source_policy=None) -> Group:
     return Group(cells=cells, program=prog, init=init, step=step, **group_data(cells, prog.n_clips))
 
 
-LEARNER_FIELDS = ("trainable", "frozen", "opt_state", "norm", "clip_fail", "key", "iteration", "env_steps",
-                  "bad_kl", "status")
+# What a learner checkpoint keeps of the state. Not the frozen half (the source's base network and the
+# PEFT masks): the group's initial_state rebuilds it from the source, bit for bit, so a LoRA run's
+# checkpoint is its wrappers and their optimizer state (~3 MB a G1 run, not ~14: a GPU call's
+# checkpoints must come back in 64 MiB). Files written before kept it ("frozen" absent from their
+# config): they are read with it.
+LEARNER_FIELDS = ("trainable", "opt_state", "norm", "clip_fail", "key", "iteration", "env_steps", "bad_kl",
+                  "status")
 
 
 # What of an environment's mjx.Data the next mjx.step reads (the rest it recomputes): enough for a
@@ -378,10 +383,13 @@ def env_state_mb(state: TrainState) -> float:
     return sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(_env_tree(state.env_state))) / 1e6
 
 
-def learner_tree(state: TrainState, with_env: bool = True) -> dict:
+def learner_tree(state: TrainState, with_env: bool = True, with_frozen: bool = False) -> dict:
     """The part of the state a checkpoint keeps; ``with_env`` adds the environments (what the next
-    physics step reads, the observation history and the keys), so a resume continues bit for bit."""
+    physics step reads, the observation history and the keys), so a resume continues bit for bit;
+    ``with_frozen`` the frozen half (files of the layout before: LEARNER_FIELDS)."""
     tree = {k: getattr(state, k) for k in LEARNER_FIELDS}
+    if with_frozen:
+        tree["frozen"] = state.frozen
     tree["key"] = jax.random.key_data(tree["key"])
     if with_env:
         tree["env"] = _env_tree(state.env_state)
@@ -391,9 +399,9 @@ def learner_tree(state: TrainState, with_env: bool = True) -> dict:
 def restore_learner(state: TrainState, tree: dict) -> TrainState:
     """Put a checkpoint's learner tree (loaded with ``like=learner_tree(state, with_env)``) back into state;
     without an ``env`` entry the environments keep their fresh reset (as rsl_rl resumes)."""
-    tree = _placed_like(learner_tree(state, "env" in tree), tree)
+    tree = _placed_like(learner_tree(state, "env" in tree, "frozen" in tree), tree)
     tree["key"] = jax.random.wrap_key_data(tree["key"])
-    new = state.replace(**{k: tree[k] for k in LEARNER_FIELDS})
+    new = state.replace(**{k: tree[k] for k in (*LEARNER_FIELDS, "frozen") if k in tree})
     if "env" in tree:
         env = dict(tree["env"])
         env["key"] = jax.random.wrap_key_data(env["key"])
@@ -444,7 +452,8 @@ def train_group(group: Group, run_dir, iterations: int | None = None, ckpt_every
             raise ValueError(f"{ck}: a run of task version {saved.get('task_version', 1)}, this cell trains "
                              f"version {group.cells[0].task_version}; delete {run_dir} to start it again")
         saved_env = bool(saved.get("env_state", False))
-        tree, _, start_it, _ = checkpoint.load(ck, like=jax.device_get(learner_tree(state, saved_env)))
+        saved_frozen = saved.get("frozen") != "rebuilt"
+        tree, _, start_it, _ = checkpoint.load(ck, like=jax.device_get(learner_tree(state, saved_env, saved_frozen)))
         state = restore_learner(state, tree)
         if log is not None:
             log(f"{run_dir.name}: resuming from iteration {start_it} ({ck.name}"
@@ -488,8 +497,8 @@ def train_group(group: Group, run_dir, iterations: int | None = None, ckpt_every
     if finished or it > start_it:
         for k, c in enumerate(cells):
             p = run_dir / f"policy_{k}{checkpoint.SUFFIX}"
-            checkpoint.save(p, jax.device_get(policy_tree(_index(state, k))), policy_file.config(c),
-                            it, extra={"status": int(status[k]), "status_reason": STATUS.get(int(status[k]), "?")})
+            policy_file.save(p, jax.device_get(policy_tree(_index(state, k))), c, it,
+                             extra={"status": int(status[k]), "status_reason": STATUS.get(int(status[k]), "?")})
             policies.append(str(p))
     return {"curves": rows, "compile_s": compile_s, "wall_s": time.time() - t_start, "status": status,
             "policies": policies, "finished": finished, "iteration": it, "state": state,
@@ -518,7 +527,7 @@ def _compiled_step(group: Group, state):
 
 def _save_run(run_dir: Path, group: Group, state, it: int, rows, with_env: bool) -> None:
     checkpoint.save(checkpoint.ckpt_path(run_dir, it), jax.device_get(learner_tree(state, with_env)),
-                    {"cells": [c.to_dict() for c in group.cells], "env_state": with_env,
+                    {"cells": [c.to_dict() for c in group.cells], "env_state": with_env, "frozen": "rebuilt",
                      "task_version": group.cells[0].task_version}, it)
     checkpoint.prune(run_dir, keep=2)
     files.write_text(run_dir / "curves.jsonl", "".join(json.dumps(r) + "\n" for r in rows))

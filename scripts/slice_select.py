@@ -1,0 +1,93 @@
+"""Which checkpoint files of a GPU slice go back, within what one call can return.
+
+    python3 scripts/slice_select.py RESULTS CAP_BYTES DIR [DIR ...]  -> the .eqx paths to pack (relative to
+                                                                       RESULTS, one a line, in packing order)
+
+scripts/slice.sh calls it after every step. It first thins what is there:
+
+- a run folder with result.json (finished) never resumes: its learner checkpoints (ckpt_*.eqx) are deleted;
+- an unfinished run keeps only its newest learner checkpoint;
+- an exported policy (under checkpoints/, outside checkpoints/runs/) that is byte for byte a run's
+  policy file becomes a hard link to it, so the tar stores it once.
+
+Then it lists the files in the order they matter, counting each inode once, and stops at CAP_BYTES:
+exported policies, the policies of finished runs, the learner checkpoints of unfinished runs (what the
+next call resumes from), the policies of unfinished runs (held-out progress). A file that does not fit
+is left behind and named on stderr, one line each, so a call never loses it without saying so.
+Standard library only: the GPU image's Python runs it before anything is installed.
+"""
+
+from __future__ import annotations
+
+import filecmp
+import os
+import re
+import sys
+from pathlib import Path
+
+CKPT = re.compile(r"^ckpt_(\d+)\.eqx$")
+
+
+def thin(results: Path, dirs: list[str]) -> None:
+    """Delete learner checkpoints no call needs; hard-link exports to the policy they copy."""
+    for d in dirs:
+        for folder in sorted({p.parent for p in (results / d).rglob("ckpt_*.eqx") if "cache" not in p.parts}):
+            ckpts = sorted((int(m.group(1)), p) for p in folder.iterdir() if (m := CKPT.match(p.name)))
+            doomed = ckpts if (folder / "result.json").is_file() else ckpts[:-1]
+            for _, p in doomed:
+                p.unlink()
+    policies = [p for d in dirs for p in (results / d).rglob("policy_*.eqx") if "cache" not in p.parts]
+    exports = [p for p in (results / "checkpoints").rglob("*.eqx")
+               if "runs" not in p.relative_to(results / "checkpoints").parts] if "checkpoints" in dirs else []
+    for e in exports:
+        for p in policies:
+            if p.stat().st_size == e.stat().st_size and not os.path.samefile(p, e) and filecmp.cmp(p, e, shallow=False):
+                tmp = e.with_name(e.name + ".link")
+                os.link(p, tmp)
+                os.replace(tmp, e)
+                break
+
+
+def rank(results: Path, path: Path) -> int:
+    """Packing order: exports, finished runs' policies, learner checkpoints, other policies."""
+    rel = path.relative_to(results)
+    finished = (path.parent / "result.json").is_file()
+    if rel.parts[0] == "checkpoints" and "runs" not in rel.parts:
+        return 0
+    if CKPT.match(path.name):
+        return 2
+    return 1 if finished else 3
+
+
+def select(results: Path, cap: int, dirs: list[str]) -> tuple[list[str], list[tuple[str, int]]]:
+    files = sorted((p for d in dirs for p in (results / d).rglob("*.eqx") if "cache" not in p.parts),
+                   key=lambda p: (rank(results, p), str(p)))
+    kept, left, seen, total = [], [], set(), 0
+    for p in files:
+        st = p.stat()
+        size = 0 if (st.st_dev, st.st_ino) in seen else st.st_size
+        if total + size > cap:
+            left.append((str(p.relative_to(results)), size))
+            continue
+        seen.add((st.st_dev, st.st_ino))
+        total += size
+        kept.append(str(p.relative_to(results)))
+    return kept, left
+
+
+def main(argv: list[str]) -> int:
+    if len(argv) < 3:
+        print("usage: slice_select.py RESULTS CAP_BYTES DIR [DIR ...]", file=sys.stderr)
+        return 2
+    results, cap, dirs = Path(argv[0]), int(argv[1]), argv[2:]
+    thin(results, dirs)
+    kept, left = select(results, cap, dirs)
+    for rel, size in left:
+        print(f"slice: left behind (over the {cap / 2**20:.1f} MiB of checkpoints a call returns): {rel} "
+              f"({size / 2**20:.1f} MiB)", file=sys.stderr)
+    print("\n".join(kept))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
