@@ -21,7 +21,8 @@
 # suffice; the viewer's glfw, pyopengl and websockets are not imported),
 # STAGE (default build/stage: <robot>/ folders of retargeted clips copied into the cache),
 # CARRY (default build/carry: folders copied into RESULTS before the steps, e.g. a run to resume),
-# PACK (a folder of scripts/pack_gpu.sh archives, unpacked into PACK_DIR, default /tmp/pack: sets PYTHONPATH,
+# PACK (a folder of scripts/pack_gpu.sh archives and REV, the revision the cells record (git describe
+# --always --dirty > PACK/REV before the call), unpacked into PACK_DIR, default /tmp/pack: sets PYTHONPATH,
 # ANY2ANY_BUILT, ANY2ANY_MOTIONS and STAGE; use it instead of WHEELS when the tree is large).
 set -u
 OUTDIR=$1; DEADLINE=$2; shift 2
@@ -48,6 +49,9 @@ if [ -n "${WHEELS:-}" ]; then
   export PYTHONPATH=/tmp/site:$PWD${PYTHONPATH:+:$PYTHONPATH}
 fi
 export PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jaxcache}
+# the revision the cells record: the copy of the tree a GPU machine gets may hold another checkout's
+# .git, so it is the REV file written beside the checkout before the call, else "unknown"
+export ANY2ANY_GIT_REV; ANY2ANY_GIT_REV=$(cat "${PACK:-build/gpu}/REV" 2>/dev/null || echo "unknown (no ${PACK:-build/gpu}/REV)")
 for d in "$STAGE"/*/; do [ -d "$d" ] && mkdir -p "$R/cache/retarget/$(basename "$d")" && cp -r "$d". "$R/cache/retarget/$(basename "$d")/"; done
 for d in "$CARRY"/*; do [ -e "$d" ] && cp -r "$d" "$R/"; done
 pack() {  # what the steps so far wrote -> OUTDIR (after every step, so a killed call still returns them)

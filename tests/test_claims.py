@@ -147,3 +147,28 @@ def test_claims_come_from_the_sweep_files(tmp_path):
     (folder / "bad.toml").write_text(text.replace('claim = "rank"', 'claim = "speed"'))
     with pytest.raises(ValueError, match=r"bad.toml: claim = 'speed' is not a claim of the paper; valid: sources, "):
         claims.claim_sweeps(folder)
+
+
+def test_one_sided_transfer_and_a_done_sources_progress(tmp_path):
+    """A transfer sweep with Any2Any done and Scratch not yet: its done cell's numbers, the claim
+    unchecked. A done source evaluated at several iterations keeps its progress table."""
+    import pandas as pd
+    from test_plots import _progress
+
+    _write(tmp_path, "transfer_mlp", [_cell("transfer_mlp", 0),
+                                      _cell("transfer_mlp", 1, method="scratch", align=False, rank=0, scope="-",
+                                            status="running")])
+    so = _cell("sources", 0, pair="g1->g1", backbone="mlp", method="scratch", align=False, rank=0, scope="-")
+    _write(tmp_path, "sources", [so])
+    pd.DataFrame(_progress(so)).to_parquet(tmp_path / "sources" / "progress.parquet")
+    md = claims.claims_markdown(tmp_path)
+    block = md.split("### Any2Any vs Scratch (sweep `transfer_mlp`)")[1].split("###")[0]
+    assert "No pair has both methods done; the claim is not checked. Done so far:" in block
+    # k = 0: reward at iteration 1 is 2.1 + 0.025, final (iteration 9) 2.9 + 0.025, episodes 10 + 9;
+    # static success 0.5 + 0.025, window 0.6 + 0.025, MPJPE 80.5; LAFAN 0.1 lower, MPJPE 81.5
+    assert ("| oli->luna | Any2Any (LoRA) | 10 it x 64 envs x 2 seed(s) (15,360 env-steps per run) | 2.125 | 2.925 "
+            "| 19 | 52.5 % / 62.5 % / 80 mm | 42.5 % / 52.5 % / 82 mm |") in block
+    assert "Scratch" not in block.split("Done so far:")[1]  # the running cell is not listed
+    src = md.split("### Source policies (sweep `sources`)")[1].split("###")[0]
+    assert "Held-out metrics at the iterations evaluated" in src and "### Running" not in md
+    assert "| g1->g1 mlp Scratch | OMOMO (static) | 300 | 29.5M | 3.0 | 30.0 % | 60.0 % |" in src

@@ -156,12 +156,30 @@ def _pairs(cells: pd.DataFrame, a: str, b: str) -> list[tuple[str, str, str]]:
     return out
 
 
+def _done_cells_table(sw: data.Sweep) -> list[str]:
+    """The done cells of a sweep whose comparison lacks a side: budget, rewards, held-out metrics."""
+    cells, curves = sw.cells, sw.curves
+    final = _per_seed(curves, "reward_total", FINAL_FRAC, last=True)
+    ep = _per_seed(curves, "episode_length", FINAL_FRAC, last=True)
+    first = curves[curves["iteration"] == 1].groupby("cell_id")["reward_total"].mean()
+    budget, ev = _budgets(cells, curves), _eval_means(sw)
+    rows = [[c["pair"], c["label"], budget[c["cell_id"]], _fmt(first.get(c["cell_id"])), _fmt(final.get(c["cell_id"])),
+             _fmt(ep.get(c["cell_id"]), 0),
+             *_held(ev, c["cell_id"], lambda e: f"{100 * e['success_rate']:.1f} % / "
+                                                f"{100 * e['window_success_rate']:.1f} % / {e['mpjpe_mm']:.0f} mm")]
+            for _, c in cells.iterrows()]
+    return _table(["pair", "method", "budget", "reward it 1", "reward final", "episode len (steps)",
+                   *(f"{data.SET_NAMES[s]} success / window success / MPJPE" for s in data.HELDOUT)], rows)
+
+
 def transfer_section(sw: data.Sweep) -> list[str]:
     """Claims Q1: Any2Any vs Scratch at equal budgets, in training and on held-out clips."""
     cells, curves = sw.cells, sw.curves
     pairs = _pairs(cells, data.ANY2ANY, data.SCRATCH)
     if not pairs:
-        return [f"### Any2Any vs Scratch (sweep `{sw.name}`)", "", "No pair has both methods done.", ""]
+        return [f"### Any2Any vs Scratch (sweep `{sw.name}`)", "",
+                "No pair has both methods done; the claim is not checked. Done so far:", "",
+                *_done_cells_table(sw), ""]
     early = _per_seed(curves, "reward_total", EARLY_FRAC, last=False)
     final = _per_seed(curves, "reward_total", FINAL_FRAC, last=True)
     budget = _budgets(cells, curves)
@@ -450,11 +468,20 @@ def claims_markdown(results_dir: str | Path, shown: str = "results", sweeps_dir:
             continue
         if sf.claim in SECTIONS:
             out += SECTIONS[sf.claim](sw)
+            if sf.claim == "sources" and sw.progress is not None and not sw.progress.empty:
+                out += progress_section(sf, sw, shown)
         else:
             out += [f"### {sf.name}", "", f"{len(sw.cells)} done cell(s); figures in `{shown}/figures/{sf.name}/`.", ""]
     if missing:
         out += ["### Not measured yet", "", *missing, ""]
     return "\n".join(out).rstrip() + "\n"
+
+
+def progress_section(sf: ClaimSweep, sw: data.Sweep, shown: str) -> list[str]:
+    """Held-out metrics of a sweep's runs at every iteration evaluated (``report.progress``), done runs too."""
+    md, tlabel = progress.table(sw)
+    return [f"Held-out metrics at the iterations evaluated (`study sweep progress`; minutes: {tlabel}; figure "
+            f"`{shown}/figures/{sf.name}/progress.png`):", "", md.rstrip("\n"), ""]
 
 
 def running_section(sf: ClaimSweep, sw: data.Sweep, shown: str) -> list[str]:

@@ -146,6 +146,10 @@ class ResultStore:
 
 
 def git_rev() -> str:
+    """The code's revision for cells.parquet: ``ANY2ANY_GIT_REV`` when set (scripts/slice.sh sets it:
+    a GPU machine's copy of the tree may carry another checkout's .git), else ``git rev-parse``."""
+    if os.environ.get("ANY2ANY_GIT_REV"):
+        return os.environ["ANY2ANY_GIT_REV"]
     try:
         rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=paths.PROJECT_ROOT, capture_output=True,
                              text=True, timeout=10).stdout.strip()
