@@ -52,6 +52,7 @@ export PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:
 # the revision the cells record: the copy of the tree a GPU machine gets may hold another checkout's
 # .git, so it is the REV file written beside the checkout before the call, else "unknown"
 export ANY2ANY_GIT_REV; ANY2ANY_GIT_REV=$(cat "${PACK:-build/gpu}/REV" 2>/dev/null || echo "unknown (no ${PACK:-build/gpu}/REV)")
+echo "slice: the cells record revision $ANY2ANY_GIT_REV"
 for d in "$STAGE"/*/; do [ -d "$d" ] && mkdir -p "$R/cache/retarget/$(basename "$d")" && cp -r "$d". "$R/cache/retarget/$(basename "$d")/"; done
 for d in "$CARRY"/*; do [ -e "$d" ] && cp -r "$d" "$R/"; done
 pack() {  # what the steps so far wrote -> OUTDIR (after every step, so a killed call still returns them)

@@ -161,8 +161,10 @@ OBS_CHOICES = ("paper", "short", "both")
 
 
 def bench_train(robot_name="g1", backbone="mlp", batches=(4096, 16384), iters=5, k_cells=3, out=None,
-                num_steps=24, obs: str = "paper") -> dict:
-    """Training env-steps/s vs raw physics, compile time, K-vmapped vs sequential speedup, memory."""
+                num_steps=24, obs: str = "paper", vmap_only: bool = False) -> dict:
+    """Training env-steps/s vs raw physics, compile time, K-vmapped vs sequential speedup, memory.
+    ``vmap_only``: only the K-cells comparison (at the first batch size), so its two compilations fit
+    one GPU call without the per-batch rows' (the 9-cell run at 512 envs did not, 2026-12-20)."""
     if obs not in OBS_CHOICES:
         raise ValueError(f"obs {obs!r}; valid: {', '.join(OBS_CHOICES)}")
     labels = list(OBS) if obs == "both" else [obs]
@@ -170,7 +172,7 @@ def bench_train(robot_name="g1", backbone="mlp", batches=(4096, 16384), iters=5,
     motions = corpus.load(r, split="train")
     target = out or paths.RESULTS_DIR / "bench" / f"train_{robot_name}_{backbone}.json"
     res = {"env": _env_info(r), "robot": robot_name, "backbone": backbone, "rows": []}
-    for E in batches:
+    for E in ([] if vmap_only else batches):
         phys = physics_throughput(r, E)
         fps_of = {}
         for label in labels:
@@ -225,7 +227,10 @@ def _cli(args) -> int:
         names = args.robots.split(",") if args.robots else list(robot_config.real_names())
         bench_physics(names, batches, args.steps, args.out, args.contacts)
     else:
-        bench_train(args.robot, args.backbone, batches, args.iters, args.k_cells, args.out, args.num_steps, args.obs)
+        if args.vmap_only and args.k_cells < 2:
+            raise ValueError(f"--vmap-only needs --k-cells 2 or more, got {args.k_cells}")
+        bench_train(args.robot, args.backbone, batches, args.iters, args.k_cells, args.out, args.num_steps, args.obs,
+                    args.vmap_only)
     return 0
 
 
@@ -244,5 +249,7 @@ def register_cli(sub) -> None:
     p.add_argument("--iters", type=int, default=5, help="timed training iterations")
     p.add_argument("--num-steps", type=int, default=24, help="rollout length per iteration")
     p.add_argument("--k-cells", type=int, default=3, help="cells vmapped together for the speedup figure")
+    p.add_argument("--vmap-only", action="store_true",
+                   help="train: only the K-cells comparison, at the first of --batches (no per-batch rows)")
     p.add_argument("--out", help="JSON path (default results/bench/...)")
     p.set_defaults(func=_cli)

@@ -162,6 +162,17 @@ def test_slice_records_its_scale(tmp_path):
                        capture_output=True, text=True, timeout=120)  # no steps: nothing runs or packs
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "out" / "SCALE").read_text().strip() == "slice"
+    # the revision the cells record: PACK/REV, written before the call; "unknown" without it (the
+    # machine's copy of the tree may hold another checkout's .git)
+    assert "slice: the cells record revision unknown (no build/gpu/REV)" in r.stdout
+    (repo / "pk").mkdir()
+    (repo / "pk" / "REV").write_text("abc1234-dirty\n")
+    with tarfile.open(repo / "pk" / "robots.tar.xz", "w:xz") as t:
+        t.add(repo / "sweeps", arcname="robots")  # an empty folder: PACK needs an archive
+    r = subprocess.run(["bash", "scripts/slice.sh", str(tmp_path / "out"), "100"], cwd=repo,
+                       env={**env, "PACK": "pk", "PACK_DIR": str(tmp_path / "pack")}, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0 and "slice: the cells record revision abc1234-dirty" in r.stdout, r.stderr
 
 
 def test_pack_gpu_archives_what_a_call_carries_and_slice_unpacks_it(tmp_path):

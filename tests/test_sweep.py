@@ -364,6 +364,16 @@ def test_result_store_replaces_rows_atomically(tmp_path):
                                                              for p in tmp_path.glob(".*.tmp"))
 
 
+def test_git_rev_is_the_environments_when_set(monkeypatch):
+    """A GPU slice names the revision (ANY2ANY_GIT_REV from build/gpu/REV): the machine's .git may be stale."""
+    from study.sweep import store
+
+    monkeypatch.setenv("ANY2ANY_GIT_REV", "abc1234")
+    assert store.git_rev() == "abc1234"
+    monkeypatch.delenv("ANY2ANY_GIT_REV")
+    assert store.git_rev() != "abc1234"
+
+
 def test_schema_matches_contract():
     """Every parquet column of study.schema is documented in docs/CONTRACTS.md's bullet for its table,
     and the evaluator's rows are eval.parquet rows without the identity columns."""
