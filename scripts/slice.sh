@@ -6,7 +6,8 @@
 # STEP is "SWEEP KEY=VAL ..." (study sweep run sweeps/SWEEP.toml --scale $SCALE --only KEY=VAL ...,
 # with --time-budget set to what is left of DEADLINE_S, training only, and --no-pretrain: a step whose
 # sources are not present ends at once, so an unfinished source step is never followed by a second
-# source trained inside a transfer step; PRETRAIN=1 lets a step pretrain them), "bench ARGS" (study
+# source trained inside a transfer step; PRETRAIN=1 lets a step pretrain them; and --max-unfinished-mb
+# RETURN_MIB - 8: a group whose checkpoint could not come back starts only if it can finish), "bench ARGS" (study
 # bench train ARGS) or "bench-physics ARGS" (study bench physics ARGS); a bench writes its JSON
 # under RESULTS/bench unless ARGS give --out. Every sweep checkpoints and resumes, so a step cut short continues the next
 # time. After every step OUTDIR gets meta.tgz (parquet, logs, configs: everything but checkpoints),
@@ -91,7 +92,7 @@ for step in "$@"; do
     only=(); for kv in $args; do only+=(--only "$kv"); done
     # shellcheck disable=SC2086
     $PY -m study sweep run "sweeps/$what.toml" --scale "$SCALE" --results "$R" "${only[@]}" \
-      --time-budget "$LEFT" --no-eval --no-progress $NOPRE 2>&1 | tee -a "$OUTDIR/log.txt"
+      --time-budget "$LEFT" --max-unfinished-mb "$(( ${RETURN_MIB:-64} - 8 ))" --no-eval --no-progress $NOPRE 2>&1 | tee -a "$OUTDIR/log.txt"
   fi
   echo "== $(date +%T) '$step' exit ${PIPESTATUS[0]}"
   pack

@@ -28,7 +28,7 @@ import pytest
 from study import sweep
 from study.sweep import driver, job as sweep_job, spec
 from study.policy import peft
-from study.rl import devices
+from study.rl import devices, train as train_mod
 from study.robots import model as robots
 from study.robots import config as robot_config
 
@@ -867,6 +867,33 @@ def test_no_pretrain_stops_before_anything_runs_when_a_source_is_missing(tmp_pat
     for pre in plan.pretrains.values():  # done cells need no source: a rerun without it is fine
         pre.ckpt.unlink()
     assert sweep.run(plan, progress=False, evaluate=False, pretrain=False) == sweep.EXIT_OK and len(calls) == 2
+
+
+def test_a_group_whose_checkpoint_cannot_come_back_starts_only_if_it_can_finish(tmp_path, monkeypatch):
+    """--max-unfinished-mb: after the first group (a rate seen: 2 runs x 8 envs x 8 steps in 10 s an
+    iteration = 12.8 env-steps/s), the LoRA group (6 runs, 6 iterations: 6 x 6 x 64 / 12.8 = 180 s,
+    plus 60 s of startup) is not started with 100 s left, and is with 1000 s."""
+    plan = _plan("smoke", results=tmp_path)
+    _fake_source(plan)
+    calls = []
+    fake = _fake_job(calls)
+
+    def slow(payload):  # the fake's curves with 10 s an iteration
+        out = fake(payload)
+        f = Path(payload["run_dir"]) / "curves.jsonl"
+        rows = [{**json.loads(x), "iter_s": 10.0} for x in f.read_text().splitlines()]
+        f.write_text("".join(json.dumps(r) + "\n" for r in rows))
+        return out
+
+    monkeypatch.setattr(driver, "run_group_job", slow)
+    assert driver._ckpt_mb(sweep.group_cells(plan.cells, plan.max_group)[0]) > train_mod.ENV_STATE_MAX_MB
+    assert sweep.run(plan, progress=False, evaluate=False, time_budget=100, max_unfinished_mb=1.0) == \
+        sweep.EXIT_INCOMPLETE
+    assert len(calls) == 1
+    stop = [e for e in sweep.events(tmp_path / "smoke") if e["event"] == "budget_stop"]
+    assert len(stop) == 1 and "need about 240 s at 13 env-steps/s" in stop[0]["reason"]
+    assert sweep.run(plan, progress=False, evaluate=False, time_budget=1000, max_unfinished_mb=1.0) == sweep.EXIT_OK
+    assert len(calls) == 2
 
 
 def test_every_slice_transfer_reads_a_source_the_sources_sweep_exports():

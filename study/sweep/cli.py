@@ -83,7 +83,8 @@ def _plan(args) -> Plan:
 def _cmd_run(args) -> int:
     return run(_plan(args), retry_failed=args.retry_failed, time_budget=args.time_budget, executor=args.executor,
                use_wandb=args.wandb, wandb_project=args.wandb_project, progress=not args.no_progress,
-               prune=args.prune, evaluate=not args.no_eval, pretrain=not args.no_pretrain)
+               prune=args.prune, evaluate=not args.no_eval, pretrain=not args.no_pretrain,
+               max_unfinished_mb=args.max_unfinished_mb)
 
 
 @_one_line_errors
@@ -123,6 +124,9 @@ def register_cli(subparsers) -> None:
     r.add_argument("--no-eval", action="store_true", help="skip the held-out evaluation")
     r.add_argument("--no-pretrain", action="store_true",
                    help="stop (one line, nothing run) if a source the cells need is not present, instead of pretraining it")
+    r.add_argument("--max-unfinished-mb", type=float, default=None, metavar="MB",
+                   help="with --time-budget: do not start a group whose learner checkpoint is over MB unless it "
+                        "can finish in the time left (at the fastest program rate seen in this run)")
     r.add_argument("--prune", action="store_true", help="delete result rows of cells that are not in the grid")
     r.set_defaults(func=_cmd_run)
     s = sp.add_parser("show", parents=[common], help="print the expanded cells and groups")

@@ -157,6 +157,30 @@ def _wandb_cfg(plan: Plan, gp: GroupPlan, enabled: bool, project: str) -> dict |
     return {"project": project, "group": plan.name, "runs": runs}
 
 
+def _ckpt_mb(gp: GroupPlan) -> float:
+    """Upper estimate (MB) of a group's learner checkpoint: per run its trainable parameters and their
+    two Adam moments in float32, plus the environment state up to ``train.ENV_STATE_MAX_MB``."""
+    from study.policy import peft
+    from study.robots import model as robots_mod
+
+    m = gp.members[0]
+    spec = policy_file.net_spec(m, robots_mod.load(m.source))
+    n = peft.count_params(spec, m.peft_spec)["trainable"] + spec.action_dim
+    return len(gp.members) * 3 * n * 4 / 1e6 + train.ENV_STATE_MAX_MB
+
+
+def _program_rate(gp: GroupPlan) -> float | None:
+    """env-steps/s of a group's program over its last attempt (median iteration time, all its runs)."""
+    rows = read_curves(gp.run_dir)
+    att = read_attempts(gp.run_dir)
+    start = att[-1]["from"] if att else 0
+    its = [r["iter_s"] for r in rows if r.get("member") == 0 and r["iteration"] > start and r.get("iter_s")]
+    if not its:
+        return None
+    m = gp.members[0]
+    return len(gp.members) * m.total_envs * m.ppo.num_steps / float(np.median(its))
+
+
 def _missing_sources(plan: Plan, retry_failed: bool) -> list:
     """The pretraining runs whose source file is absent and that a selected cell this run would train needs."""
     status = ResultStore(plan.folder).status()
@@ -168,11 +192,14 @@ def _missing_sources(plan: Plan, retry_failed: bool) -> list:
 
 def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = None, executor: str = "inline",
         use_wandb: bool = False, wandb_project: str = "any2any", progress: bool = True, prune: bool = False,
-        evaluate: bool = True, pretrain: bool = True) -> int:
+        evaluate: bool = True, pretrain: bool = True, max_unfinished_mb: float | None = None) -> int:
     """Run (or continue) a sweep. Returns 0 when every selected cell is done, 1 when some failed,
     3 when stopped by the time budget with work left (run again to continue). ``pretrain=False``
     stops with a SweepError, before anything runs, if a source the cells need is not present
-    (a GPU slice step after an unfinished source step must not start a second source)."""
+    (a GPU slice step after an unfinished source step must not start a second source).
+    ``max_unfinished_mb`` (with a time budget): a group whose learner checkpoint would be larger is
+    not started when, at the fastest program rate seen in this run, it could not finish in the time
+    left (a GPU call returns 64 MiB: such a group stopped at the budget would come back without it)."""
     if executor not in EXECUTORS:
         raise SweepError(f"--executor {executor!r}; valid: {', '.join(EXECUTORS)}")
     t0 = time.time()
@@ -281,6 +308,7 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
     failed_now: list[str] = []
     incomplete = False
     startup_obs: list[float] = []
+    rates: list[float] = []  # env-steps/s of the programs run so far (max_unfinished_mb's estimate)
     pre_state: dict[str, str] = {}  # key -> "done" | "failed: ..." | "incomplete"
 
     def remaining():
@@ -295,6 +323,25 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
         past = [a.get("startup_s") for a in read_attempts(run_dir) if a.get("startup_s")]
         est = past[-1] if past else (max(startup_obs) if startup_obs else DEFAULT_STARTUP_S)
         return r > est
+
+    def too_big_to_stop(gp: GroupPlan) -> str | None:
+        """Why a group may not start: its checkpoint over max_unfinished_mb and no time to finish."""
+        r = remaining()
+        if max_unfinished_mb is None or r is None or not rates:
+            return None
+        mb = _ckpt_mb(gp)
+        if mb <= max_unfinished_mb:
+            return None
+        ck = checkpoint.latest(gp.run_dir)
+        left = gp.members[0].iterations - (checkpoint.iteration_of(ck) if ck is not None else 0)
+        past = [a.get("startup_s") for a in read_attempts(gp.run_dir) if a.get("startup_s")]
+        need = (past[-1] if past else max(startup_obs, default=DEFAULT_STARTUP_S)) + \
+            left * len(gp.members) * gp.members[0].total_envs * gp.members[0].ppo.num_steps / max(rates)
+        if need <= r:
+            return None
+        return (f"its checkpoint (about {mb:.0f} MB, over --max-unfinished-mb {max_unfinished_mb:g}) would not "
+                f"come back if the budget stopped it, and its {left} iterations need about {need:.0f} s at "
+                f"{max(rates):,.0f} env-steps/s ({r:.0f} s left)")
 
     # payload queue: pretrains first, then groups in order (a group waits for its pretrains)
     queue: list[tuple[str, Any]] = [("pretrain", p) for p in pre_jobs] + [("group", g) for g in groups]
@@ -349,6 +396,9 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
                 pre_state[item.key] = "done"
             return
         _ingest(plan, store, item, res, rev, failed_now)
+        rate = _program_rate(item) if max_unfinished_mb is not None else None
+        if rate:
+            rates.append(rate)
         if not res.get("error") and not res.get("finished"):
             incomplete = True
         outer.update(len(item.cells))
@@ -382,6 +432,12 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
                         pre_state[item.key] = "incomplete"
                     log.info("time budget: not starting %s (%.0f s left)", name, remaining())
                     log_event(folder, "budget_stop", item=name)
+                    continue
+                why = too_big_to_stop(item) if kind == "group" else None
+                if why:
+                    incomplete = True
+                    log.info("time budget: not starting %s: %s", item.group_id, why)
+                    log_event(folder, "budget_stop", item=item.group_id, reason=why)
                     continue
                 launch(kind, item)
             if not inflight:
