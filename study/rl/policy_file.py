@@ -126,7 +126,8 @@ def save(path, tree: dict, cell: Cell, iteration: int, extra: dict | None = None
 def read(path, cell: Cell) -> tuple[dict, dict, int, dict]:
     """A policy file of ``cell`` -> (policy tree with every weight, config, iteration, extra)."""
     path = Path(path)
-    skel = skeleton(cell)
+    source = robots_mod.load(cell.source)
+    skel = skeleton(cell, source)
     frozen_ref = checkpoint.header(path)[2].get("frozen")
     if frozen_ref is None:
         return checkpoint.load(path, like=skel)
@@ -139,7 +140,6 @@ def read(path, cell: Cell) -> tuple[dict, dict, int, dict]:
         raise checkpoint.CheckpointError(
             f"{path}: holds the weights its training changed; the frozen rest is its source policy's, "
             f"{near} (or {cell.source_ckpt}), which does not exist: put the source there")
-    source = robots_mod.load(cell.source)
     frozen = _frozen_from_source(found, cell, net_spec(cell, source))
     if _digest(frozen) != frozen_ref["digest"]:
         raise checkpoint.CheckpointError(
