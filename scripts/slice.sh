@@ -69,7 +69,8 @@ pack() {  # what the steps so far wrote -> OUTDIR (after every step, so a killed
   # leave, less 2 MiB for the log still to come (scripts/slice_select.py: which files, in which order)
   cap=$(( ${RETURN_MIB:-64} * 1048576 - $(cat "$OUTDIR"/meta.tgz "$OUTDIR"/log.txt "$OUTDIR"/SCALE 2>/dev/null | wc -c) - 2097152 ))
   # shellcheck disable=SC2086
-  if ! $PY "$ROOT/scripts/slice_select.py" "$R" "$cap" $dirs >"$OUTDIR/.keep" 2> >(tee -a "$OUTDIR/log.txt" >&2); then
+  if ! $PY "$ROOT/scripts/slice_select.py" --unchanged "$BEFORE" "$R" "$cap" $dirs >"$OUTDIR/.keep" \
+      2> >(tee -a "$OUTDIR/log.txt" >&2); then
     echo "slice: scripts/slice_select.py failed; packing every checkpoint" | tee -a "$OUTDIR/log.txt"
     # shellcheck disable=SC2086
     (cd "$R" && find $dirs -name '*.eqx' -not -path '*/cache/*') >"$OUTDIR/.keep"
@@ -78,6 +79,8 @@ pack() {  # what the steps so far wrote -> OUTDIR (after every step, so a killed
   rm -f "$OUTDIR/.keep"
 }
 
+# the checkpoints there before the steps (the checkout's): those left unchanged are not packed again
+BEFORE=$(mktemp); $PY "$ROOT/scripts/slice_select.py" --stamps "$R" >"$BEFORE" 2>/dev/null || : >"$BEFORE"
 command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 for step in "$@"; do
   LEFT=$(( DEADLINE - ($(date +%s) - T0) - 25 ))  # 25 s for packing

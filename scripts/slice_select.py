@@ -1,7 +1,11 @@
 """Which checkpoint files of a GPU slice go back, within what one call can return.
 
-    python3 scripts/slice_select.py RESULTS CAP_BYTES DIR [DIR ...]  -> the .eqx paths to pack (relative to
-                                                                       RESULTS, one a line, in packing order)
+    python3 scripts/slice_select.py [--unchanged LIST] RESULTS CAP_BYTES DIR [DIR ...]
+        -> the .eqx paths to pack (relative to RESULTS, one a line, in packing order)
+
+LIST ("path<TAB>size<TAB>mtime" lines, as slice.sh writes them before its steps): files the call
+found and did not change are not packed (the checkout they came from has them: the source policy a
+transfer reads, say).
 
 scripts/slice.sh calls it after every step. It first thins what is there:
 
@@ -59,8 +63,15 @@ def rank(results: Path, path: Path) -> int:
     return 1 if finished else 3
 
 
-def select(results: Path, cap: int, dirs: list[str]) -> tuple[list[str], list[tuple[str, int]]]:
-    files = sorted((p for d in dirs for p in (results / d).rglob("*.eqx") if "cache" not in p.parts),
+def _stamp(results: Path, p: Path) -> str:
+    st = p.stat()
+    return f"{p.relative_to(results)}\t{st.st_size}\t{st.st_mtime:.6f}"
+
+
+def select(results: Path, cap: int, dirs: list[str], skip: set[str] = frozenset()
+           ) -> tuple[list[str], list[tuple[str, int]]]:
+    files = sorted((p for d in dirs for p in (results / d).rglob("*.eqx")
+                    if "cache" not in p.parts and str(p.relative_to(results)) not in skip),
                    key=lambda p: (rank(results, p), str(p)))
     kept, left, seen, total = [], [], set(), 0
     for p in files:
@@ -75,13 +86,27 @@ def select(results: Path, cap: int, dirs: list[str]) -> tuple[list[str], list[tu
     return kept, left
 
 
+def stamps(results: Path) -> list[str]:
+    """The "path<TAB>size<TAB>mtime" lines of the .eqx files under results (slice.sh, before its steps)."""
+    return [_stamp(results, p) for p in sorted(results.rglob("*.eqx")) if "cache" not in p.parts]
+
+
 def main(argv: list[str]) -> int:
+    unchanged: set[str] = set()
+    if argv[:1] == ["--stamps"] and len(argv) == 2:
+        print("\n".join(stamps(Path(argv[1]))))
+        return 0
+    if argv[:1] == ["--unchanged"] and len(argv) > 1:
+        unchanged = set(Path(argv[1]).read_text().splitlines())
+        argv = argv[2:]
     if len(argv) < 3:
-        print("usage: slice_select.py RESULTS CAP_BYTES DIR [DIR ...]", file=sys.stderr)
+        print("usage: slice_select.py [--unchanged LIST] RESULTS CAP_BYTES DIR [DIR ...] | --stamps RESULTS",
+              file=sys.stderr)
         return 2
     results, cap, dirs = Path(argv[0]), int(argv[1]), argv[2:]
+    skip = {line.split("\t")[0] for line in stamps(results) if line in unchanged}  # before thin() relinks
     thin(results, dirs)
-    kept, left = select(results, cap, dirs)
+    kept, left = select(results, cap, dirs, skip)
     for rel, size in left:
         print(f"slice: left behind (over the {cap / 2**20:.1f} MiB of checkpoints a call returns): {rel} "
               f"({size / 2**20:.1f} MiB)", file=sys.stderr)

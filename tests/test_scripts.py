@@ -10,6 +10,7 @@ import shutil
 import subprocess
 import sys
 import tarfile
+import textwrap
 from pathlib import Path
 
 import pytest
@@ -211,38 +212,48 @@ def test_pack_gpu_archives_what_a_call_carries_and_slice_unpacks_it(tmp_path):
 
 def test_slice_packs_what_a_call_can_return(tmp_path):
     """slice.sh's pack (scripts/slice_select.py): a finished run's learner checkpoints stay behind, an
-    unfinished run keeps its newest, an export is stored once beside the policy it copies, and what does
-    not fit the return limit is named in log.txt; unslice.sh unpacks the rest."""
+    unfinished run keeps its newest, an export is stored once beside the policy it copies, a file the
+    call found and left unchanged is not sent back, and what does not fit the return limit is named
+    in log.txt; unslice.sh unpacks the rest."""
     repo = _repo(tmp_path)
     shutil.copy2(SCRIPTS / "slice_select.py", repo / "scripts")
     for name in ("sources", "transfer_mlp"):
         (repo / "sweeps" / f"{name}.toml").write_text(f'name = "{name}"\n')
     r_dir = tmp_path / "r"
-    rng = os.urandom
     mib = 2 ** 20
-
-    def put(rel, n):
-        p = r_dir / rel
-        p.parent.mkdir(parents=True, exist_ok=True)
-        p.write_bytes(rng(n))
-        return p
-
-    src_pol = put("sources/runs/S/policy_0.eqx", 3 * mib // 2)
-    put("sources/runs/S/ckpt_000020.eqx", 3 * mib)
-    (r_dir / "sources/runs/S/result.json").write_text("{}")
-    (r_dir / "checkpoints/slice").mkdir(parents=True)
-    shutil.copy(src_pol, r_dir / "checkpoints/slice/g1_mlp.eqx")  # the export: a copy of the policy
-    put("transfer_mlp/runs/A/policy_0.eqx", mib)
-    put("transfer_mlp/runs/A/ckpt_000010.eqx", 3 * mib)
-    (r_dir / "transfer_mlp/runs/A/result.json").write_text("{}")
-    put("transfer_mlp/runs/B/ckpt_000005.eqx", 2 * mib)
-    newest = put("transfer_mlp/runs/B/ckpt_000010.eqx", 2 * mib).read_bytes()
-    put("transfer_mlp/runs/B/policy_0.eqx", mib)
-    env = {**os.environ, "SCALE": "slice", "RESULTS": str(r_dir), "PY": sys.executable, "RETURN_MIB": "7",
-           "PYTHONPATH": str(ROOT)}
+    old = r_dir / "checkpoints" / "slice" / "oli_mlp.eqx"  # there before the call, left as it is
+    old.parent.mkdir(parents=True)
+    old.write_bytes(os.urandom(mib))
+    # what the steps write: the call's "python -m study ..." is this script (PY below)
+    (tmp_path / "steps.py").write_text(textwrap.dedent(f"""
+        import os, shutil
+        from pathlib import Path
+        r = Path({str(r_dir)!r})
+        mib = 2 ** 20
+        def put(rel, n):
+            p = r / rel
+            p.parent.mkdir(parents=True, exist_ok=True)
+            p.write_bytes(os.urandom(n))
+            return p
+        src = put("sources/runs/S/policy_0.eqx", 3 * mib // 2)
+        put("sources/runs/S/ckpt_000020.eqx", 3 * mib)
+        (r / "sources/runs/S/result.json").write_text("{{}}")
+        shutil.copy(src, r / "checkpoints/slice/g1_mlp.eqx")  # the export: a copy of the policy
+        put("transfer_mlp/runs/A/policy_0.eqx", mib)
+        put("transfer_mlp/runs/A/ckpt_000010.eqx", 3 * mib)
+        (r / "transfer_mlp/runs/A/result.json").write_text("{{}}")
+        put("transfer_mlp/runs/B/ckpt_000005.eqx", 2 * mib)
+        put("transfer_mlp/runs/B/ckpt_000010.eqx", 2 * mib)
+        put("transfer_mlp/runs/B/policy_0.eqx", mib)
+        """))
+    py = tmp_path / "py"
+    py.write_text(f'#!/usr/bin/env bash\nif [ "$1" = -m ]; then exec {sys.executable} {tmp_path / "steps.py"}; fi\n'
+                  f'exec {sys.executable} "$@"\n')
+    py.chmod(0o755)
+    env = {**os.environ, "SCALE": "slice", "RESULTS": str(r_dir), "PY": str(py), "RETURN_MIB": "7"}
     out = tmp_path / "out"
-    r = subprocess.run(["bash", "scripts/slice.sh", str(out), "300", "nosuch"], cwd=repo, env=env,
-                       capture_output=True, text=True, timeout=300)  # a step that fails at once, then the pack
+    r = subprocess.run(["bash", "scripts/slice.sh", str(out), "300", "transfer_mlp"], cwd=repo, env=env,
+                       capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     log = (out / "log.txt").read_text()
     left = [ln for ln in log.splitlines() if ln.startswith("slice: left behind")]
@@ -255,5 +266,6 @@ def test_slice_packs_what_a_call_can_return(tmp_path):
     got = sorted(str(p.relative_to(back)) for p in back.rglob("*.eqx"))
     assert got == ["checkpoints/slice/g1_mlp.eqx", "sources/runs/S/policy_0.eqx", "transfer_mlp/runs/A/policy_0.eqx",
                    "transfer_mlp/runs/B/ckpt_000010.eqx"]
-    assert (back / "checkpoints/slice/g1_mlp.eqx").read_bytes() == src_pol.read_bytes()
-    assert (back / "transfer_mlp/runs/B/ckpt_000010.eqx").read_bytes() == newest
+    assert (back / "checkpoints/slice/g1_mlp.eqx").read_bytes() == (r_dir / "sources/runs/S/policy_0.eqx").read_bytes()
+    assert (back / "transfer_mlp/runs/B/ckpt_000010.eqx").read_bytes() == \
+        (r_dir / "transfer_mlp/runs/B/ckpt_000010.eqx").read_bytes()

@@ -158,15 +158,18 @@ def _wandb_cfg(plan: Plan, gp: GroupPlan, enabled: bool, project: str) -> dict |
 
 
 def _ckpt_mb(gp: GroupPlan) -> float:
-    """Upper estimate (MB) of a group's learner checkpoint: per run its trainable parameters and their
-    two Adam moments in float32, plus the environment state up to ``train.ENV_STATE_MAX_MB``."""
+    """Upper estimate (MB) of a group's learner checkpoint: per run its trainable arrays as allocated
+    (a LoRA's at max_rank, not its masked rank) and their two Adam moments, plus the environment
+    state up to ``train.ENV_STATE_MAX_MB``."""
+    import jax
+
     from study.policy import peft
-    from study.robots import model as robots_mod
 
     m = gp.members[0]
-    spec = policy_file.net_spec(m, robots_mod.load(m.source))
-    n = peft.count_params(spec, m.peft_spec)["trainable"] + spec.action_dim
-    return len(gp.members) * 3 * n * 4 / 1e6 + train.ENV_STATE_MAX_MB
+    skel = policy_file.skeleton(m)
+    trainable = peft.partition(skel["net"], m.peft_spec)[0]
+    n = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(trainable)) + skel["log_std"].size * 4
+    return len(gp.members) * 3 * n / 1e6 + train.ENV_STATE_MAX_MB
 
 
 def _program_rate(gp: GroupPlan) -> float | None:
