@@ -11,9 +11,11 @@ import math
 import subprocess
 import time
 
+import jax
 import numpy as np
 
 from study import files, logs
+from study.policy import peft
 from study.rl import checkpoint, policy_file, train
 from study.schema import CURVE_COLUMNS
 from study.sweep.job import progress_bar, run_group_job
@@ -161,10 +163,6 @@ def _ckpt_mb(gp: GroupPlan) -> float:
     """Upper estimate (MB) of a group's learner checkpoint: per run its trainable arrays as allocated
     (a LoRA's at max_rank, not its masked rank) and their two Adam moments, plus the environment
     state up to ``train.ENV_STATE_MAX_MB``."""
-    import jax
-
-    from study.policy import peft
-
     m = gp.members[0]
     skel = policy_file.skeleton(m)
     trainable = peft.partition(skel["net"], m.peft_spec)[0]
