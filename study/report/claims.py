@@ -122,23 +122,30 @@ def _seed_noise(final_sd: pd.Series, cids) -> float | None:
 # ----------------------------------------------------------------------------- sections
 
 
-def sources_section(sw: data.Sweep) -> list[str]:
-    """Source policies: budget, final reward and episode length, held-out metrics."""
+SUMMARY_HEAD = ("budget", "reward it 1", "reward final", "episode len (steps)")
+HELD_HEAD = tuple(f"{data.SET_NAMES[s]} success / window success / MPJPE" for s in data.HELDOUT)
+
+
+def _cell_summaries(sw: data.Sweep) -> dict[str, tuple[list[str], list[str]]]:
+    """Per done cell: (its SUMMARY_HEAD columns, its HELD_HEAD columns) for the sources table and the
+    done cells of a one-sided comparison."""
     cells, curves = sw.cells, sw.curves
     final = _per_seed(curves, "reward_total", FINAL_FRAC, last=True)
     ep = _per_seed(curves, "episode_length", FINAL_FRAC, last=True)
-    budget = _budgets(cells, curves)
     first = curves[curves["iteration"] == 1].groupby("cell_id")["reward_total"].mean()
-    ev = _eval_means(sw)
-    rows = []
-    for _, c in cells.iterrows():
-        cid = c["cell_id"]
-        held = _held(ev, cid, lambda e: f"{100 * e['success_rate']:.1f} % / {100 * e['window_success_rate']:.1f} % / "
-                                        f"{e['mpjpe_mm']:.0f} mm")
-        rows.append([c["target"], c["backbone"], budget[cid], _fmt(first.get(cid)),
-                     _fmt(final.get(cid)), _fmt(ep.get(cid), 0), f"{c['wall_s']:.0f} s", *held])
-    head = ["robot", "backbone", "budget", "reward it 1", "reward final", "episode len (steps)", "wall",
-            *(f"{data.SET_NAMES[s]} success / window success / MPJPE" for s in data.HELDOUT)]
+    budget, ev = _budgets(cells, curves), _eval_means(sw)
+    return {cid: ([budget[cid], _fmt(first.get(cid)), _fmt(final.get(cid)), _fmt(ep.get(cid), 0)],
+                  _held(ev, cid, lambda e: f"{100 * e['success_rate']:.1f} % / "
+                                           f"{100 * e['window_success_rate']:.1f} % / {e['mpjpe_mm']:.0f} mm"))
+            for cid in cells["cell_id"]}
+
+
+def sources_section(sw: data.Sweep) -> list[str]:
+    """Source policies: budget, final reward and episode length, held-out metrics."""
+    summary = _cell_summaries(sw)
+    rows = [[c["target"], c["backbone"], *summary[c["cell_id"]][0], f"{c['wall_s']:.0f} s", *summary[c["cell_id"]][1]]
+            for _, c in sw.cells.iterrows()]
+    head = ["robot", "backbone", *SUMMARY_HEAD, "wall", *HELD_HEAD]
     return ["### Source policies (sweep `sources`)", "",
             "Trained from scratch on the robot's train clips; reward is the weighted per-step tracking "
             "reward (`reward_total`); episodes end at the paper's termination thresholds.", "",
@@ -158,18 +165,10 @@ def _pairs(cells: pd.DataFrame, a: str, b: str) -> list[tuple[str, str, str]]:
 
 def _done_cells_table(sw: data.Sweep) -> list[str]:
     """The done cells of a sweep whose comparison lacks a side: budget, rewards, held-out metrics."""
-    cells, curves = sw.cells, sw.curves
-    final = _per_seed(curves, "reward_total", FINAL_FRAC, last=True)
-    ep = _per_seed(curves, "episode_length", FINAL_FRAC, last=True)
-    first = curves[curves["iteration"] == 1].groupby("cell_id")["reward_total"].mean()
-    budget, ev = _budgets(cells, curves), _eval_means(sw)
-    rows = [[c["pair"], c["label"], budget[c["cell_id"]], _fmt(first.get(c["cell_id"])), _fmt(final.get(c["cell_id"])),
-             _fmt(ep.get(c["cell_id"]), 0),
-             *_held(ev, c["cell_id"], lambda e: f"{100 * e['success_rate']:.1f} % / "
-                                                f"{100 * e['window_success_rate']:.1f} % / {e['mpjpe_mm']:.0f} mm")]
-            for _, c in cells.iterrows()]
-    return _table(["pair", "method", "budget", "reward it 1", "reward final", "episode len (steps)",
-                   *(f"{data.SET_NAMES[s]} success / window success / MPJPE" for s in data.HELDOUT)], rows)
+    summary = _cell_summaries(sw)
+    rows = [[c["pair"], c["label"], *summary[c["cell_id"]][0], *summary[c["cell_id"]][1]]
+            for _, c in sw.cells.iterrows()]
+    return _table(["pair", "method", *SUMMARY_HEAD, *HELD_HEAD], rows)
 
 
 def transfer_section(sw: data.Sweep) -> list[str]:
@@ -477,22 +476,22 @@ def claims_markdown(results_dir: str | Path, shown: str = "results", sweeps_dir:
     return "\n".join(out).rstrip() + "\n"
 
 
-def progress_section(sf: ClaimSweep, sw: data.Sweep, shown: str) -> list[str]:
+def progress_section(sf: ClaimSweep, sw: data.Sweep, shown: str,
+                     lead: str = "Held-out metrics at the iterations evaluated") -> list[str]:
     """Held-out metrics of a sweep's runs at every iteration evaluated (``report.progress``), done runs too."""
     md, tlabel = progress.table(sw)
-    return [f"Held-out metrics at the iterations evaluated (`study sweep progress`; minutes: {tlabel}; figure "
-            f"`{shown}/figures/{sf.name}/progress.png`):", "", md.rstrip("\n"), ""]
+    return [f"{lead} (`study sweep progress`; minutes: {tlabel}; figure `{shown}/figures/{sf.name}/progress.png`):",
+            "", md.rstrip("\n"), ""]
 
 
 def running_section(sf: ClaimSweep, sw: data.Sweep, shown: str) -> list[str]:
     """A claim whose sweep has no done cell yet but running ones evaluated between calls: their
     held-out metrics so far (``report.progress``)."""
-    md, tlabel = progress.table(sw)
     rule = [f"- {name}: {progress.stop_rule(run)}" for name, run in progress.runs_by_name(sw.progress)]
     return [f"### Running: {CLAIM_TEXT[sf.claim]} (sweep `{sf.name}`)", "",
-            f"No cell is done yet. Held-out metrics of the running cells at the iterations evaluated so far "
-            f"(`study sweep progress`; minutes: {tlabel}; figure `{shown}/figures/{sf.name}/progress.png`):", "",
-            md.rstrip("\n"), "", *(rule if sf.claim == "sources" else []), ""]
+            *progress_section(sf, sw, shown, "No cell is done yet. Held-out metrics of the running cells at the "
+                                             "iterations evaluated so far"),
+            *(rule if sf.claim == "sources" else []), ""]
 
 
 def update_readme(readme: str | Path, body: str, block: str | None = None) -> bool:

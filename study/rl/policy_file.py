@@ -88,7 +88,7 @@ def load(path) -> tuple[dict, dict, int, dict]:
 # A PEFT cell trains its wrappers; its base network and masks stay the source policy's. Its file
 # holds what training changed (wrappers, std, normalizer) and names where the rest comes from:
 # extra["frozen"] = {"source": the source file relative to the policy file, "digest": SHA-256 of
-# the frozen leaves}. A LoRA run's file is then ~1 MB, not ~11 (a GPU call's runs must come back
+# the frozen leaves}. A G1 -> H1 LoRA run's file is then 2.3 MB, not 11 (a GPU call's runs must come back
 # in 64 MiB); `read` rebuilds the frozen half from the source, the way training did, and refuses
 # a source whose rebuild is not bit for bit what was trained.
 

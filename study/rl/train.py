@@ -356,7 +356,7 @@ def make_group(cells, motions=None, source_policy=None) -> Group:
 
 # What a learner checkpoint keeps of the state. Not the frozen half (the source's base network and the
 # PEFT masks): the group's initial_state rebuilds it from the source, bit for bit, so a LoRA run's
-# checkpoint is its wrappers and their optimizer state (~3 MB a G1 run, not ~14: a GPU call's
+# checkpoint is its wrappers and their optimizer state (6.7 MB a G1 -> H1 run, not ~17: a GPU call's
 # checkpoints must come back in 64 MiB). Files written before kept it ("frozen" absent from their
 # config): they are read with it.
 LEARNER_FIELDS = ("trainable", "opt_state", "norm", "clip_fail", "key", "iteration", "env_steps", "bad_kl",

@@ -315,15 +315,15 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
     def remaining():
         return None if deadline is None else deadline - time.time()
 
-    def can_start(run_dir: Path) -> bool:
-        """Start only what can reach its first iteration in the time left: the estimate is this
-        run folder's last startup, else the slowest startup seen in this invocation, else 60 s."""
-        r = remaining()
-        if r is None:
-            return True
+    def startup_estimate(run_dir: Path) -> float:
+        """This run folder's last startup, else the slowest startup seen in this invocation, else 60 s."""
         past = [a.get("startup_s") for a in read_attempts(run_dir) if a.get("startup_s")]
-        est = past[-1] if past else (max(startup_obs) if startup_obs else DEFAULT_STARTUP_S)
-        return r > est
+        return past[-1] if past else max(startup_obs, default=DEFAULT_STARTUP_S)
+
+    def can_start(run_dir: Path) -> bool:
+        """Start only what can reach its first iteration in the time left (``startup_estimate``)."""
+        r = remaining()
+        return r is None or r > startup_estimate(run_dir)
 
     def too_big_to_stop(gp: GroupPlan) -> str | None:
         """Why a group may not start: its checkpoint over max_unfinished_mb and no time to finish."""
@@ -335,8 +335,7 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
             return None
         ck = checkpoint.latest(gp.run_dir)
         left = gp.members[0].iterations - (checkpoint.iteration_of(ck) if ck is not None else 0)
-        past = [a.get("startup_s") for a in read_attempts(gp.run_dir) if a.get("startup_s")]
-        need = (past[-1] if past else max(startup_obs, default=DEFAULT_STARTUP_S)) + \
+        need = startup_estimate(gp.run_dir) + \
             left * len(gp.members) * gp.members[0].total_envs * gp.members[0].ppo.num_steps / max(rates)
         if need <= r:
             return None
