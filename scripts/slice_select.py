@@ -18,28 +18,26 @@ Then it lists the files in the order they matter, counting each inode once, and 
 exported policies, the policies of finished runs, the learner checkpoints of unfinished runs (what the
 next call resumes from), the policies of unfinished runs (held-out progress). A file that does not fit
 is left behind and named on stderr, one line each, so a call never loses it without saying so.
-Standard library only: the GPU image's Python runs it before anything is installed.
+It reads run folders with study.rl.checkpoint (the repository root is put on the path), so it needs
+the study package's imports (jax, equinox); slice.sh packs every checkpoint if it fails.
 """
 
 from __future__ import annotations
 
 import filecmp
 import os
-import re
 import sys
 from pathlib import Path
 
-CKPT = re.compile(r"^ckpt_(\d+)\.eqx$")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from study.rl import checkpoint  # noqa: E402
 
 
 def thin(results: Path, dirs: list[str]) -> None:
     """Delete learner checkpoints no call needs; hard-link exports to the policy they copy."""
     for d in dirs:
         for folder in sorted({p.parent for p in (results / d).rglob("ckpt_*.eqx") if "cache" not in p.parts}):
-            ckpts = sorted((int(m.group(1)), p) for p in folder.iterdir() if (m := CKPT.match(p.name)))
-            doomed = ckpts if (folder / "result.json").is_file() else ckpts[:-1]
-            for _, p in doomed:
-                p.unlink()
+            checkpoint.prune(folder, keep=0 if (folder / "result.json").is_file() else 1)
     policies = [p for d in dirs for p in (results / d).rglob("policy_*.eqx") if "cache" not in p.parts]
     exports = [p for p in (results / "checkpoints").rglob("*.eqx")
                if "runs" not in p.relative_to(results / "checkpoints").parts] if "checkpoints" in dirs else []
@@ -58,7 +56,7 @@ def rank(results: Path, path: Path) -> int:
     finished = (path.parent / "result.json").is_file()
     if rel.parts[0] == "checkpoints" and "runs" not in rel.parts:
         return 0
-    if CKPT.match(path.name):
+    if checkpoint.iteration_of(path) is not None:
         return 2
     return 1 if finished else 3
 

@@ -250,7 +250,8 @@ def test_slice_packs_what_a_call_can_return(tmp_path):
     py.write_text(f'#!/usr/bin/env bash\nif [ "$1" = -m ]; then exec {sys.executable} {tmp_path / "steps.py"}; fi\n'
                   f'exec {sys.executable} "$@"\n')
     py.chmod(0o755)
-    env = {**os.environ, "SCALE": "slice", "RESULTS": str(r_dir), "PY": str(py), "RETURN_MIB": "7"}
+    env = {**os.environ, "SCALE": "slice", "RESULTS": str(r_dir), "PY": str(py), "RETURN_MIB": "7",
+           "PYTHONPATH": str(ROOT)}  # slice_select.py reads run folders with study.rl.checkpoint
     out = tmp_path / "out"
     r = subprocess.run(["bash", "scripts/slice.sh", str(out), "300", "transfer_mlp"], cwd=repo, env=env,
                        capture_output=True, text=True, timeout=300)
