@@ -7,7 +7,8 @@
 # with --time-budget set to what is left of DEADLINE_S, training only, and --no-pretrain: a step whose
 # sources are not present ends at once, so an unfinished source step is never followed by a second
 # source trained inside a transfer step; PRETRAIN=1 lets a step pretrain them; and --max-unfinished-mb
-# RETURN_MIB - 8: a group whose checkpoint could not come back starts only if it can finish), "bench ARGS" (study
+# RETURN_MIB - 8: a group whose checkpoint could not come back starts only if it can finish, at the
+# fastest program rate any step of this call has seen (--rate-file)), "bench ARGS" (study
 # bench train ARGS) or "bench-physics ARGS" (study bench physics ARGS); a bench writes its JSON
 # under RESULTS/bench unless ARGS give --out. Every sweep checkpoints and resumes, so a step cut short continues the next
 # time. After every step OUTDIR gets meta.tgz (parquet, logs, configs: everything but checkpoints),
@@ -81,6 +82,8 @@ pack() {  # what the steps so far wrote -> OUTDIR (after every step, so a killed
 
 # the checkpoints there before the steps (the checkout's): those left unchanged are not packed again
 BEFORE=$(mktemp); $PY "$ROOT/scripts/slice_select.py" --stamps "$R" >"$BEFORE" 2>/dev/null || : >"$BEFORE"
+# the program rates (env-steps/s) this call's sweeps have seen: --max-unfinished-mb's estimate in later steps
+RATES=$(mktemp)
 command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 for step in "$@"; do
   LEFT=$(( DEADLINE - ($(date +%s) - T0) - 25 ))  # 25 s for packing
@@ -95,7 +98,8 @@ for step in "$@"; do
     only=(); for kv in $args; do only+=(--only "$kv"); done
     # shellcheck disable=SC2086
     $PY -m study sweep run "sweeps/$what.toml" --scale "$SCALE" --results "$R" "${only[@]}" \
-      --time-budget "$LEFT" --max-unfinished-mb "$(( ${RETURN_MIB:-64} - 8 ))" --no-eval --no-progress $NOPRE 2>&1 | tee -a "$OUTDIR/log.txt"
+      --time-budget "$LEFT" --max-unfinished-mb "$(( ${RETURN_MIB:-64} - 8 ))" \
+      --rate-file "$RATES" --no-eval --no-progress $NOPRE 2>&1 | tee -a "$OUTDIR/log.txt"
   fi
   echo "== $(date +%T) '$step' exit ${PIPESTATUS[0]}"
   pack

@@ -1,5 +1,6 @@
 """Atomic file writes, the one helper: a reader (another process, a resumed run) sees the old file
-or the new one, never a half-written one.
+or the new one, never a half-written one. ``append_line`` adds one whole line to a log that several
+processes write.
 
 ``atomic(path)`` opens a temporary file beside ``path`` (same folder, so the final rename stays on
 one file system), yields it, then flushes, fsyncs and renames it over ``path``; on an error the
@@ -49,3 +50,15 @@ def copy(src: str | os.PathLike, dst: str | os.PathLike) -> Path:
     with open(src, "rb") as fin, atomic(dst) as fout:
         shutil.copyfileobj(fin, fout)
     return Path(dst)
+
+
+def append_line(path: str | os.PathLike, line: str) -> Path:
+    """Append ``line`` and a newline to ``path`` in one write (O_APPEND keeps lines whole across processes)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        os.write(fd, (line.rstrip("\n") + "\n").encode())
+    finally:
+        os.close(fd)
+    return path

@@ -896,6 +896,44 @@ def test_a_group_whose_checkpoint_cannot_come_back_starts_only_if_it_can_finish(
     assert len(calls) == 2
 
 
+def test_the_rate_file_carries_program_rates_to_the_next_sweep_of_a_call(tmp_path, monkeypatch):
+    """--rate-file (slice.sh: one per call): each group's rate (12.8 env-steps/s, as above) is appended
+    to it, and a later sweep reading it holds back even its first group when that cannot finish, or
+    start any group when the startups it lists are longer than the time left; a malformed line is an error naming the file, the line and the field."""
+    plan = _plan("smoke", results=tmp_path / "a")
+    _fake_source(plan)
+    calls = []
+    fake = _fake_job(calls)
+
+    def slow(payload):
+        out = fake(payload)
+        f = Path(payload["run_dir"]) / "curves.jsonl"
+        f.write_text("".join(json.dumps({**json.loads(x), "iter_s": 10.0}) + "\n" for x in f.read_text().splitlines()))
+        return out
+
+    monkeypatch.setattr(driver, "run_group_job", slow)
+    rates = tmp_path / "rates.jsonl"
+    assert sweep.run(plan, progress=False, evaluate=False, time_budget=1000, max_unfinished_mb=1.0,
+                     rate_file=rates) == sweep.EXIT_OK
+    lines = [json.loads(x) for x in rates.read_text().splitlines()]
+    assert len(lines) == 2 and lines[0]["sweep"] == "smoke" and lines[0]["env_steps_per_s"] == pytest.approx(12.8)
+    other = _plan("smoke", results=tmp_path / "b")
+    _fake_source(other)
+    calls.clear()
+    assert sweep.run(other, progress=False, evaluate=False, time_budget=70, max_unfinished_mb=1.0,
+                     rate_file=rates) == sweep.EXIT_INCOMPLETE
+    assert calls == []  # 60 s of startup + 2 runs x 8 envs x 8 steps x its iterations / 12.8 > 70 s
+    assert sweep.run(other, progress=False, evaluate=False, time_budget=70, max_unfinished_mb=1.0) == \
+        sweep.EXIT_INCOMPLETE and len(calls) == 1  # without the file its first group starts
+    calls.clear()  # a slow startup seen earlier in the call: nothing starts with less time than that
+    rates.write_text(json.dumps({"env_steps_per_s": None, "startup_s": 200.0}) + "\n")
+    assert sweep.run(_plan("smoke", results=tmp_path / "c"), progress=False, evaluate=False, time_budget=100,
+                     rate_file=rates) == sweep.EXIT_INCOMPLETE and calls == []
+    rates.write_text('{"env_steps_per_s": "fast"}\n')
+    with pytest.raises(sweep.SweepError, match=r"rates.jsonl: line 1: field env_steps_per_s"):
+        sweep.run(other, progress=False, evaluate=False, time_budget=100, max_unfinished_mb=1.0, rate_file=rates)
+
+
 def test_every_slice_transfer_reads_a_source_the_sources_sweep_exports():
     """A GPU call's steps never pretrain: every [pretrain] source of a sweep at scale slice is a
     policy sources.toml exports at scale slice (GPU queue steps 2 and 8)."""

@@ -84,7 +84,7 @@ def _cmd_run(args) -> int:
     return run(_plan(args), retry_failed=args.retry_failed, time_budget=args.time_budget, executor=args.executor,
                use_wandb=args.wandb, wandb_project=args.wandb_project, progress=not args.no_progress,
                prune=args.prune, evaluate=not args.no_eval, pretrain=not args.no_pretrain,
-               max_unfinished_mb=args.max_unfinished_mb)
+               max_unfinished_mb=args.max_unfinished_mb, rate_file=args.rate_file)
 
 
 @_one_line_errors
@@ -127,6 +127,9 @@ def register_cli(subparsers) -> None:
     r.add_argument("--max-unfinished-mb", type=float, default=None, metavar="MB",
                    help="with --time-budget: do not start a group whose learner checkpoint is over MB unless it "
                         "can finish in the time left (at the fastest program rate seen in this run)")
+    r.add_argument("--rate-file", type=Path, default=None, metavar="FILE",
+                   help="JSON lines of program rates shared by the sweeps of one call: --max-unfinished-mb reads "
+                        "the rates seen by earlier sweeps from it, and each group adds its own")
     r.add_argument("--prune", action="store_true", help="delete result rows of cells that are not in the grid")
     r.set_defaults(func=_cmd_run)
     s = sp.add_parser("show", parents=[common], help="print the expanded cells and groups")

@@ -182,6 +182,24 @@ def _program_rate(gp: GroupPlan) -> float | None:
     return len(gp.members) * m.total_envs * m.ppo.num_steps / float(np.median(its))
 
 
+def _read_rates(path: Path | None) -> tuple[list[float], list[float]]:
+    """The program rates (env-steps/s) and startups (s) in a rate file; none when it is absent."""
+    if path is None or not Path(path).exists():
+        return [], []
+    rates, startups = [], []
+    for n, line in enumerate(Path(path).read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        for key, out in (("env_steps_per_s", rates), ("startup_s", startups)):
+            try:
+                v = json.loads(line).get(key)
+                if v is not None:
+                    out.append(float(v))
+            except (ValueError, TypeError, AttributeError) as e:
+                raise SweepError(f"{path}: line {n}: field {key}: {e!r}") from None
+    return rates, startups
+
+
 def _missing_sources(plan: Plan, retry_failed: bool) -> list:
     """The pretraining runs whose source file is absent and that a selected cell this run would train needs."""
     status = ResultStore(plan.folder).status()
@@ -193,14 +211,18 @@ def _missing_sources(plan: Plan, retry_failed: bool) -> list:
 
 def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = None, executor: str = "inline",
         use_wandb: bool = False, wandb_project: str = "any2any", progress: bool = True, prune: bool = False,
-        evaluate: bool = True, pretrain: bool = True, max_unfinished_mb: float | None = None) -> int:
+        evaluate: bool = True, pretrain: bool = True, max_unfinished_mb: float | None = None,
+        rate_file: Path | None = None) -> int:
     """Run (or continue) a sweep. Returns 0 when every selected cell is done, 1 when some failed,
     3 when stopped by the time budget with work left (run again to continue). ``pretrain=False``
     stops with a SweepError, before anything runs, if a source the cells need is not present
     (a GPU slice step after an unfinished source step must not start a second source).
     ``max_unfinished_mb`` (with a time budget): a group whose learner checkpoint would be larger is
     not started when, at the fastest program rate seen in this run, it could not finish in the time
-    left (a GPU call returns 64 MiB: such a group stopped at the budget would come back without it)."""
+    left (a GPU call returns 64 MiB: such a group stopped at the budget would come back without it).
+    ``rate_file``: a JSON-lines file of those rates and the groups' startup times, shared by the
+    sweeps of one GPU call (read at the start, a line appended per group), so a later step's first
+    group has an estimate too."""
     if executor not in EXECUTORS:
         raise SweepError(f"--executor {executor!r}; valid: {', '.join(EXECUTORS)}")
     t0 = time.time()
@@ -308,15 +330,15 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
     outer = progress_bar(n_cells, f"sweep {plan.name}", position=0, disable=not progress or not n_cells, unit="cell")
     failed_now: list[str] = []
     incomplete = False
-    startup_obs: list[float] = []
-    rates: list[float] = []  # env-steps/s of the programs run so far (max_unfinished_mb's estimate)
+    # env-steps/s of the programs run so far (max_unfinished_mb's estimate) and their startups (s)
+    rates, startup_obs = _read_rates(rate_file)
     pre_state: dict[str, str] = {}  # key -> "done" | "failed: ..." | "incomplete"
 
     def remaining():
         return None if deadline is None else deadline - time.time()
 
     def startup_estimate(run_dir: Path) -> float:
-        """This run folder's last startup, else the slowest startup seen in this invocation, else 60 s."""
+        """This run folder's last startup, else the slowest seen in this invocation or the rate file, else 60 s."""
         past = [a.get("startup_s") for a in read_attempts(run_dir) if a.get("startup_s")]
         return past[-1] if past else max(startup_obs, default=DEFAULT_STARTUP_S)
 
@@ -399,6 +421,10 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
         rate = _program_rate(item) if max_unfinished_mb is not None else None
         if rate:
             rates.append(rate)
+        if rate_file is not None and (rate or res.get("startup_s")):
+            files.append_line(rate_file, json.dumps({"sweep": plan.name, "group_id": item.group_id,
+                                                     "runs": len(item.members), "env_steps_per_s": rate,
+                                                     "startup_s": res.get("startup_s")}))
         if not res.get("error") and not res.get("finished"):
             incomplete = True
         outer.update(len(item.cells))

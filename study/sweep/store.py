@@ -25,13 +25,8 @@ def read_json(path: Path):
 
 def log_event(folder: Path, event: str, **kw) -> None:
     """Append one line to <sweep>/events.jsonl (append-only; O_APPEND keeps lines whole across processes)."""
-    folder.mkdir(parents=True, exist_ok=True)
-    line = json.dumps({"t": round(time.time(), 3), "pid": os.getpid(), "event": event, **kw}, default=str) + "\n"
-    fd = os.open(folder / "events.jsonl", os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
-    try:
-        os.write(fd, line.encode())
-    finally:
-        os.close(fd)
+    files.append_line(folder / "events.jsonl",
+                      json.dumps({"t": round(time.time(), 3), "pid": os.getpid(), "event": event, **kw}, default=str))
 
 
 def events(folder) -> list[dict]:
