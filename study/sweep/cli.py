@@ -3,6 +3,7 @@ its cells and groups with their status, or evaluate its runs between calls (``st
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Sequence
 import argparse
 import functools
