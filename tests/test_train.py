@@ -112,7 +112,7 @@ def test_action_rate_is_taken_in_the_policys_units():
     bank = env_mod.make_bank(tgt, [m])
     cfg = env_mod.EnvConfig(history=2, future_frames=2, randomize=False)
     env = env_mod.make_env(tgt, cfg, rate_map=al.Phi_action)
-    state = env.reset(bank, jax.random.key(0), jnp.ones(1))  # at rest: last action 0
+    state = jax.jit(env.reset)(bank, jax.random.key(0), jnp.ones(1))  # at rest: last action 0 (eager MJX: 20 s more)
     _, _, _, _, info = jax.jit(env.step)(bank, state, a_tgt, jnp.ones(1))
     n = len(plain)
     assert float(jnp.sum(a_tgt ** 2)) == pytest.approx(n * 0.2 ** 2, rel=1e-5)  # the target's units
