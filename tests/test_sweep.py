@@ -852,6 +852,35 @@ def test_eval_job_reevaluates_rows_missing_a_column(tmp_path, monkeypatch):
     assert json.loads((tmp_path / "result.json").read_text())["eval"]["0"] == out["eval"]["0"]
 
 
+def test_eval_only_evaluates_done_cells_and_trains_nothing(tmp_path, monkeypatch):
+    """--eval-only (a GPU's results evaluated on a CPU): the done group is evaluated, the unfinished
+    one is not resumed and no source is trained; the run says how many cells it left (exit 3)."""
+    plan = _plan("smoke", results=tmp_path)
+    _fake_source(plan)
+    calls, modes = [], []
+    done, stopped = _fake_job(calls), _fake_job(calls, stop_at=2)
+
+    def job(payload):
+        modes.append(payload["mode"])
+        out = (stopped if payload["group_id"].startswith("lora") else done)(payload)
+        if out["finished"]:  # what the evaluation of a done group reads
+            (Path(payload["run_dir"]) / "result.json").write_text(json.dumps(out))
+        return out
+
+    monkeypatch.setattr(driver, "run_group_job", job)
+    assert sweep.run(plan, progress=False, evaluate=False) == sweep.EXIT_INCOMPLETE
+    assert modes == ["train", "train"]
+    for pre in plan.pretrains.values():  # a missing source is not pretrained either
+        pre.ckpt.unlink()
+    assert sweep.run(plan, progress=False, train_cells=False) == sweep.EXIT_INCOMPLETE
+    assert modes == ["train", "train", "eval"] and calls[-1].startswith("scratch")
+    ev = [e for e in sweep.events(tmp_path / "smoke") if e["event"] == "eval_only"]
+    lora = [c for c in plan.cells if c.record["method"] == "lora"]
+    assert len(ev) == 1 and ev[0]["untrained"] == len(lora)
+    cells = pd.read_parquet(tmp_path / "smoke" / "cells.parquet")
+    assert sorted(cells["status"]) == sorted(["done"] * (len(plan.cells) - len(lora)) + ["running"] * len(lora))
+
+
 def test_no_pretrain_stops_before_anything_runs_when_a_source_is_missing(tmp_path, monkeypatch):
     """--no-pretrain (every slice.sh step): a missing source ends the step in one line, writing nothing;
     a present one runs as usual."""

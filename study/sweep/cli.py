@@ -82,10 +82,12 @@ def _plan(args) -> Plan:
 
 @_one_line_errors
 def _cmd_run(args) -> int:
+    if args.eval_only and args.no_eval:
+        raise SweepError("--eval-only with --no-eval: nothing would run")
     return run(_plan(args), retry_failed=args.retry_failed, time_budget=args.time_budget, executor=args.executor,
                use_wandb=args.wandb, wandb_project=args.wandb_project, progress=not args.no_progress,
                prune=args.prune, evaluate=not args.no_eval, pretrain=not args.no_pretrain,
-               max_unfinished_mb=args.max_unfinished_mb, rate_file=args.rate_file)
+               max_unfinished_mb=args.max_unfinished_mb, rate_file=args.rate_file, train_cells=not args.eval_only)
 
 
 @_one_line_errors
@@ -123,6 +125,9 @@ def register_cli(subparsers) -> None:
     r.add_argument("--wandb-project", default=os.environ.get("WANDB_PROJECT", "any2any"))
     r.add_argument("--no-progress", action="store_true", help="no progress bars")
     r.add_argument("--no-eval", action="store_true", help="skip the held-out evaluation")
+    r.add_argument("--eval-only", action="store_true",
+                   help="evaluate the done cells that lack held-out results and train nothing (exit 3 if cells "
+                        "are not done): for results a GPU wrote, on a CPU")
     r.add_argument("--no-pretrain", action="store_true",
                    help="stop (one line, nothing run) if a source the cells need is not present, instead of pretraining it")
     r.add_argument("--max-unfinished-mb", type=float, default=None, metavar="MB",

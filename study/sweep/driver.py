@@ -212,7 +212,7 @@ def _missing_sources(plan: Plan, retry_failed: bool) -> list:
 def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = None, executor: str = "inline",
         use_wandb: bool = False, wandb_project: str = "any2any", progress: bool = True, prune: bool = False,
         evaluate: bool = True, pretrain: bool = True, max_unfinished_mb: float | None = None,
-        rate_file: Path | None = None) -> int:
+        rate_file: Path | None = None, train_cells: bool = True) -> int:
     """Run (or continue) a sweep. Returns 0 when every selected cell is done, 1 when some failed,
     3 when stopped by the time budget with work left (run again to continue). ``pretrain=False``
     stops with a SweepError, before anything runs, if a source the cells need is not present
@@ -220,6 +220,9 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
     ``max_unfinished_mb`` (with a time budget): a group whose learner checkpoint would be larger is
     not started when, at the fastest program rate seen in this run, it could not finish in the time
     left (a GPU call returns 64 MiB: such a group stopped at the budget would come back without it).
+    ``train_cells=False`` (``--eval-only``): only the evaluation backfill of done cells runs; no cell
+    or source is trained (what is not done is left as it is, exit 3), so results a GPU wrote can be
+    evaluated on a CPU without a CPU starting their unfinished runs.
     ``rate_file``: a JSON-lines file of those rates and the groups' startup times, shared by the
     sweeps of one GPU call (read at the start, a line appended per group), so a later step's first
     group has an estimate too."""
@@ -304,6 +307,13 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
             placed |= {c.cell_id for c in cs}
     groups += group_cells([c for c in todo if c.cell_id not in placed], plan.max_group, run_root)
     groups.sort(key=lambda g: min(c.index for c in g.cells))
+    untrained = 0
+    if not train_cells and groups:
+        untrained = sum(len(g.cells) for g in groups)
+        log.info("--eval-only: %d cell(s) not done are left untrained (%s)", untrained,
+                 ", ".join(g.group_id for g in groups))
+        log_event(folder, "eval_only", untrained=untrained)
+        groups = []
     if retry_failed:
         for gp in groups:
             if any(status.get(c.cell_id, {}).get("status") in ("failed", "diverged") for c in gp.cells) and gp.run_dir.exists():
@@ -329,7 +339,7 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
     runner = _Runner(executor, plan)
     outer = progress_bar(n_cells, f"sweep {plan.name}", position=0, disable=not progress or not n_cells, unit="cell")
     failed_now: list[str] = []
-    incomplete = False
+    incomplete = bool(untrained)
     # env-steps/s of the programs run so far (max_unfinished_mb's estimate) and their startups (s)
     rates, startup_obs = _read_rates(rate_file)
     pre_state: dict[str, str] = {}  # key -> "done" | "failed: ..." | "incomplete"
@@ -490,9 +500,10 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
     log_event(folder, "sweep_end", failed=len(failed_now), incomplete=incomplete, wall_s=round(time.time() - t0, 2))
     final = store.status()
     done = sum(1 for c in plan.selected if final.get(c.cell_id, {}).get("status") == "done")
+    why = (f", {untrained} left untrained (--eval-only)" if untrained else "") + \
+        (", stopped by the time budget (run again to continue)" if incomplete and (deadline is not None or not untrained) else "")
     log.info("sweep %s: %d/%d cell(s) done, %d failed%s; results in %s (%.0f s)", plan.name, done,
-             len(plan.selected), n_failed, ", stopped by the time budget (run again to continue)" if incomplete else "",
-             folder, time.time() - t0)
+             len(plan.selected), n_failed, why, folder, time.time() - t0)
     if incomplete:
         return EXIT_INCOMPLETE
     return EXIT_FAILED if n_failed else EXIT_OK
