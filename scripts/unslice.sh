@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Unpack what scripts/slice.sh packed: scripts/unslice.sh DIR [RESULTS]. RESULTS defaults to results/gpu,
 # the results root GPU slices are written for (make figures renders it as the README's GPU block). Then
-# `study sweep run` of the same cells with --results RESULTS (without --no-eval) adds the held-out
-# evaluation of the done ones there.
+# `study sweep run` of the same sweep file with --results RESULTS --eval-only adds the held-out
+# evaluation of the done cells there (and trains nothing: not the unfinished runs either).
 #
 # Refuses (one line on stderr, exit 1, RESULTS untouched) to unpack into the repository's results/ itself,
 # whose sweep folders hold the CPU-scale results a slice's folders of the same names would overwrite, or
