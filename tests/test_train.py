@@ -50,10 +50,11 @@ def _real(name):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["toy_b"] + [_real(n) for n in ("g1", "h1", "oli", "luna", "t1")])
+@pytest.mark.parametrize("name", [_real(n) for n in ("g1", "h1", "oli", "luna", "t1")])
 def test_env_every_robot_random_actions(name):
     """reset and step jit, observation shapes as declared, finite over 100 steps of random actions.
-    (toy_a's environment runs in every training test below, group2's rollouts included.)"""
+    (The toy robots' environments run in the training tests: toy_a's in every one below, group2's
+    rollouts included, toy_b's in the transfer tests and the smoke sweep.)"""
     _env_random_rollout(name)
 
 
