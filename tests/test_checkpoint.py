@@ -99,6 +99,11 @@ def test_missing_and_corrupt_files_name_the_file(tmp_path):
     bad.write_bytes(bytes(flipped))
     with pytest.raises(ck.CheckpointError, match="flipped.eqx is corrupt"):
         ck.load(bad, like=like)
+    # digest: the header's SHA-256 of the arrays, the same in both files; check=True reads and verifies them
+    assert ck.digest(bad) == ck.digest(tmp_path / "ckpt_000002.eqx", check=True)
+    assert len(ck.digest(bad)) == 64
+    with pytest.raises(ck.CheckpointError, match="flipped.eqx is corrupt"):
+        ck.digest(bad, check=True)
     foreign = tmp_path / "foreign.eqx"
     foreign.write_bytes(b"hello\n")
     with pytest.raises(ck.CheckpointError, match="foreign.eqx is not a study-checkpoint 2 file"):

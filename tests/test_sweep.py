@@ -654,6 +654,14 @@ def test_smoke_end_to_end(smoke):
     curves = pd.read_parquet(folder / "curves.parquet")
     assert np.isfinite(curves[list(CURVE_METRICS)].to_numpy()).all()
     assert (curves["env_steps"] == curves["iteration"] * 8 * 8).all()
+    # every finished group's result.json names its policies with the SHA-256 of their arrays
+    from study.rl import checkpoint
+
+    for gid in set(cells["group_id"]):
+        res = json.loads((folder / "runs" / gid / "result.json").read_text())
+        assert len(res["policy_sha256"]) == len(res["policies"]) > 0
+        for name, sha in zip(res["policies"], res["policy_sha256"]):
+            assert checkpoint.digest(folder / "runs" / gid / name, check=True) == sha
     ev = pd.read_parquet(folder / "eval.parquet")
     assert len(ev) == len(cells) * 2  # seed 0 of every cell on static and lafan
     assert set(ev["set"]) == {"static_synthetic", "lafan_synthetic"} and not ev.duplicated(["cell_id", "seed", "set"]).any()

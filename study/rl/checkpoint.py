@@ -138,6 +138,12 @@ def header(path) -> tuple[dict, int, dict]:
     return head["config"], int(head["iteration"]), head["extra"]
 
 
+def digest(path, check: bool = False) -> str:
+    """The SHA-256 of a checkpoint's arrays, from its header (``check``: read them and verify it)."""
+    head, _ = _read(path, body=check)
+    return head["sha256"]
+
+
 def load(path, like) -> tuple[Any, dict, int, dict]:
     """Read a checkpoint into the structure of ``like`` -> (tree, config, iteration, extra).
 

@@ -18,7 +18,7 @@ import numpy as np
 from study import files, logs
 from study.evaluation import evaluate
 from study.policy import peft
-from study.rl import devices as devices_mod, metrics, train
+from study.rl import checkpoint, devices as devices_mod, metrics, train
 from study.schema import EVAL_METRIC_COLUMNS
 from study.sweep.store import read_attempts, log_event, read_json
 
@@ -220,7 +220,9 @@ def _train_job(job: dict, members, run_dir: Path, folder: Path, t_job: float) ->
     params = [_params(group.program, m) for m in members]
     result = {"group_id": job["group_id"], "members_key": job["members_key"], "finished": bool(out["finished"]),
               "iteration": int(out["iteration"]), "status": [int(s) for s in out["status"]],
-              "policies": [Path(p).name for p in out["policies"]], "gpus_used": len(devices),
+              "policies": [Path(p).name for p in out["policies"]],
+              # what a policy file kept out of git can be checked against later (checkpoint.digest)
+              "policy_sha256": [checkpoint.digest(p) for p in out["policies"]], "gpus_used": len(devices),
               "device_note": note, "params": params, "compile_s": float(sum(a["compile_s"] for a in attempts)),
               "wall_s": float(sum(a["wall_s"] for a in attempts)), "startup_s": first.get("startup_s"),
               "eval": {}, "eval_note": ""}
