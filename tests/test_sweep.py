@@ -409,8 +409,9 @@ def _fake_source(plan):
         checkpoint.save(pre.ckpt, {"net": np.zeros(1, np.float32)}, policy_file.config(pre.cell), 6)
 
 
-def _fake_job(calls, stop_at=None, fail=()):
-    """run_group_job's stand-in: writes curves.jsonl like train_group and returns a result."""
+def _fake_job(calls, stop_at=None, fail=(), iter_s=0.1):
+    """run_group_job's stand-in: writes curves.jsonl like train_group (``iter_s`` seconds an
+    iteration) and returns a result."""
 
     def job(payload):
         calls.append(payload["group_id"])
@@ -419,7 +420,7 @@ def _fake_job(calls, stop_at=None, fail=()):
         k = len(payload["members"])
         it = payload["members"][0]["iterations"] if stop_at is None else stop_at
         rows = [{"member": m, "seed": payload["members"][m]["seed"], "iteration": i, "env_steps": i * 64,
-                 "fps": 100.0, "iter_s": 0.1, **{c: 0.5 for c in CURVE_METRICS}}
+                 "fps": 100.0, "iter_s": iter_s, **{c: 0.5 for c in CURVE_METRICS}}
                 for i in range(1, it + 1) for m in range(k)]
         run_dir = Path(payload["run_dir"])
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -913,16 +914,7 @@ def test_a_group_whose_checkpoint_cannot_come_back_starts_only_if_it_can_finish(
     plan = _plan("smoke", results=tmp_path)
     _fake_source(plan)
     calls = []
-    fake = _fake_job(calls)
-
-    def slow(payload):  # the fake's curves with 10 s an iteration
-        out = fake(payload)
-        f = Path(payload["run_dir"]) / "curves.jsonl"
-        rows = [{**json.loads(x), "iter_s": 10.0} for x in f.read_text().splitlines()]
-        f.write_text("".join(json.dumps(r) + "\n" for r in rows))
-        return out
-
-    monkeypatch.setattr(driver, "run_group_job", slow)
+    monkeypatch.setattr(driver, "run_group_job", _fake_job(calls, iter_s=10.0))
     assert driver._ckpt_mb(sweep.group_cells(plan.cells, plan.max_group)[0]) > train_mod.ENV_STATE_MAX_MB
     assert sweep.run(plan, progress=False, evaluate=False, time_budget=100, max_unfinished_mb=1.0) == \
         sweep.EXIT_INCOMPLETE
@@ -940,15 +932,7 @@ def test_the_rate_file_carries_program_rates_to_the_next_sweep_of_a_call(tmp_pat
     plan = _plan("smoke", results=tmp_path / "a")
     _fake_source(plan)
     calls = []
-    fake = _fake_job(calls)
-
-    def slow(payload):
-        out = fake(payload)
-        f = Path(payload["run_dir"]) / "curves.jsonl"
-        f.write_text("".join(json.dumps({**json.loads(x), "iter_s": 10.0}) + "\n" for x in f.read_text().splitlines()))
-        return out
-
-    monkeypatch.setattr(driver, "run_group_job", slow)
+    monkeypatch.setattr(driver, "run_group_job", _fake_job(calls, iter_s=10.0))
     rates = tmp_path / "rates.jsonl"
     assert sweep.run(plan, progress=False, evaluate=False, time_budget=1000, max_unfinished_mb=1.0,
                      rate_file=rates) == sweep.EXIT_OK
@@ -968,6 +952,9 @@ def test_the_rate_file_carries_program_rates_to_the_next_sweep_of_a_call(tmp_pat
                      rate_file=rates) == sweep.EXIT_INCOMPLETE and calls == []
     rates.write_text('{"env_steps_per_s": "fast"}\n')
     with pytest.raises(sweep.SweepError, match=r"rates.jsonl: line 1: field env_steps_per_s"):
+        sweep.run(other, progress=False, evaluate=False, time_budget=100, max_unfinished_mb=1.0, rate_file=rates)
+    rates.write_text("\n{not json\n")
+    with pytest.raises(sweep.SweepError, match=r"rates.jsonl: line 2: not JSON"):
         sweep.run(other, progress=False, evaluate=False, time_budget=100, max_unfinished_mb=1.0, rate_file=rates)
 
 

@@ -170,6 +170,12 @@ def _ckpt_mb(gp: GroupPlan) -> float:
     return len(gp.members) * 3 * n / 1e6 + train.ENV_STATE_MAX_MB
 
 
+def _iteration_env_steps(gp: GroupPlan) -> int:
+    """Environment steps one iteration of a group's program takes, all its runs together."""
+    m = gp.members[0]
+    return len(gp.members) * m.total_envs * m.ppo.num_steps
+
+
 def _program_rate(gp: GroupPlan) -> float | None:
     """env-steps/s of a group's program over its last attempt (median iteration time, all its runs)."""
     rows = read_curves(gp.run_dir)
@@ -178,8 +184,7 @@ def _program_rate(gp: GroupPlan) -> float | None:
     its = [r["iter_s"] for r in rows if r.get("member") == 0 and r["iteration"] > start and r.get("iter_s")]
     if not its:
         return None
-    m = gp.members[0]
-    return len(gp.members) * m.total_envs * m.ppo.num_steps / float(np.median(its))
+    return _iteration_env_steps(gp) / float(np.median(its))
 
 
 def _read_rates(path: Path | None) -> tuple[list[float], list[float]]:
@@ -190,12 +195,16 @@ def _read_rates(path: Path | None) -> tuple[list[float], list[float]]:
     for n, line in enumerate(Path(path).read_text().splitlines(), 1):
         if not line.strip():
             continue
+        try:
+            row = json.loads(line)
+        except ValueError as e:
+            raise SweepError(f"{path}: line {n}: not JSON: {e}") from None
         for key, out in (("env_steps_per_s", rates), ("startup_s", startups)):
+            v = row.get(key) if isinstance(row, dict) else None
             try:
-                v = json.loads(line).get(key)
                 if v is not None:
                     out.append(float(v))
-            except (ValueError, TypeError, AttributeError) as e:
+            except (ValueError, TypeError) as e:
                 raise SweepError(f"{path}: line {n}: field {key}: {e!r}") from None
     return rates, startups
 
@@ -339,7 +348,7 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
     runner = _Runner(executor, plan)
     outer = progress_bar(n_cells, f"sweep {plan.name}", position=0, disable=not progress or not n_cells, unit="cell")
     failed_now: list[str] = []
-    incomplete = bool(untrained)
+    incomplete = False  # stopped with work left (time budget, an unfinished source)
     # env-steps/s of the programs run so far (max_unfinished_mb's estimate) and their startups (s)
     rates, startup_obs = _read_rates(rate_file)
     pre_state: dict[str, str] = {}  # key -> "done" | "failed: ..." | "incomplete"
@@ -367,8 +376,7 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
             return None
         ck = checkpoint.latest(gp.run_dir)
         left = gp.members[0].iterations - (checkpoint.iteration_of(ck) if ck is not None else 0)
-        need = startup_estimate(gp.run_dir) + \
-            left * len(gp.members) * gp.members[0].total_envs * gp.members[0].ppo.num_steps / max(rates)
+        need = startup_estimate(gp.run_dir) + left * _iteration_env_steps(gp) / max(rates)
         if need <= r:
             return None
         return (f"its checkpoint (about {mb:.0f} MB, over --max-unfinished-mb {max_unfinished_mb:g}) would not "
@@ -497,14 +505,15 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
     finally:
         outer.close()
     n_failed = n_failed_prev + len(failed_now)
-    log_event(folder, "sweep_end", failed=len(failed_now), incomplete=incomplete, wall_s=round(time.time() - t0, 2))
+    log_event(folder, "sweep_end", failed=len(failed_now), incomplete=incomplete or bool(untrained),
+              wall_s=round(time.time() - t0, 2))
     final = store.status()
     done = sum(1 for c in plan.selected if final.get(c.cell_id, {}).get("status") == "done")
     why = (f", {untrained} left untrained (--eval-only)" if untrained else "") + \
-        (", stopped by the time budget (run again to continue)" if incomplete and (deadline is not None or not untrained) else "")
+        (", stopped by the time budget (run again to continue)" if incomplete else "")
     log.info("sweep %s: %d/%d cell(s) done, %d failed%s; results in %s (%.0f s)", plan.name, done,
              len(plan.selected), n_failed, why, folder, time.time() - t0)
-    if incomplete:
+    if incomplete or untrained:
         return EXIT_INCOMPLETE
     return EXIT_FAILED if n_failed else EXIT_OK
 
