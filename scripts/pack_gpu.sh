@@ -9,7 +9,9 @@
 #                     (mujoco/experimental), its C headers and MJX's test data (34 MB of wheels ->
 #                     about 7.5 MB)
 # OUT/robots.tar.xz   build/robots (study robots export), if present
-# OUT/motions.tar.xz  build/motions (the train clips of the motion corpus), if present
+# OUT/motions.pack.xz build/motions (the train clips of the motion corpus), if present, packed by
+#                     scripts/corpus_pack.py (the CSV text, losslessly, as int32 frame differences:
+#                     a quarter smaller than tar + xz)
 # OUT/stage.tar.xz    build/stage (retargeted train clips, <robot>/ folders), if present
 #
 # scripts/slice.sh with PACK=OUT unpacks them on the GPU machine and points PYTHONPATH,
@@ -28,7 +30,9 @@ for wheel in sys.argv[2:]:
 EOF
 rm -rf "$TMP/site/mujoco/experimental" "$TMP/site/mujoco/include" "$TMP/site/mujoco/mjx/test_data"
 tar cJf "$OUT/site.tar.xz" -C "$TMP" site
-for d in robots motions stage; do
+for d in robots stage; do
   if [ -d "build/$d" ]; then tar cJf "$OUT/$d.tar.xz" -C build "$d"; else rm -f "$OUT/$d.tar.xz"; fi
 done
-du -h "$OUT"/*.tar.xz
+rm -f "$OUT/motions.tar.xz" "$OUT/motions.pack.xz"
+if [ -d build/motions ]; then $PY scripts/corpus_pack.py pack build/motions "$OUT/motions.pack.xz"; fi
+du -h "$OUT"/*.xz

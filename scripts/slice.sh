@@ -35,11 +35,15 @@ STAGE=${STAGE:-build/stage}; CARRY=${CARRY:-build/carry}
 mkdir -p "$OUTDIR" "$R/cache/retarget"
 echo "$SCALE" >"$OUTDIR/SCALE"  # what unslice.sh checks the cells of the folder it unpacks into against
 export ANY2ANY_RESULTS; ANY2ANY_RESULTS=$(cd "$R" && pwd)  # the retarget cache lives under the results folder
-if [ -n "${PACK:-}" ]; then  # scripts/pack_gpu.sh's archives: Python packages, robots, motions, stage
+if [ -n "${PACK:-}" ]; then  # scripts/pack_gpu.sh's archives: Python packages, robots, motions (corpus_pack), stage
   P=${PACK_DIR:-/tmp/pack}; mkdir -p "$P"
   for a in "$PACK"/*.tar.xz; do
     tar xJf "$a" -C "$P" || { echo "slice: could not unpack $a" >&2; exit 1; }
   done
+  if [ -f "$PACK/motions.pack.xz" ]; then
+    $PY "$ROOT/scripts/corpus_pack.py" unpack "$PACK/motions.pack.xz" "$P/motions" \
+      || { echo "slice: could not unpack $PACK/motions.pack.xz" >&2; exit 1; }
+  fi
   export PYTHONPATH=$P/site:$PWD${PYTHONPATH:+:$PYTHONPATH}
   if [ -d "$P/robots" ]; then export ANY2ANY_BUILT=$P/robots; fi
   if [ -d "$P/motions" ]; then export ANY2ANY_MOTIONS=$P/motions; fi

@@ -62,16 +62,23 @@ what policies observe); velocities, action history and actions are linear and ma
 they are. For absolute positions use ``to_source_joint_pos`` / ``to_target_joint_pos``
 (``q_src = q0_src + Phi (q - q0_tgt)``; dropped target joints come back at their default).
 Actions are joint-position offsets in each robot's own action units (``action_scale`` rad per
-unit, which differ between robots: G1's ankle 0.44 rad, Oli's 0.11), so they are mapped in
-radians: ``a_r = diag(1/scale_r) Phi_r+ diag(scale_s) a~`` (``Phi_action_plus``), and the
-observed last action back with ``Phi_action = diag(1/scale_s) Phi_r diag(scale_r)``. The
-aligned source policy then commands the same joint-target offsets in radians on the target
-as on the source, where the paper's ``a_r = Phi_r+ a~`` on normalized actions would shrink
-or grow them by the ratio of the scales.
+unit: G1's ankle 0.44 rad, Oli's 0.11). ``action_units`` chooses how they are mapped:
+
+- ``"normalized"`` (default): the paper's ``a_r = Phi_r+ a~`` on the source policy's output as it
+  is, and the observed last action back with ``Phi_r``: ``Phi_action_plus = Phi_plus``,
+  ``Phi_action = Phi``. The released Any2Any code does the same: its DoF bridge scatters the
+  normalized actions onto the target's joints (unmatched joints get a head default that starts
+  at 0), the hip map follows, and the target's own action scale is applied after. A joint the
+  alignment only permutes then moves by as many action units on the target as on the source,
+  so its offset in radians changes by the ratio of the two robots' scales.
+- ``"radians"``: an ablation beyond the paper that keeps the commanded offsets in radians:
+  ``a_r = diag(1/scale_r) Phi_r+ diag(scale_s) a~`` and back with
+  ``Phi_action = diag(1/scale_s) Phi_r diag(scale_r)``.
 
 ``mode="none"`` is the "no alignment" baseline: target vectors are zero-padded or
 truncated in the target's own order to length T, ``Phi = eye(T, N_r)``, and actions stay in
-the target's action units (``Phi_action = Phi``): nothing of the alignment is used.
+the target's action units (``Phi_action = Phi`` whatever ``action_units``): nothing of the
+alignment is used.
 """
 
 from __future__ import annotations
@@ -89,6 +96,9 @@ import numpy as np
 from study.robots import model as robots
 
 MODES = ("aligned", "none")
+# How actions are mapped (module docstring): the paper's and the release's map on normalized actions,
+# or the same offsets in radians (an ablation beyond the paper).
+ACTION_UNITS = ("normalized", "radians")
 
 # Pairs of the paper (source, target); g1 -> t1 is an extra target beyond the paper.
 PAIRS = (
@@ -425,6 +435,7 @@ class Alignment:
     source: str
     target: str
     mode: str
+    action_units: str  # one of ACTION_UNITS: how Phi_action / Phi_action_plus relate to Phi / Phi+
     source_joints: tuple[str, ...]  # T, source policy order
     target_joints: tuple[str, ...]  # N, target policy order
     pi: np.ndarray  # (N,) source index of each target joint, -1 if dropped
@@ -435,8 +446,8 @@ class Alignment:
     J: np.ndarray  # (T, T); motor increments -> serial increments
     Phi: np.ndarray  # (T, N) = J D^-1 S
     Phi_plus: np.ndarray  # (N, T) = S^T D J^-1
-    Phi_action: np.ndarray  # (T, N) = diag(1/scale_s) Phi diag(scale_t): target action units -> source's
-    Phi_action_plus: np.ndarray  # (N, T) = diag(1/scale_t) Phi+ diag(scale_s): source action units -> target's
+    Phi_action: np.ndarray  # (T, N) target -> source actions: Phi, or diag(1/scale_s) Phi diag(scale_t) in radians
+    Phi_action_plus: np.ndarray  # (N, T) source -> target actions: Phi+, or diag(1/scale_t) Phi+ diag(scale_s)
     hip_inclination_deg: tuple[float, float]  # (source, target), pelvis frame, standing pose
     hip_blocks: tuple  # ((side, (i_pitch, i_yaw), D block), ...) non-identity blocks of D
     chain_blocks: tuple  # ((chain name, source indices, J block), ...) non-identity blocks of J
@@ -471,32 +482,38 @@ class Alignment:
                                q_default_target=f(self.q_default_target))
 
 
-def _action_maps(source, target, phi, phi_plus, mode: str):
-    """(Phi_action, Phi_action_plus): the joint maps in radians, between each robot's action units."""
-    if mode == "none":
+def _action_maps(source, target, phi, phi_plus, mode: str, action_units: str):
+    """(Phi_action, Phi_action_plus): the joint maps on normalized actions, or in radians between the action units."""
+    if mode == "none" or action_units == "normalized":
         return phi.copy(), phi_plus.copy()
     s_s = np.asarray(source.action_scale, float)
     s_t = np.asarray(target.action_scale, float)
     return (phi * s_t[None, :]) / s_s[:, None], (phi_plus * s_s[None, :]) / s_t[:, None]
 
 
-def make(source, target, mode: str = "aligned") -> Alignment:
-    """Alignment of ``target`` to a policy of ``source`` (Robot objects or robot names)."""
+def make(source, target, mode: str = "aligned", action_units: str = "normalized") -> Alignment:
+    """Alignment of ``target`` to a policy of ``source`` (Robot objects or robot names).
+
+    ``action_units``: ``"normalized"`` (the paper's ``a_r = Phi_r+ a~``) or ``"radians"``
+    (the same joint offsets in radians); see the module docstring.
+    """
     if mode not in MODES:
         raise ValueError(f"alignment mode {mode!r}; valid: {', '.join(MODES)}")
+    if action_units not in ACTION_UNITS:
+        raise ValueError(f"alignment action_units {action_units!r}; valid: {', '.join(ACTION_UNITS)}")
     if isinstance(source, str) or isinstance(target, str):
         source = robots.load(source) if isinstance(source, str) else source
         target = robots.load(target) if isinstance(target, str) else target
     t, n = source.num_joints, target.num_joints
-    common = dict(source=source.name, target=target.name, mode=mode, source_joints=tuple(source.joint_names),
-                  target_joints=tuple(target.joint_names),
+    common = dict(source=source.name, target=target.name, mode=mode, action_units=action_units,
+                  source_joints=tuple(source.joint_names), target_joints=tuple(target.joint_names),
                   hip_inclination_deg=(float(source.hip_inclination_deg), float(target.hip_inclination_deg)),
                   q_default_source=np.array(source.default_joint_pos, float),
                   q_default_target=np.array(target.default_joint_pos, float))
     if mode == "none":
         pi = np.array([j if j < t else -1 for j in range(n)], dtype=np.int64)
         s = np.eye(t, n)
-        pa, pap = _action_maps(source, target, s, s.T, mode)
+        pa, pap = _action_maps(source, target, s, s.T, mode, action_units)
         return Alignment(pi=pi, padded=tuple(source.joint_names[n:]), dropped=tuple(target.joint_names[t:]),
                          S=s, D=np.eye(t), J=np.eye(t), Phi=s.copy(), Phi_plus=s.T.copy(), Phi_action=pa,
                          Phi_action_plus=pap, hip_blocks=(), chain_blocks=(), **common)
@@ -529,7 +546,7 @@ def make(source, target, mode: str = "aligned") -> Alignment:
     hit = {int(x) for x in pi if x >= 0}
     padded = tuple(source.joint_names[i] for i in range(t) if i not in hit)
     dropped = tuple(target.joint_names[j] for j in range(n) if pi[j] < 0)
-    pa, pap = _action_maps(source, target, mats["Phi"], mats["Phi_plus"], mode)
+    pa, pap = _action_maps(source, target, mats["Phi"], mats["Phi_plus"], mode, action_units)
     return Alignment(pi=pi, padded=padded, dropped=dropped, S=mats["S"], D=mats["D"], J=mats["J"], Phi=mats["Phi"],
                      Phi_plus=mats["Phi_plus"], Phi_action=pa, Phi_action_plus=pap, hip_blocks=mats["hip_blocks"],
                      chain_blocks=tuple(chain_report), **common)
@@ -562,13 +579,14 @@ def to_target_joints(al, y):
 
 
 def action_to_target(al, a_src):
-    """Source policy action (..., T, source action units) -> target action (..., N, target units):
-    ``a_r = diag(1/scale_r) Phi+ diag(scale_s) a~`` (the same offsets in radians)."""
+    """Source policy action (..., T) -> target action (..., N, the target's action units):
+    ``Phi_action_plus a~``, i.e. ``Phi+ a~`` ("normalized") or ``diag(1/scale_r) Phi+ diag(scale_s) a~`` ("radians")."""
     return _map(al.Phi_action_plus, a_src, "action_to_target")
 
 
 def action_to_source(al, a_tgt):
-    """Target action (..., N) -> the source policy's action units (..., T): ``diag(1/scale_s) Phi diag(scale_r)``."""
+    """Target action (..., N) -> the source policy's layout (..., T): ``Phi_action a``, i.e. ``Phi a``
+    ("normalized") or ``diag(1/scale_s) Phi diag(scale_r) a`` ("radians")."""
     return _map(al.Phi_action, a_tgt, "action_to_source")
 
 
@@ -593,7 +611,9 @@ def _fmt_block(b: np.ndarray) -> str:
 
 def describe(al: Alignment) -> str:
     """Human-readable report: correspondence, padded/dropped joints, D and J blocks, round trip."""
+    units = al.action_units + (" (unused: mode none maps actions by Phi)" if al.mode == "none" else "")
     lines = [f"alignment {al.pair} (mode {al.mode}): T = {al.T} source joints, N = {al.N} target joints",
+             f"action units: {units}",
              f"hip inclination (deg, pelvis frame, standing pose): source {al.hip_inclination_deg[0]:.2f}, "
              f"target {al.hip_inclination_deg[1]:.2f}", ""]
     w = max(len(n) for n in al.target_joints)
@@ -625,7 +645,7 @@ def describe(al: Alignment) -> str:
 def _cli(args) -> int:
     src = robots.load(args.source, args.assets)
     tgt = robots.load(args.target, args.assets)
-    print(describe(make(src, tgt, mode=args.mode)))
+    print(describe(make(src, tgt, mode=args.mode, action_units=args.action_units)))
     return 0
 
 
@@ -635,5 +655,7 @@ def register_cli(subparsers) -> None:
     p.add_argument("source", help="source robot (the pretrained policy's)")
     p.add_argument("target", help="target robot")
     p.add_argument("--mode", default="aligned", choices=MODES, help="'none' = zero-pad/truncate baseline")
+    p.add_argument("--action-units", default="normalized", choices=ACTION_UNITS,
+                   help="'normalized' = the paper's a_r = Phi+ a~ (default); 'radians' = the same offsets in rad")
     p.add_argument("--assets", help="folder with the upstream robot files (else ANY2ANY_ASSETS, ../shared/robots)")
     p.set_defaults(func=_cli)

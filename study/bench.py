@@ -142,7 +142,7 @@ def bench_physics(robot_names, batches, steps=100, out=None, contacts: str = "de
 def _time_group(group, iters: int):
     state = group.initial_state()
     t0 = time.time()
-    compiled = group.step.lower(state).compile()
+    compiled = train._compiled_step(group, state)
     compile_s = time.time() - t0
     state, m = compiled(state)
     jax.block_until_ready(m)

@@ -112,31 +112,49 @@ SCOPES: dict[str, dict[str, tuple[str, ...]]] = {
 # ----------------------------------------------------------------------------- parquet columns
 
 CELL_COLUMNS = (  # cells.parquet: one row per cell
-    "sweep", "cell_id", "group_id", "source", "target", "pair", "backbone", "method", "align", "rank", "scope",
+    "sweep", "cell_id", "group_id", "source", "target", "pair", "backbone", "method", "recipe", "align",
+    "action_units", "rank", "scope",
     "data_fraction", "gpus", "gpus_used", "num_envs", "iterations", "seeds", "trainable_params", "total_params",
-    "trainable_pct", "status", "reason", "compile_s", "wall_s", "fps", "git_rev", "config_json",
+    "trainable_pct", "status", "reason", "compile_s", "wall_s", "fps", "corpus", "git_rev", "config_json",
 )
+# cells.parquet's ``corpus``: the digest of the clips the cell trained on (``study.motions.corpus.digest``;
+# "" until its training reported one). Tables written before the column are read with "unknown" there.
+# ``recipe`` and ``action_units`` came with task version 4: older tables are read with what their cells
+# were (every Scratch the paper's recipe, every action map radian-preserving), see fill_cell_defaults.
+CELL_DEFAULTS = {"recipe": "paper", "action_units": "radians"}
+CELL_OPTIONAL = ("corpus", *CELL_DEFAULTS)
+
+
+def fill_cell_defaults(df):
+    """``df`` (a cells table) with the columns of ``CELL_DEFAULTS`` it lacks, filled with what cells
+    written before those columns were."""
+    missing = {k: v for k, v in CELL_DEFAULTS.items() if k not in df.columns}
+    return df.assign(**missing) if missing else df
 CURVE_COLUMNS = (  # curves.parquet: one row per cell, seed and logged iteration
     "sweep", "cell_id", "seed", "iteration", "env_steps", "reward_total", *(f"reward_{t}" for t in REWARD_TERMS),
     "episode_length", "fps", "collect_s", "learn_s", "kl", "lr", "value_loss", "policy_loss", "entropy",
 )
 # An eval row's metrics (after sweep, cell_id, seed): evaluation.evaluate writes them. "n_clips", "success_rate",
 # "tracked_frac" and the error metrics are over whole held-out clips; the window_* columns over the fixed
-# windows cut from them.
-EVAL_METRIC_COLUMNS = ("set", "n_clips", "n_left_out", "success_rate", "tracked_frac", "mpjpe_mm", "base_pos_err_cm",
-                       "base_ori_err_deg", "smoothness_mm_per_frame", "n_windows", "window_success_rate",
-                       "window_tracked_frac", "window_mpjpe_mm", "backend", "source")
+# windows cut from them. success_rate is under the cell's failure test (the paper's by default),
+# success_rate_release and window_success_rate_release under the released code's (metrics.RELEASE).
+EVAL_METRIC_COLUMNS = ("set", "n_clips", "n_left_out", "success_rate", "success_rate_release", "tracked_frac",
+                       "mpjpe_mm", "base_pos_err_cm", "base_ori_err_deg", "smoothness_mm_per_frame", "n_windows",
+                       "window_success_rate", "window_success_rate_release", "window_tracked_frac",
+                       "window_mpjpe_mm", "backend", "source")
 EVAL_COLUMNS = ("sweep", "cell_id", "seed", *EVAL_METRIC_COLUMNS)  # eval.parquet: per cell, seed and set
 # progress.parquet: held-out metrics of a run at an iteration its policy file was written (runs that stop and
 # resume across calls are evaluated between calls: `study sweep progress`). train_s is the wall time of the
 # training attempts up to that iteration (compile included), on gpus_used devices (0: the CPU).
 PROGRESS_COLUMNS = ("sweep", "cell_id", "seed", "iteration", "env_steps", "train_s", "gpus_used", *EVAL_METRIC_COLUMNS)
-EVAL_OPTIONAL = ("backend", "source")  # read where present: results written before these columns lack them
+# read where present: results written before these columns lack them
+EVAL_OPTIONAL = ("backend", "source", "success_rate_release", "window_success_rate_release")
 INT_COLUMNS = frozenset({"rank", "gpus", "gpus_used", "num_envs", "iterations", "trainable_params", "total_params",
                          "seed", "iteration", "n_clips", "n_left_out", "n_windows"})
 FLOAT_COLUMNS = frozenset({
     "data_fraction", "trainable_pct", "compile_s", "wall_s", "fps", "env_steps", "reward_total", "episode_length",
-    "collect_s", "learn_s", "kl", "lr", "value_loss", "policy_loss", "entropy", "success_rate", "tracked_frac",
+    "collect_s", "learn_s", "kl", "lr", "value_loss", "policy_loss", "entropy", "success_rate", "success_rate_release",
+    "window_success_rate_release", "tracked_frac",
     "mpjpe_mm", "base_pos_err_cm", "base_ori_err_deg", "smoothness_mm_per_frame", "window_success_rate",
     "window_tracked_frac", "window_mpjpe_mm", "train_s", *(f"reward_{t}" for t in REWARD_TERMS),
 })

@@ -1,4 +1,8 @@
-"""Kinematic alignment (paper Sec. 3.3.1): S, D, J, Phi, Phi+, actions in radians, observation map, jit."""
+"""Kinematic alignment (paper Sec. 3.3.1): S, D, J, Phi, Phi+, the action maps, observation map, jit.
+
+Pairs with a real robot (g1, h1, oli, luna, t1) need the upstream files and are marked ``shared``:
+without ../shared/robots they are skipped with a reason that says so; the toy pairs always run.
+"""
 
 import argparse
 import math
@@ -9,25 +13,28 @@ import mujoco
 import numpy as np
 import pytest
 
-from study import align, paths, schema as obs_mod
+from study import align, schema as obs_mod
 from study.robots import model as robots
 from study.robots import config as robot_config
 
 TOY_PAIRS = (("toy_a", "toy_b"), ("toy_b", "toy_a"))
+REAL = frozenset(robot_config.real_names())
+# A test of a real robot needs the upstream files: skipped, with the reason, when they are absent
+# (tests/conftest.py), and an error, not a skip, when they are there and the robot does not build.
+needs_shared_robots = pytest.mark.shared
 
 
-def load_or_skip(name):
-    """The built robot, or a skip that says why it cannot be built here."""
-    if not (robot_config.config_dir() / f"{name}.toml").is_file():
-        pytest.skip(f"robots/{name}.toml is not written yet")
-    try:
-        return robots.load(name)
-    except paths.AssetError as e:
-        pytest.skip(f"{name}: upstream robot files not available ({e})")
+def pairs(*ps):
+    """Parameters of (source, target) pairs, those with a real robot marked ``shared``."""
+    return [pytest.param(p, id=f"{p[0]}->{p[1]}", marks=[needs_shared_robots] if set(p) & REAL else []) for p in ps]
 
 
-def make_or_skip(source, target, mode="aligned"):
-    return align.make(load_or_skip(source), load_or_skip(target), mode=mode)
+def load(name):
+    return robots.load(name)
+
+
+def make(source, target, mode="aligned", **kw):
+    return align.make(load(source), load(target), mode=mode, **kw)
 
 
 def rand_obs(rng, robot, steps, future, batch=(3,)):
@@ -41,10 +48,9 @@ def rand_obs(rng, robot, steps, future, batch=(3,)):
 
 
 @pytest.mark.parametrize("mode", align.MODES)
-@pytest.mark.parametrize("pair", TOY_PAIRS + align.PAIRS + (("luna", "g1"), ("luna", "luna")),
-                         ids=lambda p: f"{p[0]}->{p[1]}")
+@pytest.mark.parametrize("pair", pairs(*TOY_PAIRS, *align.PAIRS, ("luna", "g1"), ("luna", "luna")))
 def test_round_trip_identity_on_matched_joints(pair, mode):
-    al = make_or_skip(*pair, mode=mode)
+    al = make(*pair, mode=mode)
     t, n = al.T, al.N
     assert al.S.shape == (t, n) and al.D.shape == (t, t) and al.J.shape == (t, t)
     assert al.Phi.shape == (t, n) and al.Phi_plus.shape == (n, t)
@@ -68,7 +74,7 @@ def test_round_trip_identity_on_matched_joints(pair, mode):
 
 
 def test_names_match_by_canonical_semantics():
-    al = make_or_skip("toy_a", "toy_b")
+    al = make("toy_a", "toy_b")
     for j, nm in enumerate(al.target_joints):
         if al.pi[j] >= 0:
             assert al.source_joints[al.pi[j]] == nm
@@ -78,13 +84,14 @@ def test_names_match_by_canonical_semantics():
 
 def test_same_robot_is_identity():
     for name in ("toy_a", "toy_b"):
-        al = make_or_skip(name, name)
+        al = make(name, name)
         np.testing.assert_array_equal(al.Phi, np.eye(al.T))
         np.testing.assert_array_equal(al.Phi_plus, np.eye(al.T))
 
 
+@needs_shared_robots
 def test_closed_chain_robot_to_itself_is_identity():
-    al = make_or_skip("luna", "luna")  # J = J_source^-1 J_target = I
+    al = make("luna", "luna")  # J = J_source^-1 J_target = I
     np.testing.assert_allclose(al.Phi, np.eye(al.T), atol=1e-12)
 
 
@@ -92,7 +99,7 @@ def test_closed_chain_robot_to_itself_is_identity():
 
 
 def test_mode_none_pads_and_truncates_in_target_order():
-    a, b = load_or_skip("toy_a"), load_or_skip("toy_b")  # 19 and 20 joints
+    a, b = load("toy_a"), load("toy_b")  # 19 and 20 joints
     trunc = align.make(a, b, mode="none")  # target 20 -> source 19: truncate
     np.testing.assert_array_equal(trunc.Phi, np.eye(19, 20))
     np.testing.assert_array_equal(trunc.Phi_plus, np.eye(20, 19))
@@ -107,7 +114,7 @@ def test_mode_none_pads_and_truncates_in_target_order():
 
 
 def test_unknown_mode_raises():
-    a, b = load_or_skip("toy_a"), load_or_skip("toy_b")
+    a, b = load("toy_a"), load("toy_b")
     with pytest.raises(ValueError, match="valid: aligned, none"):
         align.make(a, b, mode="partial")
 
@@ -132,7 +139,7 @@ def _expected_D(t, idx, left, right):
 
 def test_D_inclined_source_is_H():
     """toy_b (20 deg) -> toy_a (orthogonal): D_r has the paper's blocks exactly."""
-    al = make_or_skip("toy_b", "toy_a")
+    al = make("toy_b", "toy_a")
     c, s = math.cos(math.radians(20.0)), math.sin(math.radians(20.0))
     idx = {side: (al.source_joints.index(f"{side}_hip_pitch"), al.source_joints.index(f"{side}_hip_yaw"))
            for side in ("left", "right")}
@@ -142,7 +149,7 @@ def test_D_inclined_source_is_H():
 
 def test_D_inclined_target_inverse_is_H():
     """toy_a (orthogonal) -> toy_b (20 deg): D_r^-1 (target -> source) has the paper's blocks."""
-    al = make_or_skip("toy_a", "toy_b")
+    al = make("toy_a", "toy_b")
     c, s = math.cos(math.radians(20.0)), math.sin(math.radians(20.0))
     idx = {side: (al.source_joints.index(f"{side}_hip_pitch"), al.source_joints.index(f"{side}_hip_yaw"))
            for side in ("left", "right")}
@@ -172,7 +179,7 @@ def test_D_both_inclined_composes_and_zero_is_identity():
     d0, d0_inv, blocks = align.hip_decoupling(names, 0.0, 0.0)
     np.testing.assert_array_equal(d0, np.eye(4))
     assert blocks == ()
-    np.testing.assert_array_equal(make_or_skip("toy_a", "toy_a").D, np.eye(19))
+    np.testing.assert_array_equal(make("toy_a", "toy_a").D, np.eye(19))
 
 
 def _hip_rotation(robot, values):
@@ -190,7 +197,7 @@ def _hip_rotation(robot, values):
 
 def test_D_sign_matches_the_kinematics():
     """A small inclined-hip pitch on toy_b equals, to first order, the mapped pitch + yaw on toy_a."""
-    a, b = load_or_skip("toy_a"), load_or_skip("toy_b")
+    a, b = load("toy_a"), load("toy_b")
     al = align.make(a, b)
     theta = 1e-3
     x = np.zeros(b.num_joints)
@@ -280,9 +287,10 @@ def _close_loop(model, qpos, passive, eqs, iters=60):
     return q
 
 
+@needs_shared_robots
 def test_luna_J_matches_finite_differences_of_the_linkage():
-    luna = load_or_skip("luna")
-    g1 = load_or_skip("g1")
+    luna = load("luna")
+    g1 = load("g1")
     al = align.make(g1, luna)
     m = luna.mj_model
     assert luna.closed_chains, "luna.toml declares no closed chain"
@@ -334,9 +342,10 @@ def _subtree_bodies(m, roots):
     return out
 
 
+@needs_shared_robots
 def test_luna_joint_observation_goes_through_the_chain():
-    al = make_or_skip("g1", "luna")
-    luna = load_or_skip("luna")
+    al = make("g1", "luna")
+    luna = load("luna")
     x = np.zeros(al.N)
     a, b = luna.joint_names.index("left_ankle_motor_a"), luna.joint_names.index("left_ankle_motor_b")
     x[a] = x[b] = 0.1  # both motors together pitch the ankle
@@ -349,8 +358,9 @@ def test_luna_joint_observation_goes_through_the_chain():
 # --------------------------------------------------------------------------- G1 motion through H1
 
 
+@needs_shared_robots
 def test_g1_motion_to_h1_and_back_keeps_matched_joints():
-    g1, h1 = load_or_skip("g1"), load_or_skip("h1")
+    g1, h1 = load("g1"), load("h1")
     al = align.make(g1, h1)
     rng = np.random.default_rng(0)
     lo, hi = g1.joint_limits.T
@@ -371,40 +381,107 @@ def test_g1_motion_to_h1_and_back_keeps_matched_joints():
                                    atol=1e-5)
 
 
-# --------------------------------------------------------------------------- actions in radians
+# --------------------------------------------------------------------------- action maps
 
 
-@pytest.mark.parametrize("pair", TOY_PAIRS + align.PAIRS[:6], ids=lambda p: f"{p[0]}->{p[1]}")
-def test_aligned_actions_command_the_same_offsets_in_radians(pair):
-    """The source policy's action on the target commands the joint-target offsets (rad) that it
-    commands on the source, mapped by Phi+: on a joint the alignment only permutes, the same
-    radians, whatever the two robots' action scales (G1 ankle 0.44 rad per unit, Oli 0.11)."""
-    src, tgt = load_or_skip(pair[0]), load_or_skip(pair[1])
-    al = align.make(src, tgt)
+ACTION_PAIRS = pairs(*TOY_PAIRS, *align.PAIRS[:6])
+
+
+@pytest.mark.parametrize("pair", ACTION_PAIRS)
+def test_default_action_map_is_the_papers_on_normalized_actions(pair):
+    """The paper's a_r = Phi_r+ a~ on the source policy's output as it is, and the observed last
+    action back with Phi_r; the "none" baseline maps actions by its Phi whatever the units."""
+    al = make(*pair)
+    assert al.action_units == "normalized"
+    np.testing.assert_array_equal(al.Phi_action_plus, al.Phi_plus)
+    np.testing.assert_array_equal(al.Phi_action, al.Phi)
+    for units in align.ACTION_UNITS:
+        none = make(*pair, mode="none", action_units=units)
+        assert none.action_units == units
+        np.testing.assert_array_equal(none.Phi_action_plus, none.Phi_plus)
+        np.testing.assert_array_equal(none.Phi_action, none.Phi)
+
+
+@needs_shared_robots
+def test_g1_to_oli_action_map_is_the_release_scatter():
+    """G1 -> Oli by hand, as the released code maps a G1 policy's normalized action: each Oli joint
+    takes the same-named G1 joint's value (the wrists reorder), the head joints G1 lacks get 0, and
+    the hips are turned onto Oli's inclined pitch axis: pitch / cos a, yaw + tan a * pitch on the
+    left and - on the right (the release's hip_pitch_g1_to_oli, a = 25 deg)."""
+    g1, oli = load("g1"), load("oli")
+    al = align.make(g1, oli)
+    # Oli's hip-pitch axes as read from the MJCF: left (0, cos a, -sin a), right (0, cos a, sin a)
+    ul, ur = oli.hip_pitch_axis["left"], oli.hip_pitch_axis["right"]
+    cos_a, tan_a = ul[1] / np.linalg.norm(ul), -ul[2] / ul[1]
+    assert ur[2] / ur[1] == pytest.approx(tan_a) and math.degrees(math.atan(tan_a)) == pytest.approx(25.0, abs=0.05)
+    rng = np.random.default_rng(5)
+    a_g1 = rng.normal(size=(4, g1.num_joints))
+    g = {n: a_g1[:, i] for i, n in enumerate(g1.joint_names)}
+    j = oli.joint_names.index
+    expected = np.zeros((4, oli.num_joints))
+    for k, n in enumerate(oli.joint_names):
+        if n in g:
+            expected[:, k] = g[n]
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        expected[:, j(f"{side}_hip_pitch")] = g[f"{side}_hip_pitch"] / cos_a
+        expected[:, j(f"{side}_hip_yaw")] = g[f"{side}_hip_yaw"] + sign * tan_a * g[f"{side}_hip_pitch"]
+    assert not expected[:, [j("head_yaw"), j("head_pitch")]].any()
+    np.testing.assert_allclose(a_g1 @ al.Phi_action_plus.T, expected, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(align.action_to_target(al.jax(), a_g1.astype(np.float32))), expected,
+                               rtol=1e-5, atol=1e-5)
+    # one G1 unit of left hip pitch alone: Oli pitch 1 / cos 25 deg, Oli yaw tan 25 deg, nothing else
+    one = np.zeros(g1.num_joints)
+    one[g1.joint_names.index("left_hip_pitch")] = 1.0
+    out = al.Phi_action_plus @ one
+    assert out[j("left_hip_pitch")] == pytest.approx(1.1034, abs=2e-3)
+    assert out[j("left_hip_yaw")] == pytest.approx(0.4663, abs=2e-3)
+    assert np.count_nonzero(out) == 2
+    # a joint the alignment only permutes takes as many action units as the source gave it,
+    # so its offset in radians scales by the two robots' action scales (G1 ankle 0.44 rad, Oli 0.11)
+    ia, ja = g1.joint_names.index("left_ankle_pitch"), j("left_ankle_pitch")
+    assert oli.action_scale[ja] == pytest.approx(0.1121, abs=5e-5) and g1.action_scale[ia] > 3 * oli.action_scale[ja]
+    np.testing.assert_array_equal(expected[:, ja], a_g1[:, ia])
+
+
+@pytest.mark.parametrize("pair", ACTION_PAIRS)
+def test_radians_option_commands_the_same_offsets_in_radians(pair):
+    """action_units="radians" (an ablation beyond the paper): a_r = diag(1/s_r) Phi+ diag(s_s) a~,
+    back with diag(1/s_s) Phi diag(s_r). On a joint the alignment only permutes the source policy then
+    commands the same offset in radians on the target, whatever the two robots' action scales."""
+    src, tgt = load(pair[0]), load(pair[1])
+    al = align.make(src, tgt, action_units="radians")
+    assert al.action_units == "radians"
+    s_s, s_r = src.action_scale, tgt.action_scale
+    np.testing.assert_allclose(al.Phi_action_plus, np.diag(1 / s_r) @ al.Phi_plus @ np.diag(s_s), rtol=1e-12)
+    np.testing.assert_allclose(al.Phi_action, np.diag(1 / s_s) @ al.Phi @ np.diag(s_r), rtol=1e-12)
+    default = align.make(src, tgt)  # the joint maps themselves do not depend on the action units
+    np.testing.assert_array_equal(al.Phi, default.Phi)
+    np.testing.assert_array_equal(al.Phi_plus, default.Phi_plus)
     rng = np.random.default_rng(3)
     a_src = rng.normal(size=(5, al.T))
-    off_src = a_src * src.action_scale  # rad on the source
-    off_tgt = np.asarray(align.action_to_target(al, a_src), float) * tgt.action_scale  # rad on the target
+    off_src = a_src * s_s  # rad on the source
+    off_tgt = np.asarray(align.action_to_target(al, a_src), float) * s_r  # rad on the target
     np.testing.assert_allclose(off_tgt, off_src @ al.Phi_plus.T, rtol=1e-5, atol=1e-6)
     plain = [j for j in range(al.N) if al.pi[j] >= 0 and np.count_nonzero(al.Phi_plus[j]) == 1
              and al.Phi_plus[j, al.pi[j]] == 1.0]
     assert plain, "some joints map one to one"
     for j in plain:
         np.testing.assert_allclose(off_tgt[:, j], off_src[:, al.pi[j]], rtol=1e-5, atol=1e-7)
-    # the observed last action goes the other way with the inverse scaling: Phi_action+ Phi_action = I on
-    # matched joints, as Phi+ Phi
-    rt = al.Phi_action_plus @ al.Phi_action
-    np.testing.assert_allclose(rt, np.diag(al.matched.astype(float)), atol=1e-6)
-    # without the alignment nothing of it is used: actions stay in the target's units
-    none = align.make(src, tgt, mode="none")
-    np.testing.assert_array_equal(none.Phi_action_plus, none.Phi_plus)
+    # the observed last action goes the other way: Phi_action+ Phi_action = I on matched joints, as Phi+ Phi
+    np.testing.assert_allclose(al.Phi_action_plus @ al.Phi_action, np.diag(al.matched.astype(float)), atol=1e-6)
+
+
+def test_unknown_action_units_raise():
+    a, b = load("toy_a"), load("toy_b")
+    with pytest.raises(ValueError, match=r"^alignment action_units 'rad'; valid: normalized, radians$"):
+        align.make(a, b, action_units="rad")
 
 
 # --------------------------------------------------------------------------- observation map
 
 
 def test_obs_to_source_maps_joint_terms_and_places_groups():
-    a, b = load_or_skip("toy_a"), load_or_skip("toy_b")
+    a, b = load("toy_a"), load("toy_b")
     al = align.make(a, b)
     rng = np.random.default_rng(1)
     H, F = 4, 3
@@ -429,10 +506,10 @@ def test_obs_to_source_maps_joint_terms_and_places_groups():
         assert i == out[group].shape[-1]
 
 
-@pytest.mark.parametrize("pair", (("toy_a", "toy_b"), ("g1", "luna")), ids=lambda p: f"{p[0]}->{p[1]}")
+@pytest.mark.parametrize("pair", pairs(("toy_a", "toy_b"), ("g1", "luna")))
 def test_jit_matches_numpy(pair):
-    al = make_or_skip(*pair)
-    tgt = load_or_skip(pair[1])
+    al = make(*pair)
+    tgt = load(pair[1])
     rng = np.random.default_rng(2)
     arrs = al.jax()
     a_src = rng.normal(size=(7, al.T)).astype(np.float32)
@@ -462,6 +539,13 @@ def test_cli_prints_table_blocks_and_round_trip(capsys):
     assert "left_shoulder_yaw" in out and "(dropped)" in out and "waist_yaw" in out
     assert "D_r non-identity blocks" in out and "J_r: identity" in out
     assert "round trip max|Phi+ Phi - I| on matched joints: " in out
+    assert "action units: normalized\n" in out
     args = parser.parse_args(["align", "toy_a", "toy_b", "--mode", "none"])
     assert args.func(args) == 0
     assert "D_r: identity" in capsys.readouterr().out
+    args = parser.parse_args(["align", "toy_a", "toy_b", "--action-units", "radians"])
+    assert args.func(args) == 0
+    assert "action units: radians\n" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        parser.parse_args(["align", "toy_a", "toy_b", "--action-units", "rad"])
+    assert "invalid choice: 'rad'" in capsys.readouterr().err

@@ -9,11 +9,11 @@ def test_claims_values_by_hand(tmp_path):
     md = claims.claims_markdown(make_results(tmp_path / "results"))
     # g1->oli: LoRA is cell k=0, Scratch k=1 (+0.3). Early: first 3 iterations (0, 1, 2) -> 2.1 + 0.025;
     # final: the last iteration (9) -> 2.9 + 0.025. Scratch is higher on both: the claim disagrees.
-    assert "| g1->oli | 10 it x 64 envs x 2 seed(s) (15,360 env-steps per run) | 2.125 vs 2.425 | disagrees " \
+    assert "| g1->oli | Scratch | 10 it x 64 envs x 2 seed(s) (15,360 env-steps per run) | 2.125 vs 2.425 | disagrees " \
            "| 2.925 vs 3.225 | disagrees |" in md
     # held-out static: success 0.5 + 0.05 seed (+0.05 k), window success 0.6 + 0.05 seed (+0.05 k),
     # window tracked 0.7 (+0.05 k), MPJPE 80 + seed (-5 k)
-    assert ("| g1->oli | OMOMO (static) | 52.5 % vs 57.5 % | disagrees | 62.5 % vs 67.5 % | disagrees "
+    assert ("| g1->oli | Scratch | OMOMO (static) | 52.5 % vs 57.5 % | disagrees | 62.5 % vs 67.5 % | disagrees "
             "| 70.0 % vs 75.0 % | disagrees "
             "| 80.5 vs 75.5 | disagrees |") in md
     # peft: lora k=0 (6150 of 100000 params trainable), full align k=3, full no-align k=4; every curve
@@ -172,3 +172,28 @@ def test_one_sided_transfer_and_a_done_sources_progress(tmp_path):
     src = md.split("### Source policies (sweep `sources`)")[1].split("###")[0]
     assert "Held-out metrics at the iterations evaluated" in src and "### Running" not in md
     assert "| g1->g1 mlp Scratch | OMOMO (static) | 300 | 29.5M | 3.0 | 30.0 % | 60.0 % |" in src
+
+
+def test_claims_against_both_scratches(tmp_path):
+    """A transfer sweep with the released code's Scratch beside the paper's gets a row against each
+    (cells k = 0 LoRA, 1 Scratch, 2 Scratch (release): final rewards 2.925, 3.225, 3.525)."""
+    import pandas as pd
+
+    from study.report import data
+
+    root = tmp_path / "results"
+    root.mkdir()
+    cells = [_cell("transfer", 0, pair="g1->oli"),
+             _cell("transfer", 1, pair="g1->oli", method="scratch", align=False, rank=0, scope="-"),
+             _cell("transfer", 2, pair="g1->oli", method="scratch", align=False, rank=0, scope="-")]
+    cells[1]["recipe"], cells[2]["recipe"] = "paper", "release"
+    _write(root, "transfer", cells)
+    sw = data.load_sweep(root, "transfer")
+    assert list(sw.cells["base_label"]) == [data.ANY2ANY, data.SCRATCH, data.SCRATCH_RELEASE]
+    md = "\n".join(claims.transfer_section(sw))
+    assert "| g1->oli | Scratch | 10 it x 64 envs x 2 seed(s) (15,360 env-steps per run) | 2.125 vs 2.425 |" in md
+    assert "| g1->oli | Scratch (release) | 10 it x 64 envs x 2 seed(s) (15,360 env-steps per run) | 2.125 vs 2.725 |" in md
+    # a table written before the recipe column: every Scratch is the paper's
+    pd.read_parquet(root / "transfer" / "cells.parquet").drop(columns=["recipe"]).to_parquet(
+        root / "transfer" / "cells.parquet")
+    assert set(data.load_sweep(root, "transfer").cells["base_label"]) == {data.ANY2ANY, data.SCRATCH}

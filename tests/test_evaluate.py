@@ -59,7 +59,7 @@ def policy_path(tmp_path_factory, toy, clips):
                       ppo=ppo.PPOConfig(num_steps=4, minibatches=2), net=NetConfig(hidden=(32, 32)))
     prog = train.make_train(cell, motions=[clips["stand"]])
     masks = peft.masks(cell.peft_spec)
-    shapes = jax.eval_shape(prog.init, jax.random.key(0), masks, jnp.ones(prog.n_clips), prog.hp)  # traced only
+    shapes = jax.eval_shape(prog.init, jax.random.key(0), masks, jnp.ones(prog.n_clips), prog.hp, prog.bank)  # traced only
     net = nets.init(jax.random.key(1), prog.net_spec)
     net = eqx.tree_at(lambda n: n.actor.out.w, net, net.actor.out.w * 100.0)
     tree = {"net": net, "log_std": jnp.full((toy.num_joints,), math.log(0.6), jnp.float32),
@@ -91,7 +91,7 @@ def test_eval_cli_on_synthetic_heldout_sets(policy_path, tmp_path, capsys):
     text = capsys.readouterr().out
     assert rc == 0, text
     assert "success" in text and "static_synthetic" in text and "lafan_synthetic" in text
-    assert "root tilt (gravity_z) > 0.8" in text and "near_ground" in text
+    assert "root orientation error (geodesic_sq) > 0.8" in text and "near_ground" in text
     rows = json.loads(out.read_text())
     assert [r["set"] for r in rows] == ["static_synthetic", "lafan_synthetic"]
     for r in rows:
@@ -125,7 +125,7 @@ def test_mjx_and_mujoco_agree(ev):
     for ta, tb in zip(a, b):
         assert ta["steps"] == tb["steps"] == 9
         np.testing.assert_allclose(ta["qpos0"], tb["qpos0"], atol=1e-6)  # both start at the reference frame
-        np.testing.assert_allclose(ta["qpos0"], ev.bank_np.qpos[ta["clip"], 0], atol=1e-6)
+        np.testing.assert_allclose(ta["qpos0"], ev.bank_np.qpos[ev.bank_np.offset[ta["clip"]]], atol=1e-6)
         # Same model, substeps and observation code; the physics differ in precision (float32 MJX,
         # float64 MuJoCo) and in the constraint solver's implementation. While contacts persist the
         # two agree to ~1e-7 m; a foot touching down inside a step (the solver stops after 3

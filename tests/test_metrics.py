@@ -94,14 +94,15 @@ def test_fall_body_height_exact_threshold():
 
 
 def test_fall_orientation_exact_frame():
-    # Tilt about x by a: |g_ref,z - g_z| = 1 - cos a crosses 0.8 at a = acos(0.2) (yaw of the
-    # reference does not count).
+    # Tilt about x by a: the squared geodesic error a^2 crosses 0.8 at a = sqrt(0.8) (51.2 deg); the
+    # reference's yaw does not matter, the error is taken relative to it.
     T = 10
     ref_root, ref_quat, ref_bodies = reference(T)
-    a_star = math.acos(0.2)
-    angles = np.array([0.0, 0.4, 0.8, 1.2, a_star - 1e-7, a_star + 1e-7, 1.5, 1.6, 1.7, 1.8])
+    a_star = math.sqrt(0.8)
+    angles = np.array([0.0, 0.2, 0.4, 0.6, a_star - 1e-7, a_star + 1e-7, 1.0, 1.1, 1.2, 1.3])
     quat = np.stack([qm.mul(q, axis_angle([1, 0, 0], a)) for q, a in zip(ref_quat, angles)])
-    np.testing.assert_allclose(metrics.tilt_error(ref_quat, quat), 1.0 - np.cos(angles), atol=1e-12)
+    np.testing.assert_allclose(metrics.tilt_error(ref_quat, quat), angles ** 2, atol=1e-9)
+    np.testing.assert_allclose(metrics.tilt_error(ref_quat, quat, "gravity_z"), 1.0 - np.cos(angles), atol=1e-12)
     m = run(ref_root, ref_root, ref_quat, quat, ref_bodies, ref_bodies, np.zeros((T, 2)))
     assert m["failure_frame"] == 5 and m["failure_reason"] == "root_ori"
     assert m["base_ori_err_deg"] == pytest.approx(np.degrees(angles[:6]).mean(), abs=1e-6)
@@ -117,13 +118,25 @@ def test_tilt_criterion_hand_computed():
     up = np.array([1.0, 0.0, 0.0, 0.0])
     yaw90 = axis_angle([0, 0, 1], math.radians(90.0))
     pitch50 = axis_angle([0, 1, 0], math.radians(50.0))
+    pitch55 = axis_angle([0, 1, 0], math.radians(55.0))
+    yaw55 = axis_angle([0, 0, 1], math.radians(55.0))
     pitch80 = axis_angle([0, 1, 0], math.radians(80.0))
-    # gravity_z (default, the public tracking code): yaw is free, 50 deg gives 1 - cos 50 = 0.357
-    assert metrics.tilt_error(up, yaw90) == pytest.approx(0.0, abs=1e-12)
-    assert metrics.tilt_error(up, pitch50) == pytest.approx(1.0 - math.cos(math.radians(50.0)), abs=1e-12)
-    assert not _ori_fails(up, yaw90) and not _ori_fails(up, pitch50) and _ori_fails(up, pitch80)
+    # the default (the paper's formula as the release computes it): squared geodesic error > 0.8,
+    # yaw included: 50 deg = 0.873 rad -> 0.762 passes, 55 deg = 0.960 rad -> 0.921 fails
+    assert metrics.PAPER.tilt == "geodesic_sq" and metrics.PAPER.root_tilt == 0.8
+    assert metrics.tilt_error(up, pitch50) == pytest.approx(math.radians(50.0) ** 2, abs=1e-9)
+    assert not _ori_fails(up, pitch50) and _ori_fails(up, pitch55) and _ori_fails(up, yaw55)
+    # the release's threshold, 1.0 (57.3 deg): 55 deg passes it
+    assert not _ori_fails(up, pitch55, metrics.RELEASE) and _ori_fails(up, pitch80, metrics.RELEASE)
+    assert metrics.Termination.from_dict("release") == metrics.RELEASE
+    # gravity_z (BeyondMimic): yaw is free, 50 deg gives 1 - cos 50 = 0.357; fails past 78.5 deg
+    bm = metrics.PRESETS["beyondmimic"]
+    assert metrics.tilt_error(up, yaw90, "gravity_z") == pytest.approx(0.0, abs=1e-12)
+    assert metrics.tilt_error(up, pitch50, "gravity_z") == pytest.approx(1.0 - math.cos(math.radians(50.0)), abs=1e-12)
+    assert not _ori_fails(up, yaw90, bm) and not _ori_fails(up, pitch55, bm) and _ori_fails(up, pitch80, bm)
     # angle: the angle between the gravity directions, 0.8 rad = 45.8 deg (the paper's "about 46 deg")
-    angle = metrics.Termination(tilt="angle")
+    angle = metrics.PRESETS["tilt_angle"]
+    assert angle == metrics.Termination(tilt="angle")
     assert metrics.tilt_error(up, pitch50, "angle") == pytest.approx(math.radians(50.0), abs=1e-9)
     assert not _ori_fails(up, yaw90, angle) and _ori_fails(up, pitch50, angle)
     assert not _ori_fails(up, axis_angle([1, 0, 0], math.radians(45.5)), angle)
@@ -131,10 +144,10 @@ def test_tilt_criterion_hand_computed():
     # a reference pitched 30 deg against a robot rolled 30 deg: equal g_z (cos 30), and the gravity
     # directions (sin 30, 0, -cos 30) and (0, -sin 30, -cos 30) are acos(cos^2 30) = 41.4 deg apart
     p30, r30 = axis_angle([0, 1, 0], math.radians(30.0)), axis_angle([1, 0, 0], math.radians(30.0))
-    assert metrics.tilt_error(p30, r30) == pytest.approx(0.0, abs=1e-12)
+    assert metrics.tilt_error(p30, r30, "gravity_z") == pytest.approx(0.0, abs=1e-12)
     assert metrics.tilt_error(p30, r30, "angle") == pytest.approx(math.acos(0.75), abs=1e-9)
     np.testing.assert_allclose(qm.gravity_in_frame(p30), [0.5, 0.0, -math.cos(math.radians(30.0))], atol=1e-12)
-    # geodesic (the old criterion): a heading drift of 90 deg fails an upright robot
+    # geodesic (unsquared, rad): a heading drift of 90 deg fails an upright robot
     geo = metrics.Termination(tilt="geodesic")
     assert _ori_fails(up, yaw90, geo) and metrics.tilt_error(up, yaw90, "geodesic") == pytest.approx(math.pi / 2)
 
@@ -143,8 +156,10 @@ def test_termination_fields_are_checked():
     for bad in ({"root_tilt": 0.0}, {"root_height": -0.1}, {"body_height": float("nan")}):
         with pytest.raises(ValueError, match=f"env.termination.{next(iter(bad))}"):
             metrics.Termination(**bad)
-    with pytest.raises(ValueError, match="valid: gravity_z, angle, geodesic"):
+    with pytest.raises(ValueError, match="valid: geodesic_sq, gravity_z, angle, geodesic"):
         metrics.Termination(tilt="yaw")
+    with pytest.raises(ValueError, match="valid presets: paper, release, beyondmimic, tilt_angle"):
+        metrics.Termination.from_dict("isaac")
     with pytest.raises(ValueError, match="unknown field"):
         metrics.Termination.from_dict({"root_tlt": 0.8})
 

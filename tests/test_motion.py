@@ -27,7 +27,7 @@ MOTIONS = paths.motions_dir()
 needs_motions = pytest.mark.skipif(MOTIONS is None, reason="../shared/motions is absent (no real motion corpus)")
 ROOT = Path(__file__).resolve().parent.parent
 
-# Every motion file of ../shared/motions/SOURCES.md (section 3), at its place in the train/heldout
+# Every motion file of ../shared/motions/SOURCES.md (sections 3 and 6), at its place in the train/heldout
 # layout: (path, robot, format, fps, frames as stored in the file).
 EXPECTED = [
     ("heldout/static/g1_moves_bonus/B_HandsUp.csv", "g1", "unitree_csv", 60.0, 442),
@@ -78,6 +78,34 @@ EXPECTED = [
     ("train/gmt/walk_stand.pkl", "g1", "gmt_pkl", 29.93, 222),
     ("train/gmt/airkick_stand.pkl", "g1", "gmt_pkl", 29.89, 200),
     ("train/gmt/dance_waltz.pkl", "g1", "gmt_pkl", 33.25, 269),
+    # SOURCES.md section 6: the LAFAN1 train split (27 G1 clips; frames = rows of each file, as listed there).
+    ("train/lafan1_retargeting_mirror/g1/dance1_subject1.csv", "g1", "unitree_csv", 30.0, 3945),
+    ("train/lafan1_retargeting_mirror/g1/dance1_subject3.csv", "g1", "unitree_csv", 30.0, 3945),
+    ("train/lafan1_retargeting_mirror/g1/dance2_subject1.csv", "g1", "unitree_csv", 30.0, 6771),
+    ("train/lafan1_retargeting_mirror/g1/dance2_subject2.csv", "g1", "unitree_csv", 30.0, 6771),
+    ("train/lafan1_retargeting_mirror/g1/dance2_subject4.csv", "g1", "unitree_csv", 30.0, 6771),
+    ("train/lafan1_retargeting_mirror/g1/dance2_subject5.csv", "g1", "unitree_csv", 30.0, 6771),
+    ("train/lafan1_retargeting_mirror/g1/fight1_subject3.csv", "g1", "unitree_csv", 30.0, 7347),
+    ("train/lafan1_retargeting_mirror/g1/fight1_subject5.csv", "g1", "unitree_csv", 30.0, 7347),
+    ("train/lafan1_retargeting_mirror/g1/fightAndSports1_subject1.csv", "g1", "unitree_csv", 30.0, 7355),
+    ("train/lafan1_retargeting_mirror/g1/fightAndSports1_subject4.csv", "g1", "unitree_csv", 30.0, 7355),
+    ("train/lafan1_retargeting_mirror/g1/jumps1_subject2.csv", "g1", "unitree_csv", 30.0, 7334),
+    ("train/lafan1_retargeting_mirror/g1/jumps1_subject5.csv", "g1", "unitree_csv", 30.0, 7334),
+    ("train/lafan1_retargeting_mirror/g1/run1_subject5.csv", "g1", "unitree_csv", 30.0, 7135),
+    ("train/lafan1_retargeting_mirror/g1/run2_subject1.csv", "g1", "unitree_csv", 30.0, 7345),
+    ("train/lafan1_retargeting_mirror/g1/run2_subject4.csv", "g1", "unitree_csv", 30.0, 7345),
+    ("train/lafan1_retargeting_mirror/g1/sprint1_subject2.csv", "g1", "unitree_csv", 30.0, 8194),
+    ("train/lafan1_retargeting_mirror/g1/sprint1_subject4.csv", "g1", "unitree_csv", 30.0, 8194),
+    ("train/lafan1_retargeting_mirror/g1/walk1_subject2.csv", "g1", "unitree_csv", 30.0, 7840),
+    ("train/lafan1_retargeting_mirror/g1/walk1_subject5.csv", "g1", "unitree_csv", 30.0, 7840),
+    ("train/lafan1_retargeting_mirror/g1/walk2_subject1.csv", "g1", "unitree_csv", 30.0, 7146),
+    ("train/lafan1_retargeting_mirror/g1/walk2_subject3.csv", "g1", "unitree_csv", 30.0, 7146),
+    ("train/lafan1_retargeting_mirror/g1/walk2_subject4.csv", "g1", "unitree_csv", 30.0, 7146),
+    ("train/lafan1_retargeting_mirror/g1/walk3_subject1.csv", "g1", "unitree_csv", 30.0, 7399),
+    ("train/lafan1_retargeting_mirror/g1/walk3_subject2.csv", "g1", "unitree_csv", 30.0, 7399),
+    ("train/lafan1_retargeting_mirror/g1/walk3_subject3.csv", "g1", "unitree_csv", 30.0, 7399),
+    ("train/lafan1_retargeting_mirror/g1/walk3_subject4.csv", "g1", "unitree_csv", 30.0, 7399),
+    ("train/lafan1_retargeting_mirror/g1/walk3_subject5.csv", "g1", "unitree_csv", 30.0, 7399),
 ]
 # SOURCES.md section 4: H1 frames beyond Unitree's H1 limits (more than 0.02 rad outside).
 H1_FRAMES_BEYOND = {"walk1_subject1": 273, "run1_subject2": 184, "dance1_subject2": 438, "fight1_subject2": 576}
@@ -299,9 +327,25 @@ def g1_rows():
 
 
 def test_good_csv_roundtrip(tmp_path, g1, g1_rows):
+    """The 120 rows at 60 fps (g1_moves) come back at 50 fps: floor(119 / 60 * 50) + 1 = 100 frames,
+    frame k at t = k / 50 s, i.e. at source row 1.2 k. Positions and joint angles interpolate
+    linearly between rows: x = 0.1 t is exact, z and the joints are the rows' linear interpolation;
+    the root turns about z only (yaw 0.4 t, xyzw in the file), which slerp keeps exact: wxyz
+    (cos(0.2 t), 0, 0, sin(0.2 t)). The CSV's joint columns are in G1's joint order."""
     p = _write_csv(tmp_path / "g1_moves" / "ok.csv", g1_rows)
     m = motion.load(p, g1)
-    assert m.num_frames == int(np.floor((len(g1_rows) - 1) / 60 * 50)) + 1  # g1_moves: 60 fps
+    assert m.num_frames == 100 and m.fps == 50.0
+    t = np.arange(100) / 50.0
+    row = 1.2 * np.arange(100)  # source row of each output frame
+    lerp = lambda col: np.interp(row, np.arange(len(g1_rows)), g1_rows[:, col])  # noqa: E731
+    np.testing.assert_allclose(m.root_pos[:, 0], 0.1 * t, atol=1e-8)
+    np.testing.assert_allclose(m.root_pos[:, 1], 0.0, atol=1e-12)
+    np.testing.assert_allclose(m.root_pos[:, 2], lerp(2), atol=1e-8)
+    np.testing.assert_allclose(m.root_quat, np.stack([np.cos(0.2 * t), 0 * t, 0 * t, np.sin(0.2 * t)], 1), atol=1e-8)
+    want = np.stack([lerp(7 + j) for j in range(29)], 1)
+    np.testing.assert_allclose(m.joint_pos, want, atol=1e-8)
+    np.testing.assert_allclose(m.joint_vel[1:-1], (want[2:] - want[:-2]) / (2 * 0.02), atol=1e-5)  # central
+    np.testing.assert_allclose(m.body_pos[:, 0], m.root_pos, atol=1e-9)  # body 0 is the pelvis, the root
 
 
 @pytest.mark.parametrize("case,match", [
@@ -787,19 +831,28 @@ _PREVIEW = ("import argparse, sys; from study.motions import cli as motions_cli;
 
 
 def test_cli_preview(tmp_path):
+    """Skipped only where no offscreen OpenGL context can be made at all (a bare mujoco.Renderer in a
+    subprocess, per backend); where one can, `motions preview` must work under that backend, and
+    anything else it does (a crash, an error exit) fails the test."""
+    probe = ("import mujoco; m = mujoco.MjModel.from_xml_string('<mujoco/>'); "
+             "r = mujoco.Renderer(m, 16, 16); r.close()")
+    gl, reasons = None, []
+    for cand in ("egl", "osmesa"):
+        env = dict(os.environ, MUJOCO_GL=cand, EGL_PLATFORM=os.environ.get("EGL_PLATFORM", "surfaceless"))
+        p = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env=env, timeout=120)
+        if p.returncode == 0:
+            gl = cand
+            break
+        reasons.append(f"MUJOCO_GL={cand}: {(p.stderr.strip().splitlines() or ['?'])[-1][:200]}")
+    if gl is None:
+        pytest.skip("no offscreen OpenGL context here: " + " | ".join(reasons))
     clip = motion.save(synthetic.synthesize(robots.load("toy_a"), "walk", 3.0), tmp_path / "walk.npz")
     out = tmp_path / "strip.png"
-    reasons = []
-    for gl in ("egl", "osmesa"):
-        env = dict(os.environ, MUJOCO_GL=gl, PYTHONPATH=str(ROOT))
-        r = subprocess.run([sys.executable, "-c", _PREVIEW, "motions", "preview", str(clip), "--robot", "toy_a",
-                            "--out", str(out), "--width", "160", "--height", "200"],
-                           capture_output=True, text=True, env=env, cwd=ROOT, timeout=120)
-        if r.returncode == 0:
-            break
-        reasons.append(f"MUJOCO_GL={gl}: {(r.stderr.strip().splitlines() or ['?'])[-1][:200]}")
-    else:
-        pytest.skip("no offscreen OpenGL context here: " + " | ".join(reasons))
+    env = dict(os.environ, MUJOCO_GL=gl, PYTHONPATH=str(ROOT))
+    r = subprocess.run([sys.executable, "-c", _PREVIEW, "motions", "preview", str(clip), "--robot", "toy_a",
+                        "--out", str(out), "--width", "160", "--height", "200"],
+                       capture_output=True, text=True, env=env, cwd=ROOT, timeout=120)
+    assert r.returncode == 0, f"MUJOCO_GL={gl} makes a context, yet the preview failed:\n{r.stdout}{r.stderr}"
     data = out.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n"
     w, h = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")

@@ -392,6 +392,65 @@ def test_oli_runs_its_serial_model():
     assert r.dof_split() == {"leg": 12, "arm": 14, "waist": 3, "head": 2}
 
 
+# The torque Oli's simulation clamps at, per actuator group of the released Isaac Lab config
+# (Ming827/any2any_sonic2Oli, envs/manager_env/robots/oli.py: effort_limit_sim), the MJCF's
+# ctrlrange that rates the motors, and the action scales the release hard-codes.
+OLI_GROUPS = {  # group: (canonical-name regex, release clamp N m, MJCF ctrlrange N m, action scale rad)
+    "legs": (r"hip|knee", 139.0, 140.0, 0.2511),
+    "feet": (r"ankle", 93.0, 42.0, 0.1121),
+    "waist": (r"waist", 93.0, 42.0, 0.1121),
+    "arms": (r"shoulder|elbow", 87.0, 42.0, 0.1200),
+    "head_wrist": (r"head|wrist", 15.0, 19.0, 0.3141),
+}
+
+
+@pytest.mark.shared
+def test_oli_clamps_torque_at_the_release_limits_with_its_action_scales():
+    r = robots.load("oli")
+    m = r.mj_model
+    up = robots.upstream_model("oli")
+    seen = set()
+    for group, (rx, clamp, rated, scale) in OLI_GROUPS.items():
+        ids = [i for i, n in enumerate(r.joint_names) if re.search(rx, n)]
+        assert ids, group
+        seen |= set(ids)
+        np.testing.assert_array_equal(m.actuator_forcerange[ids], np.tile([-clamp, clamp], (len(ids), 1)), err_msg=group)
+        assert m.actuator_forcelimited[ids].all(), group
+        np.testing.assert_array_equal(r.effort_limit[ids], clamp, err_msg=group)
+        np.testing.assert_allclose(r.action_scale[ids], scale, atol=5e-5, err_msg=group)
+        np.testing.assert_array_equal(m.actuator_user[ids, 0], rated, err_msg=group)
+        for i in ids:  # the upstream motor's ctrlrange is the rated effort
+            a = [k for k in range(up.nu) if up.actuator_trnid[k, 0] == up.joint(r.mjcf_joint_names[i]).id]
+            np.testing.assert_array_equal(up.actuator_ctrlrange[a[0]], [-rated, rated], err_msg=r.joint_names[i])
+    assert seen == set(range(r.num_joints))
+    # the clamp is on the PD torque: a target far off saturates at the limit, in both directions
+    d = mujoco.MjData(m)
+    d.qpos[:] = r.default_qpos
+    for sign in (1.0, -1.0):
+        d.ctrl[:] = r.default_joint_pos + sign * 3.0
+        mujoco.mj_forward(m, d)
+        np.testing.assert_allclose(d.actuator_force, sign * r.effort_limit, rtol=1e-12)
+
+
+@pytest.mark.shared
+def test_effort_limit_also_sets_a_joints_own_force_range(tmp_path, monkeypatch):
+    """G1's joints carry an actuatorfrcrange, which clamps too: a config limit is written there as well,
+    and the action scale stays the MJCF's."""
+    stock = robots.load("g1")
+    _write_config(tmp_path, monkeypatch, "g1", "g1_strong", ("[joints]", '[effort_limit]\n"knee" = 200.0\n\n[joints]'))
+    r = robots.load("g1_strong")
+    m = r.mj_model
+    knees = [i for i, n in enumerate(r.joint_names) if "knee" in n]
+    rest = [i for i in range(r.num_joints) if i not in knees]
+    jids = m.actuator_trnid[:, 0]
+    np.testing.assert_array_equal(m.actuator_forcerange[knees, 1], 200.0)
+    np.testing.assert_array_equal(m.jnt_actfrcrange[jids[knees], 1], 200.0)
+    np.testing.assert_array_equal(m.actuator_forcerange[rest], stock.mj_model.actuator_forcerange[rest])
+    np.testing.assert_array_equal(m.jnt_actfrcrange[jids[rest]], stock.mj_model.jnt_actfrcrange[jids[rest]])
+    np.testing.assert_allclose(r.action_scale, stock.action_scale, rtol=1e-12)
+    assert stock.effort_limit[knees[0]] == 139.0
+
+
 # ----------------------------------------------------------------------------- bad input
 
 
@@ -556,6 +615,12 @@ def test_name_must_equal_the_file_name(tmp_path, monkeypatch):
     (("center = [0.03, 0.0, -0.04]", "center = [0.03, -0.04]"), "sole.center"),
     (('feet = ["left_ankle_roll_link", "right_ankle_roll_link"]', 'feet = ["left_ankle_roll_link"]'), "feet"),
     (('"knee" = 0.4', '"knee" = "bent"'), "default_pose.knee"),
+    (("[joints]", '[effort_limit]\n"elbw" = 10.0\n\n[joints]'), "effort_limit.elbw"),  # matches no joint
+    (("[joints]", '[effort_limit]\n"knee" = 0.0\n\n[joints]'), "effort_limit.knee"),
+    (("[joints]", '[effort_limit]\n"knee" = -5\n\n[joints]'), "effort_limit.knee"),
+    (("[joints]", '[effort_limit]\n"knee" = "strong"\n\n[joints]'), "effort_limit.knee"),
+    (("[joints]", '[effort_limit]\n"knee(" = 10.0\n\n[joints]'), "effort_limit.knee("),
+    (("[joints]", 'effort_limit = 10.0\n\n[joints]'), "effort_limit"),
 ])
 def test_bad_field_is_one_line_naming_file_and_field(tmp_path, monkeypatch, edit, field):
     f = _write_config(tmp_path, monkeypatch, "toy_a", "bad_field", edit)
@@ -713,7 +778,7 @@ def test_export_round_trip(name, tmp_path, monkeypatch):
     assert again.mass == pytest.approx(built.mass)
     np.testing.assert_allclose(again.default_qpos, built.default_qpos, atol=1e-9)
     # MuJoCo's XML writer keeps 6 significant digits, so derived gains agree to ~1e-6 relative.
-    for field in ("default_joint_pos", "kp", "kd", "action_scale", "joint_limits", "tracked_body_ids"):
+    for field in ("default_joint_pos", "kp", "kd", "action_scale", "effort_limit", "joint_limits", "tracked_body_ids"):
         np.testing.assert_allclose(getattr(again, field), getattr(built, field), rtol=1e-5, atol=1e-9, err_msg=field)
     assert again.closed_chains == built.closed_chains
     assert again.hip_inclination_deg == pytest.approx(built.hip_inclination_deg)

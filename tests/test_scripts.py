@@ -13,6 +13,7 @@ import tarfile
 import textwrap
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from study import sweep
@@ -73,7 +74,7 @@ def _repo(tmp: Path) -> Path:
     """A stand-in repository root with the scripts (so `results` is its own, not this repo's)."""
     repo = tmp / "repo"
     (repo / "scripts").mkdir(parents=True)
-    for s in ("slice.sh", "unslice.sh"):
+    for s in ("slice.sh", "unslice.sh", "corpus_pack.py"):
         shutil.copy2(SCRIPTS / s, repo / "scripts" / s)
     (repo / "sweeps").mkdir()
     return repo
@@ -190,10 +191,13 @@ def test_pack_gpu_archives_what_a_call_carries_and_slice_unpacks_it(tmp_path):
             z.writestr(name, "# " + name)
     (repo / "build" / "motions" / "train").mkdir(parents=True)
     (repo / "build" / "motions" / "train" / "walk.npz").write_bytes(b"clip")
+    csv = "0.100000,-1.250000,3.000000\n0.100001,-1.249000,3.000000\n"
+    (repo / "build" / "motions" / "train" / "g1").mkdir()
+    (repo / "build" / "motions" / "train" / "g1" / "walk.csv").write_text(csv)
     env = {**os.environ, "PY": sys.executable}
     r = subprocess.run(["bash", "scripts/pack_gpu.sh"], cwd=repo, env=env, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
-    assert sorted(p.name for p in (repo / "build" / "gpu").iterdir()) == ["motions.tar.xz", "site.tar.xz"]
+    assert sorted(p.name for p in (repo / "build" / "gpu").iterdir()) == ["motions.pack.xz", "site.tar.xz"]
     with tarfile.open(repo / "build" / "gpu" / "site.tar.xz") as t:
         names = {n for n in t.getnames() if n.endswith((".py", ".h", ".xml"))}
     assert names == {"site/mujoco/__init__.py", "site/mujoco/mjx/__init__.py"}
@@ -205,6 +209,7 @@ def test_pack_gpu_archives_what_a_call_carries_and_slice_unpacks_it(tmp_path):
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "pack" / "site" / "mujoco" / "mjx" / "__init__.py").is_file()
     assert (tmp_path / "pack" / "motions" / "train" / "walk.npz").read_bytes() == b"clip"
+    assert (tmp_path / "pack" / "motions" / "train" / "g1" / "walk.csv").read_text() == csv
     bad = subprocess.run(["bash", str(repo / "scripts" / "pack_gpu.sh"), "x"], cwd=tmp_path, env=env,
                          capture_output=True, text=True)
     assert bad.returncode == 1 and "no wheels in build/whl" in bad.stderr
@@ -270,3 +275,46 @@ def test_slice_packs_what_a_call_can_return(tmp_path):
     assert (back / "checkpoints/slice/g1_mlp.eqx").read_bytes() == (r_dir / "sources/runs/S/policy_0.eqx").read_bytes()
     assert (back / "transfer_mlp/runs/B/ckpt_000010.eqx").read_bytes() == \
         (r_dir / "transfer_mlp/runs/B/ckpt_000010.eqx").read_bytes()
+
+
+def _corpus_pack():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("corpus_pack", SCRIPTS / "corpus_pack.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_corpus_pack_round_trips_byte_for_byte(tmp_path):
+    """corpus_pack.py: six-decimal CSVs go in as int32 frame differences, a "-0.000000" by its position,
+    everything else (a ragged file, other decimals, a non-CSV) as it is; each unpacks to its bytes."""
+    cp = _corpus_pack()
+    src = tmp_path / "src"
+    (src / "g1").mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    q = np.cumsum(rng.normal(0, 0.01, (50, 7)), axis=0)  # a slowly changing clip, like joint angles
+    files = {
+        "g1/walk.csv": "".join(",".join(f"{v:.6f}" for v in row) + "\n" for row in q),
+        "g1/negzero.csv": "0.000000,-0.000000\n0.100000,0.200000\n",  # kept by its position
+        "g1/ragged.csv": "0.100000,0.200000\n0.300000\n",
+        "g1/short.csv": "0.1,0.2\n",  # not six decimals
+        "notes.txt": "not a clip\n",
+    }
+    for name, text in files.items():
+        (src / name).write_text(text)
+    (src / "bin.npz").write_bytes(bytes(range(256)))
+    r = cp.pack(src, tmp_path / "c.xz")
+    assert (r["files"], r["delta"]) == (6, 2)  # walk.csv and negzero.csv as differences
+    assert cp.unpack(tmp_path / "c.xz", tmp_path / "out") == 6
+    for p in src.rglob("*"):
+        if p.is_file():
+            assert (tmp_path / "out" / p.relative_to(src)).read_bytes() == p.read_bytes(), p
+    # the differences: the first row, then frame-to-frame steps, in micro-units, column by column
+    d, negzero = cp._as_delta(files["g1/walk.csv"])
+    assert negzero == [] and cp._as_delta(files["g1/negzero.csv"])[1] == [1]
+    a = np.round(np.array([[float(f"{v:.6f}") for v in row] for row in q]) * 1e6).astype(np.int64)
+    assert d.shape == (7, 50) and np.array_equal(d[:, 0], a[0]) and np.array_equal(d[:, 1:], np.diff(a, axis=0).T)
+    (tmp_path / "bad.xz").write_bytes(__import__("lzma").compress(b"something else"))
+    with pytest.raises(SystemExit, match="not a corpus pack"):
+        cp.unpack(tmp_path / "bad.xz", tmp_path / "o2")

@@ -39,14 +39,14 @@ CACHE = os.environ.get("JAX_COMPILATION_CACHE_DIR") or str(ROOT / ".jax_cache")
 # Hand-written: (cells, runs = cells x seeds, groups, pretraining runs) per file and scale.
 EXPECTED = {
     "smoke": {"cpu": (4, 8, 2, 1), "gpu": (4, 8, 2, 1)},
-    "transfer": {"cpu": (14, 14, 14, 2), "slice": (14, 28, 14, 2), "gpu": (14, 42, 14, 2)},
+    "transfer": {"cpu": (21, 21, 21, 2), "slice": (21, 42, 21, 2), "gpu": (21, 63, 21, 2)},
     "scope": {"cpu": (20, 20, 4, 2), "gpu": (20, 60, 4, 2)},
     "peft": {"cpu": (18, 18, 18, 2), "gpu": (18, 54, 18, 2)},
     "data_fraction": {"cpu": (6, 6, 2, 1), "gpu": (6, 18, 6, 1)},
     "gpu_budget": {"cpu": (6, 6, 6, 1), "gpu": (6, 18, 6, 1)},
     "rank": {"cpu": (10, 10, 2, 2), "gpu": (10, 30, 2, 2)},
     "sources": {"cpu": (5, 5, 5, 0), "slice": (5, 5, 5, 0), "gpu": (5, 5, 5, 0)},
-    "transfer_mlp": {"cpu": (2, 2, 2, 1), "cpu_long": (2, 4, 2, 1), "slice": (2, 6, 2, 1), "gpu": (2, 6, 2, 1)},
+    "transfer_mlp": {"cpu": (3, 3, 3, 1), "cpu_long": (3, 6, 3, 1), "slice": (3, 9, 3, 1), "gpu": (3, 9, 3, 1)},
     "data_fraction_mlp": {"cpu": (6, 6, 2, 1), "cpu_long": (6, 12, 2, 1), "slice": (6, 18, 2, 1),
                           "gpu": (6, 18, 6, 1)},
     "peft_mlp": {"cpu": (7, 7, 7, 1), "cpu_long": (7, 14, 7, 1), "slice": (7, 21, 7, 1), "gpu": (7, 21, 7, 1)},
@@ -92,8 +92,26 @@ def test_expansion_counts(name, scale):
             assert c.cell.source == c.cell.target and c.cell.source_ckpt == ""
         else:
             assert Path(c.cell.source_ckpt) == plan.pretrains[c.pretrain].ckpt
-    # the scale knob: sizes come from the scale section
-    assert {c.cell.num_envs for c in plan.cells} == {8 if scale == "cpu" else c.cell.num_envs for c in plan.cells}
+    # the scale knob: every cell's (environments, iterations) is its file's [scale.<scale>] section,
+    # read off the sweep files by hand (gpu_budget: environments per GPU, its cells on 1, 2 and 4 GPUs)
+    sizes = {
+        "smoke": {"cpu": (8, 6), "gpu": (512, 50)},
+        "transfer": {"cpu": (8, 4), "slice": (2048, 200), "gpu": (4096, 3000)},
+        "scope": {"cpu": (8, 4), "gpu": (512, 1500)},
+        "peft": {"cpu": (8, 4), "gpu": (4096, 1500)},
+        "data_fraction": {"cpu": (8, 4), "gpu": (4096, 3000)},
+        "gpu_budget": {"cpu": (8, 4), "gpu": (4096, 8000)},
+        "rank": {"cpu": (8, 4), "gpu": (1024, 1500)},
+        "sources": {"cpu": (8, 4), "slice": (4096, 2000), "gpu": (4096, 10000)},
+        "transfer_mlp": {"cpu": (8, 4), "cpu_long": (128, 300), "slice": (2048, 250), "gpu": (4096, 3000)},
+        "data_fraction_mlp": {"cpu": (8, 4), "cpu_long": (128, 100), "slice": (1024, 200), "gpu": (4096, 3000)},
+        "peft_mlp": {"cpu": (8, 4), "cpu_long": (128, 100), "slice": (1024, 200), "gpu": (4096, 1500)},
+        "scope_mlp": {"cpu": (8, 4), "cpu_long": (128, 100), "slice": (512, 200), "gpu": (512, 1500)},
+        "rank_mlp": {"cpu": (8, 4), "cpu_long": (128, 100), "slice": (512, 200), "gpu": (1024, 1500)},
+    }
+    assert sorted(sizes) == sorted(EXPECTED) and all(sorted(sizes[n]) == sorted(EXPECTED[n]) for n in EXPECTED)
+    assert {(c.cell.num_envs, c.cell.iterations) for c in plan.cells} == {sizes[name][scale]}
+    assert {c.cell.gpus for c in plan.cells} == ({1, 2, 4} if name == "gpu_budget" else {1})
 
 
 def test_expansion_keys():

@@ -100,7 +100,7 @@ def test_action_rate_is_taken_in_the_policys_units():
 
     src = robots.load("toy_a")
     tgt = dataclasses.replace(robots.load("toy_b"), action_scale=robots.load("toy_b").action_scale / 2)
-    al = align.make(src, tgt)
+    al = align.make(src, tgt, action_units="radians")  # the map that keeps radians (0.1 source units -> 0.2 here)
     # source dims the alignment only permutes onto one target joint (the hips' mixing left out)
     nz = np.abs(al.Phi_plus) > 0  # (N, T)
     plain = [int(al.pi[j]) for j in range(al.N) if al.pi[j] >= 0 and nz[j].sum() == 1
@@ -182,7 +182,7 @@ def test_step_shapes_and_one_compilation(group2):
     # scratch updates its observation normalizer
     assert np.all(np.asarray(state.norm["count"]) > 0)
     # The jitted step compiled once: dtypes and weak types of the state are stable across iterations.
-    assert group2.step._cache_size() == 1
+    assert group2.step_fn._cache_size() == 1
     # "lr" is the mean rate the minibatch steps used (inside the adaptive bounds); "lr_last" is the carried one.
     np.testing.assert_array_equal(ms[-1]["lr_last"], np.asarray(ppo.actor_lr(state.opt_state)))
     lo, hi = np.asarray(state.hp["lr_min"]), np.asarray(state.hp["lr_max"])
@@ -247,7 +247,7 @@ def test_ppo_numbers_are_data_of_one_program(group2, toy_motions):
     np.testing.assert_allclose(np.asarray(ppo.actor_lr(state.opt_state)), [1e-3, 3e-4], rtol=1e-6)
     np.testing.assert_allclose(np.asarray(state.hp["clip"]), [0.2, 0.1], rtol=1e-6)
     _, m = group2.step(state)
-    assert group2.step._cache_size() == 1  # no second compilation for the other numbers
+    assert group2.step_fn._cache_size() == 1  # no second compilation for the other numbers
     np.testing.assert_allclose(np.asarray(m["lr"])[1] / np.asarray(m["lr"])[0], 0.3, rtol=0.5)
     assert _cell(ppo=SMALL_PPO.replace(num_steps=4)).static_key() != a.static_key()  # shapes stay static
 
@@ -269,7 +269,7 @@ def test_adaptation_phase_settings_and_frozen_normalizer(group2, toy_motions, tm
     g = train.make_group([cell], motions=toy_motions, source_policy=pol)
     # its action-rate penalty is taken in the source's action units (test_action_rate_is_taken_in_the_policys_units)
     assert g.program.env.rate_map is not None and group2.program.env.rate_map is None
-    assert policy_file.config(cell)["task_version"] == cell_mod.TASK_VERSIONS["adapt"] != cell_mod.TASK_VERSION
+    assert policy_file.config(cell)["task_version"] == cell_mod.TASK_VERSIONS["adapt"]
     st = g.initial_state()
     assert float(ppo.actor_lr(st.opt_state)[0]) == pytest.approx(5e-5)
     assert float(ppo.critic_lr(st.opt_state)[0]) == pytest.approx(1e-3)
@@ -379,7 +379,7 @@ def test_checkpoint_round_trip_and_bit_identical_resume(group2, tmp_path):
     more = train.train_group(group2, tmp_path / "run", iterations=3, ckpt_every=1, log=said.append)
     assert more["resumed_from"] == 2 and said and "resuming from iteration 2" in said[0]
     # the restored state has the fresh one's dtypes and placement: one compiled program for both calls
-    assert sum(k[0] is group2.step for k in train._COMPILED) == 1
+    assert sum(k[0] is group2.step_fn for k in train._COMPILED) == 1
     its = [(r["member"], r["iteration"]) for r in more["curves"]]
     assert sorted(its) == sorted({(k, i) for k in (0, 1) for i in (1, 2, 3)})
     straight = train.train_group(group2, tmp_path / "straight", iterations=3, ckpt_every=10)

@@ -10,15 +10,17 @@ from study import paths
 from study.evaluation.evaluate import BACKENDS, DEFAULT_BACKEND, SETS, cell_for_eval, evaluate_policy, format_table
 from study.evaluation.video import render_video
 from study.motions import heldout, motion as motion_mod, preview
-from study.rl import checkpoint
+from study.rl import checkpoint, metrics
 
 
 def _criterion(results) -> str:
     """The failure criterion the policies of ``results`` were evaluated with."""
     config = checkpoint.header(results[0]["policy"])[0]
     t = cell_for_eval(config, results[0]["policy"]).env.termination
-    return (f"root height error > {t.root_height:g} m, root tilt ({t.tilt}) > {t.root_tilt:g}, "
-            f"any tracked body height error > {t.body_height:g} m")
+    r = metrics.RELEASE
+    return (f"root height error > {t.root_height:g} m, root orientation error ({t.tilt}) > {t.root_tilt:g}, "
+            f"any tracked body height error > {t.body_height:g} m; *_rel columns: the released code's test "
+            f"(orientation error ({r.tilt}) > {r.root_tilt:g})")
 
 
 def _cli_eval(args) -> int:

@@ -17,8 +17,10 @@ randomization, pushes and reset noise off:
   before its failure) and ``window_mpjpe_mm``, a second, named metric that separates
   policies that fail somewhere in a long clip.
 
-A rollout ends at its last frame or when the training's failure criterion
-(``Env.failure`` = ``metrics.failure`` with the cell's ``Termination``) fires.
+A rollout ends at its last frame, or where both the training's failure criterion
+(``Env.failure`` = ``metrics.failure`` with the cell's ``Termination``, the paper's by default)
+and the released code's (``metrics.RELEASE``) fire: success, and the errors up to the failure,
+are measured under the cell's test, and ``success_release`` under the release's, side by side.
 
 Two simulators step the same built model (``Robot.mj_model``) with the same substeps:
 
@@ -243,7 +245,8 @@ class Evaluator:
             new, info = env.advance(bank, state, data, action)
             bodies = info["bodies"]
             rec = {"root_pos": bodies["body_pos"][0], "root_quat": bodies["body_quat"][0],
-                   "body_pos": bodies["body_pos"], "target": target, "qpos": data.qpos, "failed": info["failed"],
+                   "body_pos": bodies["body_pos"], "target": target, "qpos": data.qpos,
+                   "failed": info["failed"] & env.failure(info["ref"], bodies, metrics.RELEASE),
                    "nonfinite": info["nonfinite"]}
             return new, rec
 
@@ -338,9 +341,10 @@ class Evaluator:
             c = int(clips[e])
             tr = {key: recs[key][:k, e] for key in ("root_pos", "root_quat", "body_pos", "target", "qpos", "failed",
                                                      "nonfinite")}
+            ref = slice(int(self.bank_np.offset[c]) + 1, int(self.bank_np.offset[c]) + k + 1)  # frames 1..k
             tr.update(clip=c, name=self.windows[c].name, steps=k, qpos0=qpos0[e],
-                      ref_body_pos=self.bank_np.body_pos[c, 1:k + 1], ref_root_pos=self.bank_np.body_pos[c, 1:k + 1, 0],
-                      ref_root_quat=self.bank_np.body_quat[c, 1:k + 1, 0])
+                      ref_body_pos=self.bank_np.body_pos[ref], ref_root_pos=self.bank_np.body_pos[ref, 0],
+                      ref_root_quat=self.bank_np.body_quat[ref, 0])
             trajs.append(tr)
         return trajs
 
@@ -357,10 +361,11 @@ class Evaluator:
     def _start_pose(self, clips):
         """qpos, qvel at each window's first frame, as Env.reset_at sets them (joint noise 0)."""
         r = self.robot
-        qpos = self.bank_np.qpos[clips, 0].copy()
+        first = self.bank_np.offset[clips]  # each window's first frame
+        qpos = self.bank_np.qpos[first].copy()
         qpos[:, r.qpos_adr] = np.clip(qpos[:, r.qpos_adr], r.joint_limits[:, 0].astype(np.float32),
                                       r.joint_limits[:, 1].astype(np.float32))
-        return qpos, self.bank_np.qvel[clips, 0]
+        return qpos, self.bank_np.qvel[first]
 
     def _run_mujoco(self, clips, alive, max_steps, stop_on_failure):
         model = self.robot.mj_model
@@ -408,18 +413,21 @@ class Evaluator:
         k = int(bad[0]) if bad.size else tr["steps"]
         expected = int(self.bank_np.length[tr["clip"]]) - 1
         if k == 0:
-            m = {"success": False, "failure_frame": 0, "failure_reason": "nonfinite", "n_frames": 0,
-                 "n_eval_frames": 0, **{key: math.nan for key in metrics.METRIC_KEYS[1:]}}
+            m = {"success": False, "success_release": False, "failure_frame": 0, "failure_reason": "nonfinite",
+                 "n_frames": 0, "n_eval_frames": 0, **{key: math.nan for key in metrics.METRIC_KEYS[1:]}}
         else:
-            m = metrics.rollout_metrics(tr["ref_root_pos"][:k], tr["root_pos"][:k], tr["ref_root_quat"][:k],
-                                        tr["root_quat"][:k], tr["ref_body_pos"][:k], tr["body_pos"][:k],
-                                        tr["target"][:k], term=self.cell.env.termination)
+            args = (tr["ref_root_pos"][:k], tr["root_pos"][:k], tr["ref_root_quat"][:k], tr["root_quat"][:k],
+                    tr["ref_body_pos"][:k], tr["body_pos"][:k], tr["target"][:k])
+            m = metrics.rollout_metrics(*args, term=self.cell.env.termination)
+            m["success_release"] = metrics.rollout_metrics(*args, term=metrics.RELEASE)["success"]
             if bad.size:
-                m.update(success=False, failure_frame=k, failure_reason="nonfinite")
-            elif m["success"] and k < expected:
-                # stopped by the float32 test inside the simulation at a frame whose float64 error sits on
-                # the threshold: the rollout did end early, so the window failed there
-                m.update(success=False, failure_frame=k - 1, failure_reason="threshold")
+                m.update(success=False, success_release=False, failure_frame=k, failure_reason="nonfinite")
+            elif k < expected:
+                # stopped by the float32 tests inside the simulation at a frame whose float64 error sits on
+                # a threshold: the rollout did end early, so the window failed there under both tests
+                if m["success"]:
+                    m.update(success=False, failure_frame=k - 1, failure_reason="threshold")
+                m["success_release"] = False
         m["n_frames"] = expected
         # failure_frame indexes the recorded steps; the window frame is one more (frame 0 is the start)
         m["failure_s"] = round((m["failure_frame"] + 1) * DT_CONTROL, 6) if m["failure_frame"] >= 0 else math.nan
@@ -459,8 +467,10 @@ def evaluate_sets(policy_path, sets, backend: str = DEFAULT_BACKEND, num_envs: i
         agg = _summary(clips)
         wagg = _summary(windows, "window_")
         row = {"set": es.name, "n_clips": agg["n_clips"], "n_left_out": len(es.left_out),
-               **{k: agg[k] for k in ("success_rate", "tracked_frac", *metrics.METRIC_KEYS[1:])},
+               **{k: agg[k] for k in ("success_rate", "success_rate_release", "tracked_frac",
+                                      *metrics.METRIC_KEYS[1:])},
                "n_windows": wagg["window_n_clips"], "window_success_rate": wagg["window_success_rate"],
+               "window_success_rate_release": wagg["window_success_rate_release"],
                "window_tracked_frac": wagg["window_tracked_frac"], "window_mpjpe_mm": wagg["window_mpjpe_mm"],
                "backend": backend, "source": es.source, "robot": whole.robot_name, "n_motions": es.n_motions,
                "seed": whole.config.get("seed"), "iteration": whole.iteration, "policy": str(whole.path),
@@ -500,12 +510,13 @@ def evaluate_policy(policy_path, robot: str | None = None, sets=SETS, window_s: 
 
 def format_table(results: list[dict]) -> str:
     """A plain-text table of evaluate_policy's result (one row per set)."""
-    head = ("set", "source", "clips", "success", "tracked", "mpjpe_mm", "pos_cm", "ori_deg", "smooth", "windows",
-            "win_success", "win_tracked", "win_mpjpe")
+    head = ("set", "source", "clips", "success", "success_rel", "tracked", "mpjpe_mm", "pos_cm", "ori_deg", "smooth",
+            "windows", "win_success", "win_success_rel", "win_tracked", "win_mpjpe")
     rows = [(r["set"], r["source"], f"{r['n_clips']} (+{r['n_left_out']} out)", f"{r['success_rate']:.3f}",
-             f"{r['tracked_frac']:.3f}", f"{r['mpjpe_mm']:.1f}", f"{r['base_pos_err_cm']:.2f}",
-             f"{r['base_ori_err_deg']:.2f}", f"{r['smoothness_mm_per_frame']:.2f}", str(r["n_windows"]),
-             f"{r['window_success_rate']:.3f}", f"{r['window_tracked_frac']:.3f}", f"{r['window_mpjpe_mm']:.1f}")
+             f"{r['success_rate_release']:.3f}", f"{r['tracked_frac']:.3f}", f"{r['mpjpe_mm']:.1f}",
+             f"{r['base_pos_err_cm']:.2f}", f"{r['base_ori_err_deg']:.2f}", f"{r['smoothness_mm_per_frame']:.2f}",
+             str(r["n_windows"]), f"{r['window_success_rate']:.3f}", f"{r['window_success_rate_release']:.3f}",
+             f"{r['window_tracked_frac']:.3f}", f"{r['window_mpjpe_mm']:.1f}")
             for r in results]
     w = [max(len(x) for x in col) for col in zip(head, *rows)]
 

@@ -109,7 +109,7 @@ def render_video(policy_path, clip: str, out, robot: str | None = None, seconds:
         ev = Evaluator(policy_path, [m], robot=name)
         tr = ev.rollout([0], backend=backend, num_envs=1, stop_on_failure=False)[0]
         met = ev.window_metrics(_until_failure(tr))
-        ref_q = ev.bank_np.qpos[0, :tr["steps"] + 1]
+        ref_q = ev.bank_np.qpos[ev.bank_np.clip_rows(0)][:tr["steps"] + 1]
         sim_q = np.concatenate([tr["qpos0"][None], tr["qpos"]], 0)
         every = max(1, int(round(1.0 / (fps * DT_CONTROL))))
         d = mujoco.MjData(model)

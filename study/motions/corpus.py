@@ -5,12 +5,19 @@ Every other robot uses retargeted clips from ``results/cache/retarget/<robot>/*.
 ``results/cache/retarget/<robot>/heldout/<static|lafan>/*.npz`` (written with ``motion.save``),
 and falls back to the synthetic corpus (seed 0 for train, 1 static, 2 lafan). A retargeted
 training clip whose source lies under ``heldout/`` is refused.
+
+``digest(motions)`` names a corpus by its clips' names and contents: every training cell records
+the digest of the clips it trained on (``cells.parquet`` column ``corpus``, the policy file's
+config key ``corpus``), so results of different corpora are never compared unawares.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 from pathlib import Path
+
+import numpy as np
 
 from study import logs, paths
 from study.motions import io as motion_io, synthetic
@@ -20,6 +27,8 @@ from study.motions.motion import Motion, as_robot, load_all, load_npz, motion_fi
 SPLITS = {"train": ("train",), "static": ("heldout", "static"), "lafan": ("heldout", "lafan")}
 SYNTH_SEED = {"train": 0, "static": 1, "lafan": 2}
 REAL_CLIP_ROBOTS = ("g1", "h1")  # robots the shared corpus has clips for
+DIGEST_HEX = 12  # hex digits of a corpus digest
+UNKNOWN = "unknown"  # the corpus of results written before cells recorded theirs
 
 log = logs.module_logger("study.motions.corpus", "motion")
 
@@ -28,6 +37,32 @@ def cache_dir(robot_name: str, split: str = "train") -> Path:
     """Where retargeted clips of a robot are cached for a split."""
     base = paths.RESULTS_DIR / "cache" / "retarget" / robot_name
     return base if split == "train" else base / "heldout" / split
+
+
+def _clip_digest(m: Motion) -> bytes:
+    """SHA-256 of one clip: its name and its frames (the qpos the environment resets from; the root
+    and joint arrays for a clip without one), as float64 with their shape."""
+    h = hashlib.sha256()
+    h.update(m.name.encode("utf-8") + b"\0")
+    arrays = (m.qpos,) if m.qpos is not None else (m.root_pos, m.root_quat, m.joint_pos)
+    for a in arrays:
+        a = np.ascontiguousarray(np.asarray(a, dtype=np.float64))
+        h.update(repr(a.shape).encode() + b"\0")
+        h.update(a.tobytes())
+    return h.digest()
+
+
+def digest(motions) -> str:
+    """The digest of a corpus: the first ``DIGEST_HEX`` hex digits of SHA-256 over its clips'
+    digests (name and frames each), sorted, so it changes with any clip's name or content and
+    with the clips in it, not with their order."""
+    motions = list(motions)
+    if not motions:
+        raise ValueError("corpus.digest: no clips")
+    h = hashlib.sha256(f"corpus {len(motions)}\n".encode())
+    for d in sorted(_clip_digest(m) for m in motions):
+        h.update(d)
+    return h.hexdigest()[:DIGEST_HEX]
 
 
 def load(robot, split: str = "train", motions_dir=None) -> list[Motion]:

@@ -27,6 +27,7 @@ class Rendered:
 
     artifacts: list[Artifact] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)  # what a reader must know of the data (data.corpus_note)
 
     def paths(self) -> list[Path]:
         return [p for a in self.artifacts for p in a.paths]
@@ -37,6 +38,7 @@ class Rendered:
     def summary(self) -> str:
         lines = [f"{a.kind:13s} {a.paths[0]}  {a.caption}" for a in self.artifacts]
         lines += [f"skipped       {s}" for s in self.skipped]
+        lines += [f"note          {s}" for s in self.notes]
         return "\n".join(lines) if lines else "nothing rendered"
 
 
@@ -45,6 +47,7 @@ class FigureList(list):
 
     skipped: list[str]
     artifacts: list[Artifact]
+    notes: list[str]
 
 
 def save(fig: Figure, out: Path, stem: str, tight: bool = False) -> list[Path]:

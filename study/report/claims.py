@@ -13,6 +13,9 @@ seeds (the 10 % window smooths the iteration-to-iteration noise of a single PPO 
 "early" is the same over the first 25 % of iterations (the convergence-speed claim); held-out
 metrics are means over seeds per set; stability is the reward's standard deviation over each
 seed's last 25 % of iterations (a curve that collapses or oscillates has a large one).
+Cells of different training corpora are never compared (``data.contexts`` keeps them apart, a row
+names its corpus then), and a section whose cells span several, or predate the record, says so in
+one line under its heading (``data.corpus_note``).
 """
 
 from __future__ import annotations
@@ -143,8 +146,8 @@ def _cell_summaries(sw: data.Sweep) -> dict[str, tuple[list[str], list[str]]]:
 def sources_section(sw: data.Sweep) -> list[str]:
     """Source policies: budget, final reward and episode length, held-out metrics."""
     summary = _cell_summaries(sw)
-    rows = [[c["target"], c["backbone"], *summary[c["cell_id"]][0], f"{c['wall_s']:.0f} s", *summary[c["cell_id"]][1]]
-            for _, c in sw.cells.iterrows()]
+    rows = [[_with_corpus(str(c["target"]), c.get("corpus"), sw.cells), c["backbone"], *summary[c["cell_id"]][0],
+             f"{c['wall_s']:.0f} s", *summary[c["cell_id"]][1]] for _, c in sw.cells.iterrows()]
     head = ["robot", "backbone", *SUMMARY_HEAD, "wall", *HELD_HEAD]
     return ["### Source policies (sweep `sources`)", "",
             "Trained from scratch on the robot's train clips; reward is the weighted per-step tracking "
@@ -152,29 +155,46 @@ def sources_section(sw: data.Sweep) -> list[str]:
             *_table(head, rows), ""]
 
 
+def _corpus_varies(cells: pd.DataFrame) -> bool:
+    return "corpus" in cells.columns and cells["corpus"].astype(str).nunique() > 1
+
+
+def _with_corpus(text: str, corpus, cells: pd.DataFrame) -> str:
+    """``text`` with ", corpus <digest>" where the sweep's cells trained on more than one corpus
+    (data.contexts keeps corpora apart; this names which one a row is)."""
+    return f"{text}, corpus {corpus}" if _corpus_varies(cells) else text
+
+
+def _ctx_head(ctx: dict, cells: pd.DataFrame) -> str:
+    return _with_corpus(f"{ctx['pair']}, {ctx['backbone']}", ctx.get("corpus"), cells)
+
+
 def _pairs(cells: pd.DataFrame, a: str, b: str) -> list[tuple[str, str, str]]:
-    """(pair, cell_id of label a, cell_id of label b) for pairs that have both (main context)."""
+    """(pair, cell_id of label a, cell_id of label b) for pairs that have both (main context; the
+    pair names its corpus where the cells span several)."""
     out = []
     for ctx, g in data.contexts(cells):
         la = g[g["base_label"] == a]
         lb = g[g["base_label"] == b]
         if len(la) and len(lb):
-            out.append((ctx["pair"], la["cell_id"].iloc[0], lb["cell_id"].iloc[0]))
+            out.append((_with_corpus(str(ctx["pair"]), ctx.get("corpus"), cells), la["cell_id"].iloc[0],
+                        lb["cell_id"].iloc[0]))
     return out
 
 
 def _done_cells_table(sw: data.Sweep) -> list[str]:
     """The done cells of a sweep whose comparison lacks a side: budget, rewards, held-out metrics."""
     summary = _cell_summaries(sw)
-    rows = [[c["pair"], c["label"], *summary[c["cell_id"]][0], *summary[c["cell_id"]][1]]
-            for _, c in sw.cells.iterrows()]
+    rows = [[_with_corpus(str(c["pair"]), c.get("corpus"), sw.cells), c["label"], *summary[c["cell_id"]][0],
+             *summary[c["cell_id"]][1]] for _, c in sw.cells.iterrows()]
     return _table(["pair", "method", *SUMMARY_HEAD, *HELD_HEAD], rows)
 
 
 def transfer_section(sw: data.Sweep) -> list[str]:
-    """Claims Q1: Any2Any vs Scratch at equal budgets, in training and on held-out clips."""
+    """Claims Q1: Any2Any vs Scratch at equal budgets, in training and on held-out clips, against
+    each Scratch the sweep ran (the paper's; the released code's recipe where present)."""
     cells, curves = sw.cells, sw.curves
-    pairs = _pairs(cells, data.ANY2ANY, data.SCRATCH)
+    pairs = [(pair, a, s, lab) for lab in data.SCRATCHES for pair, a, s in _pairs(cells, data.ANY2ANY, lab)]
     if not pairs:
         return [f"### Any2Any vs Scratch (sweep `{sw.name}`)", "",
                 "No pair has both methods done; the claim is not checked. Done so far:", "",
@@ -183,26 +203,27 @@ def transfer_section(sw: data.Sweep) -> list[str]:
     final = _per_seed(curves, "reward_total", FINAL_FRAC, last=True)
     budget = _budgets(cells, curves)
     rows = []
-    for pair, a, s in pairs:
-        rows.append([pair, budget[a],
+    for pair, a, s, lab in pairs:
+        rows.append([pair, lab, budget[a],
                      f"{_fmt(early[a])} vs {_fmt(early[s])}", _verdict(early[a] > early[s]),
                      f"{_fmt(final[a])} vs {_fmt(final[s])}", _verdict(final[a] > final[s])])
     out = [f"### Any2Any vs Scratch (sweep `{sw.name}`)", "",
            "Paper: Any2Any's reward rises faster and converges higher than Scratch on every transfer, "
            "and its held-out success is higher with lower MPJPE. Here: Any2Any vs Scratch at the same "
-           "iterations, environments and seeds.", "",
-           *_table(["pair", "budget (each method)", "early reward (first 25 %)", "faster", "final reward",
+           "iterations, environments and seeds; the column against names the Scratch (the paper's recipe, or the "
+           "released code's: adaptation learning rates and initial std 0.7).", "",
+           *_table(["pair", "against", "budget (each method)", "early reward (first 25 %)", "faster", "final reward",
                     "higher"], rows), ""]
     ev = _eval_means(sw)
     if ev is None:
         return out + ["Held-out evaluation: not run for these cells.", ""]
     rows = []
-    for pair, a, s in pairs:
+    for pair, a, s, lab in pairs:
         for st in data.HELDOUT:
             if (a, st) not in ev.index or (s, st) not in ev.index:
                 continue
             ea, es = ev.loc[(a, st)], ev.loc[(s, st)]
-            rows.append([pair, data.SET_NAMES[st],
+            rows.append([pair, lab, data.SET_NAMES[st],
                          f"{100 * ea['success_rate']:.1f} % vs {100 * es['success_rate']:.1f} %",
                          _verdict(ea["success_rate"] > es["success_rate"], ea["success_rate"] == es["success_rate"]),
                          f"{100 * ea['window_success_rate']:.1f} % vs {100 * es['window_success_rate']:.1f} %",
@@ -212,7 +233,7 @@ def transfer_section(sw: data.Sweep) -> list[str]:
                          _verdict(ea["window_tracked_frac"] > es["window_tracked_frac"],
                                   ea["window_tracked_frac"] == es["window_tracked_frac"]),
                          f"{ea['mpjpe_mm']:.1f} vs {es['mpjpe_mm']:.1f}", _verdict(ea["mpjpe_mm"] < es["mpjpe_mm"])])
-    return out + _table(["pair", "held-out set", "success: whole clips (Any2Any vs Scratch)", "higher",
+    return out + _table(["pair", "against", "held-out set", "success: whole clips (Any2Any vs Scratch)", "higher",
                          "window success (10 s)", "higher", "window tracked before failure", "longer",
                          "MPJPE mm (Any2Any vs Scratch)", "lower"], rows) + [
         "", "Success is the paper's: a whole held-out clip tracked to its end. Window success is the "
@@ -243,7 +264,7 @@ def peft_section(sw: data.Sweep) -> list[str]:
             rows.append([lab, f"{r['trainable_pct']:.2f} %", _fmt(early[cid]), _fmt(final[cid]), _fmt(final_sd[cid]),
                          _fmt(per_seed_sd[cid]),
                          *_held(ev, cid, _tracked_mpjpe)])
-        out += [f"{ctx['pair']}, {ctx['backbone']}: {budget[g['cell_id'].iloc[0]]}", "",
+        out += [f"{_ctx_head(ctx, cells)}: {budget[g['cell_id'].iloc[0]]}", "",
                 *_table(["method", "trainable", "early reward (first 25 %)", "final reward", "s.d. over seeds",
                          "late s.d. (last 25 %)",
                          *(f"{data.SET_NAMES[st]} window tracked / MPJPE mm" for st in data.HELDOUT)], rows), ""]
@@ -304,7 +325,7 @@ def data_section(sw: data.Sweep) -> list[str]:
         for st in data.HELDOUT:
             head += [f"{data.SET_NAMES[st]} success", "window tracked", "MPJPE mm"]
         first = next(iter(fr.values()))[data.ANY2ANY]
-        out += [f"{ctx['pair']}, {ctx['backbone']}: {budget[first]} at each fraction", "", *_table(head, rows), ""]
+        out += [f"{_ctx_head(ctx, cells)}: {budget[first]} at each fraction", "", *_table(head, rows), ""]
 
         def every(what: str, higher: bool, value) -> str:
             """Verdict of "Any2Any better than Scratch at every fraction" on ``value(cell_id)`` (tie: all equal)."""
@@ -376,7 +397,7 @@ def scope_section(sw: data.Sweep) -> list[str]:
             cid = scratch["cell_id"].iloc[0]
             rows.append([data.SCRATCH, "all (trained from scratch)", f"{scratch['trainable_pct'].iloc[0]:.2f} %",
                          _fmt(early[cid]), _fmt(final[cid]), _fmt(final_sd[cid]), "-", *held(cid)])
-        out += [f"{ctx['pair']}, {ctx['backbone']}: {budget[sc['cell_id'].iloc[0]]}", "",
+        out += [f"{_ctx_head(ctx, cells)}: {budget[sc['cell_id'].iloc[0]]}", "",
                 *_table(["scope", "LoRA sites", "trainable", "early reward (first 25 %)", "final reward",
                          "s.d. over seeds", "rank (final)", *(f"{data.SET_NAMES[st]} window tracked / MPJPE mm" for st in data.HELDOUT)],
                         rows), ""]
@@ -466,11 +487,13 @@ def claims_markdown(results_dir: str | Path, shown: str = "results", sweeps_dir:
                            f"(no done cells in `{shown}/{sf.name}/`)")
             continue
         if sf.claim in SECTIONS:
-            out += SECTIONS[sf.claim](sw)
+            sec = SECTIONS[sf.claim](sw)
             if sf.claim == "sources" and sw.progress is not None and not sw.progress.empty:
-                out += progress_section(sf, sw, shown)
+                sec += progress_section(sf, sw, shown)
         else:
-            out += [f"### {sf.name}", "", f"{len(sw.cells)} done cell(s); figures in `{shown}/figures/{sf.name}/`.", ""]
+            sec = [f"### {sf.name}", "", f"{len(sw.cells)} done cell(s); figures in `{shown}/figures/{sf.name}/`.", ""]
+        note = data.corpus_note(sw.cells)  # under the heading: what the section's cells trained on
+        out += sec[:2] + [note, ""] + sec[2:] if note else sec
     if missing:
         out += ["### Not measured yet", "", *missing, ""]
     return "\n".join(out).rstrip() + "\n"

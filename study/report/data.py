@@ -1,7 +1,12 @@
 """The sweeps' parquet tables loaded for reporting: one ``Sweep`` per results folder (done cells,
 their curves and held-out rows, labels and contexts), and the run windows behind every "final" value.
 
-The conventions of labels, contexts and final windows are ``report.plots``' (its docstring)."""
+The conventions of labels, contexts and final windows are ``report.plots``' (its docstring).
+
+Every cell names the corpus it trained on (cells.parquet ``corpus``: ``study.motions.corpus.digest``);
+the corpus is a context key, so no table, claim or figure sets cells of two corpora side by side, and
+``corpus_note`` is the one line the report prints where a sweep's done cells span more than one (or
+predate the column: read as "unknown")."""
 
 from __future__ import annotations
 
@@ -22,26 +27,30 @@ from study.robots import config as robot_config
 TABLES = ("cells", "curves", "eval", "progress")
 TERMS = schema.REWARD_TERMS
 REQUIRED = {  # the columns a table must have to be read (study.schema, the one definition)
-    "cells": schema.CELL_COLUMNS,
+    "cells": tuple(c for c in schema.CELL_COLUMNS if c not in schema.CELL_OPTIONAL),
     "curves": schema.CURVE_COLUMNS,
     "eval": tuple(c for c in schema.EVAL_COLUMNS if c not in schema.EVAL_OPTIONAL),
     "progress": tuple(c for c in schema.PROGRESS_COLUMNS if c not in schema.EVAL_OPTIONAL),
 }
-CONTEXT = ("pair", "backbone", "data_fraction", "gpus")
+CONTEXT = ("pair", "backbone", "data_fraction", "gpus", "corpus")
+UNKNOWN_CORPUS = "unknown"  # study.motions.corpus.UNKNOWN: results written before cells recorded their corpus
 HELDOUT = ("static", "lafan")
 FINAL_FRAC = 0.10  # the "final" window: each seed's last 10 % of logged iterations (at least one)
 SET_NAMES = {"static": "OMOMO (static)", "lafan": "LAFAN", "train": "train"}
 CLIP_SOURCES = ("real", "retargeted", "synthetic")  # eval rows' ``source`` (joined with '+' if mixed)
 ANY2ANY = "Any2Any (LoRA)"
-SCRATCH = "Scratch"
+SCRATCH = "Scratch"  # the paper's: adaptation PPO identical to source pretraining
+SCRATCH_RELEASE = "Scratch (release)"  # the released code's: the adaptation rates, initial std 0.7
+SCRATCHES = (SCRATCH, SCRATCH_RELEASE)
 METHOD_ORDER = (
     ANY2ANY, "LoRA (no align)", "Adapter", "Adapter (no align)", "Prefix",
-    "Prefix (no align)", "Full FT (align)", "Full FT (no align)", SCRATCH,
+    "Prefix (no align)", "Full FT (align)", "Full FT (no align)", SCRATCH, SCRATCH_RELEASE,
 )
 COLORS = {
     ANY2ANY: "#d62728", "LoRA (no align)": "#ff7f0e", "Adapter": "#2ca02c",
     "Adapter (no align)": "#98df8a", "Prefix": "#9467bd", "Prefix (no align)": "#c5b0d5",
     "Full FT (align)": "#1f77b4", "Full FT (no align)": "#17becf", SCRATCH: "#7f7f7f",
+    SCRATCH_RELEASE: "#bcbd22",
 }
 RADAR_AXES = (  # column, name, unit, higher is better
     ("success_rate", "Success rate", "%", True),
@@ -73,11 +82,11 @@ class Sweep:
     progress: pd.DataFrame | None = None
 
 
-def method_label(method: str, align: bool) -> str:
-    """Display name of a method (see the module docstring)."""
+def method_label(method: str, align: bool, recipe: str = "paper") -> str:
+    """Display name of a method (see the module docstring); ``recipe`` tells the two Scratches apart."""
     align = bool(align)
     if method == "scratch":
-        return SCRATCH
+        return SCRATCH_RELEASE if recipe == "release" else SCRATCH
     if method == "lora":
         return ANY2ANY if align else "LoRA (no align)"
     if method == "full":
@@ -94,7 +103,8 @@ def scope_number(s) -> int:
 
 def _add_labels(cells: pd.DataFrame) -> pd.DataFrame:
     cells = cells.copy()
-    cells["base_label"] = [method_label(m, a) for m, a in zip(cells["method"], cells["align"])]
+    recipes = cells["recipe"] if "recipe" in cells.columns else ["paper"] * len(cells)
+    cells["base_label"] = [method_label(m, a, r) for m, a, r in zip(cells["method"], cells["align"], recipes)]
     labels = cells["base_label"].copy()
     for base, idx in cells.groupby("base_label").groups.items():
         sub = cells.loc[idx]
@@ -150,6 +160,11 @@ def load_sweep(results_dir: str | os.PathLike, name: str) -> Sweep:
             raise ValueError(f"{f}: missing columns {missing} (schema: docs/CONTRACTS.md)")
         tables[t] = df
     cells = tables["cells"]
+    cells = schema.fill_cell_defaults(cells)  # recipe, action_units of tables written before them
+    if "corpus" not in cells.columns:  # written before the column: corpus_note says so
+        cells = cells.assign(corpus=UNKNOWN_CORPUS)
+    else:
+        cells = cells.assign(corpus=[str(v) if isinstance(v, str) and v else UNKNOWN_CORPUS for v in cells["corpus"]])
     n_cells = len(cells)
     prog = tables["progress"]
     if prog is not None and len(prog):
@@ -187,9 +202,40 @@ def load_sweeps(results_dir: str | os.PathLike, sweeps: Iterable[str] | None = N
     return {n: load_sweep(results_dir, n) for n in names}
 
 
+def context_keys(cells: pd.DataFrame) -> list[str]:
+    """The ``CONTEXT`` keys a cells table has (``load_sweep`` gives every one; a table built by hand
+    may lack ``corpus``)."""
+    return [k for k in CONTEXT if k in cells.columns]
+
+
+def corpora(cells: pd.DataFrame) -> dict[str, int]:
+    """Cells per training corpus, by digest ("unknown": results without the record)."""
+    if "corpus" not in cells.columns:
+        return {UNKNOWN_CORPUS: len(cells)} if len(cells) else {}
+    counts = cells["corpus"].astype(str).replace("", UNKNOWN_CORPUS).value_counts()
+    return {str(k): int(counts[k]) for k in sorted(counts.index)}
+
+
+def corpus_note(cells: pd.DataFrame) -> str | None:
+    """One line when the cells' training corpora call for one: more than one corpus (each named,
+    with its cells; they are compared only within a corpus), or a corpus not recorded; else None."""
+    n = corpora(cells)
+    if not n:
+        return None
+    unknown = f" ({UNKNOWN_CORPUS}: results written before cells recorded their corpus)" if UNKNOWN_CORPUS in n else ""
+    if len(n) > 1:
+        named = ", ".join(f"{k} ({v} cell{'s' if v != 1 else ''})" for k, v in n.items())
+        return (f"Note: these cells trained on {len(n)} corpora: {named}{unknown}; cells are compared only within "
+                "one corpus.")
+    if UNKNOWN_CORPUS in n:
+        return (f"Note: the training corpus of these cells is not recorded (corpus {UNKNOWN_CORPUS}: results written "
+                "before cells recorded their corpus).")
+    return None
+
+
 def join_cells(df: pd.DataFrame, cells: pd.DataFrame) -> pd.DataFrame:
     cols = ["cell_id", "label", "base_label", "method", "align", "rank", "scope", "trainable_pct",
-            *CONTEXT, "gpus_used", "target"]
+            *context_keys(cells), "gpus_used", "target"]
     return df.merge(cells[cols], on="cell_id", how="inner")
 
 
@@ -250,7 +296,7 @@ def set_name(s: str, source: str | None = None) -> str:
 
 def contexts(cells: pd.DataFrame, vary: Sequence[str] = (), main: bool = True):
     """(context dict, cells) per comparison setting; ``vary`` keys are left free."""
-    keys = [k for k in CONTEXT if k not in vary]
+    keys = [k for k in context_keys(cells) if k not in vary]
     sub = cells
     if main:
         if "data_fraction" not in vary:
@@ -265,13 +311,13 @@ def contexts(cells: pd.DataFrame, vary: Sequence[str] = (), main: bool = True):
 
 
 def _varying(cells: pd.DataFrame) -> set[str]:
-    return {k for k in CONTEXT if cells[k].astype(str).nunique() > 1}
+    return {k for k in context_keys(cells) if cells[k].astype(str).nunique() > 1}
 
 
 def context_slug(ctx: dict, cells: pd.DataFrame) -> str:
     var = _varying(cells)
     parts = [str(ctx["pair"])]
-    for k in ("backbone", "data_fraction", "gpus"):
+    for k in ("backbone", "data_fraction", "gpus", "corpus"):
         if k in ctx and k in var:
             parts.append(_ctx_value(k, ctx[k]).replace(" ", "").replace("%", ""))
     return re.sub(r"[^A-Za-z0-9_.=+-]+", "-", "_".join(parts).replace("->", "-"))
@@ -282,13 +328,15 @@ def _ctx_value(k: str, v) -> str:
         return f"data {to_pct(v):g}%"
     if k == "gpus":
         return f"{format_key(v)} gpu"
+    if k == "corpus":
+        return f"corpus {v}"
     return str(v)
 
 
 def context_title(ctx: dict, cells: pd.DataFrame) -> str:
     var = _varying(cells)
     bits = [str(ctx["pair"])]
-    for k in ("backbone", "data_fraction", "gpus"):
+    for k in ("backbone", "data_fraction", "gpus", "corpus"):
         if k in ctx and k in var:
             bits.append(_ctx_value(k, ctx[k]))
     return ", ".join(bits)

@@ -23,7 +23,7 @@ from matplotlib.figure import Figure
 from study.report.data import (
     ANY2ANY, COLORS, FINAL_FRAC, HELDOUT, KINDS, RADAR_AXES, SCRATCH, Sweep, TERMS, seed_band, final_stats,
     format_key, join_cells, ordered_labels, to_pct, scope_number, seed_count, context_slug, context_title,
-    contexts, heldout_source, reward_weights, set_name,
+    contexts, corpus_note, heldout_source, reward_weights, set_name,
 )
 from study.report import canvas
 from study.report.canvas import Artifact, Rendered
@@ -590,6 +590,9 @@ def render(sweeps: dict[str, Sweep], out_dir: str | os.PathLike, kinds: Iterable
     for name, sw in sweeps.items():
         if sw.cells.empty:
             out.skipped.append(f"{name}: no done cells ({sw.n_cells} in cells.parquet)")
+        note = corpus_note(sw.cells)  # each figure keeps corpora apart (contexts); the index says which
+        if note:
+            out.notes.append(f"{name}: {note}")
         for k in kinds:
             if (k in ANY_STATUS or not sw.cells.empty) and APPLIES[k](sw.cells):
                 RENDERERS[k](sw, Path(out_dir), out)

@@ -9,7 +9,10 @@ Conventions:
 - Methods are labelled ``Any2Any (LoRA)`` (lora with alignment), ``Scratch``,
   ``Full FT (align)``, ``Full FT (no align)``, ``Adapter``, ``Prefix``; a label gets a
   scope or rank suffix when that key varies among cells of the same method.
-- A *context* is a comparison setting: pair, backbone, data fraction, GPU count. Radar,
+- A *context* is a comparison setting: pair, backbone, data fraction, GPU count and the
+  training corpus (cells.parquet ``corpus``), so cells of two corpora are never drawn side by
+  side; the index says, in one line per sweep, when its cells span several corpora or predate
+  the record (``data.corpus_note``). Radar,
   training-curve and cost-table figures are drawn at the sweep's largest data fraction
   and smallest GPU count; the data-fraction and GPU-budget panels vary those keys.
 - Seed bands: mean +/- standard deviation over seeds (and cells sharing a label).
@@ -49,7 +52,9 @@ import pandas as pd
 
 from study import paths
 from study.report import claims
-from study.report.data import CONTEXT, RADAR_AXES, Sweep, join_cells, seed_count, find_sweeps, load_sweeps
+from study.report.data import (
+    RADAR_AXES, Sweep, context_keys, corpus_note, join_cells, seed_count, find_sweeps, load_sweeps,
+)
 from study.report.canvas import FigureList, Rendered
 from study.report.figures import render
 
@@ -64,6 +69,8 @@ def show(sweeps: dict[str, Sweep], out_dir: str | os.PathLike, kinds: Iterable[s
         display(Markdown(a.table_md) if a.table_md is not None else Image(filename=str(a.paths[0])))
     for s in r.skipped:
         print(f"missing: {s}")
+    for s in r.notes:
+        print(s)
     return r
 
 
@@ -73,7 +80,7 @@ def eval_summary(sw: Sweep) -> pd.DataFrame | None:
         return None
     ev = join_cells(sw.eval, sw.cells)
     cols = ["n_clips", *(c for c, *_ in RADAR_AXES)]
-    g = ev.groupby([*CONTEXT, "label", "set"], dropna=False)
+    g = ev.groupby([*context_keys(sw.cells), "label", "set"], dropna=False)
     out = g[cols].mean()
     out["seeds"] = g["seed"].nunique()
     return out.reset_index()
@@ -87,6 +94,9 @@ def _readme(readme: Path, sweeps: dict[str, Sweep], rendered: Rendered) -> None:
         seeds = seed_count(sw.curves) if sw.curves is not None else 0
         rev = ", ".join(sorted(set(sw.cells["git_rev"].astype(str)))) if n_done else "-"
         lines += [f"## {name}", "", f"{n_done} of {sw.n_cells} cells done; up to {seeds} seeds per cell; git {rev}.", ""]
+        note = corpus_note(sw.cells)
+        if note:
+            lines += [note, ""]
         if sw.not_done is not None and len(sw.not_done):
             lines += [f"- {r.cell_id}: {r.status}" + (f" ({r.reason})" if str(r.reason) not in ("", "nan", "None") else "")
                       for r in sw.not_done.itertuples()] + [""]
@@ -122,6 +132,7 @@ def figures(results_dir: str | os.PathLike | None = None, out_dir: str | os.Path
     out = FigureList(rendered.paths() + [readme])
     out.skipped = rendered.skipped
     out.artifacts = rendered.artifacts
+    out.notes = rendered.notes
     return out
 
 
@@ -176,6 +187,8 @@ def _cli(args: argparse.Namespace) -> int:
         print(f"{a.kind:13s} {a.paths[0]}")
     for s in out.skipped:
         print(f"skipped       {s}")
+    for s in out.notes:
+        print(f"note          {s}")
     print(f"README        {out[-1]}")
     return _fill_readme(args.readme, results, args.block) if args.readme else 0
 

@@ -9,6 +9,7 @@ import json
 
 import numpy as np
 
+from study import align as align_mod
 from study.policy import peft
 from study.rl import env as env_mod, ppo
 
@@ -17,6 +18,14 @@ BACKBONES = ("mlp", "transformer", "sonic")
 
 
 ALIGN_MODES = ("aligned", "none")
+
+
+# How a scratch cell trains: "paper" (the paper: adaptation PPO "identical to source pretraining",
+# so Scratch uses the pretraining rates) or "release" (the authors' released Scratch,
+# sonic_oli_native: the adaptation rates, actor 5e-5 adaptive in 2e-5..2e-4, critic 1e-3, gradient
+# clip 0.1, and initial action std 0.7, which the cell must state as net.init_std).
+RECIPES = ("paper", "release")
+RELEASE_SCRATCH_INIT_STD = 0.7
 
 
 @dataclass(frozen=True)
@@ -53,7 +62,11 @@ _PEFT_DEFAULTS = {f.name: f.default for f in dataclasses.fields(peft.PeftSpec) i
 # pretrain 2, with the action-rate penalty taken in the policy's own output units (the source's,
 # through the alignment) instead of the target's action units, which inflated it by about
 # (scale_source / scale_target)^2 and taught transfers to end episodes early.
-TASK_VERSIONS = {"pretrain": 2, "adapt": 3}
+# 4 (both phases): the paper's failure test (squared geodesic root-orientation error > 0.8, as the
+# release computes it; before: BeyondMimic's |g_ref,z - g_z| > 0.8), the paper's action map on
+# normalized actions (before: radian-preserving), uniform observation noise in training, Oli's
+# torque limits of the release, and the 56-clip corpus.
+TASK_VERSIONS = {"pretrain": 4, "adapt": 4}
 TASK_VERSION = TASK_VERSIONS["pretrain"]  # what a source policy (and a scratch cell) is trained on
 
 
@@ -71,6 +84,10 @@ class Cell:
     backbone: str = "mlp"
     method: str = "scratch"  # scratch | full | lora | adapter | prefix
     align: str = "aligned"  # aligned | none
+    # the action map: "normalized" (the paper's a_r = Phi_r+ a~ on normalized actions) | "radians"
+    # (diag(1/s_r) Phi_r+ diag(s_s): the same joint offset in radians; an ablation beyond the paper)
+    action_units: str = "normalized"
+    recipe: str = "paper"  # RECIPES: which Scratch a scratch cell is
     # PEFT settings, flattened into the cell; their defaults are peft.PeftSpec's (one source)
     rank: int = _PEFT_DEFAULTS["rank"]
     max_rank: int = _PEFT_DEFAULTS["max_rank"]
@@ -97,8 +114,20 @@ class Cell:
             raise ValueError(f"cell.backbone {self.backbone!r}; valid: {', '.join(BACKBONES)}")
         if self.align not in ALIGN_MODES:
             raise ValueError(f"cell.align {self.align!r}; valid: {', '.join(ALIGN_MODES)}")
+        if self.action_units not in align_mod.ACTION_UNITS:
+            raise ValueError(f"cell.action_units {self.action_units!r}; valid: {', '.join(align_mod.ACTION_UNITS)}")
         if self.method not in peft.METHODS:
             raise ValueError(f"cell.method {self.method!r}; valid: {', '.join(peft.METHODS)}")
+        if self.recipe not in RECIPES:
+            raise ValueError(f"cell.recipe {self.recipe!r}; valid: {', '.join(RECIPES)}")
+        if self.recipe == "release":
+            if self.method != "scratch":
+                raise ValueError(f"cell.recipe 'release' is a Scratch variant; method {self.method!r} takes "
+                                 "recipe 'paper' (transfer cells train with the release's adaptation rates already)")
+            if self.net.init_std != RELEASE_SCRATCH_INIT_STD:
+                raise ValueError(f"cell.recipe 'release' (the released Scratch) starts at action std "
+                                 f"{RELEASE_SCRATCH_INIT_STD}: set net.init_std = {RELEASE_SCRATCH_INIT_STD} "
+                                 f"(got {self.net.init_std})")
         if isinstance(self.data_fraction, bool) or not isinstance(self.data_fraction, (int, float)) \
                 or not 0.0 < self.data_fraction <= 1.0:
             raise ValueError(f"cell.data_fraction must be in (0, 1], got {self.data_fraction!r}")
@@ -118,8 +147,9 @@ class Cell:
 
     @property
     def phase(self) -> str:
-        """``pretrain`` (scratch) or ``adapt`` (every transfer method): which PPO rates apply."""
-        return ppo.phase_of(self.method)
+        """``pretrain`` (scratch) or ``adapt`` (every transfer method, and the release's Scratch): which
+        PPO rates apply."""
+        return "adapt" if self.recipe == "release" else ppo.phase_of(self.method)
 
     @property
     def task_version(self) -> int:

@@ -29,7 +29,7 @@ import numpy as np
 
 from study import files
 
-__all__ = ["CheckpointError", "save", "load", "header", "latest", "prune", "ckpt_path", "iteration_of",
+__all__ = ["CheckpointError", "save", "load", "header", "amend", "latest", "prune", "ckpt_path", "iteration_of",
            "read_v1", "SUFFIX"]
 
 FORMAT = "study-checkpoint"
@@ -88,6 +88,24 @@ def save(path, tree, config: dict, iteration: int, extra: dict | None = None) ->
     blob = body.getvalue()
     head = {"iteration": int(iteration), "config": config, "extra": extra or {}, "leaves": _leaf_table(tree),
             "sha256": hashlib.sha256(blob).hexdigest()}
+    try:
+        line = json.dumps(head, default=_json_default)
+    except (TypeError, ValueError) as e:
+        raise TypeError(f"checkpoint {path}: config/extra must be JSON serializable: {e}") from e
+    with files.atomic(path) as f:
+        f.write(MAGIC)
+        f.write(line.encode("utf-8") + b"\n")
+        f.write(blob)
+    return path
+
+
+def amend(path, config: dict | None = None, extra: dict | None = None) -> Path:
+    """Add the keys of ``config`` and ``extra`` to a checkpoint's header, its arrays (and their
+    SHA-256) unchanged; atomic. Returns the path."""
+    path = Path(path)
+    head, blob = _read(path, body=True)
+    head["config"] = {**head["config"], **(config or {})}
+    head["extra"] = {**head["extra"], **(extra or {})}
     try:
         line = json.dumps(head, default=_json_default)
     except (TypeError, ValueError) as e:

@@ -9,10 +9,12 @@ import jax
 import numpy as np
 
 from study import paths
+from study.motions import corpus
 from study.policy import peft as peft_mod
-from study.rl import checkpoint, devices as devices_mod
+from study.rl import checkpoint, devices as devices_mod, policy_file
 from study.rl.cell import ALIGN_MODES, BACKBONES, Cell, TASK_VERSION
-from study.rl.train import STATUS, make_group, train_group
+from study.rl.train import STATUS, load_motions, make_group, train_group
+from study.robots import model as robots_mod
 
 
 def _cli_value(s: str):
@@ -63,7 +65,10 @@ def _single_run(cell: Cell, run_dir: Path, out: Path, args, label: str) -> int:
           + (f" rank {cell.rank} scope {cell.scope}" if cell.method == "lora" else "")
           + f", {cell.iterations} iterations x {cell.total_envs} envs x {cell.ppo.num_steps} steps; run folder {run_dir}",
           flush=True)
-    group = make_group([cell])
+    motions = load_motions(robots_mod.load(cell.target), cell.motions)  # the clips make_train would load
+    corpus_digest = corpus.digest(motions)
+    print(f"training corpus {corpus_digest}: {len(motions)} '{cell.motions}' clips of {cell.target}", flush=True)
+    group = make_group([cell], motions=motions)
     n_dev = jax.device_count()
     if cell.gpus > 1 and n_dev > 1:
         devices, note = devices_mod.devices_for(cell)
@@ -93,6 +98,8 @@ def _single_run(cell: Cell, run_dir: Path, out: Path, args, label: str) -> int:
                           resume=True, time_budget_s=args.time_budget)
     finally:
         bar.close()
+    for p in res["policies"]:
+        policy_file.set_corpus(p, corpus_digest)
     rows = [r for r in res["curves"] if r["iteration"] > 1] or res["curves"]
     fps = float(np.median([r["fps"] for r in rows])) if rows else float("nan")
     print(f"compile {res['compile_s']:.1f} s, wall {res['wall_s']:.1f} s, {fps:,.0f} env-steps/s", flush=True)

@@ -59,9 +59,12 @@ def shard_group(group, devices):
     devices = list(devices)
     if len(devices) <= 1:
         return group
-    abstract = jax.eval_shape(jax.vmap(group.program.init), group.keys, group.masks, group.clip_weight, group.hp)
+    vinit = jax.vmap(group.program.init, in_axes=(0, 0, 0, 0, None))
+    abstract = jax.eval_shape(vinit, group.keys, group.masks, group.clip_weight, group.hp, group.bank)
     sh = state_shardings(abstract, devices)
     rep = NamedSharding(Mesh(np.asarray(devices), ("env",)), P())
-    init = jax.jit(jax.vmap(group.program.init), out_shardings=sh)
-    step = jax.jit(jax.vmap(group.program.step), in_shardings=(sh,), out_shardings=(sh, rep), donate_argnums=0)
-    return dataclasses.replace(group, init=init, step=step)
+    bank = jax.device_put(group.bank, rep)  # every device reads every clip
+    init = jax.jit(vinit, out_shardings=sh)
+    step = jax.jit(jax.vmap(group.program.step, in_axes=(0, None)), in_shardings=(sh, rep), out_shardings=(sh, rep),
+                   donate_argnums=0)
+    return dataclasses.replace(group, init_fn=init, step_fn=step, bank=bank)

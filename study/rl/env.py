@@ -14,7 +14,9 @@ as failed; the time limit and the clip's end truncate it.
 State is an explicit pytree (``EnvState``); ``reset``, ``step`` and the pieces a deployment
 evaluation reuses (``reset_at``, ``start_at``, ``ctrl``, ``physics``, ``advance``) are pure.
 Domain randomization (pair friction, link masses) lives in a per-environment copy of
-the few model fields it changes, vmapped by the trainer; pushes are velocity kicks.
+the few model fields it changes, vmapped by the trainer; pushes are velocity kicks. Uniform
+observation noise (``ObsNoise``) is added to the proprioception in ``step`` (training) only:
+evaluation builds its observations with ``advance`` without a noise key.
 """
 
 from __future__ import annotations
@@ -49,6 +51,37 @@ def _pos_int(v, name):
         raise ValueError(f"env.{name} must be a positive integer, got {v!r}")
 
 
+NOISE_TERMS = ("projected_gravity", "base_ang_vel", "joint_pos", "joint_vel")
+
+
+@dataclass(frozen=True)
+class ObsNoise:
+    """Uniform noise in +-width on the proprioception the policy observes, in training only (never
+    in evaluation): the widths of the authors' released training config; all 0 turns it off."""
+
+    projected_gravity: float = 0.05  # unit gravity in the root frame
+    base_ang_vel: float = 0.2  # rad/s
+    joint_pos: float = 0.01  # rad
+    joint_vel: float = 0.5  # rad/s
+
+    def __post_init__(self):
+        for k in NOISE_TERMS:
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
+                raise ValueError(f"env.obs_noise.{k} must be a number >= 0, got {v!r}")
+
+    @property
+    def on(self) -> bool:
+        return any(getattr(self, k) > 0 for k in NOISE_TERMS)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ObsNoise":
+        unknown = set(d) - set(NOISE_TERMS)
+        if unknown:
+            raise ValueError(f"env.obs_noise: unknown field(s) {sorted(unknown)}; valid: {sorted(NOISE_TERMS)}")
+        return cls(**d)
+
+
 @dataclass(frozen=True)
 class EnvConfig:
     """The tracking task. Defaults are the paper's released settings (10 steps of history,
@@ -64,6 +97,7 @@ class EnvConfig:
     friction_range: tuple = (0.4, 1.2)
     mass_scale_range: tuple = (0.9, 1.1)
     randomize: bool = True
+    obs_noise: ObsNoise = field(default_factory=ObsNoise)  # training steps only (Env.step)
     rewards: rewards.RewardConfig = field(default_factory=rewards.RewardConfig)
     termination: metrics.Termination = field(default_factory=metrics.Termination)
 
@@ -93,42 +127,60 @@ class EnvConfig:
         d = dict(d)
         if "rewards" in d and isinstance(d["rewards"], dict):
             d["rewards"] = rewards.RewardConfig.from_dict(d["rewards"])
-        if "termination" in d and isinstance(d["termination"], dict):
+        if "termination" in d and isinstance(d["termination"], (dict, str)):
             d["termination"] = metrics.Termination.from_dict(d["termination"])
+        if "obs_noise" in d and isinstance(d["obs_noise"], dict):
+            d["obs_noise"] = ObsNoise.from_dict(d["obs_noise"])
         for k in ("push_interval_s", "friction_range", "mass_scale_range"):
             if k in d:
                 d[k] = tuple(d[k])
         return cls(**d)
 
 
+BANK_FIELDS = ("qpos", "qvel", "joint_pos", "joint_vel", "body_pos", "body_quat", "body_lin_vel", "body_ang_vel")
+
+
 @pytree_dataclass
 class Bank:
-    """Reference clips for one robot, padded to the longest clip: (C, F, ...)."""
+    """Reference clips for one robot, stored back to back: frame ``f`` of clip ``c`` is row
+    ``offset[c] + f`` of every (R, ...) array (R = the clips' frames summed; no padding).
 
-    qpos: jax.Array  # (C, F, nq)
-    qvel: jax.Array  # (C, F, nv)
-    joint_pos: jax.Array  # (C, F, N)
-    joint_vel: jax.Array  # (C, F, N)
-    body_pos: jax.Array  # (C, F, B, 3)
-    body_quat: jax.Array  # (C, F, B, 4)
-    body_lin_vel: jax.Array  # (C, F, B, 3)
-    body_ang_vel: jax.Array  # (C, F, B, 3)
-    length: jax.Array  # (C,) frames
+    Only what training reads: the start state of a reset (qpos, qvel) and the reference the
+    rewards, the failure test and the observation compare with. Programs take the bank as an
+    argument (data, not a constant folded into the compiled program), so their size and compile
+    time do not grow with the corpus."""
+
+    qpos: jax.Array  # (R, nq)
+    qvel: jax.Array  # (R, nv)
+    joint_pos: jax.Array  # (R, N) rad
+    joint_vel: jax.Array  # (R, N) rad/s
+    body_pos: jax.Array  # (R, B, 3) world, m
+    body_quat: jax.Array  # (R, B, 4) world, wxyz
+    body_lin_vel: jax.Array  # (R, B, 3) m/s
+    body_ang_vel: jax.Array  # (R, B, 3) rad/s
+    offset: jax.Array  # (C,) int32, first row of each clip
+    length: jax.Array  # (C,) int32, frames of each clip
+
+    def row(self, clip, frame):
+        """The row of ``frame`` of ``clip`` (array-valued arguments broadcast)."""
+        return self.offset[clip] + frame
+
+    def clip_rows(self, clip) -> slice:
+        """The rows of one clip (host-side: a Python slice of a numpy bank)."""
+        o = int(self.offset[clip])
+        return slice(o, o + int(self.length[clip]))
+
+    @property
+    def n_clips(self) -> int:
+        return self.length.shape[0]
 
 
 def make_bank(robot: Robot, motions) -> Bank:
-    """Stack Motion clips (study.motions.motion.Motion) into a Bank; qpos/qvel rebuilt for resets."""
+    """Motion clips (study.motions.motion.Motion) back to back in a Bank; qvel rebuilt for resets."""
     if not motions:
         raise ValueError(f"{robot.name}: no reference motions to build the bank from")
-    fmax = max(m.joint_pos.shape[0] for m in motions)
     model = robot.mj_model
-
-    def pad(x):
-        out = np.repeat(x[-1:], fmax - x.shape[0], axis=0)
-        return np.concatenate([x, out], 0)
-
-    cols = {k: [] for k in ("qpos", "qvel", "joint_pos", "joint_vel", "body_pos", "body_quat", "body_lin_vel",
-                            "body_ang_vel")}
+    cols = {k: [] for k in BANK_FIELDS}
     for m in motions:
         if m.robot != robot.name:
             raise ValueError(f"motion {m.name!r} is for robot {m.robot!r}, not {robot.name!r}")
@@ -145,9 +197,13 @@ def make_bank(robot: Robot, motions) -> Bank:
         for k, v in (("qpos", qpos), ("qvel", qvel), ("joint_pos", m.joint_pos), ("joint_vel", m.joint_vel),
                      ("body_pos", m.body_pos), ("body_quat", m.body_quat), ("body_lin_vel", m.body_lin_vel),
                      ("body_ang_vel", m.body_ang_vel)):
-            cols[k].append(pad(np.asarray(v, np.float32)))
-    arrays = {k: jnp.asarray(np.stack(v), jnp.float32) for k, v in cols.items()}
-    return Bank(**arrays, length=jnp.asarray([m.joint_pos.shape[0] for m in motions], jnp.int32))
+            cols[k].append(np.asarray(v, np.float32))
+    length = np.asarray([m.joint_pos.shape[0] for m in motions], np.int64)
+    offset = np.concatenate([[0], np.cumsum(length)[:-1]])
+    if length.sum() >= 2**31:
+        raise ValueError(f"{robot.name}: {int(length.sum())} reference frames do not fit int32 row indices")
+    arrays = {k: jnp.asarray(np.concatenate(v, 0), jnp.float32) for k, v in cols.items()}
+    return Bank(**arrays, offset=jnp.asarray(offset, jnp.int32), length=jnp.asarray(length, jnp.int32))
 
 
 @pytree_dataclass
@@ -241,7 +297,8 @@ class Env:
 
     def ref_at(self, bank: Bank, clip, frame):
         """The reference at one frame (for rewards and the failure test)."""
-        return {k: getattr(bank, k)[clip, frame] for k in
+        i = bank.row(clip, frame)
+        return {k: getattr(bank, k)[i] for k in
                 ("joint_pos", "joint_vel", "body_pos", "body_quat", "body_lin_vel", "body_ang_vel", "qpos")}
 
     def future_frames(self, bank: Bank, clip, frame):
@@ -260,8 +317,9 @@ class Env:
         return [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{s}_foot_contact{i}")
                 for s in ("left", "right") for i in range(4)]
 
-    def observe_now(self, data, bank: Bank, clip, frame, last_action):
-        """The current step's history terms {term: (size,)} and reference terms {term: (F, size)}."""
+    def observe_now(self, data, bank: Bank, clip, frame, last_action, noise_key=None):
+        """The current step's history terms {term: (size,)} and reference terms {term: (F, size)};
+        with ``noise_key``, ``cfg.obs_noise`` is added to the proprioception (training)."""
         r = self.robot
         q_root = data.qpos[3:7]
         a = r.anchor_index
@@ -269,12 +327,13 @@ class Env:
         anchor_p, anchor_q = bodies["body_pos"][a], bodies["body_quat"][a]
         idx = self.future_frames(bank, clip, frame)  # (F,)
         default = jnp.asarray(r.default_joint_pos, jnp.float32)
-        ref_anchor_p, ref_anchor_q = bank.body_pos[clip, idx, a], bank.body_quat[clip, idx, a]  # (F, 3), (F, 4)
+        rows = bank.row(clip, idx)  # (F,)
+        ref_anchor_p, ref_anchor_q = bank.body_pos[rows, a], bank.body_quat[rows, a]  # (F, 3), (F, 4)
         rel_q = quat.mul(jnp.broadcast_to(quat.conj(anchor_q), ref_anchor_q.shape), ref_anchor_q)
-        nxt = idx[0]
+        nxt = rows[0]
         body_rel = quat.rotate_inv(anchor_q[None], bodies["body_pos"] - anchor_p)
-        ref_rel, _ = rewards.relative_ref_bodies(bank.body_pos[clip, nxt], bank.body_quat[clip, nxt],
-                                                 bank.body_pos[clip, nxt, a], bank.body_quat[clip, nxt, a],
+        ref_rel, _ = rewards.relative_ref_bodies(bank.body_pos[nxt], bank.body_quat[nxt],
+                                                 bank.body_pos[nxt, a], bank.body_quat[nxt, a],
                                                  anchor_p, anchor_q)
         err = quat.rotate_inv(anchor_q[None], ref_rel - bodies["body_pos"])
         hist = {
@@ -288,9 +347,14 @@ class Env:
             "body_pos_err": err.reshape(-1),
             "foot_contact": self._foot_contact(data),
         }
+        noise = self.cfg.obs_noise
+        if noise_key is not None and noise.on:
+            for k_term, term in zip(jax.random.split(noise_key, len(NOISE_TERMS)), NOISE_TERMS):
+                w = getattr(noise, term)
+                hist[term] = hist[term] + jax.random.uniform(k_term, hist[term].shape, minval=-w, maxval=w)
         ref = {
-            "ref_joint_pos": bank.joint_pos[clip, idx] - default,
-            "ref_joint_vel": bank.joint_vel[clip, idx],
+            "ref_joint_pos": bank.joint_pos[rows] - default,
+            "ref_joint_vel": bank.joint_vel[rows],
             "ref_anchor_ori": quat.tan_norm(rel_q),
             "ref_anchor_pos": quat.rotate_inv(jnp.broadcast_to(anchor_q, ref_anchor_q.shape), ref_anchor_p - anchor_p),
         }
@@ -322,12 +386,12 @@ class Env:
         r = self.robot
         clip = jnp.asarray(clip, jnp.int32)
         frame = jnp.clip(jnp.asarray(frame, jnp.int32), 0, bank.length[clip] - 1)
-        qpos = bank.qpos[clip, frame]
+        qpos = bank.qpos[bank.row(clip, frame)]
         qpos = qpos.at[jnp.asarray(r.qpos_adr)].add(
             jax.random.uniform(k_noise, (self.n,), minval=-self.cfg.joint_noise, maxval=self.cfg.joint_noise))
         lo, hi = jnp.asarray(r.joint_limits[:, 0]), jnp.asarray(r.joint_limits[:, 1])
         qpos = qpos.at[jnp.asarray(r.qpos_adr)].set(jnp.clip(qpos[jnp.asarray(r.qpos_adr)], lo, hi))
-        data = mjx.make_data(self.model).replace(qpos=qpos, qvel=bank.qvel[clip, frame])
+        data = mjx.make_data(self.model).replace(qpos=qpos, qvel=bank.qvel[bank.row(clip, frame)])
         # Kinematics and com velocities are all the observation needs; the next mjx.step
         # runs the full forward pass (collision, constraints) itself.
         data = mjx.com_vel(self.model, mjx.com_pos(self.model, mjx.kinematics(self.model, data)))
@@ -356,16 +420,17 @@ class Env:
         lo, hi = self.cfg.push_interval_s
         return jax.random.randint(key, (), int(lo / DT_CONTROL), int(hi / DT_CONTROL) + 1)
 
-    def advance(self, bank: Bank, state: EnvState, data, action):
+    def advance(self, bank: Bank, state: EnvState, data, action, noise_key=None):
         """Everything of a step after the physics but rewards, pushes and the reset: the frame
         advances, the failure test runs on the reference of the new frame, and the observation
-        history moves on. Returns (state, info) with info's ref, bodies, failed, nonfinite, clip_end."""
+        history moves on (with observation noise where ``noise_key`` is given: training). Returns
+        (state, info) with info's ref, bodies, failed, nonfinite, clip_end."""
         frame = self._next_frame(bank, state.clip, state.frame)
         ref = self.ref_at(bank, state.clip, frame)
         bodies = self.bodies(data)
         failed = self.failure(ref, bodies)
         nonfinite = ~jnp.all(jnp.isfinite(data.qpos)) | ~jnp.all(jnp.isfinite(data.qvel))
-        now, ref_obs = self.observe_now(data, bank, state.clip, frame, action)
+        now, ref_obs = self.observe_now(data, bank, state.clip, frame, action, noise_key)
         hist = {k: jnp.concatenate([state.hist[k][1:], now[k][None]], 0) for k in now}
         new = state.replace(data=data, frame=frame, t=state.t + 1, last_action=action, hist=hist, ref=ref_obs)
         info = {"ref": ref, "bodies": bodies, "failed": failed, "nonfinite": nonfinite,
@@ -379,14 +444,14 @@ class Env:
         place (its final observation is in info['final_obs'] for bootstrapping).
         """
         r = self.robot
-        key, k_push, k_reset = jax.random.split(state.key, 3)
+        key, k_push, k_reset, k_noise = jax.random.split(state.key, 4)
         action = jnp.clip(action, -100.0, 100.0)
         # Push: a random horizontal velocity kick when the timer runs out.
         push = state.push_timer <= 0
         kick = jax.random.uniform(k_push, (2,), minval=-self.cfg.push_vel, maxval=self.cfg.push_vel)
         qvel = state.data.qvel.at[0:2].add(jnp.where(push & self.cfg.randomize, kick, 0.0))
         data = self.physics(state.replace(data=state.data.replace(qvel=qvel)), self.ctrl(action))
-        stepped, info = self.advance(bank, state, data, action)
+        stepped, info = self.advance(bank, state, data, action, k_noise)
         joint_abs = data.qpos[jnp.asarray(r.qpos_adr)]
         terms = rewards.compute(self.cfg.rewards, ref=info["ref"], robot_bodies=info["bodies"],
                                 anchor_index=r.anchor_index, joint_pos=joint_abs,
@@ -410,12 +475,12 @@ class Env:
         """An action (N,) in this robot's units -> the policy's output units (the action-rate penalty's)."""
         return action if self.rate_map is None else self.rate_map @ action
 
-    def failure(self, ref, bodies):
-        """The termination criterion (``cfg.termination``, study.rl.metrics; strict '>')."""
+    def failure(self, ref, bodies, term: metrics.Termination | None = None):
+        """The termination criterion (``term``, default ``cfg.termination``; study.rl.metrics; strict '>')."""
         root = 0  # BODY_KEYS[0] is the pelvis / floating base
         return metrics.failure(ref["body_pos"][root], bodies["body_pos"][root], ref["body_quat"][root],
                                bodies["body_quat"][root], ref["body_pos"][:, 2], bodies["body_pos"][:, 2],
-                               self.cfg.termination)
+                               self.cfg.termination if term is None else term)
 
 
 def make_env(robot: Robot, cfg: EnvConfig | None = None, rate_map=None) -> Env:

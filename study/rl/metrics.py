@@ -7,16 +7,16 @@ Failure criteria (the training termination rules, applied per frame, strict ``>`
 thresholds and the tilt test are a ``Termination``, whose defaults are the paper's):
 
 - root height error ``|z_root - z_root_ref| > 0.25`` m (z only);
-- root tilt error ``> 0.8``, by default (``tilt="gravity_z"``) as the public whole-body
-  tracking code the paper follows computes it: unit gravity projected into the reference
-  and the robot root frames, and the difference of their z components,
-  ``|g_ref,z - g_z| = |cos(tilt_ref) - cos(tilt)|``. Yaw does not count. From an upright
-  reference it fires past ``acos(0.2) = 78.5`` deg of tilt (a 50 deg pitch gives 0.357 and
-  does not fail). The paper's "(squared quaternion error, about 46 deg tilt)" is not that
-  number: ``tilt="angle"`` is the angle in radians between the two gravity directions
-  (0.8 rad = 45.8 deg, yaw-free; a 50 deg pitch fails), and ``tilt="geodesic"`` the full
-  rotation angle of ``conj(q_ref) * q``, yaw included (this harness's criterion before
-  the change: a heading drift of 46 deg failed an upright robot);
+- root orientation error ``> 0.8``: the paper's "the root orientation error exceeds 0.8
+  (squared quaternion error, about 46 deg tilt)". Its two halves disagree; the default
+  (``tilt="geodesic_sq"``) is the formula as the authors' released code computes it (its
+  ``anchor_ori_full`` term): the squared geodesic angle of ``conj(q_ref) * q`` in rad^2, yaw
+  included, so 0.8 fires past ``sqrt(0.8)`` rad = 51.2 deg (a 55 deg pitch or yaw fails, a
+  50 deg pitch passes). Named options (``PRESETS``): ``release`` (the same error, threshold
+  1.0: 57.3 deg), ``beyondmimic`` (``tilt="gravity_z"``: ``|g_ref,z - g_z|`` of unit gravity
+  in the two root frames, yaw-free, 0.8 fires at 78.5 deg from upright), ``tilt_angle``
+  (``tilt="angle"``: the angle between the two gravity directions, 0.8 rad = 45.8 deg,
+  yaw-free) and ``tilt="geodesic"`` (the unsquared angle in rad);
 - any tracked body height error ``|z_b - z_b_ref| > 0.3`` m (z only).
 
 Per-clip metrics are averaged over frames ``0..f`` where ``f`` is the first failing
@@ -47,7 +47,7 @@ import numpy as np
 
 from study import quat, schema
 
-TILTS = ("gravity_z", "angle", "geodesic")
+TILTS = ("geodesic_sq", "gravity_z", "angle", "geodesic")
 
 
 @dataclass(frozen=True)
@@ -55,9 +55,9 @@ class Termination:
     """The failure criterion (training termination and evaluation); defaults are the paper's."""
 
     root_height: float = 0.25  # m, |z_root - z_root_ref|
-    root_tilt: float = 0.8  # |g_ref,z - g_z| (gravity_z) or rad (angle, geodesic)
+    root_tilt: float = 0.8  # rad^2 (geodesic_sq), |g_ref,z - g_z| (gravity_z) or rad (angle, geodesic)
     body_height: float = 0.3  # m, any tracked body's |z_b - z_b_ref|
-    tilt: str = "gravity_z"  # gravity_z | angle | geodesic (module docstring)
+    tilt: str = "geodesic_sq"  # geodesic_sq | gravity_z | angle | geodesic (module docstring)
 
     def __post_init__(self):
         for name in ("root_height", "root_tilt", "body_height"):
@@ -68,7 +68,12 @@ class Termination:
             raise ValueError(f"env.termination.tilt {self.tilt!r}; valid: {', '.join(TILTS)}")
 
     @classmethod
-    def from_dict(cls, d: Mapping) -> "Termination":
+    def from_dict(cls, d) -> "Termination":
+        """From a table of fields, or a preset's name (``PRESETS``)."""
+        if isinstance(d, str):
+            if d not in PRESETS:
+                raise ValueError(f"env.termination {d!r}; valid presets: {', '.join(PRESETS)}")
+            return PRESETS[d]
         valid = {f.name for f in fields(cls)}
         unknown = set(d) - valid
         if unknown:
@@ -77,6 +82,15 @@ class Termination:
 
 
 PAPER = Termination()
+# The failure tests one can name (env.termination = "<name>"): the paper's formula as the release
+# computes it (the default), the release's own threshold, BeyondMimic's test, the pure tilt angle.
+PRESETS = {
+    "paper": PAPER,
+    "release": Termination(root_tilt=1.0, tilt="geodesic_sq"),
+    "beyondmimic": Termination(root_tilt=0.8, tilt="gravity_z"),
+    "tilt_angle": Termination(root_tilt=0.8, tilt="angle"),
+}
+RELEASE = PRESETS["release"]  # held-out success is also reported under it (eval.parquet *_release)
 
 EVAL_COLUMNS = schema.EVAL_METRIC_COLUMNS  # what evaluation.evaluate writes per row (study.schema)
 
@@ -89,9 +103,11 @@ METRIC_KEYS = (
 )
 
 
-def tilt_error(ref_root_quat, root_quat, tilt: str = "gravity_z"):
+def tilt_error(ref_root_quat, root_quat, tilt: str = "geodesic_sq"):
     """The root orientation error the failure test compares with ``Termination.root_tilt``."""
     xp = quat.xp_of(ref_root_quat, root_quat)
+    if tilt == "geodesic_sq":
+        return quat.error_angle(ref_root_quat, root_quat) ** 2
     if tilt == "gravity_z":
         return xp.abs(quat.gravity_z(ref_root_quat) - quat.gravity_z(root_quat))
     if tilt == "angle":
@@ -220,6 +236,9 @@ def aggregate(clips: Iterable[Mapping]) -> dict:
     out = {
         "n_clips": len(clips),
         "success_rate": float(np.mean([bool(c["success"]) for c in clips])),
+        # the same under the released code's failure test, where the clips carry it (evaluation)
+        "success_rate_release": float(np.mean([bool(c["success_release"]) for c in clips]))
+        if all("success_release" in c for c in clips) else math.nan,
         # share of each window tracked before its failure (1 for a success): what separates
         # policies that all fail, where the error means cover different spans
         "tracked_frac": float(np.mean([c["n_eval_frames"] / max(c["n_frames"], 1) for c in clips])),

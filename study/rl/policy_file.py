@@ -4,7 +4,9 @@ from the file's own config, and the converter of policies of the first file form
 
 A policy tree is ``{"net": nets.ActorCritic (with the PEFT wrappers of its method), "log_std":
 (A,), "norm": ppo normalizer over {"prop", "ref", "priv"}}``; the file's config is the cell
-(``Cell.to_dict``) plus ``robot`` and ``task_version``.
+(``Cell.to_dict``) plus ``robot`` and ``task_version``, and ``corpus`` (``corpus.digest`` of the
+clips it trained on; ``set_corpus`` adds it once training has written the file; files written
+before lack it: ``corpus_of`` says "unknown").
 """
 
 from __future__ import annotations
@@ -27,7 +29,11 @@ from study.rl.cell import Cell, TASK_VERSION
 from study.robots import model as robots_mod
 
 __all__ = ["net_spec", "like", "config", "cell_of", "skeleton", "load", "save", "read", "source_mismatch",
-           "load_source", "convert_v1", "register_cli"]
+           "load_source", "convert_v1", "register_cli", "set_corpus", "corpus_of"]
+
+# Keys of a policy file's config besides the cell's (``config``, ``set_corpus``).
+META_KEYS = ("robot", "task_version", "corpus")
+UNKNOWN_CORPUS = "unknown"  # the corpus of a file written before files recorded it (study.motions.corpus.UNKNOWN)
 
 
 def net_spec(cell: Cell, source) -> nets.NetSpec:
@@ -67,9 +73,21 @@ def cell_of(cfg: dict, path) -> Cell:
     if "target" not in cfg:
         raise ValueError(f"{path}: checkpoint config has no cell (target robot unknown)")
     try:
-        return Cell.from_dict({k: v for k, v in cfg.items() if k not in ("robot", "task_version")})
+        return Cell.from_dict({k: v for k, v in cfg.items() if k not in META_KEYS})
     except (TypeError, ValueError) as e:
         raise ValueError(f"{path}: checkpoint config is not a cell: {e}") from e
+
+
+def set_corpus(path, digest: str) -> Path:
+    """Record in a policy file the corpus (``study.motions.corpus.digest``) its cell trained on."""
+    if not isinstance(digest, str) or not digest:
+        raise ValueError(f"{path}: corpus digest {digest!r}: expected a non-empty string")
+    return checkpoint.amend(path, config={"corpus": digest})
+
+
+def corpus_of(cfg: dict) -> str:
+    """The training corpus a policy file's config names; "unknown" for files written before it was recorded."""
+    return str(cfg.get("corpus") or UNKNOWN_CORPUS)
 
 
 def skeleton(cell: Cell, source=None) -> dict:

@@ -5,7 +5,9 @@ reference bank, networks, PEFT injection and the frozen partition. It returns pu
 ``init(key, masks) -> TrainState`` and ``step(state) -> (state, metrics)``. What
 changes shapes is static (robot pair, backbone, method, max rank, env count);
 seeds, scope and rank masks, clip weights (data fraction) and PPO numbers are data,
-so ``jax.vmap(step)`` trains many cells in one program (see ``make_group``).
+so ``jax.vmap(step)`` trains many cells in one program (see ``make_group``). The reference
+bank (``env.Bank``) is an argument of both, ``init(key, masks, clip_weight, hp, bank)`` and
+``step(state, bank)``: a corpus of any size is data to the compiled program, not a constant in it.
 
 The target policy is the frozen source network, aligned: target observations go
 through Phi into the source layout, the network (with its trainable modules) acts
@@ -64,11 +66,11 @@ class Program:
     """What make_train builds: pure functions plus the static facts a caller needs."""
 
     cell: Cell
-    init: Any  # (key, masks, clip_weight, hp) -> TrainState
-    step: Any  # TrainState -> (TrainState, metrics)
+    init: Any  # (key, masks, clip_weight, hp, bank) -> TrainState
+    step: Any  # (TrainState, bank) -> (TrainState, metrics)
     act: Any  # (trainable, frozen, norm, obs, key|None) -> target action (deterministic if key None)
     env: env_mod.Env
-    bank: env_mod.Bank
+    bank: env_mod.Bank  # the cell's clips (the argument init and step take)
     net_spec: nets.NetSpec
     alignment: Any
     n_clips: int
@@ -117,7 +119,7 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
     """
     src = robots_mod.load(cell.source) if robots_override is None else robots_override[0]
     tgt = robots_mod.load(cell.target) if robots_override is None else robots_override[1]
-    al = align_mod.make(src, tgt, mode=cell.align)
+    al = align_mod.make(src, tgt, mode=cell.align, action_units=cell.action_units)
     phi = jnp.asarray(al.Phi, jnp.float32)  # (T, N), rad
     phi_action = jnp.asarray(al.Phi_action, jnp.float32)  # (T, N), action units
     phi_action_plus = jnp.asarray(al.Phi_action_plus, jnp.float32)  # (N, T), action units
@@ -170,7 +172,7 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
     # --------------------------------------------------------------- init
     opt = ppo.make_optimizer(_labels)
 
-    def init(key, masks, clip_weight, hp):
+    def init(key, masks, clip_weight, hp, bank):
         k_net, k_peft, k_env, k_next = jax.random.split(key, 4)
         if source_params is None:
             base = nets.init(k_net, spec)
@@ -196,7 +198,7 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
     # --------------------------------------------------------------- rollout
     batched_forward = jax.vmap(forward, in_axes=(None, None, 0))
 
-    def rollout(state: TrainState):
+    def rollout(state: TrainState, bank):
         probs = _clip_probs(state.clip_fail, state.clip_weight)
 
         def one(carry, _):
@@ -256,9 +258,9 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
             key, batch, cfg_ppo.epochs, cfg_ppo.minibatches, upd, (state.trainable, state.opt_state))
         return trainable, opt_state, metrics
 
-    def step(state: TrainState):
+    def step(state: TrainState, bank):
         t0_env = state.env_state
-        env_state, key, traj, last_value = rollout(state)
+        env_state, key, traj, last_value = rollout(state, bank)
         key, k_upd = jax.random.split(key)
         trainable, opt_state, m = update(state, traj, last_value, k_upd)
         norm = state.norm
@@ -321,12 +323,19 @@ class Group:
 
     cells: tuple
     program: Program
-    init: Any  # (keys (K,), masks (K,...), clip_weight (K, C), hp (K,...)) -> TrainState (K, ...)
-    step: Any  # jitted vmapped step
+    init_fn: Any  # jitted vmapped init: (keys (K,), masks, clip_weight (K, C), hp (K,...), bank) -> TrainState (K, ...)
+    step_fn: Any  # jitted vmapped step: (state (K, ...), bank) -> (state, metrics (K,)); the state is donated
+    bank: Any  # the clips both take (one for all K cells)
     masks: Any
     clip_weight: Any
     keys: Any
     hp: Any  # (K,) PPO numbers per cell
+
+    def init(self, keys, masks, clip_weight, hp):
+        return self.init_fn(keys, masks, clip_weight, hp, self.bank)
+
+    def step(self, state):
+        return self.step_fn(state, self.bank)
 
     def initial_state(self):
         return self.init(self.keys, self.masks, self.clip_weight, self.hp)
@@ -349,9 +358,10 @@ def make_group(cells, motions=None, source_policy=None) -> Group:
         raise ValueError("make_group: cells differ in static settings (robot pair, backbone, method, sizes); "
                          "group them with study.sweep.group_cells")
     prog = make_train(cells[0], motions=motions, source_policy=source_policy)
-    init = jax.jit(jax.vmap(prog.init))
-    step = jax.jit(jax.vmap(prog.step), donate_argnums=0)
-    return Group(cells=cells, program=prog, init=init, step=step, **group_data(cells, prog.n_clips))
+    init = jax.jit(jax.vmap(prog.init, in_axes=(0, 0, 0, 0, None)))
+    step = jax.jit(jax.vmap(prog.step, in_axes=(0, None)), donate_argnums=0)
+    return Group(cells=cells, program=prog, init_fn=init, step_fn=step, bank=prog.bank,
+                 **group_data(cells, prog.n_clips))
 
 
 # What a learner checkpoint keeps of the state. Not the frozen half (the source's base network and the
@@ -516,13 +526,16 @@ _COMPILED_MAX = 8
 
 
 def _compiled_step(group: Group, state):
-    key = (group.step, jax.tree.structure(state), tuple(map(jax.typeof, jax.tree.leaves(state))))
+    """``state -> (state, metrics)``: the group's step compiled for this state, its bank bound."""
+    args = (state, group.bank)
+    key = (group.step_fn, jax.tree.structure(args), tuple(map(jax.typeof, jax.tree.leaves(args))))
     if key not in _COMPILED:
-        _COMPILED[key] = group.step.lower(state).compile()
+        _COMPILED[key] = group.step_fn.lower(*args).compile()
         while len(_COMPILED) > _COMPILED_MAX:
             _COMPILED.popitem(last=False)
     _COMPILED.move_to_end(key)
-    return _COMPILED[key]
+    exe, bank = _COMPILED[key], group.bank
+    return lambda s: exe(s, bank)
 
 
 def _save_run(run_dir: Path, group: Group, state, it: int, rows, with_env: bool) -> None:

@@ -5,6 +5,7 @@ and sweep plans read configs without building a model (``study.robots.model`` bu
 
 from __future__ import annotations
 
+import re
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -129,7 +130,7 @@ _REQUIRED = ("name", "display", "family", "mjcf", "model", "anchor", "feet", "so
 
 _KNOWN = set(_REQUIRED) | {
     "model_note", "default_pose", "gains", "gain_override", "action_scale_factor", "closed_chain",
-    "paper", "hip_pitch_joints", "__file__", "head_top", "frames",
+    "paper", "hip_pitch_joints", "__file__", "head_top", "frames", "effort_limit",
 }
 
 
@@ -187,8 +188,28 @@ def validate(cfg: dict) -> None:
     for canon, spec in cfg["joints"].items():
         if not (isinstance(spec, list) and len(spec) == 2 and spec[1] in GROUPS):
             raise ConfigError(f"{f}: joints.{canon} must be [mjcf_joint, group] with group in {GROUPS}, got {spec!r}")
+    _validate_effort_limit(cfg)
     missing = [k for k in BODY_KEYS if k not in cfg["bodies"]]
     if missing:
         raise ConfigError(f"{f}: bodies is missing canonical key(s) {missing}")
     if cfg["anchor"] not in cfg["bodies"]:
         raise ConfigError(f"{f}: anchor {cfg['anchor']!r} is not a key of bodies")
+
+
+def _validate_effort_limit(cfg: dict) -> None:
+    """``[effort_limit]``: regex on canonical joint names -> the torque (N m) the simulation clamps at."""
+    f = cfg["__file__"]
+    table = cfg.get("effort_limit", {})
+    if not isinstance(table, dict):
+        raise ConfigError(f"{f}: effort_limit: {table!r}; valid: a table of regex on canonical joint names -> N m")
+    for pat, v in table.items():
+        try:
+            rx = re.compile(pat)
+        except re.error as e:
+            raise ConfigError(f"{f}: effort_limit.{pat}: not a regular expression ({e}); valid: a regex on "
+                              f"canonical joint names") from None
+        if not any(rx.search(c) for c in cfg["joints"]):
+            raise ConfigError(f"{f}: effort_limit.{pat}: matches no joint; valid: a regex on the canonical names "
+                              f"of [joints] ({', '.join(cfg['joints'])})")
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not 0 < v < float("inf"):
+            raise ConfigError(f"{f}: effort_limit.{pat}: {v!r}; valid: a positive, finite torque in N m")

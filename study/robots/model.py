@@ -55,8 +55,8 @@ class Robot:
     default_qpos: np.ndarray  # (nq,)
     kp: np.ndarray  # (N,) N m / rad
     kd: np.ndarray  # (N,) N m s / rad
-    effort_limit: np.ndarray  # (N,) N m
-    action_scale: np.ndarray  # (N,) rad per unit action
+    effort_limit: np.ndarray  # (N,) N m, the torque the simulation clamps at (actuator forcerange)
+    action_scale: np.ndarray  # (N,) rad per unit action: action_scale_factor x the MJCF's effort limit / kp
     body_keys: tuple[str, ...]
     tracked_bodies: tuple[str, ...]
     tracked_body_ids: np.ndarray
@@ -207,7 +207,11 @@ def build_spec(name: str, assets=None, physics: Physics | None = None) -> tuple[
     act_joints, canon_of = _mjcf_joint_info(upstream, cfg)
     canon_names = [canon_of[j] for j in act_joints]
     kp, kd = _gains(cfg, upstream, canon_names, act_joints)
-    effort = np.array([_effort(upstream, upstream.joint(j).id, i, f) for i, j in enumerate(act_joints)])
+    # The MJCF's effort limits rate the motors: the action scale is taken from them. The torque
+    # the simulation clamps at is the same unless [effort_limit] gives another (e.g. Oli's, from
+    # the released Isaac Lab actuator config).
+    rated = np.array([_effort(upstream, upstream.joint(j).id, i, f) for i, j in enumerate(act_joints)])
+    effort = np.array([float(_by_pattern(cfg.get("effort_limit"), c, r)) for c, r in zip(canon_names, rated)])
 
     _strip(spec)
     spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_FALSE
@@ -286,12 +290,20 @@ def build_spec(name: str, assets=None, physics: Physics | None = None) -> tuple[
                                contype=0, conaffinity=0, group=3, mass=0, density=0, rgba=[0.2, 0.6, 0.9, 1])
         spec.add_pair(geomname1="floor", geomname2=gname, condim=3,
                       friction=[physics.friction, physics.friction, 0.005, 0.0001, 0.0001])
-    for canon, mj, p, d, e in zip(canon_names, act_joints, kp, kd, effort):
+    # Position servos: the PD torque kp (ctrl - q) - kd qdot is clamped at forcerange. A joint's own
+    # actuatorfrcrange (G1, T1) clamps it too, so a config limit is written there as well. user[0]
+    # keeps the rated effort, so a model exported and loaded back has the same action scale.
+    spec.nuser_actuator = 1
+    joints = {j.name: j for j in spec.joints}
+    for canon, mj, p, d, e, r in zip(canon_names, act_joints, kp, kd, effort, rated):
         spec.add_actuator(name=canon, target=mj, trntype=mujoco.mjtTrn.mjTRN_JOINT,
                           gaintype=mujoco.mjtGain.mjGAIN_FIXED, gainprm=[p] + [0] * 9,
                           biastype=mujoco.mjtBias.mjBIAS_AFFINE, biasprm=[0, -p, -d] + [0] * 7,
-                          forcelimited=True, forcerange=[-e, e], ctrllimited=False)
-    cfg = dict(cfg, _canon=canon_names, _mjcf=act_joints, _kp=kp, _kd=kd, _effort=effort, _source=src)
+                          forcelimited=True, forcerange=[-e, e], ctrllimited=False, userdata=[r])
+        if e != r and upstream.jnt_actfrclimited[upstream.joint(mj).id]:
+            joints[mj].actfrcrange = [-e, e]
+    cfg = dict(cfg, _canon=canon_names, _mjcf=act_joints, _kp=kp, _kd=kd, _effort=effort, _rated_effort=rated,
+               _source=src)
     return spec, cfg
 
 
@@ -431,7 +443,9 @@ def _finish(model: mujoco.MjModel, cfg: dict, physics: Physics) -> Robot:
     kp = model.actuator_gainprm[:, 0].copy()
     kd = -model.actuator_biasprm[:, 2].copy()
     effort = model.actuator_forcerange[:, 1].copy()
-    action_scale = cfg.get("action_scale_factor", 0.25) * effort / kp
+    # the rated effort (the MJCF's) in user[0]; a model exported before it was kept there has none
+    rated = model.actuator_user[:, 0].copy() if model.nuser_actuator >= 1 else effort
+    action_scale = cfg.get("action_scale_factor", 0.25) * rated / kp
     canon_of = dict(zip(mjcf_names, canon_names))
     chains = []
     for ch in cfg.get("closed_chain", []):

@@ -74,6 +74,9 @@ replaced by cell_id, never appended twice. Each group trains in ``runs/<group_id
 (checkpoints, ``curves.jsonl``, policies, ``result.json`` once finished, ``attempts.jsonl``,
 and ``<cell_id>.json``, the cell's resolved config, also in the ``config_json`` column).
 ``events.jsonl`` beside the parquet files logs every start, skip, finish and failure.
+A group's job loads its target's training clips once, digests them (``corpus.digest``) and trains
+on those very clips; the digest goes into ``attempts.jsonl``, ``result.json``, the policy files and
+the ``corpus`` column (a run resumed on other clips than it started on is refused).
 Rerunning skips done cells, resumes running ones from their last checkpoint, retries
 failed ones only with ``--retry-failed``, and evaluates done cells that lack evaluation.
 ``--time-budget`` stops cleanly (checkpoint, cells stay ``running``; exit code 3). ``--no-pretrain``

@@ -24,7 +24,7 @@ from study.sweep.spec import (
     DEFAULT_STARTUP_S, EXECUTORS, EXIT_FAILED, EXIT_INCOMPLETE, EXIT_OK, RECORD_KEYS, SweepError,
 )
 from study.sweep.store import (
-    ResultStore, read_attempts, log_event, read_curves, read_json, git_rev,
+    UNKNOWN_CORPUS, ResultStore, read_attempts, log_event, read_curves, read_json, git_rev,
 )
 
 log = logs.module_logger("study.sweep", "sweep")
@@ -42,7 +42,7 @@ def _cell_row(plan: Plan, c: CellPlan, group_id: str, status: str, reason: str, 
     row = {"sweep": plan.name, "cell_id": c.cell_id, "group_id": group_id, **{k: r[k] for k in RECORD_KEYS},
            "gpus_used": None, "seeds": ",".join(map(str, c.seeds)), "trainable_params": None, "total_params": None,
            "trainable_pct": None, "status": status, "reason": reason, "compile_s": None, "wall_s": None, "fps": None,
-           "git_rev": rev, "config_json": canonical(_cell_config(plan, c, group_id))}
+           "corpus": _corpus(result), "git_rev": rev, "config_json": canonical(_cell_config(plan, c, group_id))}
     if result is not None and result.get("params"):
         p = result["params"][member_idx[0]]
         row.update(trainable_params=p["trainable"], total_params=p["total"], trainable_pct=p["pct"],
@@ -51,6 +51,14 @@ def _cell_row(plan: Plan, c: CellPlan, group_id: str, status: str, reason: str, 
         fps = [x["fps"] for x in curves if x["iteration"] > 1] or [x["fps"] for x in curves]
         row["fps"] = float(np.median(fps))
     return row
+
+
+def _corpus(result) -> str:
+    """The cells row's ``corpus``: the digest of the clips its group trained on (the job's result);
+    "unknown" for a finished training whose result predates the record; "" before training reports."""
+    if result is not None and result.get("corpus"):
+        return str(result["corpus"])
+    return UNKNOWN_CORPUS if result is not None and result.get("finished") else ""
 
 
 def _curve_rows(plan: Plan, c: CellPlan, member_idx, rows: list[dict]) -> list[dict]:

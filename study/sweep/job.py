@@ -17,15 +17,17 @@ import numpy as np
 
 from study import files, logs
 from study.evaluation import evaluate
+from study.motions import corpus
 from study.policy import peft
-from study.rl import checkpoint, devices as devices_mod, metrics, train
+from study.rl import checkpoint, devices as devices_mod, metrics, policy_file, train
+from study.robots import model as robots_mod
 from study.schema import EVAL_METRIC_COLUMNS
 from study.sweep.store import read_attempts, log_event, read_json
 
 log = logs.module_logger("study.sweep", "sweep")
 
 
-_GROUP_CACHE: dict[tuple, train.Group] = {}
+_GROUP_CACHE: dict[tuple, tuple[train.Group, str]] = {}  # static key -> (group, digest of its clips)
 
 
 def _regroup(template: train.Group, cells: Sequence[train.Cell]) -> train.Group:
@@ -37,18 +39,42 @@ def _regroup(template: train.Group, cells: Sequence[train.Cell]) -> train.Group:
 def build_group(members: Sequence[train.Cell], devices=None) -> train.Group:
     """make_group (plus sharding over several devices), reusing this process's compiled program
     for a group of the same static key, size and devices."""
+    return build_group_corpus(members, devices)[0]
+
+
+def build_group_corpus(members: Sequence[train.Cell], devices=None) -> tuple[train.Group, str]:
+    """``build_group`` and the digest (``corpus.digest``) of the clips the group trains on: the
+    target's training clips are loaded once, as make_train would (``train.load_motions``), and
+    handed to make_group, so the digest is of the very clips in its bank."""
     members = tuple(members)
     devices = list(devices) if devices is not None else None
     key = (members[0].static_key(), len(members), tuple(str(d) for d in devices or ()))
     if key in _GROUP_CACHE:
-        return _regroup(_GROUP_CACHE[key], members)
-    g = train.make_group(members)
+        g, digest = _GROUP_CACHE[key]
+        return _regroup(g, members), digest
+    m = members[0]
+    motions = train.load_motions(robots_mod.load(m.target), m.motions)
+    digest = corpus.digest(motions)
+    g = train.make_group(members, motions=motions)
     if devices is not None and len(devices) > 1:
         g = devices_mod.shard_group(g, devices)
     while len(_GROUP_CACHE) >= 4:
         _GROUP_CACHE.pop(next(iter(_GROUP_CACHE)))
-    _GROUP_CACHE[key] = g
-    return g
+    _GROUP_CACHE[key] = (g, digest)
+    return g, digest
+
+
+def _check_corpus(run_dir: Path, digest: str) -> None:
+    """A run resumed on other clips than its earlier attempts trained on would mix corpora: refused."""
+    attempts = read_attempts(run_dir)
+    seen = {a["corpus"] for a in attempts if a.get("corpus")}
+    if any(not a.get("corpus") for a in attempts):
+        log.warning("%s: %d earlier attempt(s) predate the corpus record (their clips are not known); this one "
+                    "trains on corpus %s", run_dir, sum(1 for a in attempts if not a.get("corpus")), digest)
+    if seen - {digest}:
+        raise RuntimeError(f"{run_dir}: its earlier attempts trained on corpus {', '.join(sorted(seen))}, the clips "
+                           f"now are corpus {digest} (clips added, removed or rebuilt since): move {run_dir} away "
+                           "to train it again on these clips")
 
 
 def _params(program: train.Program, cell: train.Cell) -> dict:
@@ -180,7 +206,8 @@ def _train_job(job: dict, members, run_dir: Path, folder: Path, t_job: float) ->
         log.info("group %s: %s", job["group_id"], note)
     log_event(folder, "group_start", group_id=job["group_id"], members=len(members), host=socket.gethostname(),
            devices=len(devices))
-    group = build_group(members, devices)
+    group, corpus_digest = build_group_corpus(members, devices)
+    _check_corpus(run_dir, corpus_digest)
     total = max(m.iterations for m in members)
     bars = []  # created at the first iteration, so its rate leaves out building and compiling
     wb = _Wandb(job["wandb"], folder) if job.get("wandb") else None
@@ -211,9 +238,12 @@ def _train_job(job: dict, members, run_dir: Path, folder: Path, t_job: float) ->
         for bar in bars:
             bar.close()
     out.pop("state", None)  # the final state lives on in the checkpoint and the policy files
+    for p in out["policies"]:  # the policy files name the corpus they were trained on
+        policy_file.set_corpus(p, corpus_digest)
     attempt = {"t": time.time(), "host": socket.gethostname(), "from": first.get("it", out["iteration"]),
                "to": out["iteration"], "finished": bool(out["finished"]), "compile_s": out["compile_s"],
-               "wall_s": out["wall_s"], "startup_s": first.get("startup_s"), "gpus_used": len(devices)}
+               "wall_s": out["wall_s"], "startup_s": first.get("startup_s"), "gpus_used": len(devices),
+               "corpus": corpus_digest}
     with open(run_dir / "attempts.jsonl", "a") as f:
         f.write(json.dumps(attempt) + "\n")
     attempts = read_attempts(run_dir)
@@ -223,7 +253,8 @@ def _train_job(job: dict, members, run_dir: Path, folder: Path, t_job: float) ->
               "policies": [Path(p).name for p in out["policies"]],
               # what a policy file kept out of git can be checked against later (checkpoint.digest)
               "policy_sha256": [checkpoint.digest(p) for p in out["policies"]], "gpus_used": len(devices),
-              "device_note": note, "params": params, "compile_s": float(sum(a["compile_s"] for a in attempts)),
+              "device_note": note, "corpus": corpus_digest, "params": params,
+              "compile_s": float(sum(a["compile_s"] for a in attempts)),
               "wall_s": float(sum(a["wall_s"] for a in attempts)), "startup_s": first.get("startup_s"),
               "eval": {}, "eval_note": ""}
     log_event(folder, "group_end" if out["finished"] else "group_stopped", group_id=job["group_id"],

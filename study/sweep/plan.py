@@ -308,8 +308,8 @@ def expand(sf: SweepFile, scale: str, results=None, only: Sequence[str] = ()) ->
         except ValueError as e:
             raise SweepError(f"{where}: {e}") from e
         record = {"source": declared_source, "target": cell.target, "pair": f"{declared_source}->{cell.target}",
-                  "backbone": cell.backbone, "method": cell.method, "align": cell.align == "aligned",
-                  "rank": cell.rank if cell.method == "lora" else None, "scope": cell.peft_spec.scope,
+                  "backbone": cell.backbone, "method": cell.method, "recipe": cell.recipe,
+                  "align": cell.align == "aligned", "action_units": cell.action_units, "rank": cell.rank if cell.method == "lora" else None, "scope": cell.peft_spec.scope,
                   "data_fraction": cell.data_fraction, "gpus": cell.gpus, "num_envs": cell.num_envs,
                   "iterations": cell.iterations}
         ident = {"record": record, "cell": {k: v for k, v in cell.to_dict().items() if k not in ("seed", "source_ckpt")},
@@ -343,8 +343,12 @@ def expand(sf: SweepFile, scale: str, results=None, only: Sequence[str] = ()) ->
 
 def _slug(r: dict) -> str:
     toks = [r["pair"].replace("->", "-"), r["backbone"], r["method"]]
+    if r.get("recipe", "paper") != "paper":
+        toks.append(r["recipe"])
     if not r["align"]:
         toks.append("noalign")
+    if r.get("action_units", "normalized") != "normalized" and r["method"] != "scratch":
+        toks.append(r["action_units"])
     if r["scope"] != peft.NO_SCOPE:
         toks.append(r["scope"])
     if r["rank"] is not None:

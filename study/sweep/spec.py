@@ -12,11 +12,12 @@ import json
 import math
 import string
 
+from study import align
 from study.evaluation import evaluate
 from study.motions import corpus
 from study.policy import peft
 from study.rl import metrics, ppo, train
-from study.rl.cell import ALIGN_MODES, BACKBONES
+from study.rl.cell import ALIGN_MODES, BACKBONES, RECIPES
 from study.robots import config as robot_config
 
 
@@ -46,8 +47,8 @@ EXPORT_FIELDS = ("scale", "source", "target", "backbone", "method")  # what an `
 DEFAULT_CKPT = "checkpoints/{scale}/{robot}_{backbone}.eqx"  # per scale: a CPU-scale source never shadows a GPU one
 
 
-RECORD_KEYS = ("source", "target", "pair", "backbone", "method", "align", "rank", "scope", "data_fraction", "gpus",
-               "num_envs", "iterations")
+RECORD_KEYS = ("source", "target", "pair", "backbone", "method", "recipe", "align", "action_units", "rank", "scope",
+               "data_fraction", "gpus", "num_envs", "iterations")
 
 
 EXIT_OK, EXIT_FAILED, EXIT_INCOMPLETE = 0, 1, 3
@@ -221,6 +222,7 @@ RANGES: dict[str, Range | ListRange] = {
     "env.history": _COUNT, "env.future_frames": _COUNT, "env.future_dt": _POS, "env.episode_s": _POS,
     "env.joint_noise": _NONNEG, "env.push_interval_s": _SPAN, "env.push_vel": _NONNEG, "env.friction_range": _SPAN,
     "env.mass_scale_range": _SPAN,
+    **{p: _NONNEG for p in LEAVES if p.startswith("env.obs_noise.")},
     **{p: _REAL for p in LEAVES if p.startswith("env.rewards.weights.")},  # penalties are negative
     **{p: _POS for p in LEAVES if p.startswith("env.rewards.sigma_")},
     **{f"env.termination.{k}": _POS for k in ("root_height", "root_tilt", "body_height")},
@@ -252,7 +254,7 @@ def check_range(key: str, v, where: str, label: str | None = None):
 def valid_choices() -> dict[str, tuple]:
     names = tuple(robot_config.names())
     out = {"source": names, "target": names, "backbone": tuple(BACKBONES), "method": tuple(peft.METHODS),
-           "align": tuple(ALIGN_MODES), "scope": tuple(peft.SCOPES) + (peft.NO_SCOPE,),
+           "align": tuple(ALIGN_MODES), "action_units": tuple(align.ACTION_UNITS), "recipe": tuple(RECIPES), "scope": tuple(peft.SCOPES) + (peft.NO_SCOPE,),
            "motions": tuple(corpus.SPLITS), "ppo.schedule": tuple(ppo.SCHEDULES)}
     if "env.termination.tilt" in LEAVES and hasattr(metrics, "TILTS"):
         out["env.termination.tilt"] = tuple(metrics.TILTS)

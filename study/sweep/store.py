@@ -11,9 +11,12 @@ import os
 import subprocess
 import time
 
-from study import files, paths, schema
-from study.schema import CELL_COLUMNS, CURVE_COLUMNS, EVAL_COLUMNS, PROGRESS_COLUMNS
+from study import files, logs, paths, schema
+from study.schema import CELL_COLUMNS, CELL_OPTIONAL, CURVE_COLUMNS, EVAL_COLUMNS, PROGRESS_COLUMNS
 from study.sweep.spec import SweepError
+
+log = logs.module_logger("study.sweep", "sweep")
+UNKNOWN_CORPUS = "unknown"  # study.motions.corpus.UNKNOWN (not imported: the store loads no motion code)
 
 
 def read_json(path: Path):
@@ -73,9 +76,18 @@ class ResultStore:
                     df = pd.read_parquet(f)
                 except Exception as e:
                     raise SweepError(f"{f} is unreadable ({type(e).__name__}: {e}); move it away to start over") from e
-                missing = [c for c in cols if c not in df.columns]
+                optional = CELL_OPTIONAL if t == "cells" else ()
+                missing = [c for c in cols if c not in df.columns and c not in optional]
                 if missing:
                     raise SweepError(f"{f}: missing columns {missing} (schema: docs/CONTRACTS.md)")
+                if "corpus" in optional and "corpus" not in df.columns:
+                    log.warning("%s predates the corpus column: its %d cell(s) get corpus %r (their training "
+                                "corpus is not known)", f, len(df), UNKNOWN_CORPUS)
+                    df = df.assign(corpus=UNKNOWN_CORPUS)
+                if t == "cells" and any(k not in df.columns for k in schema.CELL_DEFAULTS):
+                    log.warning("%s predates task version 4's columns: its cells are read with %s", f,
+                                ", ".join(f"{k}={v!r}" for k, v in schema.CELL_DEFAULTS.items() if k not in df.columns))
+                    df = schema.fill_cell_defaults(df)
                 self.frames[t] = df[list(cols)]
             else:
                 self.frames[t] = _frame([], cols)

@@ -1,0 +1,122 @@
+"""The parquet tables' columns and dtypes, pinned to lists written out here (docs/CONTRACTS.md):
+study.schema's column tuples, what ResultStore writes, and every shipped results/**/*.parquet
+must match them exactly (same columns, same order, same dtypes). A column renamed, dropped,
+added or retyped anywhere shows up here first, so the figures, the claims tables and older
+results are updated with it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from study import schema
+from study.sweep.store import ResultStore
+
+ROOT = Path(__file__).resolve().parent.parent
+
+S, I, F, B = "str", "Int64", "float64", "bool"
+
+CELLS = [
+    ("sweep", S), ("cell_id", S), ("group_id", S), ("source", S), ("target", S), ("pair", S), ("backbone", S),
+    ("method", S), ("recipe", S), ("align", B), ("action_units", S), ("rank", I), ("scope", S), ("data_fraction", F), ("gpus", I), ("gpus_used", I),
+    ("num_envs", I), ("iterations", I), ("seeds", S), ("trainable_params", I), ("total_params", I),
+    ("trainable_pct", F), ("status", S), ("reason", S), ("compile_s", F), ("wall_s", F), ("fps", F),
+    ("corpus", S), ("git_rev", S), ("config_json", S),
+]
+CURVES = [
+    ("sweep", S), ("cell_id", S), ("seed", I), ("iteration", I), ("env_steps", F), ("reward_total", F),
+    ("reward_anchor_pos", F), ("reward_anchor_ori", F), ("reward_body_pos", F), ("reward_body_ori", F),
+    ("reward_body_lin_vel", F), ("reward_body_ang_vel", F), ("reward_joint_pos", F), ("reward_action_rate", F),
+    ("reward_joint_limit", F), ("episode_length", F), ("fps", F), ("collect_s", F), ("learn_s", F), ("kl", F),
+    ("lr", F), ("value_loss", F), ("policy_loss", F), ("entropy", F),
+]
+_EVAL_METRICS = [
+    ("set", S), ("n_clips", I), ("n_left_out", I), ("success_rate", F), ("success_rate_release", F),
+    ("tracked_frac", F), ("mpjpe_mm", F), ("base_pos_err_cm", F), ("base_ori_err_deg", F),
+    ("smoothness_mm_per_frame", F), ("n_windows", I), ("window_success_rate", F),
+    ("window_success_rate_release", F), ("window_tracked_frac", F), ("window_mpjpe_mm", F), ("backend", S),
+    ("source", S),
+]
+EVAL = [("sweep", S), ("cell_id", S), ("seed", I), *_EVAL_METRICS]
+PROGRESS = [("sweep", S), ("cell_id", S), ("seed", I), ("iteration", I), ("env_steps", F), ("train_s", F),
+            ("gpus_used", I), *_EVAL_METRICS]
+
+TABLES = {"cells": CELLS, "curves": CURVES, "eval": EVAL, "progress": PROGRESS}
+SCHEMA = {"cells": schema.CELL_COLUMNS, "curves": schema.CURVE_COLUMNS, "eval": schema.EVAL_COLUMNS,
+          "progress": schema.PROGRESS_COLUMNS}
+
+
+def _dtypes(df: pd.DataFrame) -> list[tuple[str, str]]:
+    return [(c, str(t)) for c, t in df.dtypes.items()]
+
+
+@pytest.mark.parametrize("table", sorted(TABLES))
+def test_schema_columns_are_the_pinned_list(table):
+    assert list(SCHEMA[table]) == [c for c, _ in TABLES[table]]
+
+
+@pytest.mark.parametrize("table", sorted(TABLES))
+def test_schema_types_are_the_pinned_ones(table):
+    """Which columns study.schema declares integer and float; the rest are strings, ``align`` a bool."""
+    for c, t in TABLES[table]:
+        assert (c in schema.INT_COLUMNS) == (t == I), c
+        assert (c in schema.FLOAT_COLUMNS) == (t == F), c
+
+
+def test_store_tables_are_the_schemas():
+    assert {t: list(c) for t, c in ResultStore.TABLES.items()} == {t: [c for c, _ in v] for t, v in TABLES.items()}
+
+
+def _row(cols, i):
+    value = {S: f"v{i}", I: i + 1, F: i + 0.5, B: True}
+    return {c: value[t] for c, t in cols}
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory):
+    """A ResultStore that wrote two rows of every table, read back from its parquet files."""
+    folder = tmp_path_factory.mktemp("store")
+    store = ResultStore(folder)
+    store.update(cells=[_row(CELLS, 0), _row(CELLS, 1)], curves=[_row(CURVES, 0), _row(CURVES, 1)],
+                 evals=[_row(EVAL, 0), _row(EVAL, 1)], replace_ids=["v0", "v1"])
+    store.add_progress([_row(PROGRESS, 0), _row(PROGRESS, 1)])
+    return {t: pd.read_parquet(folder / f"{t}.parquet") for t in TABLES}
+
+
+@pytest.mark.parametrize("table", sorted(TABLES))
+def test_store_writes_the_pinned_columns_and_dtypes(written, table):
+    df = written[table]
+    assert _dtypes(df) == TABLES[table]
+    assert len(df) == 2
+    # the values survive the round trip with their types
+    row = df.iloc[0].to_dict()
+    for c, t in TABLES[table]:
+        assert row[c] == _row(TABLES[table], 0)[c], c
+
+
+def test_missing_values_keep_the_dtypes(tmp_path):
+    """A row without its optional numbers (a cell that failed before training) keeps every dtype:
+    integers stay nullable Int64, floats float64 (NaN), strings str (empty)."""
+    store = ResultStore(tmp_path)
+    row = {c: v for c, v in _row(CELLS, 0).items() if c not in ("rank", "fps", "reason", "trainable_params")}
+    store.update(cells=[row])
+    df = pd.read_parquet(tmp_path / "cells.parquet")
+    assert _dtypes(df) == CELLS
+    assert df["rank"].isna().all() and df["fps"].isna().all() and (df["reason"] == "").all()
+
+
+SHIPPED = sorted(p.relative_to(ROOT).as_posix() for p in (ROOT / "results").rglob("*.parquet"))
+
+
+def test_results_ship_parquet_tables():
+    assert SHIPPED, "no results/**/*.parquet"
+    assert all(Path(p).stem in TABLES for p in SHIPPED), SHIPPED
+
+
+@pytest.mark.parametrize("path", SHIPPED)
+def test_shipped_table_matches_the_pinned_schema(path):
+    df = pd.read_parquet(ROOT / path)
+    assert _dtypes(df) == TABLES[Path(path).stem]
+    assert len(df) > 0
