@@ -109,4 +109,10 @@ for step in "$@"; do
   pack
 done
 command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=memory.used --format=csv,noheader
+# the persistent compilation cache the steps left: its size says whether it could travel with a job
+if [ -d "$JAX_COMPILATION_CACHE_DIR" ]; then
+  { echo "compilation cache $JAX_COMPILATION_CACHE_DIR: $(du -sk "$JAX_COMPILATION_CACHE_DIR" | cut -f1) kB in" \
+      "$(find "$JAX_COMPILATION_CACHE_DIR" -type f | wc -l) files; largest:"
+    find "$JAX_COMPILATION_CACHE_DIR" -type f -printf '%s %f\n' | sort -rn | head -5; } | tee -a "$OUTDIR/log.txt"
+fi
 ls -la "$OUTDIR"

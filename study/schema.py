@@ -134,6 +134,11 @@ CURVE_COLUMNS = (  # curves.parquet: one row per cell, seed and logged iteration
     "sweep", "cell_id", "seed", "iteration", "env_steps", "reward_total", *(f"reward_{t}" for t in REWARD_TERMS),
     "episode_length", "fps", "collect_s", "learn_s", "kl", "lr", "value_loss", "policy_loss", "entropy",
 )
+# 95 % intervals (bootstrap over the row's clips, a clip's windows with it: study.evaluation.intervals) of these
+# metrics, as <metric>_lo and <metric>_hi; ``outcomes`` is the JSON of the row's per-clip and per-window results
+# they are computed from (the report pools them over seeds and pairs two methods on the same clips).
+INTERVAL_METRICS = ("success_rate", "mpjpe_mm", "window_success_rate", "window_mpjpe_mm")
+INTERVAL_COLUMNS = tuple(f"{m}_{e}" for m in INTERVAL_METRICS for e in ("lo", "hi"))
 # An eval row's metrics (after sweep, cell_id, seed): evaluation.evaluate writes them. "n_clips", "success_rate",
 # "tracked_frac" and the error metrics are over whole held-out clips; the window_* columns over the fixed
 # windows cut from them. success_rate is under the cell's failure test (the paper's by default),
@@ -141,14 +146,15 @@ CURVE_COLUMNS = (  # curves.parquet: one row per cell, seed and logged iteration
 EVAL_METRIC_COLUMNS = ("set", "n_clips", "n_left_out", "success_rate", "success_rate_release", "tracked_frac",
                        "mpjpe_mm", "base_pos_err_cm", "base_ori_err_deg", "smoothness_mm_per_frame", "n_windows",
                        "window_success_rate", "window_success_rate_release", "window_tracked_frac",
-                       "window_mpjpe_mm", "backend", "source")
+                       "window_mpjpe_mm", "backend", "source", *INTERVAL_COLUMNS, "outcomes")
 EVAL_COLUMNS = ("sweep", "cell_id", "seed", *EVAL_METRIC_COLUMNS)  # eval.parquet: per cell, seed and set
 # progress.parquet: held-out metrics of a run at an iteration its policy file was written (runs that stop and
 # resume across calls are evaluated between calls: `study sweep progress`). train_s is the wall time of the
 # training attempts up to that iteration (compile included), on gpus_used devices (0: the CPU).
 PROGRESS_COLUMNS = ("sweep", "cell_id", "seed", "iteration", "env_steps", "train_s", "gpus_used", *EVAL_METRIC_COLUMNS)
 # read where present: results written before these columns lack them
-EVAL_OPTIONAL = ("backend", "source", "success_rate_release", "window_success_rate_release")
+EVAL_OPTIONAL = ("backend", "source", "success_rate_release", "window_success_rate_release", *INTERVAL_COLUMNS,
+                 "outcomes")
 INT_COLUMNS = frozenset({"rank", "gpus", "gpus_used", "num_envs", "iterations", "trainable_params", "total_params",
                          "seed", "iteration", "n_clips", "n_left_out", "n_windows"})
 FLOAT_COLUMNS = frozenset({
@@ -156,5 +162,5 @@ FLOAT_COLUMNS = frozenset({
     "collect_s", "learn_s", "kl", "lr", "value_loss", "policy_loss", "entropy", "success_rate", "success_rate_release",
     "window_success_rate_release", "tracked_frac",
     "mpjpe_mm", "base_pos_err_cm", "base_ori_err_deg", "smoothness_mm_per_frame", "window_success_rate",
-    "window_tracked_frac", "window_mpjpe_mm", "train_s", *(f"reward_{t}" for t in REWARD_TERMS),
+    "window_tracked_frac", "window_mpjpe_mm", "train_s", *(f"reward_{t}" for t in REWARD_TERMS), *INTERVAL_COLUMNS,
 })

@@ -476,3 +476,17 @@ def test_stop_rule_of_the_source_step(static, lafan, verdict):
     rows = [{"set": s, "iteration": 100 * (i + 1), "window_success_rate": v}
             for s, vals in (("static", static), ("lafan", lafan)) for i, v in enumerate(vals)]
     assert progress.stop_rule(pd.DataFrame(rows)).startswith(verdict)
+
+
+def test_index_between_markers_keeps_the_hand_written_rest(tmp_path):
+    """A README with the figure-index markers keeps what is outside them; the index goes between
+    them with its headings one level down, and a second render replaces it."""
+    readme = tmp_path / "README.md"
+    readme.write_text("# GPU runs\n\nThe queue.\n\n<!-- figures:begin -->\nold index\n<!-- figures:end -->\n\nRecord.\n")
+    plots._place(readme, ["# Results", "", "## sweep_a", "", "![x](figures/x.png)"])
+    plots._place(readme, ["# Results", "", "## sweep_b", ""])
+    assert readme.read_text() == ("# GPU runs\n\nThe queue.\n\n<!-- figures:begin -->\n## Results\n\n### sweep_b\n"
+                                  "<!-- figures:end -->\n\nRecord.\n")
+    plain = tmp_path / "plain.md"
+    plots._place(plain, ["# Results", "", "## s"])
+    assert plain.read_text() == "# Results\n\n## s"

@@ -17,6 +17,11 @@ randomization, pushes and reset noise off:
   before its failure) and ``window_mpjpe_mm``, a second, named metric that separates
   policies that fail somewhere in a long clip.
 
+Each set's row carries 95 % intervals of success, window success and both MPJPEs (``*_lo``, ``*_hi``:
+a bootstrap over its clips, a clip's windows with it, ``study.evaluation.intervals``) and the per-clip
+outcomes they come from (``outcomes``, JSON), which the report pools over seeds and pairs between
+methods.
+
 A rollout ends at its last frame, or where both the training's failure criterion
 (``Env.failure`` = ``metrics.failure`` with the cell's ``Termination``, the paper's by default)
 and the released code's (``metrics.RELEASE``) fire: success, and the errors up to the failure,
@@ -59,6 +64,7 @@ import mujoco
 import numpy as np
 
 from study import logs, paths
+from study.evaluation import intervals
 from study.motions import corpus, heldout, motion as motion_mod
 from study.policy import peft
 from study.rl import checkpoint, metrics, policy_file, ppo, train
@@ -475,9 +481,12 @@ def evaluate_sets(policy_path, sets, backend: str = DEFAULT_BACKEND, num_envs: i
                "backend": backend, "source": es.source, "robot": whole.robot_name, "n_motions": es.n_motions,
                "seed": whole.config.get("seed"), "iteration": whole.iteration, "policy": str(whole.path),
                "left_out": [dataclasses.asdict(x) for x in es.left_out], "clips": clips, "windows": windows}
-        log.info("%s/%s (%s, %s): success %.3f over %d clips, window success %.3f over %d windows, mpjpe %.1f mm",
-                 whole.robot_name, es.name, es.source, backend, row["success_rate"], row["n_clips"],
-                 row["window_success_rate"], row["n_windows"], row["mpjpe_mm"])
+        outcomes = intervals.from_metrics(clips, windows)  # the per-clip record the report resamples
+        row.update(intervals.row_intervals(outcomes), outcomes=intervals.encode(outcomes))
+        log.info("%s/%s (%s, %s): success %.3f [%.3f, %.3f] over %d clips, window success %.3f [%.3f, %.3f] over "
+                 "%d windows, mpjpe %.1f mm", whole.robot_name, es.name, es.source, backend, row["success_rate"],
+                 row["success_rate_lo"], row["success_rate_hi"], row["n_clips"], row["window_success_rate"],
+                 row["window_success_rate_lo"], row["window_success_rate_hi"], row["n_windows"], row["mpjpe_mm"])
         results.append(row)
     return results
 

@@ -89,6 +89,8 @@ def eval_summary(sw: Sweep) -> pd.DataFrame | None:
 def _readme(readme: Path, sweeps: dict[str, Sweep], rendered: Rendered) -> None:
     lines = ["# Results", "", "Rendered by `study figures` from the parquet files beside this page "
              "(done cells only). Regenerate with `make figures`.", ""]
+    if not sweeps:
+        lines += ["No sweep results here yet.", ""]
     for name, sw in sweeps.items():
         n_done = len(sw.cells)
         seeds = seed_count(sw.curves) if sw.curves is not None else 0
@@ -110,7 +112,23 @@ def _readme(readme: Path, sweeps: dict[str, Sweep], rendered: Rendered) -> None:
                 lines += [f"![{a.name}]({os.path.relpath(png, readme.parent)})", "", a.caption, ""]
     if rendered.skipped:
         lines += ["## Not rendered", ""] + [f"- {s}" for s in rendered.skipped] + [""]
-    readme.write_text("\n".join(lines))
+    _place(readme, lines)
+
+
+INDEX_MARKERS = ("<!-- figures:begin -->", "<!-- figures:end -->")
+
+
+def _place(readme: Path, lines: list[str]) -> None:
+    """Write the figure index to ``readme``: the whole file, or, where the file has the
+    ``INDEX_MARKERS``, only between them (headings one level down), the hand-written rest kept."""
+    old = readme.read_text() if readme.is_file() else ""
+    begin, end = INDEX_MARKERS
+    i, j = old.find(begin), old.find(end)
+    if i < 0 or j < i:
+        readme.write_text("\n".join(lines))
+        return
+    body = ["#" + l if l.startswith("#") else l for l in lines]
+    readme.write_text(old[:i + len(begin)] + "\n" + "\n".join(body).rstrip("\n") + "\n" + old[j:])
 
 
 def figures(results_dir: str | os.PathLike | None = None, out_dir: str | os.PathLike | None = None,
@@ -179,6 +197,8 @@ def _cli(args: argparse.Namespace) -> int:
             return 2
     elif not names:
         print(f"no sweep results under {results} (expected <sweep>/cells.parquet)", file=sys.stderr)
+        if results.is_dir():  # the figure index says so too, rather than listing figures of results now gone
+            print(f"README        {figures(results, args.out)[-1]}")
         if args.readme:
             return _fill_readme(args.readme, results, args.block)
         return 1

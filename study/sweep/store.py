@@ -76,7 +76,7 @@ class ResultStore:
                     df = pd.read_parquet(f)
                 except Exception as e:
                     raise SweepError(f"{f} is unreadable ({type(e).__name__}: {e}); move it away to start over") from e
-                optional = CELL_OPTIONAL if t == "cells" else ()
+                optional = CELL_OPTIONAL if t == "cells" else schema.EVAL_OPTIONAL if t in ("eval", "progress") else ()
                 missing = [c for c in cols if c not in df.columns and c not in optional]
                 if missing:
                     raise SweepError(f"{f}: missing columns {missing} (schema: docs/CONTRACTS.md)")
@@ -88,6 +88,9 @@ class ResultStore:
                     log.warning("%s predates task version 4's columns: its cells are read with %s", f,
                                 ", ".join(f"{k}={v!r}" for k, v in schema.CELL_DEFAULTS.items() if k not in df.columns))
                     df = schema.fill_cell_defaults(df)
+                absent = [c for c in cols if c not in df.columns]  # eval columns added after the table was written
+                if absent:
+                    df = pd.concat([df, _frame([{}] * len(df), absent).set_axis(df.index)], axis=1)
                 self.frames[t] = df[list(cols)]
             else:
                 self.frames[t] = _frame([], cols)
