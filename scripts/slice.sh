@@ -23,7 +23,7 @@
 # suffice; the viewer's glfw, pyopengl and websockets are not imported),
 # STAGE (default build/stage: <robot>/ folders of retargeted clips copied into the cache),
 # CARRY (default build/carry: folders copied into RESULTS before the steps, e.g. a run to resume),
-# PACK (a folder of scripts/pack_gpu.sh archives and REV, the revision the cells record (git describe
+# PACK (a folder of scripts/pack_gpu.sh archives, jaxcache.tar (a compilation cache a job returned) and REV, the revision the cells record (git describe
 # --always --dirty > PACK/REV before the call), unpacked into PACK_DIR, default /tmp/pack: sets PYTHONPATH,
 # ANY2ANY_BUILT, ANY2ANY_MOTIONS and STAGE; use it instead of WHEELS when the tree is large).
 set -u
@@ -35,6 +35,7 @@ STAGE=${STAGE:-build/stage}; CARRY=${CARRY:-build/carry}
 mkdir -p "$OUTDIR" "$R/cache/retarget"
 echo "$SCALE" >"$OUTDIR/SCALE"  # what unslice.sh checks the cells of the folder it unpacks into against
 export ANY2ANY_RESULTS; ANY2ANY_RESULTS=$(cd "$R" && pwd)  # the retarget cache lives under the results folder
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jaxcache}
 if [ -n "${PACK:-}" ]; then  # scripts/pack_gpu.sh's archives: Python packages, robots, motions (corpus_pack), stage
   P=${PACK_DIR:-/tmp/pack}; mkdir -p "$P"
   for a in "$PACK"/*.tar.xz; do
@@ -48,13 +49,19 @@ if [ -n "${PACK:-}" ]; then  # scripts/pack_gpu.sh's archives: Python packages, 
   if [ -d "$P/robots" ]; then export ANY2ANY_BUILT=$P/robots; fi
   if [ -d "$P/motions" ]; then export ANY2ANY_MOTIONS=$P/motions; fi
   if [ -d "$P/stage" ]; then STAGE=$P/stage; fi
+  # the compilation cache an earlier job returned (entries are keyed by GPU model and library
+  # versions, so entries of another model are only unused)
+  if [ -f "$PACK/jaxcache.tar" ]; then
+    mkdir -p "$JAX_COMPILATION_CACHE_DIR" && tar xf "$PACK/jaxcache.tar" -C "$JAX_COMPILATION_CACHE_DIR" \
+      && echo "slice: compilation cache from $PACK/jaxcache.tar ($(find "$JAX_COMPILATION_CACHE_DIR" -type f | wc -l) files)"
+  fi
 fi
 if [ -n "${WHEELS:-}" ]; then
   $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site "$WHEELS"/*.whl \
     || { echo "slice: could not install the wheels in $WHEELS" >&2; exit 1; }
   export PYTHONPATH=/tmp/site:$PWD${PYTHONPATH:+:$PYTHONPATH}
 fi
-export PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jaxcache}
+export PYTHONUNBUFFERED=1
 # the revision the cells record: the copy of the tree a GPU machine gets may hold another checkout's
 # .git, so it is the REV file written beside the checkout before the call, else "unknown"
 export ANY2ANY_GIT_REV; ANY2ANY_GIT_REV=$(cat "${PACK:-build/gpu}/REV" 2>/dev/null || echo "unknown (no ${PACK:-build/gpu}/REV)")
@@ -114,5 +121,13 @@ if [ -d "$JAX_COMPILATION_CACHE_DIR" ]; then
   { echo "compilation cache $JAX_COMPILATION_CACHE_DIR: $(du -sk "$JAX_COMPILATION_CACHE_DIR" | cut -f1) kB in" \
       "$(find "$JAX_COMPILATION_CACHE_DIR" -type f | wc -l) files; largest:"
     find "$JAX_COMPILATION_CACHE_DIR" -type f -printf '%s %f\n' | sort -rn | head -5; } | tee -a "$OUTDIR/log.txt"
+  # it comes back (OUTDIR/jaxcache.tar; unslice.sh puts it where pack_gpu.sh's archives are) where it
+  # fits beside what the steps packed
+  left=$(( ${RETURN_MIB:-64} * 1048576 - $(cat "$OUTDIR"/* 2>/dev/null | wc -c) - 1048576 ))
+  if [ "$(du -sb "$JAX_COMPILATION_CACHE_DIR" | cut -f1)" -lt "$left" ]; then
+    tar cf "$OUTDIR/jaxcache.tar" -C "$JAX_COMPILATION_CACHE_DIR" .
+  else
+    echo "slice: the compilation cache does not fit what the job returns; not packed" | tee -a "$OUTDIR/log.txt"
+  fi
 fi
 ls -la "$OUTDIR"

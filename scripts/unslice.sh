@@ -11,7 +11,8 @@
 # refuses to mix scales in one folder the same way); the slice's scale is DIR/SCALE (written by
 # slice.sh), else the scale of the cells it holds.
 #
-# Environment: PY (default: the repository's .venv/bin/python, else python3; needs pandas and pyarrow).
+# Environment: PY (default: the repository's .venv/bin/python, else python3; needs pandas and pyarrow),
+# CACHE_TO (default build/gpu: where DIR/jaxcache.tar, the job's compilation cache, is copied).
 set -eu
 die() { echo "unslice: $*" >&2; exit 1; }
 [ $# -ge 1 ] && [ $# -le 2 ] || die "usage: scripts/unslice.sh DIR [RESULTS]"
@@ -77,4 +78,9 @@ EOF
 mkdir -p "$R"
 tar xzf "$F/meta.tgz" -C "$R"
 if ls "$F"/ckpt.tar.part-* >/dev/null 2>&1; then cat "$F"/ckpt.tar.part-* | tar xf - -C "$R"; fi
+# the job's compilation cache goes where scripts/pack_gpu.sh's archives are, for the next job (CACHE_TO)
+if [ -f "$F/jaxcache.tar" ]; then
+  mkdir -p "${CACHE_TO:-build/gpu}" && cp "$F/jaxcache.tar" "${CACHE_TO:-build/gpu}/jaxcache.tar"
+  echo "compilation cache -> ${CACHE_TO:-build/gpu}/jaxcache.tar"
+fi
 echo "unpacked $F into $R${SCALE_FILE:+ (scale $SCALE_FILE)}"

@@ -4,9 +4,11 @@ A module in ``COMMAND_MODULES`` defines ``register_cli(subparsers)`` which adds 
 subparser(s) and sets ``func`` on them; ``func(args) -> int`` runs the command.
 
 Expected errors (``EXPECTED_ERRORS``: a bad robot config, a missing asset, an unreadable motion
-or checkpoint, an invalid sweep, and the ``ValueError`` a config check raises) end a command
-with one line ``error: <message>`` on stderr and exit code 2; ``study --debug COMMAND ...``
-shows their traceback instead. Other exceptions keep their traceback.
+or checkpoint, an invalid sweep, no offscreen OpenGL for a render, a missing file, and the
+``ValueError`` a config or argument check raises) end a command with one line
+``error: <message>`` on stderr and exit code 2; ``study --debug COMMAND ...`` prints their
+traceback instead, with the same exit code. Commands raise them rather than print them, so
+that both hold everywhere. Other exceptions keep their traceback.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+import traceback
 
 COMMAND_MODULES = (
     "study.robots.cli",
@@ -29,12 +32,14 @@ COMMAND_MODULES = (
 )
 
 
-# (module, class) of the project's expected errors; all but AssetError (a FileNotFoundError) are
-# ValueErrors, and ValueError itself is what the config dataclasses raise on a bad value.
+# (module, class) of the project's expected errors; all but AssetError (a FileNotFoundError) and
+# RenderError (a RuntimeError) are ValueErrors, and ValueError itself is what the config
+# dataclasses and the commands' argument checks raise on a bad value.
 EXPECTED_ERRORS = (
     ("study.robots.config", "ConfigError"),
     ("study.paths", "AssetError"),
     ("study.motions.errors", "MotionFormatError"),
+    ("study.motions.preview", "RenderError"),
     ("study.rl.checkpoint", "CheckpointError"),
     ("study.sweep", "SweepError"),
 )
@@ -43,9 +48,10 @@ EXIT_ERROR = 2
 
 def expected_errors() -> tuple[type[BaseException], ...]:
     """The exception classes reported as one line (those of modules imported so far: an error
-    can only come from a module that is loaded, and nothing is imported just to catch it)."""
+    can only come from a module that is loaded, and nothing is imported just to catch it), plus
+    ``ValueError`` and ``FileNotFoundError`` (a file named on the command line that is not there)."""
     out = [getattr(sys.modules[m], n) for m, n in EXPECTED_ERRORS if m in sys.modules]
-    return tuple(c for c in out if isinstance(c, type)) + (ValueError,)
+    return tuple(c for c in out if isinstance(c, type)) + (ValueError, FileNotFoundError)
 
 
 def one_line(e: BaseException) -> str:
@@ -76,8 +82,9 @@ def main(argv: list[str] | None = None, modules=COMMAND_MODULES) -> int:
         return int(args.func(args) or 0)
     except expected_errors() as e:  # evaluated when something is raised, after the command's imports
         if args.debug:
-            raise
-        print(f"error: {one_line(e)}", file=sys.stderr)
+            traceback.print_exc()
+        else:
+            print(f"error: {one_line(e)}", file=sys.stderr)
         return EXIT_ERROR
 
 

@@ -1,5 +1,5 @@
-"""The ``study`` command: expected errors are one line on stderr (``--debug`` shows the traceback),
-and MJX's notices about the absent Warp backend are not printed."""
+"""The ``study`` command: expected errors are one line on stderr and exit 2 (``--debug`` shows the
+traceback), and MJX's notices about the absent Warp backend are not printed."""
 
 from __future__ import annotations
 
@@ -59,9 +59,13 @@ def test_expected_error_is_one_line(fake_commands, capsys):
     from study.robots import model as robots
     from study.robots import config as robot_config
 
+    from study.motions import preview
+
     for exc in (robot_config.ConfigError("robots/x.toml: bad field"), paths.AssetError("robot asset 'x.xml' not found"),
                 motion_errors.MotionFormatError("a.csv: bad"), checkpoint.CheckpointError("c.npz: bad"),
-                sweep.SweepError("s.toml [grid]: bad"), ValueError("first line\n  second line")):
+                sweep.SweepError("s.toml [grid]: bad"), ValueError("first line\n  second line"),
+                preview.RenderError("could not create an offscreen OpenGL context"),
+                FileNotFoundError(2, "No such file or directory", "results/x.parquet")):
         fake_commands.to_raise = exc
         assert cli.main(["boom"], modules=(fake_commands.__name__,)) == 2
         out, err = capsys.readouterr()
@@ -69,10 +73,12 @@ def test_expected_error_is_one_line(fake_commands, capsys):
         assert _lines(err) == [f"error: {'; '.join(x.strip() for x in str(exc).splitlines())}"]
 
 
-def test_debug_reraises_and_other_errors_keep_their_traceback(fake_commands, capsys):
+def test_debug_shows_the_traceback_and_other_errors_keep_theirs(fake_commands, capsys):
+    """--debug prints an expected error's traceback and keeps its exit code; a bug is never one line."""
     fake_commands.to_raise = ValueError("bad value")
-    with pytest.raises(ValueError, match="bad value"):
-        cli.main(["--debug", "boom"], modules=(fake_commands.__name__,))
+    assert cli.main(["--debug", "boom"], modules=(fake_commands.__name__,)) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("Traceback (most recent call last)") and err.rstrip().endswith("ValueError: bad value")
     fake_commands.to_raise = RuntimeError("a bug")
     with pytest.raises(RuntimeError, match="a bug"):  # not an expected error: never reduced to one line
         cli.main(["boom"], modules=(fake_commands.__name__,))
@@ -93,6 +99,45 @@ def test_bad_robot_name_is_one_line_and_debug_shows_the_traceback(tmp_path):
     assert d.returncode != 0
     assert "Traceback (most recent call last)" in d.stderr and "ConfigError: unknown robot 'atlas'" in d.stderr
     assert not (tmp_path / "synth").exists()
+
+
+def _main(argv, module, capsys) -> tuple[int, str]:
+    """``study ARGV`` in-process with one command module; (exit code, stderr)."""
+    rc = cli.main(argv, modules=(module,))
+    return rc, capsys.readouterr().err
+
+
+def test_eval_and_video_errors_are_one_line_naming_the_file_or_flag(tmp_path, capsys):
+    """`study eval` / `video` refuse a missing or foreign checkpoint and bad flags with exit 2 and one
+    line naming the file or flag (they used to print their own line and exit 1); --debug shows the
+    traceback with the same exit code."""
+    missing, foreign = tmp_path / "missing.eqx", tmp_path / "notes.eqx"
+    foreign.write_text("not a checkpoint")
+    cases = [
+        (["eval", str(missing)], f"error: checkpoint {missing} does not exist"),
+        (["eval", str(foreign)], f"error: checkpoint {foreign} is not a study-checkpoint"),
+        (["eval", str(missing), "--sets", "static,heldout"], "error: --sets static,heldout: unknown set 'heldout'"),
+        (["eval", str(missing), "--sets", ","], "error: --sets ',': no set named"),
+        (["eval", str(missing), "--max-clips", "0"], "error: --max-clips 0: must be >= 1"),
+        (["eval", str(missing), "--window-s", "nan"], "error: --window-s nan: must be a positive number"),
+        (["video", str(missing), "--clip", "walk"], f"error: checkpoint {missing} does not exist"),
+        (["video", str(missing), "--clip", "walk", "--out", "a.avi"], "error: --out a.avi: write .gif or .mp4"),
+        (["video", str(missing), "--clip", "walk", "--width", "8"], "error: --width 8: must be >= 16"),
+    ]
+    for argv, want in cases:
+        rc, err = _main(argv, "study.evaluation.cli", capsys)
+        assert rc == 2 and len(_lines(err)) == 1 and err.startswith(want), (argv, rc, err)
+    rc, err = _main(["--debug", "eval", str(missing)], "study.evaluation.cli", capsys)
+    assert rc == 2 and err.startswith("Traceback (most recent call last)"), err
+    assert f"CheckpointError: checkpoint {missing} does not exist" in err
+
+
+def test_preview_error_is_one_line(tmp_path, capsys):
+    clip = tmp_path / "missing.npz"
+    rc, err = _main(["motions", "preview", str(clip), "--robot", "toy_a", "--out", str(tmp_path / "p.png")],
+                    "study.motions.cli", capsys)
+    assert rc == 2 and _lines(err) == [f"error: {clip}: no such file"], err
+    assert not (tmp_path / "p.png").exists()
 
 
 def test_bad_sweep_file_is_one_line(tmp_path):

@@ -9,17 +9,19 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
 from study import cli, paths
-from study.evaluation import evaluate, video
+from study.evaluation import evaluate, intervals, video
 from study.motions import corpus, heldout, motion, preview, synthetic
 from study.policy import nets, peft
 from study.rl import checkpoint, metrics, policy_file, ppo, train
@@ -59,7 +61,7 @@ def policy_path(tmp_path_factory, toy, clips):
                       ppo=ppo.PPOConfig(num_steps=4, minibatches=2), net=NetConfig(hidden=(32, 32)))
     prog = train.make_train(cell, motions=[clips["stand"]])
     masks = peft.masks(cell.peft_spec)
-    shapes = jax.eval_shape(prog.init, jax.random.key(0), masks, jnp.ones(prog.n_clips), prog.hp, prog.bank)  # traced only
+    shapes = jax.eval_shape(prog.init, jax.random.key(0), masks, jnp.ones(prog.n_clips), prog.hp, prog.maps, prog.bank)  # traced only
     net = nets.init(jax.random.key(1), prog.net_spec)
     net = eqx.tree_at(lambda n: n.actor.out.w, net, net.actor.out.w * 100.0)
     tree = {"net": net, "log_std": jnp.full((toy.num_joints,), math.log(0.6), jnp.float32),
@@ -82,26 +84,76 @@ def _ids(ev, prefix):
 # ----------------------------------------------------------------------------- evaluate_policy via the CLI
 
 
-def test_eval_cli_on_synthetic_heldout_sets(policy_path, tmp_path, capsys):
+def _first_failure(tr: dict, root_tilt: float) -> int:
+    """The first recorded step of a trajectory that breaks the paper's failure test, computed here
+    from its definition (root height error > 0.25 m, squared geodesic root angle > ``root_tilt``,
+    any tracked body's height error > 0.3 m), or -1."""
+    dz = np.abs(tr["root_pos"][:, 2] - tr["ref_root_pos"][:, 2])
+    angle = 2.0 * np.arccos(np.clip(np.abs(np.sum(tr["root_quat"] * tr["ref_root_quat"], -1)), 0.0, 1.0))
+    body = np.abs(tr["body_pos"][..., 2] - tr["ref_body_pos"][..., 2]).max(-1)
+    bad = (dz > 0.25) | (angle ** 2 > root_tilt) | (body > 0.3)
+    return int(np.argmax(bad)) if bad.any() else -1
+
+
+def test_eval_cli_on_synthetic_heldout_sets(policy_path, toy, tmp_path, capsys):
     """`study eval` on toy_a's held-out sets (synthetic: a built-in robot), MuJoCo backend by default:
-    whole clips (success) and windows (window success), the criterion and the selection rule printed."""
+    whole clips (success) and windows (window success), the criterion and the selection rule printed.
+
+    The rates are checked against an independent computation: the same clips and windows rolled out
+    again (one Evaluator), each trajectory's failure frame found from the test's definition here,
+    and the shares taken by hand. The toy policy falls within 2 s, so every whole clip fails and
+    every 0.2 s window succeeds: a rate reported as 1 - x, or the two swapped, fails."""
     out = tmp_path / "eval.json"
     rc = cli.main(["eval", str(policy_path), "--robot", "toy_a", "--sets", "static,lafan",
                    "--window-s", str(WINDOW_S), "--max-clips", "3", "--out", str(out)], modules=("study.evaluation.cli",))
     text = capsys.readouterr().out
     assert rc == 0, text
     assert "success" in text and "static_synthetic" in text and "lafan_synthetic" in text
-    assert "root orientation error (geodesic_sq) > 0.8" in text and "near_ground" in text
+    assert ("root height error > 0.25 m, root orientation error (geodesic_sq) > 0.8, any tracked body height "
+            "error > 0.3 m; *_rel columns: the released code's test (orientation error (geodesic_sq) > 1)") in text
+    assert "near_ground" in text
     rows = json.loads(out.read_text())
     assert [r["set"] for r in rows] == ["static_synthetic", "lafan_synthetic"]
-    for r in rows:
+
+    sets = evaluate.heldout_sets(toy, ("static", "lafan"), WINDOW_S, max_clips=3)
+    bank = [m for es in sets for m in (*es.clips, *es.windows)]
+    ev2 = evaluate.Evaluator(policy_path, bank, robot="toy_a")
+    trajs = iter(ev2.rollout(range(len(bank)), "mujoco"))
+    lines = [re.split(r"\s{2,}", ln.strip()) for ln in text.splitlines()]
+    head = next(c for c in lines if c[0] == "set")
+    table = {c[0]: dict(zip(head, c)) for c in lines if c[0] in ("static_synthetic", "lafan_synthetic")}
+    for r, es in zip(rows, sets):
         assert set(evaluate.EVAL_COLUMNS) <= set(r)
         assert r["n_windows"] == 3 and len(r["windows"]) == 3 and r["source"] == "synthetic"
-        assert r["n_clips"] == len(r["clips"]) >= 3 and r["n_left_out"] == 0
-        assert 0.0 <= r["success_rate"] <= 1.0 and 0.0 <= r["window_success_rate"] <= 1.0
+        assert r["n_clips"] == len(r["clips"]) == len(es.clips) >= 3 and r["n_left_out"] == 0
+        assert r["robot"] == "toy_a" and r["backend"] == "mujoco"
+        # the per-clip record gives the row's own rates and its intervals (a bootstrap over its clips)
+        o = intervals.decode(r["outcomes"])
+        assert o.n("clips") == r["n_clips"] and o.n("windows") == r["n_windows"]
+        assert np.mean(o.units["clips"]["success"]) == r["success_rate"]
+        assert np.mean(o.units["windows"]["success"]) == pytest.approx(r["window_success_rate"])
+        assert {k: r[k] for k in intervals.INTERVAL_COLUMNS} == intervals.row_intervals(o)
+        for m in intervals.INTERVAL_METRICS:
+            assert r[f"{m}_lo"] <= r[m] + 0.05 and r[m] <= r[f"{m}_hi"] + 0.05, m  # MPJPE stored to 0.1 mm
         for k in metrics.METRIC_KEYS[1:] + ("window_mpjpe_mm", "window_tracked_frac"):
             assert math.isfinite(r[k]), (k, r[k])
-        assert r["robot"] == "toy_a" and r["backend"] == "mujoco"
+        for kind, motions, prefix in (("clips", es.clips, ""), ("windows", es.windows, "window_")):
+            ok, ok_rel, tracked = [], [], []
+            for m, rec in zip(motions, r[kind]):
+                tr = next(trajs)
+                n = m.num_frames - 1  # control steps of a whole run
+                f, f_rel = _first_failure(tr, 0.8), _first_failure(tr, 1.0)
+                assert rec["name"] == tr["name"] == m.name and rec["failure_frame"] == f, (rec, f)
+                ok.append(f < 0 and tr["steps"] == n)
+                ok_rel.append(f_rel < 0 and tr["steps"] == n)
+                tracked.append(1.0 if f < 0 else (f + 1) / n)
+            assert r[f"{prefix}success_rate"] == pytest.approx(np.mean(ok)), (r["set"], kind)
+            assert r[f"{prefix}success_rate_release"] == pytest.approx(np.mean(ok_rel)), (r["set"], kind)
+            assert r[f"{prefix}tracked_frac"] == pytest.approx(np.mean(tracked), abs=1e-9), (r["set"], kind)
+            assert np.mean(ok) == (1.0 if kind == "windows" else 0.0)  # the case the docstring describes
+        row = table[r["set"]]  # the printed table shows the same rates
+        for col, k in (("success", "success_rate"), ("win_success", "window_success_rate")):  # with their intervals
+            assert row[col] == f"{r[k]:.3f} [{r[k + '_lo']:.3f}, {r[k + '_hi']:.3f}]", (col, row[col])
 
 
 def test_wrong_robot_and_window_selection(policy_path, toy, clips):
@@ -117,26 +169,58 @@ def test_wrong_robot_and_window_selection(policy_path, toy, clips):
 # ----------------------------------------------------------------------------- backends agree
 
 
+def _contact_sets(model, tr) -> list[frozenset]:
+    """The geom pairs in contact at the start state and after every control step (MuJoCo's
+    collision on the recorded qpos): a window whose set never changes has no touchdown."""
+    d = mujoco.MjData(model)
+    out = []
+    for q in [tr["qpos0"], *tr["qpos"]]:
+        d.qpos[:] = q
+        mujoco.mj_forward(model, d)
+        out.append(frozenset(map(tuple, np.asarray(d.contact.geom[:d.ncon]).tolist())))
+    return out
+
+
 def test_mjx_and_mujoco_agree(ev):
+    """Same model, substeps and observation code; the physics differ in precision (float32 MJX,
+    float64 MuJoCo) and in the constraint solver's implementation (3 iterations here).
+
+    Where the contacts persist through a window (three of the four: both feet on the floor from
+    the first frame) the two agree to float32 precision: seen 2.4e-7 m on the bodies, 1.5e-7 on
+    the root quaternion, 2.4e-6 rad on the joint targets, against a signal (how far each moves
+    over the 9 steps) of 4.1e-2 m, 1.1e-2 and 4.4e-2 rad; the tolerances, 40x what was seen, are
+    1/400 of the signal or less (the test checks that each signal is 100x its tolerance).
+    Where a foot touches down inside a step (``stand[10:20]`` starts in the air) the unconverged
+    solvers differ by about 0.4 mm per impact, which the closed loop carries on (seen: 0.63 mm,
+    1.1e-4 on the quaternion, 6e-3 rad on the targets); there the bodies and root are held to
+    1.5 mm and 3e-4 (3 % of the signal, checked to be under 5 %), the first targets (one start
+    state) to float32, and the metrics to 0.1 mm (seen 0.02 mm of 6.5 mm MPJPE).
+    """
     ids = _ids(ev, "stand") + _ids(ev, "walk")
     assert len(ids) == E
     a = ev.rollout(ids, "mjx", num_envs=E)
     b = ev.rollout(ids, "mujoco", num_envs=E)
+    steady = 0
     for ta, tb in zip(a, b):
         assert ta["steps"] == tb["steps"] == 9
         np.testing.assert_allclose(ta["qpos0"], tb["qpos0"], atol=1e-6)  # both start at the reference frame
         np.testing.assert_allclose(ta["qpos0"], ev.bank_np.qpos[ev.bank_np.offset[ta["clip"]]], atol=1e-6)
-        # Same model, substeps and observation code; the physics differ in precision (float32 MJX,
-        # float64 MuJoCo) and in the constraint solver's implementation. While contacts persist the
-        # two agree to ~1e-7 m; a foot touching down inside a step (the solver stops after 3
-        # iterations) gives ~0.4 mm per impact, which the closed loop carries into the actions
-        # (seen: 1.2 mm, 7e-4 quaternion, 0.016 rad over these 9 steps). Tolerances: about 3x.
-        np.testing.assert_allclose(ta["body_pos"], tb["body_pos"], atol=3e-3)
-        np.testing.assert_allclose(ta["root_quat"], tb["root_quat"], atol=3e-3)
-        np.testing.assert_allclose(ta["target"], tb["target"], atol=5e-2)
+        np.testing.assert_allclose(ta["target"][0], tb["target"][0], atol=1e-4)  # the same first observation
         ma, mb = ev.window_metrics(ta), ev.window_metrics(tb)
         assert ma["success"] == mb["success"]
-        assert abs(ma["mpjpe_mm"] - mb["mpjpe_mm"]) < 1.0 and abs(ma["base_pos_err_cm"] - mb["base_pos_err_cm"]) < 0.2
+        contacts = _contact_sets(ev.robot.mj_model, tb)
+        if len(set(contacts)) == 1 and contacts[0]:
+            steady += 1
+            tol, metric_tol, margin = {"body_pos": 1e-5, "root_quat": 1e-5, "target": 1e-4}, 1e-3, 100  # mm, cm
+        else:
+            tol, metric_tol, margin = {"body_pos": 1.5e-3, "root_quat": 3e-4}, 0.1, 20
+        for k, t in tol.items():
+            signal = np.abs(tb[k] - tb[k][:1]).max()  # how far it moves over the window
+            assert signal > margin * t, (ta["name"], k, signal, t)
+            np.testing.assert_allclose(ta[k], tb[k], atol=t, err_msg=f"{ta['name']} {k}")
+        assert abs(ma["mpjpe_mm"] - mb["mpjpe_mm"]) < metric_tol, (ta["name"], ma["mpjpe_mm"], mb["mpjpe_mm"])
+        assert abs(ma["base_pos_err_cm"] - mb["base_pos_err_cm"]) < metric_tol
+    assert steady >= 3, "the windows with persistent contacts are the precise check"
 
 
 # ----------------------------------------------------------------------------- failure

@@ -9,6 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from study.evaluation import intervals
 from study.report import canvas, data, figures, plots, progress
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -50,19 +51,38 @@ def _curves(cell, k):
     return rows
 
 
+N_CLIPS, N_WINDOWS = 20, 40  # every clip cut into two windows
+
+
+def _outcomes(r):
+    """Per-clip outcomes that give row ``r``'s rates and means: the first clips (windows) in order
+    succeed, every clip (window) has the row's tracked share and MPJPE."""
+    clips = tuple(f"clip{i:02d}" for i in range(N_CLIPS))
+    units = {}
+    for kind, n, pre in (("clips", N_CLIPS, ""), ("windows", N_WINDOWS, "window_")):
+        won = round(n * r[f"{pre}success_rate"])
+        units[kind] = {"name": clips if kind == "clips" else tuple(f"{c}[{a}:{a + 500}]" for c in clips for a in (0, 500)),
+                       "clip": np.arange(n) // (n // N_CLIPS), "success": (np.arange(n) < won).astype(float),
+                       "success_release": (np.arange(n) < won).astype(float),
+                       "tracked": np.full(n, r[f"{pre}tracked_frac"]), "mpjpe_mm": np.full(n, r[f"{pre}mpjpe_mm"])}
+    return intervals.Outcomes(clips, units)
+
+
 def _eval(cell, k, sets=("static", "lafan", "train")):
     rows = []
     for seed in SEEDS:
         for j, s in enumerate(sets):
-            rows.append({"sweep": cell["sweep"], "cell_id": cell["cell_id"], "seed": seed, "set": s, "n_clips": 20,
-                         "success_rate": min(1.0, 0.5 + 0.05 * k + 0.05 * seed - 0.1 * j),
-                         "tracked_frac": min(1.0, 0.6 + 0.05 * k - 0.1 * j),
-                         "mpjpe_mm": 80.0 - 5 * k + seed + j, "base_pos_err_cm": 12.0 - k + 0.5 * seed,
-                         "base_ori_err_deg": 8.0 - 0.5 * k, "smoothness_mm_per_frame": 30.0 - k,
-                         "n_left_out": 0, "n_windows": 40,
-                         "window_success_rate": min(1.0, 0.6 + 0.05 * k + 0.05 * seed - 0.1 * j),
-                         "window_tracked_frac": min(1.0, 0.7 + 0.05 * k - 0.1 * j),
-                         "window_mpjpe_mm": 70.0 - 5 * k + seed + j})
+            r = {"sweep": cell["sweep"], "cell_id": cell["cell_id"], "seed": seed, "set": s, "n_clips": N_CLIPS,
+                 "success_rate": min(1.0, 0.5 + 0.05 * k + 0.05 * seed - 0.1 * j),
+                 "tracked_frac": min(1.0, 0.6 + 0.05 * k - 0.1 * j),
+                 "mpjpe_mm": 80.0 - 5 * k + seed + j, "base_pos_err_cm": 12.0 - k + 0.5 * seed,
+                 "base_ori_err_deg": 8.0 - 0.5 * k, "smoothness_mm_per_frame": 30.0 - k,
+                 "n_left_out": 0, "n_windows": N_WINDOWS,
+                 "window_success_rate": min(1.0, 0.6 + 0.05 * k + 0.05 * seed - 0.1 * j),
+                 "window_tracked_frac": min(1.0, 0.7 + 0.05 * k - 0.1 * j),
+                 "window_mpjpe_mm": 70.0 - 5 * k + seed + j}
+            o = _outcomes(r)
+            rows.append({**r, **intervals.row_intervals(o), "outcomes": intervals.encode(o)})
     return rows
 
 
@@ -124,7 +144,8 @@ def _progress(cell):
     rows = []
     for it in PROGRESS_ITS:
         for j, s in enumerate(("static", "lafan")):
-            r = _eval(cell, 0, sets=(s,))[0]
+            r = {k: v for k, v in _eval(cell, 0, sets=(s,))[0].items()  # as written before per-clip outcomes
+                 if k not in (*intervals.INTERVAL_COLUMNS, "outcomes")}
             r.update(iteration=it, env_steps=it * 4096 * 24.0, train_s=0.6 * it, gpus_used=1,
                      success_rate=it / 1000 - 0.1 * j, window_success_rate=it / 500 - 0.1 * j)
             rows.append(r)
@@ -414,13 +435,15 @@ def _heldout_results(root, pair, source=None):
     return root
 
 
+def _legends(fig):
+    """Every legend of a figure: its axes' and the figure's own."""
+    return [ax.get_legend() for ax in fig.axes if ax.get_legend() is not None] + list(fig.legends)
+
+
 def _texts(fig):
-    out = [t.get_text() for t in fig.texts]
-    for ax in fig.axes:
-        out.append(ax.get_title())
-        leg = ax.get_legend()
-        if leg is not None:
-            out += [leg.get_title().get_text()] + [t.get_text() for t in leg.get_texts()]
+    out = [t.get_text() for t in fig.texts] + [ax.get_title() for ax in fig.axes]
+    for leg in _legends(fig):
+        out += [leg.get_title().get_text()] + [t.get_text() for t in leg.get_texts()]
     return out
 
 
@@ -440,7 +463,7 @@ def test_synthetic_heldout_sets_are_named(tmp_path, pair, source, expect):
     for key, fig in checked.items():
         texts = " | ".join(_texts(fig))
         titles = [ax.get_title() for ax in fig.axes if ax.get_title()]
-        legends = [ax.get_legend().get_title().get_text() for ax in fig.axes if ax.get_legend() is not None]
+        legends = [leg.get_title().get_text() for leg in _legends(fig)]
         if expect is None:
             assert "synthetic" not in texts, (key, texts)
             assert "OMOMO (static)" in texts or "LAFAN" in texts
@@ -490,3 +513,49 @@ def test_index_between_markers_keeps_the_hand_written_rest(tmp_path):
     plain = tmp_path / "plain.md"
     plots._place(plain, ["# Results", "", "## s"])
     assert plain.read_text() == "# Results\n\n## s"
+
+
+def test_radar_captions_and_axes_match_the_parquet(results, rendered, figs):
+    """Every number of a radar's caption is the parquet's: each method's mean over seeds of success, window
+    success and MPJPE, and the 95 % interval pooled over seeds from the rows' per-clip outcomes; the axis
+    labels show both rates in % (the raw value as eval.parquet has it, times 100)."""
+    ev = pd.read_parquet(results / "transfer" / "eval.parquet")
+    cells = pd.read_parquet(results / "transfer" / "cells.parquet")
+    num = r"(-?\d+\.\d)"
+    pat = re.compile(rf"success {num} % \[{num}, {num}\] vs {num} % \[{num}, {num}\], window success {num} % "
+                     rf"\[{num}, {num}\] vs {num} % \[{num}, {num}\], MPJPE {num} \[{num}, {num}\] vs {num} "
+                     rf"\[{num}, {num}\] mm\.$")
+    radars = [a for a in rendered.artifacts if a.kind == "radar" and a.sweep == "transfer"]
+    assert len(radars) == 4
+    for a in radars:
+        pair = next(p for p in ("g1->oli", "oli->luna") if a.name.startswith(f"radar_{p.replace('->', '-')}_"))
+        s = a.name.rsplit("_", 1)[1]
+        got = [float(x) for x in pat.search(a.caption).groups()]
+        want = []
+        for col, scale in (("success_rate", 100.0), ("window_success_rate", 100.0), ("mpjpe_mm", 1.0)):
+            for method in ("lora", "scratch"):
+                cid = cells.loc[(cells["pair"] == pair) & (cells["method"] == method), "cell_id"].iloc[0]
+                rows = ev[(ev["cell_id"] == cid) & (ev["set"] == s)]
+                runs = [intervals.decode(t) for t in rows["outcomes"]]
+                _, lo, hi = intervals.pooled(*intervals.aligned(runs, col))
+                want += [scale * rows[col].mean(), scale * lo, scale * hi]
+        np.testing.assert_allclose(got, want, atol=0.05 + 1e-9)
+        ticks = [t.get_text() for t in figs[("transfer", a.name)].axes[0].get_xticklabels()]
+        rates = {t.split("\n")[0]: [float(v) for v in t.split("\n")[1].split(" | ")] for t in ticks}
+        assert rates["Success rate (%)"] == [round(got[0], 1), round(got[3], 1)]
+        assert rates["Window success (%)"] == [round(got[6], 1), round(got[9], 1)]
+        assert rates["MPJPE (mm)"] == [round(got[12], 1), round(got[15], 1)]
+
+
+def test_radar_legend_clears_the_title_and_labels(figs):
+    """The legend sits below the polar axes, apart from the title and every axis label."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    fig = figs[("transfer", "radar_g1-oli_static")]
+    FigureCanvasAgg(fig).draw()
+    r = fig.canvas.get_renderer()
+    leg = fig.legends[0].get_window_extent(r)
+    ax = fig.axes[0]
+    others = [ax.title.get_window_extent(r), ax.yaxis.label.get_window_extent(r),
+              *(t.get_window_extent(r) for t in ax.get_xticklabels())]
+    assert not any(leg.overlaps(o) for o in others)

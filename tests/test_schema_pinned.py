@@ -37,7 +37,9 @@ _EVAL_METRICS = [
     ("tracked_frac", F), ("mpjpe_mm", F), ("base_pos_err_cm", F), ("base_ori_err_deg", F),
     ("smoothness_mm_per_frame", F), ("n_windows", I), ("window_success_rate", F),
     ("window_success_rate_release", F), ("window_tracked_frac", F), ("window_mpjpe_mm", F), ("backend", S),
-    ("source", S),
+    ("source", S), ("success_rate_lo", F), ("success_rate_hi", F), ("mpjpe_mm_lo", F), ("mpjpe_mm_hi", F),
+    ("window_success_rate_lo", F), ("window_success_rate_hi", F), ("window_mpjpe_mm_lo", F),
+    ("window_mpjpe_mm_hi", F), ("outcomes", S),
 ]
 EVAL = [("sweep", S), ("cell_id", S), ("seed", I), *_EVAL_METRICS]
 PROGRESS = [("sweep", S), ("cell_id", S), ("seed", I), ("iteration", I), ("env_steps", F), ("train_s", F),
@@ -115,8 +117,40 @@ def test_results_ship_parquet_tables():
     assert all(Path(p).stem in TABLES for p in SHIPPED), SHIPPED
 
 
+# columns added after results were shipped: a table written before them lacks them (and only them)
+ADDED_LATER = {"eval": ("success_rate_lo", "success_rate_hi", "mpjpe_mm_lo", "mpjpe_mm_hi", "window_success_rate_lo",
+                        "window_success_rate_hi", "window_mpjpe_mm_lo", "window_mpjpe_mm_hi", "outcomes")}
+ADDED_LATER["progress"] = ADDED_LATER["eval"]
+
+
+def test_columns_added_later_are_optional_when_read():
+    assert set(ADDED_LATER["eval"]) <= set(schema.EVAL_OPTIONAL)
+
+
 @pytest.mark.parametrize("path", SHIPPED)
 def test_shipped_table_matches_the_pinned_schema(path):
     df = pd.read_parquet(ROOT / path)
-    assert _dtypes(df) == TABLES[Path(path).stem]
+    stem = Path(path).stem
+    later = [c for c in ADDED_LATER.get(stem, ()) if c not in df.columns]
+    assert _dtypes(df) == [(c, t) for c, t in TABLES[stem] if c not in later]
     assert len(df) > 0
+
+
+ARCHIVED = sorted({Path(p).parent for p in SHIPPED if (ROOT / Path(p).parent / "eval.parquet").is_file()})
+
+
+@pytest.mark.parametrize("folder", ARCHIVED, ids=str)
+def test_older_tables_load_through_the_store_and_the_report(folder):
+    """A sweep folder written before the interval columns: the store reads it with them empty, in the
+    pinned dtypes, and the report loads it."""
+    from study.report import data
+
+    src = ROOT / folder
+    store = ResultStore(src)
+    for t in ("eval", "progress"):
+        if (src / f"{t}.parquet").is_file():
+            df = store.frames[t]
+            assert _dtypes(df) == TABLES[t]
+            assert df["success_rate_lo"].isna().all() and (df["outcomes"] == "").all()
+    sw = data.load_sweep(src.parent, src.name)
+    assert sw.eval is None or len(sw.eval) > 0

@@ -318,3 +318,42 @@ def test_corpus_pack_round_trips_byte_for_byte(tmp_path):
     (tmp_path / "bad.xz").write_bytes(__import__("lzma").compress(b"something else"))
     with pytest.raises(SystemExit, match="not a corpus pack"):
         cp.unpack(tmp_path / "bad.xz", tmp_path / "o2")
+
+
+def test_compilation_cache_travels_with_jobs(tmp_path):
+    """slice.sh unpacks PACK/jaxcache.tar into the compilation cache folder, returns the folder as
+    OUTDIR/jaxcache.tar (what the steps added included) where it fits, and unslice.sh copies it to
+    CACHE_TO for the next job's PACK; a cache larger than what a job returns stays behind, said in the log."""
+    repo = _repo(tmp_path)
+    (repo / "pk").mkdir()
+    src = tmp_path / "old_cache"
+    src.mkdir()
+    (src / "jit_step-abc-cache").write_bytes(b"x" * 1000)
+    with tarfile.open(repo / "pk" / "jaxcache.tar", "w") as t:
+        t.add(src / "jit_step-abc-cache", arcname="jit_step-abc-cache")
+    with tarfile.open(repo / "pk" / "robots.tar.xz", "w:xz") as t:
+        t.add(repo / "sweeps", arcname="robots")
+    cache = tmp_path / "cache"
+    env = {**os.environ, "SCALE": "slice", "RESULTS": str(tmp_path / "r"), "PY": sys.executable, "PACK": "pk",
+           "PACK_DIR": str(tmp_path / "pack"), "JAX_COMPILATION_CACHE_DIR": str(cache)}
+    r = subprocess.run(["bash", "scripts/slice.sh", str(tmp_path / "out"), "100"], cwd=repo, env=env,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert (cache / "jit_step-abc-cache").read_bytes() == b"x" * 1000
+    assert "compilation cache from pk/jaxcache.tar (1 files)" in r.stdout
+    with tarfile.open(tmp_path / "out" / "jaxcache.tar") as t:
+        assert [n for n in t.getnames() if n.endswith("-cache")] == ["./jit_step-abc-cache"]
+    # back here: unslice copies it next to the archives (a job with no steps packs no meta.tgz: an empty one)
+    with tarfile.open(tmp_path / "out" / "meta.tgz", "w:gz"):
+        pass
+    r2 = subprocess.run(["bash", "scripts/unslice.sh", str(tmp_path / "out"), str(tmp_path / "res")], cwd=repo,
+                        env={**env, "CACHE_TO": str(tmp_path / "next")}, capture_output=True, text=True, timeout=120)
+    assert r2.returncode == 0, r2.stderr
+    assert (tmp_path / "next" / "jaxcache.tar").read_bytes() == (tmp_path / "out" / "jaxcache.tar").read_bytes()
+    # too large for what a job returns: not packed, and the log says so
+    (cache / "big-cache").write_bytes(os.urandom(2 * 1048576))
+    r3 = subprocess.run(["bash", "scripts/slice.sh", str(tmp_path / "out2"), "100"], cwd=repo,
+                        env={**env, "RETURN_MIB": "2"}, capture_output=True, text=True, timeout=120)
+    assert r3.returncode == 0, r3.stderr
+    assert not (tmp_path / "out2" / "jaxcache.tar").exists()
+    assert "does not fit what the job returns" in (tmp_path / "out2" / "log.txt").read_text()

@@ -41,7 +41,7 @@ EXPECTED = {
     "smoke": {"cpu": (4, 8, 2, 1), "gpu": (4, 8, 2, 1)},
     "transfer": {"cpu": (21, 21, 21, 2), "slice": (21, 42, 21, 2), "gpu": (21, 63, 21, 2)},
     "scope": {"cpu": (20, 20, 4, 2), "gpu": (20, 60, 4, 2)},
-    "peft": {"cpu": (18, 18, 18, 2), "gpu": (18, 54, 18, 2)},
+    "peft": {"cpu": (18, 18, 10, 2), "gpu": (18, 54, 18, 2)},
     "data_fraction": {"cpu": (6, 6, 2, 1), "gpu": (6, 18, 6, 1)},
     "gpu_budget": {"cpu": (6, 6, 6, 1), "gpu": (6, 18, 6, 1)},
     "rank": {"cpu": (10, 10, 2, 2), "gpu": (10, 30, 2, 2)},
@@ -49,7 +49,7 @@ EXPECTED = {
     "transfer_mlp": {"cpu": (3, 3, 3, 1), "cpu_long": (3, 6, 3, 1), "slice": (3, 9, 3, 1), "gpu": (3, 9, 3, 1)},
     "data_fraction_mlp": {"cpu": (6, 6, 2, 1), "cpu_long": (6, 12, 2, 1), "slice": (6, 18, 2, 1),
                           "gpu": (6, 18, 6, 1)},
-    "peft_mlp": {"cpu": (7, 7, 7, 1), "cpu_long": (7, 14, 7, 1), "slice": (7, 21, 7, 1), "gpu": (7, 21, 7, 1)},
+    "peft_mlp": {"cpu": (7, 7, 5, 1), "cpu_long": (7, 14, 7, 1), "slice": (7, 21, 5, 1), "gpu": (7, 21, 7, 1)},
     "scope_mlp": {"cpu": (10, 10, 2, 1), "cpu_long": (10, 20, 2, 1), "slice": (10, 30, 2, 1), "gpu": (10, 30, 2, 1)},
     "rank_mlp": {"cpu": (6, 6, 2, 1), "cpu_long": (6, 12, 2, 1), "slice": (6, 18, 2, 1), "gpu": (6, 18, 2, 1)},
 }
@@ -117,7 +117,9 @@ def test_expansion_counts(name, scale):
 def test_expansion_keys():
     t = _plan("transfer", "gpu")
     pairs = ["g1->oli", "g1->luna", "g1->h1", "g1->t1", "oli->g1", "oli->h1", "oli->luna"]
-    assert _keys(t, "pair", "method") == sorted((p, m) for p in pairs for m in ("lora", "scratch"))
+    assert _keys(t, "pair", "method", "recipe") == sorted(
+        (p, m, r) for p in pairs for m, r in (("lora", "paper"), ("scratch", "paper"), ("scratch", "release")))
+    assert all(c.cell.net.init_std == 0.7 for c in t.cells if c.record["recipe"] == "release")
     assert {(c.record["pair"].split("->")[0], c.record["backbone"]) for c in t.cells} == {("g1", "sonic"),
                                                                                          ("oli", "transformer")}
     assert all(c.record["scope"] == "S7" and c.record["rank"] == 64 and c.record["align"]
@@ -148,6 +150,8 @@ def test_expansion_keys():
         [(m, True) for m in ("lora", "adapter", "prefix", "full", "scratch")] + [("lora", False), ("full", False)])
     assert {c.record["pair"] for c in pm.cells} == {"g1->h1"} and set(pm.pretrains) == {"g1/mlp"}
     assert [len(g.members) for g in sweep.group_cells(pm.cells, pm.max_group)] == [2] * 7  # a cell's 2 seeds
+    ps = _plan("peft_mlp", "slice")  # aligned and unaligned LoRA (and full FT) share a program: 6 runs
+    assert sorted(len(g.members) for g in sweep.group_cells(ps.cells, ps.max_group)) == [3, 3, 3, 6, 6]
 
     d = _plan("data_fraction", "gpu")
     assert _keys(d, "pair", "method", "data_fraction") == sorted(

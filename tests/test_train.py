@@ -119,6 +119,10 @@ def test_action_rate_is_taken_in_the_policys_units():
     assert float(jnp.sum(a_tgt ** 2)) == pytest.approx(n * 0.2 ** 2, rel=1e-5)  # the target's units
     assert float(info["terms"]["action_rate"]) == pytest.approx(n * 0.1 ** 2, rel=1e-4)  # the policy's
     assert env_mod.make_env(tgt, cfg).rate_map is None
+    # the map as data (what a training program passes: its members may differ in it) costs the same
+    plain_env = env_mod.make_env(tgt, cfg)
+    _, _, _, _, info2 = jax.jit(plain_env.step)(bank, state, a_tgt, jnp.ones(1), jnp.asarray(al.Phi_action))
+    assert float(info2["terms"]["action_rate"]) == float(info["terms"]["action_rate"])
 
 
 @pytest.mark.shared
@@ -258,6 +262,28 @@ def _trained_source(group2) -> dict:
     return jax.device_get(train.policy_tree(jax.tree.map(lambda x: x[0], state)))
 
 
+def test_aligned_and_unaligned_cells_are_one_program(group2):
+    """The alignment is data: LoRA cells that differ only in align mode and action units share one
+    program, and each member trains as the same cell in a group of its own does."""
+    pol = _trained_source(group2)
+    tgt = robots.load("toy_b")
+    motions = [synthetic.synthesize(tgt, "stand", 2.0, 0), synthetic.synthesize(tgt, "squat", 2.0, 0)]
+    kw = dict(target="toy_b", method="lora", source_ckpt="(in memory)", rank=4, critic_rank=4, max_rank=4, alpha=8.0)
+    cells = [_cell(**kw), _cell(align="none", **kw), _cell(action_units="radians", **kw)]
+    assert len({c.static_key() for c in cells}) == 1
+    g = train.make_group(cells, motions=motions, source_policy=pol)
+    maps = jax.device_get(g.maps)
+    assert not np.array_equal(maps["phi"][0], maps["phi"][1])  # the modes' maps differ, as data
+    # (toy_a and toy_b have equal action scales: the radian-preserving map equals the paper's here)
+    _, m = g.step(g.initial_state())
+    for k, c in enumerate(cells):
+        alone = train.make_group([c], motions=motions, source_policy=pol)
+        _, m1 = alone.step(alone.initial_state())
+        for name in ("reward_total", "reward_action_rate", "value_loss", "kl"):
+            np.testing.assert_allclose(np.asarray(m[name])[k], np.asarray(m1[name])[0], rtol=2e-5, atol=1e-7,
+                                       err_msg=f"{c.align}/{c.action_units}: {name}")
+
+
 def test_adaptation_phase_settings_and_frozen_normalizer(group2, toy_motions, tmp_path):
     """A transfer cell trains with the adaptation rates (actor 5e-5, critic 1e-3, clip 0.1); a PEFT
     cell keeps the source's observation normalizer (full fine-tuning updates it, as scratch does:
@@ -268,7 +294,8 @@ def test_adaptation_phase_settings_and_frozen_normalizer(group2, toy_motions, tm
     assert cell.phase == "adapt"
     g = train.make_group([cell], motions=toy_motions, source_policy=pol)
     # its action-rate penalty is taken in the source's action units (test_action_rate_is_taken_in_the_policys_units)
-    assert g.program.env.rate_map is not None and group2.program.env.rate_map is None
+    # (the map is data: the cell's alignment maps in the state, phi_action the penalty's)
+    np.testing.assert_array_equal(np.asarray(g.maps["phi_action"][0]), g.program.alignment.Phi_action)
     assert policy_file.config(cell)["task_version"] == cell_mod.TASK_VERSIONS["adapt"]
     st = g.initial_state()
     assert float(ppo.actor_lr(st.opt_state)[0]) == pytest.approx(5e-5)

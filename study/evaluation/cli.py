@@ -1,15 +1,20 @@
-"""``study eval`` (held-out metrics of a policy) and ``study video`` (a rollout beside its reference)."""
+"""``study eval`` (held-out metrics of a policy) and ``study video`` (a rollout beside its reference).
+
+Bad arguments, a missing or unreadable checkpoint or clip and a missing renderer are raised, not
+printed: ``study.cli`` reports them as one line with exit code 2 (``--debug``: the traceback).
+"""
 
 from __future__ import annotations
 
+import importlib.util
 import json
+import math
 from pathlib import Path
-import sys
+import shutil
 
-from study import paths
 from study.evaluation.evaluate import BACKENDS, DEFAULT_BACKEND, SETS, cell_for_eval, evaluate_policy, format_table
 from study.evaluation.video import render_video
-from study.motions import heldout, motion as motion_mod, preview
+from study.motions import corpus, heldout
 from study.rl import checkpoint, metrics
 
 
@@ -23,15 +28,35 @@ def _criterion(results) -> str:
             f"(orientation error ({r.tilt}) > {r.root_tilt:g})")
 
 
+def _positive(flag: str, value, minimum=None) -> None:
+    """Refuse a numeric flag that is not finite and positive (or below ``minimum``), naming it."""
+    if value is None:
+        return
+    if minimum is not None and value < minimum:
+        raise ValueError(f"{flag} {value}: must be >= {minimum}")
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{flag} {value}: must be a positive number")
+
+
+def _sets(text: str) -> tuple[str, ...]:
+    """The --sets list, each name one of the corpus splits."""
+    sets = tuple(s.strip() for s in text.split(",") if s.strip())
+    if not sets:
+        raise ValueError(f"--sets {text!r}: no set named; valid: {', '.join(corpus.SPLITS)}")
+    bad = [s for s in sets if s not in corpus.SPLITS]
+    if bad:
+        raise ValueError(f"--sets {text}: unknown set {bad[0]!r}; valid: {', '.join(corpus.SPLITS)}")
+    return sets
+
+
 def _cli_eval(args) -> int:
-    sets = tuple(s.strip() for s in args.sets.split(",") if s.strip())
-    try:
-        results = evaluate_policy(args.ckpt, robot=args.robot, sets=sets, window_s=args.window_s,
-                                  max_clips=args.max_clips, backend=args.backend, num_envs=args.num_envs,
-                                  motions_dir=args.motions, synthetic=args.synthetic)
-    except (ValueError, checkpoint.CheckpointError, paths.AssetError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
+    sets = _sets(args.sets)
+    _positive("--window-s", args.window_s)
+    _positive("--max-clips", args.max_clips, 1)
+    _positive("--num-envs", args.num_envs, 1)
+    results = evaluate_policy(args.ckpt, robot=args.robot, sets=sets, window_s=args.window_s,
+                              max_clips=args.max_clips, backend=args.backend, num_envs=args.num_envs,
+                              motions_dir=args.motions, synthetic=args.synthetic)
     r0 = results[0]
     print(f"{args.ckpt}: robot {r0['robot']}, backend {args.backend}; success = a whole clip tracked to its end, "
           f"window success over windows of {args.window_s:g} s")
@@ -46,18 +71,25 @@ def _cli_eval(args) -> int:
     return 0
 
 
+def _check_video_out(out: str) -> None:
+    """Refuse an --out the writer cannot make before the rollout runs (``video.write_frames``)."""
+    ext = Path(out).suffix.lower()
+    if ext not in (".gif", ".mp4"):
+        raise ValueError(f"--out {out}: write .gif or .mp4")
+    if ext == ".mp4" and importlib.util.find_spec("imageio") is None and shutil.which("ffmpeg") is None:
+        raise ValueError(f"--out {out}: MP4 needs imageio[ffmpeg] or an ffmpeg binary; neither is installed "
+                         "(write a .gif instead)")
+
+
 def _cli_video(args) -> int:
-    try:
-        info = render_video(args.ckpt, args.clip, args.out, robot=args.robot, seconds=args.seconds,
-                            backend=args.backend, width=args.width, height=args.height, fps=args.fps,
-                            motions_dir=args.motions)
-    except preview.RenderError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 3
-    except (ValueError, RuntimeError, checkpoint.CheckpointError, motion_mod.MotionFormatError,
-            paths.AssetError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
+    _positive("--seconds", args.seconds)
+    _positive("--fps", args.fps)
+    _positive("--width", args.width, 16)
+    _positive("--height", args.height, 16)
+    _check_video_out(args.out)
+    info = render_video(args.ckpt, args.clip, args.out, robot=args.robot, seconds=args.seconds,
+                        backend=args.backend, width=args.width, height=args.height, fps=args.fps,
+                        motions_dir=args.motions)
     fail = (f"failed at frame {info['failure_frame'] + 1} ({info['failure_reason']})" if info["failure_frame"] >= 0
             else "tracked to the end")
     print(f"{info['out']}: {info['frames']} frames of {info['clip']}; {fail}")

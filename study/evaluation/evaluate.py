@@ -481,8 +481,9 @@ def evaluate_sets(policy_path, sets, backend: str = DEFAULT_BACKEND, num_envs: i
                "backend": backend, "source": es.source, "robot": whole.robot_name, "n_motions": es.n_motions,
                "seed": whole.config.get("seed"), "iteration": whole.iteration, "policy": str(whole.path),
                "left_out": [dataclasses.asdict(x) for x in es.left_out], "clips": clips, "windows": windows}
-        outcomes = intervals.from_metrics(clips, windows)  # the per-clip record the report resamples
-        row.update(intervals.row_intervals(outcomes), outcomes=intervals.encode(outcomes))
+        # the per-clip record the report resamples; the row's intervals come from it as stored (rounded)
+        record = intervals.encode(intervals.from_metrics(clips, windows))
+        row.update(intervals.row_intervals(intervals.decode(record)), outcomes=record)
         log.info("%s/%s (%s, %s): success %.3f [%.3f, %.3f] over %d clips, window success %.3f [%.3f, %.3f] over "
                  "%d windows, mpjpe %.1f mm", whole.robot_name, es.name, es.source, backend, row["success_rate"],
                  row["success_rate_lo"], row["success_rate_hi"], row["n_clips"], row["window_success_rate"],
@@ -518,14 +519,20 @@ def evaluate_policy(policy_path, robot: str | None = None, sets=SETS, window_s: 
 
 
 def format_table(results: list[dict]) -> str:
-    """A plain-text table of evaluate_policy's result (one row per set)."""
+    """A plain-text table of evaluate_policy's result (one row per set; success, window success and the
+    MPJPEs with their 95 % intervals over the set's clips)."""
     head = ("set", "source", "clips", "success", "success_rel", "tracked", "mpjpe_mm", "pos_cm", "ori_deg", "smooth",
             "windows", "win_success", "win_success_rel", "win_tracked", "win_mpjpe")
-    rows = [(r["set"], r["source"], f"{r['n_clips']} (+{r['n_left_out']} out)", f"{r['success_rate']:.3f}",
-             f"{r['success_rate_release']:.3f}", f"{r['tracked_frac']:.3f}", f"{r['mpjpe_mm']:.1f}",
+    def ci(r, k):  # the value and its 95 % interval over the set's clips
+        lo, hi = r.get(f"{k}_lo", math.nan), r.get(f"{k}_hi", math.nan)
+        digits = 1 if k.endswith("_mm") else 3
+        return f"{r[k]:.{digits}f}" + ("" if math.isnan(lo) else f" [{lo:.{digits}f}, {hi:.{digits}f}]")
+
+    rows = [(r["set"], r["source"], f"{r['n_clips']} (+{r['n_left_out']} out)", ci(r, "success_rate"),
+             f"{r['success_rate_release']:.3f}", f"{r['tracked_frac']:.3f}", ci(r, "mpjpe_mm"),
              f"{r['base_pos_err_cm']:.2f}", f"{r['base_ori_err_deg']:.2f}", f"{r['smoothness_mm_per_frame']:.2f}",
-             str(r["n_windows"]), f"{r['window_success_rate']:.3f}", f"{r['window_success_rate_release']:.3f}",
-             f"{r['window_tracked_frac']:.3f}", f"{r['window_mpjpe_mm']:.1f}")
+             str(r["n_windows"]), ci(r, "window_success_rate"), f"{r['window_success_rate_release']:.3f}",
+             f"{r['window_tracked_frac']:.3f}", ci(r, "window_mpjpe_mm"))
             for r in results]
     w = [max(len(x) for x in col) for col in zip(head, *rows)]
 

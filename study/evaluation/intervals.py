@@ -17,8 +17,10 @@ reproducible. The interval's ends are the 2.5 % and 97.5 % quantiles of the resa
 (numpy's "inverted_cdf": values that occur in the resampling, no interpolation).
 
 Per-clip outcomes travel with each eval.parquet row as JSON (column ``outcomes``, ``encode`` /
-``decode``): clip names, and per whole clip and per window its success, success under the release's
-test, tracked share and MPJPE; a window names the clip it was cut from.
+``decode``): ``{"format": "study.outcomes/1", "clip_names": [...], "clips": {...}, "windows": {...}}``,
+where ``clips`` and ``windows`` each hold equal-length lists ``name``, ``clip`` (index into
+``clip_names``: the clip a window was cut from), ``success``, ``success_release`` (0/1), ``tracked``
+(share tracked before the failure) and ``mpjpe_mm`` (null where not measured).
 """
 
 from __future__ import annotations
@@ -210,7 +212,7 @@ def encode(o: Outcomes) -> str:
     def num(v, digits):
         return None if math.isnan(v) else round(float(v), digits)
 
-    body = {"format": FORMAT, "clips": list(o.clips)}
+    body = {"format": FORMAT, "clip_names": list(o.clips)}
     for kind in KINDS:
         u = o.units[kind]
         body[kind] = {"name": list(u["name"]), "clip": [int(c) for c in u["clip"]],
@@ -230,7 +232,7 @@ def decode(text, where: str = "outcomes") -> Outcomes | None:
     if not isinstance(body, dict) or body.get("format") != FORMAT:
         raise ValueError(f"{where}: not a per-clip outcomes record (format {FORMAT!r} expected)")
     try:
-        clips = tuple(str(n) for n in body["clips"])
+        clips = tuple(str(n) for n in body["clip_names"])
         units = {}
         for kind in KINDS:
             u = body[kind]

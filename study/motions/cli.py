@@ -13,7 +13,7 @@ from study.motions import corpus, io as motion_io, motion as motion_mod, synthet
 from study.motions.errors import MotionFormatError, WrongRobotError
 from study.motions.keypoints import STANCE_LOCKS, Settings
 from study.motions.motion import is_study_npz, load, load_all, motion_files, save
-from study.motions.preview import RenderError, filmstrip, write_png
+from study.motions.preview import filmstrip, write_png
 from study.motions.retarget_cache import ClipResult, retarget_corpus, retarget_motions
 from study.robots import model as robots
 from study.robots import config as robot_config
@@ -85,13 +85,10 @@ def _cli_check(args) -> int:
 
 
 def _cli_preview(args) -> int:
-    try:
-        robot = robots.load(args.robot)
-        m = load(args.clip, robot, clip=args.name)
-        img = filmstrip(robot, m, args.frames, args.width, args.height)
-    except (MotionFormatError, ValueError, RenderError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
+    # a bad robot, clip or size and a missing renderer are raised: study.cli prints one line, exit 2
+    robot = robots.load(args.robot)
+    m = load(args.clip, robot, clip=args.name)
+    img = filmstrip(robot, m, args.frames, args.width, args.height)
     write_png(Path(args.out), img)
     print(f"{args.out}: {img.shape[1]}x{img.shape[0]} px, {args.frames} frames of {m.name} ({m.duration:.2f} s)")
     return 0

@@ -13,8 +13,12 @@ dropped silently:
   miss their keypoint targets by more than 25 cm (the retarget report's ``poor_frames``,
   ``quality.json`` beside the cached clip): the robot cannot make that motion (H1's
   ``sub3_largebox_003``: 134 of 325 frames);
-- ``duplicate``: the same clip (name and joint trajectory) already in the set, e.g. one
-  motion shipped as both CSV and NPZ.
+- ``duplicate``: the same motion already in the set, found by content whatever the clips are
+  called: lengths within 2 frames, and on at least 90 % of the frames they share every joint
+  within 0.01 rad and the root within 1 cm (``Rule.same``). One motion shipped as both CSV and
+  NPZ differs by a frame and by float rounding (G1's ``B_HandsUp``: 368 vs 367 frames, 7e-6 rad),
+  its two retargets by IK rounding (1e-3 rad), and a retarget cache may give the copies
+  different names, so neither the name nor an exact digest of the frames finds it.
 """
 
 from __future__ import annotations
@@ -35,11 +39,25 @@ class Rule:
     ground_frac: float = 0.5  # of the standing root height
     ground_s: float = 1.0  # s in a row below it
     poor_frac: float = 0.1  # share of poor frames that marks a retarget as corrupted
+    dup_frames: int = 2  # duplicates: lengths at most this many frames apart
+    dup_joint: float = 0.01  # rad, every joint of a matching frame
+    dup_root: float = 0.01  # m, the root position of a matching frame
+    dup_share: float = 0.9  # of the shared frames that must match
 
     def describe(self) -> str:
         return (f"left out: root below {self.ground_frac:g} x standing height for > {self.ground_s:g} s in a row "
                 f"(near_ground); retargets with > {100 * self.poor_frac:g} % of frames missing by > 25 cm "
-                f"(corrupted); repeated clips (duplicate)")
+                f"(corrupted); a motion already in the set, by content, whatever its name (duplicate)")
+
+    def same(self, a, b) -> bool:
+        """Whether clips ``a`` and ``b`` are one motion (module docstring), compared by their frames."""
+        ja, jb = np.asarray(a.joint_pos), np.asarray(b.joint_pos)
+        n = min(len(ja), len(jb))
+        if ja.shape[1:] != jb.shape[1:] or abs(len(ja) - len(jb)) > self.dup_frames or n == 0:
+            return False
+        joint = np.abs(ja[:n] - jb[:n]).max(axis=1, initial=0.0) < self.dup_joint
+        root = np.linalg.norm(np.asarray(a.root_pos)[:n] - np.asarray(b.root_pos)[:n], axis=1) < self.dup_root
+        return bool(np.mean(joint & root) >= self.dup_share)
 
 
 RULE = Rule()
@@ -58,14 +76,6 @@ def _longest_run(mask: np.ndarray) -> int:
         cur = cur + 1 if b else 0
         best = max(best, cur)
     return best
-
-
-def _same_motion(a: np.ndarray, b: np.ndarray, frames: int = 2, tol: float = 0.01) -> bool:
-    """Two joint trajectories of one motion: lengths within ``frames`` and within ``tol`` rad where they
-    overlap (a clip's CSV and NPZ exports differ by a frame; their two retargets by IK rounding, 1e-3 rad)."""
-    n = min(len(a), len(b))
-    return a.shape[1:] == b.shape[1:] and abs(len(a) - len(b)) <= frames and n > 0 \
-        and bool(np.abs(a[:n] - b[:n]).max() < tol)
 
 
 def _quality(robot_name: str, split: str) -> dict:
@@ -89,7 +99,6 @@ def select(robot, split: str, clips, rule: Rule = RULE, retargeted: bool | None 
         retargeted = robot.name not in corpus.REAL_CLIP_ROBOTS
     quality = _quality(robot.name, split) if retargeted else {}
     kept, out = [], []
-    seen: dict[str, np.ndarray] = {}
     h0 = float(robot.root_height)
     for m in clips:
         z = np.asarray(m.root_pos)[:, 2]
@@ -104,10 +113,10 @@ def select(robot, split: str, clips, rule: Rule = RULE, retargeted: bool | None 
             if poor / frames > rule.poor_frac:
                 out.append(LeftOut(m.name, "corrupted", f"{poor} of {frames} frames miss by > 25 cm"))
                 continue
-        prev = seen.get(m.name)
-        if prev is not None and _same_motion(prev, np.asarray(m.joint_pos)):
-            out.append(LeftOut(m.name, "duplicate", f"same clip as an earlier {m.name} ({m.source})"))
+        prev = next((k for k in kept if rule.same(k, m)), None)
+        if prev is not None:
+            out.append(LeftOut(m.name, "duplicate", f"same motion as {prev.name} ({prev.source}); this copy: "
+                                                    f"{m.source}"))
             continue
-        seen[m.name] = np.asarray(m.joint_pos)
         kept.append(m)
     return kept, out

@@ -11,8 +11,15 @@ would measure it. ``study figures --readme README.md`` puts the result between t
 Conventions: "final" is each seed's mean over its last 10 % of iterations, then the mean over
 seeds (the 10 % window smooths the iteration-to-iteration noise of a single PPO curve);
 "early" is the same over the first 25 % of iterations (the convergence-speed claim); held-out
-metrics are means over seeds per set; stability is the reward's standard deviation over each
-seed's last 25 % of iterations (a curve that collapses or oscillates has a large one).
+metrics are means over seeds per set, each with its 95 % interval (a bootstrap over clips, pooled
+over seeds) and the seeds' s.d.; stability is the reward's standard deviation over each seed's last
+25 % of iterations (a curve that collapses or oscillates has a large one).
+
+Verdicts know the noise (``report.uncertainty``): a claim "agrees" or "disagrees" only where the 95 %
+interval of the difference excludes zero, and says "within noise" where it does not, printing the
+difference and its interval either way. Held-out differences are paired: the same clips (windows)
+under both methods, resampled together; training-reward differences use the seeds' spread (Welch's
+t-interval over seeds; a side with one seed has no interval and says so).
 Cells of different training corpora are never compared (``data.contexts`` keeps them apart, a row
 names its corpus then), and a section whose cells span several, or predate the record, says so in
 one line under its heading (``data.corpus_note``).
@@ -20,7 +27,6 @@ one line under its heading (``data.corpus_note``).
 
 from __future__ import annotations
 
-import functools
 import math
 import re
 import tomllib
@@ -32,6 +38,7 @@ import pandas as pd
 
 from study import paths
 from study.report import data, progress
+from study.report.uncertainty import Diff, Held, reward_diff
 from study.schema import CLAIMS, SCOPES, check_claim
 
 
@@ -71,10 +78,11 @@ def _table(head: list[str], rows: list[list[str]]) -> list[str]:
     return ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] + ["| " + " | ".join(r) + " |" for r in rows]
 
 
-def _verdict(ok: bool | None, tie: bool = False) -> str:
-    if tie:
-        return "tie"
-    return "n/a" if ok is None else ("agrees" if ok else "disagrees")
+def _runs(curves: pd.DataFrame, frac: float, last: bool, stat: str = "mean", min_rows: int = 1,
+          col: str = "reward_total") -> dict[str, np.ndarray]:
+    """Per cell: each seed's ``stat`` of ``col`` over its first (last) ``frac`` of iterations, one value a seed."""
+    w = data.run_windows(curves, col, frac, last, stat, min_rows)
+    return {cid: g.to_numpy(np.float64) for cid, g in w.groupby(level="cell_id")}
 
 
 def _budgets(cells: pd.DataFrame, curves: pd.DataFrame) -> dict[str, str]:
@@ -87,33 +95,49 @@ def _budgets(cells: pd.DataFrame, curves: pd.DataFrame) -> dict[str, str]:
             for _, c in cells.iterrows()}
 
 
-def _eval_means(sw: data.Sweep) -> pd.DataFrame | None:
-    """Held-out means per (cell, set); sets built from synthetic clips are no benchmark and are left out."""
-    if sw.eval is None:
-        return None
+def _held_rows(sw: data.Sweep) -> Held:
+    """The sweep's held-out rows by (cell, set); sets built from synthetic clips are no benchmark and are
+    left out."""
     ev = sw.eval
-    if "source" in ev.columns:
+    if ev is not None and "source" in ev.columns:
         ev = ev[ev["source"].fillna("") != "synthetic"]
-    if not len(ev):
-        return None
-    return ev.groupby(["cell_id", "set"])[["success_rate", "window_success_rate", "window_tracked_frac",
-                                                    "mpjpe_mm"]].mean()
+    return Held(ev if ev is not None and len(ev) else None, str(sw.path / "eval.parquet"))
 
 
-def _held(ev: pd.DataFrame | None, cid: str, fmt) -> list[str]:
-    """Per held-out set: ``fmt`` of the cell's mean row (``_eval_means``), or "not evaluated"."""
-    return [fmt(ev.loc[(cid, st)]) if ev is not None and (cid, st) in ev.index else "not evaluated"
-            for st in data.HELDOUT]
+def _held(held: Held, cid: str, fmt) -> list[str]:
+    """Per held-out set: ``fmt(held, cid, set)``, or "not evaluated"."""
+    return [fmt(held, cid, st) if held.has(cid, st) else "not evaluated" for st in data.HELDOUT]
 
 
-def _held_value(ev: pd.DataFrame | None, cid: str, st: str, col: str) -> float:
-    """One held-out mean (``_eval_means``) of a cell on set ``st``; NaN where not evaluated."""
-    return float(ev.loc[(cid, st), col]) if ev is not None and (cid, st) in ev.index else float("nan")
+def _rate(held: Held, cid: str, st: str, col: str) -> str:
+    return held.estimate(cid, st, col).text()
 
 
-def _tracked_mpjpe(e) -> str:
-    """A held-out cell of the PEFT and scope tables: "window tracked % / MPJPE"."""
-    return f"{100 * e['window_tracked_frac']:.1f} % / {e['mpjpe_mm']:.1f}"
+def _mm(held: Held, cid: str, st: str, col: str = "mpjpe_mm", digits: int = 1) -> str:
+    return held.estimate(cid, st, col).text(1.0, digits, "")
+
+
+def _tracked_mpjpe(held: Held, cid: str, st: str) -> str:
+    """A held-out cell of the PEFT and scope tables: "window tracked % [lo, hi] / MPJPE [lo, hi]"."""
+    return f"{_rate(held, cid, st, 'window_tracked_frac')} / {_mm(held, cid, st)}"
+
+
+def _held_diff(held: Held, a: str, b: str, st: str, col: str, higher: bool = True) -> str:
+    """The verdict of "a better than b" on a held-out metric, with the paired difference and its interval."""
+    rate = not col.endswith("_mm")
+    return held.diff(a, b, st, col).text(higher, 100.0 if rate else 1.0, 1)
+
+
+def _every(diffs: list[Diff], higher: bool) -> str:
+    """One verdict of "better at every point" from per-point differences: agrees where every one agrees,
+    disagrees where one disagrees, tie where all tie, else within noise; "(k of n)" counts the agreeing."""
+    vs = [d.verdict(higher) for d in diffs]
+    if any(v == "n/a" for v in vs):
+        return "n/a (not evaluated)"
+    k = sum(v == "agrees" for v in vs)
+    word = ("agrees" if k == len(vs) else "disagrees" if "disagrees" in vs else "tie" if all(v == "tie" for v in vs)
+            else "no interval" if "no interval" in vs else "within noise")
+    return f"{word} ({k} of {len(vs)})"
 
 
 def _seed_noise(final_sd: pd.Series, cids) -> float | None:
@@ -136,10 +160,11 @@ def _cell_summaries(sw: data.Sweep) -> dict[str, tuple[list[str], list[str]]]:
     final = _per_seed(curves, "reward_total", FINAL_FRAC, last=True)
     ep = _per_seed(curves, "episode_length", FINAL_FRAC, last=True)
     first = curves[curves["iteration"] == 1].groupby("cell_id")["reward_total"].mean()
-    budget, ev = _budgets(cells, curves), _eval_means(sw)
+    budget, held = _budgets(cells, curves), _held_rows(sw)
     return {cid: ([budget[cid], _fmt(first.get(cid)), _fmt(final.get(cid)), _fmt(ep.get(cid), 0)],
-                  _held(ev, cid, lambda e: f"{100 * e['success_rate']:.1f} % / "
-                                           f"{100 * e['window_success_rate']:.1f} % / {e['mpjpe_mm']:.0f} mm"))
+                  _held(held, cid, lambda h, c, st: f"{_rate(h, c, st, 'success_rate')} / "
+                                                    f"{_rate(h, c, st, 'window_success_rate')} / "
+                                                    f"{_mm(h, c, st, digits=0)} mm"))
             for cid in cells["cell_id"]}
 
 
@@ -201,45 +226,44 @@ def transfer_section(sw: data.Sweep) -> list[str]:
                 *_done_cells_table(sw), ""]
     early = _per_seed(curves, "reward_total", EARLY_FRAC, last=False)
     final = _per_seed(curves, "reward_total", FINAL_FRAC, last=True)
+    early_runs, final_runs = _runs(curves, EARLY_FRAC, last=False), _runs(curves, FINAL_FRAC, last=True)
     budget = _budgets(cells, curves)
     rows = []
     for pair, a, s, lab in pairs:
         rows.append([pair, lab, budget[a],
-                     f"{_fmt(early[a])} vs {_fmt(early[s])}", _verdict(early[a] > early[s]),
-                     f"{_fmt(final[a])} vs {_fmt(final[s])}", _verdict(final[a] > final[s])])
+                     f"{_fmt(early[a])} vs {_fmt(early[s])}", reward_diff(early_runs[a], early_runs[s]).text(),
+                     f"{_fmt(final[a])} vs {_fmt(final[s])}", reward_diff(final_runs[a], final_runs[s]).text()])
     out = [f"### Any2Any vs Scratch (sweep `{sw.name}`)", "",
            "Paper: Any2Any's reward rises faster and converges higher than Scratch on every transfer, "
            "and its held-out success is higher with lower MPJPE. Here: Any2Any vs Scratch at the same "
            "iterations, environments and seeds; the column against names the Scratch (the paper's recipe, or the "
-           "released code's: adaptation learning rates and initial std 0.7).", "",
+           "released code's: adaptation learning rates and initial std 0.7). A verdict is agrees or disagrees only "
+           "where the 95 % interval of the difference (Any2Any minus Scratch, after the colon) excludes zero: over "
+           "seeds for rewards (Welch's t), over clips for held-out metrics (a bootstrap of the same clips under "
+           "both methods, pooled over seeds).", "",
            *_table(["pair", "against", "budget (each method)", "early reward (first 25 %)", "faster", "final reward",
                     "higher"], rows), ""]
-    ev = _eval_means(sw)
-    if ev is None:
+    held = _held_rows(sw)
+    if not held.rows:
         return out + ["Held-out evaluation: not run for these cells.", ""]
     rows = []
     for pair, a, s, lab in pairs:
         for st in data.HELDOUT:
-            if (a, st) not in ev.index or (s, st) not in ev.index:
+            if not (held.has(a, st) and held.has(s, st)):
                 continue
-            ea, es = ev.loc[(a, st)], ev.loc[(s, st)]
-            rows.append([pair, lab, data.SET_NAMES[st],
-                         f"{100 * ea['success_rate']:.1f} % vs {100 * es['success_rate']:.1f} %",
-                         _verdict(ea["success_rate"] > es["success_rate"], ea["success_rate"] == es["success_rate"]),
-                         f"{100 * ea['window_success_rate']:.1f} % vs {100 * es['window_success_rate']:.1f} %",
-                         _verdict(ea["window_success_rate"] > es["window_success_rate"],
-                                  ea["window_success_rate"] == es["window_success_rate"]),
-                         f"{100 * ea['window_tracked_frac']:.1f} % vs {100 * es['window_tracked_frac']:.1f} %",
-                         _verdict(ea["window_tracked_frac"] > es["window_tracked_frac"],
-                                  ea["window_tracked_frac"] == es["window_tracked_frac"]),
-                         f"{ea['mpjpe_mm']:.1f} vs {es['mpjpe_mm']:.1f}", _verdict(ea["mpjpe_mm"] < es["mpjpe_mm"])])
+            row = [pair, lab, data.SET_NAMES[st]]
+            for col in ("success_rate", "window_success_rate", "window_tracked_frac"):
+                row += [f"{_rate(held, a, st, col)} vs {_rate(held, s, st, col)}", _held_diff(held, a, s, st, col)]
+            row += [f"{_mm(held, a, st)} vs {_mm(held, s, st)}", _held_diff(held, a, s, st, "mpjpe_mm", higher=False)]
+            rows.append(row)
     return out + _table(["pair", "against", "held-out set", "success: whole clips (Any2Any vs Scratch)", "higher",
                          "window success (10 s)", "higher", "window tracked before failure", "longer",
                          "MPJPE mm (Any2Any vs Scratch)", "lower"], rows) + [
         "", "Success is the paper's: a whole held-out clip tracked to its end. Window success is the "
         "share of 10 s windows, each started from the reference, tracked to their end. MPJPE covers each "
         "clip up to its failure, so where both fail early it compares different spans: the tracked share "
-        "says which policy stays up longer.", ""]
+        "says which policy stays up longer. Values: mean over seeds [95 % interval over clips] sd (over seeds); "
+        "differences in percentage points (mm for MPJPE).", ""]
 
 
 def peft_section(sw: data.Sweep) -> list[str]:
@@ -250,8 +274,10 @@ def peft_section(sw: data.Sweep) -> list[str]:
     final_sd = _per_seed(curves, "reward_total", FINAL_FRAC, last=True, across="std")
     # instability: s.d. of the reward over each seed's last 25 % of iterations (two rows at least)
     per_seed_sd = _per_seed(curves, "reward_total", EARLY_FRAC, last=True, stat="std", min_rows=2)
+    final_runs = _runs(curves, FINAL_FRAC, last=True)
+    late_runs = _runs(curves, EARLY_FRAC, last=True, stat="std", min_rows=2)
     budget = _budgets(cells, curves)
-    ev = _eval_means(sw)
+    held = _held_rows(sw)
     out = [f"### PEFT, alignment (sweep `{sw.name}`)", "",
            "Paper: LoRA matches aligned full fine-tuning with about 5 % of the parameters, Prefix is the "
            "least stable mechanism, and transfer without the joint-space alignment falls behind.", ""]
@@ -263,7 +289,7 @@ def peft_section(sw: data.Sweep) -> list[str]:
             cid = r["cell_id"]
             rows.append([lab, f"{r['trainable_pct']:.2f} %", _fmt(early[cid]), _fmt(final[cid]), _fmt(final_sd[cid]),
                          _fmt(per_seed_sd[cid]),
-                         *_held(ev, cid, _tracked_mpjpe)])
+                         *_held(held, cid, _tracked_mpjpe)])
         out += [f"{_ctx_head(ctx, cells)}: {budget[g['cell_id'].iloc[0]]}", "",
                 *_table(["method", "trainable", "early reward (first 25 %)", "final reward", "s.d. over seeds",
                          "late s.d. (last 25 %)",
@@ -272,21 +298,23 @@ def peft_section(sw: data.Sweep) -> list[str]:
         lora, full = by.get(data.ANY2ANY), by.get("Full FT (align)")
         if lora is not None and full is not None:
             a, b = final[lora["cell_id"]], final[full["cell_id"]]
+            d = reward_diff(final_runs[lora["cell_id"]], 0.95 * final_runs[full["cell_id"]])
             checks.append(f"LoRA matches aligned full FT (final reward within 5 %: {_fmt(a)} vs {_fmt(b)}) with "
-                          f"{lora['trainable_pct']:.1f} % of the parameters: {_verdict(a >= 0.95 * b)}")
+                          f"{lora['trainable_pct']:.1f} % of the parameters: {d.text()} (LoRA minus 95 % of full FT)")
         pre = by.get("Prefix")
         others = [r for lab, r in by.items() if lab not in ("Prefix", data.SCRATCH)]
         if pre is not None and others:
-            a, b = per_seed_sd[pre["cell_id"]], max(per_seed_sd[r["cell_id"]] for r in others)
+            worst = max(others, key=lambda r: per_seed_sd[r["cell_id"]])  # the least stable of the others
+            d = reward_diff(late_runs[pre["cell_id"]], late_runs[worst["cell_id"]])
             checks.append(f"Prefix is the least stable (largest s.d. over its last 25 % of iterations): "
-                          f"{_verdict(a > b, math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-12))}")
+                          f"{d.text()} (Prefix minus {worst['base_label']})")
         for what, lab_a, lab_n in (("full FT", "Full FT (align)", "Full FT (no align)"),
                                    ("LoRA", data.ANY2ANY, "LoRA (no align)")):
             ra, rn = by.get(lab_a), by.get(lab_n)
             if ra is not None and rn is not None:
                 a, n = final[ra["cell_id"]], final[rn["cell_id"]]
                 checks.append(f"alignment is necessary (aligned {what} above unaligned, final reward "
-                              f"{_fmt(a)} vs {_fmt(n)}): {_verdict(a > n)}")
+                              f"{_fmt(a)} vs {_fmt(n)}): {reward_diff(final_runs[ra['cell_id']], final_runs[rn['cell_id']]).text()}")
         noise = _seed_noise(final_sd, [r["cell_id"] for r in by.values()])
         if noise is not None:
             checks.append(f"noise: a method's final reward varies by {_fmt(noise)} over seeds (mean s.d.)")
@@ -299,12 +327,14 @@ def data_section(sw: data.Sweep) -> list[str]:
     success and MPJPE; on LAFAN (dynamic motions) Any2Any improves as data is added."""
     cells, curves = sw.cells, sw.curves
     final = _per_seed(curves, "reward_total", FINAL_FRAC, last=True)
+    final_runs = _runs(curves, FINAL_FRAC, last=True)
     budget = _budgets(cells, curves)
-    held = functools.partial(_held_value, _eval_means(sw))  # (cell_id, set, column) -> mean
+    held = _held_rows(sw)
     out = [f"### Data efficiency (sweep `{sw.name}`)", "",
            "Paper: at 25, 50 and 100 % of the adaptation data (same iterations), Any2Any has a higher "
            "held-out success rate and lower MPJPE than Scratch at every data scale, and on LAFAN it "
-           "improves as data is added. Here: both methods at each fraction of the target's train clips.", ""]
+           "improves as data is added. Here: both methods at each fraction of the target's train clips; a fraction "
+           "counts for a claim where the 95 % interval of its difference excludes zero.", ""]
     for ctx, g in data.contexts(cells, vary=("data_fraction",)):
         fr = {}  # data fraction -> {label: cell_id}
         for _, r in g.iterrows():
@@ -317,41 +347,33 @@ def data_section(sw: data.Sweep) -> list[str]:
             a, s = m[data.ANY2ANY], m[data.SCRATCH]
             row = [f"{100 * f:.0f} %", f"{_fmt(final[a])} vs {_fmt(final[s])}"]
             for st in data.HELDOUT:
-                row += [f"{100 * held(a, st, 'success_rate'):.1f} % vs {100 * held(s, st, 'success_rate'):.1f} %",
-                        f"{100 * held(a, st, 'window_tracked_frac'):.1f} % vs {100 * held(s, st, 'window_tracked_frac'):.1f} %",
-                        f"{held(a, st, 'mpjpe_mm'):.1f} vs {held(s, st, 'mpjpe_mm'):.1f}"]
+                row += [f"{_rate(held, a, st, 'success_rate')} vs {_rate(held, s, st, 'success_rate')}",
+                        f"{_rate(held, a, st, 'window_tracked_frac')} vs {_rate(held, s, st, 'window_tracked_frac')}",
+                        f"{_mm(held, a, st)} vs {_mm(held, s, st)}"]
             rows.append(row)
         head = ["data", "final reward (Any2Any vs Scratch)"]
         for st in data.HELDOUT:
             head += [f"{data.SET_NAMES[st]} success", "window tracked", "MPJPE mm"]
         first = next(iter(fr.values()))[data.ANY2ANY]
         out += [f"{_ctx_head(ctx, cells)}: {budget[first]} at each fraction", "", *_table(head, rows), ""]
-
-        def every(what: str, higher: bool, value) -> str:
-            """Verdict of "Any2Any better than Scratch at every fraction" on ``value(cell_id)`` (tie: all equal)."""
-            pairs = [(value(m[data.ANY2ANY]), value(m[data.SCRATCH])) for m in fr.values()]
-            if any(math.isnan(x) or math.isnan(y) for x, y in pairs):
-                return f"Any2Any {what} than Scratch at every fraction: n/a (not evaluated)"
-            wins = sum((x > y) if higher else (x < y) for x, y in pairs)
-            tie = all(math.isclose(x, y, abs_tol=1e-12) for x, y in pairs)
-            return (f"Any2Any {what} than Scratch at every fraction: {_verdict(wins == len(pairs), tie)} "
-                    f"({wins} of {len(pairs)})")
-
-        checks = [every("has a higher final reward", True, final.__getitem__)]
+        pairs = [(m[data.ANY2ANY], m[data.SCRATCH]) for m in fr.values()]
+        checks = [f"Any2Any has a higher final reward than Scratch at every fraction: "
+                  f"{_every([reward_diff(final_runs[a], final_runs[s]) for a, s in pairs], True)}"]
         for st in data.HELDOUT:
             name = data.SET_NAMES[st]
             for what, col, higher in ((f"has a higher {name} success rate", "success_rate", True),
                                       (f"tracks a longer share of the {name} windows", "window_tracked_frac", True),
                                       (f"has a lower {name} MPJPE", "mpjpe_mm", False)):
-                checks.append(every(what, higher, lambda c, st=st, col=col: held(c, st, col)))
+                checks.append(f"Any2Any {what} than Scratch at every fraction: "
+                              f"{_every([held.diff(a, s, st, col) for a, s in pairs], higher)}")
         lo, hi = min(fr), max(fr)
         if lo < hi:
             a_lo, a_hi = fr[lo][data.ANY2ANY], fr[hi][data.ANY2ANY]
             for col, what in (("success_rate", "success rate"), ("window_tracked_frac", "window tracked share")):
-                x, y = held(a_lo, "lafan", col), held(a_hi, "lafan", col)
+                x, y = held.estimate(a_lo, "lafan", col).value, held.estimate(a_hi, "lafan", col).value
                 if not (math.isnan(x) or math.isnan(y)):
                     checks.append(f"on LAFAN, Any2Any's {what} rises with data ({100 * lo:.0f} % -> {100 * hi:.0f} %: "
-                                  f"{100 * x:.1f} % -> {100 * y:.1f} %): {_verdict(y > x, math.isclose(x, y, abs_tol=1e-12))}")
+                                  f"{100 * x:.1f} % -> {100 * y:.1f} %): {_held_diff(held, a_hi, a_lo, 'lafan', col)}")
         out += [f"- {c}" for c in checks] + [""]
     return out
 
@@ -371,11 +393,12 @@ def scope_section(sw: data.Sweep) -> list[str]:
     early = _per_seed(curves, "reward_total", EARLY_FRAC, last=False)
     final = _per_seed(curves, "reward_total", FINAL_FRAC, last=True)
     final_sd = _per_seed(curves, "reward_total", FINAL_FRAC, last=True, across="std")
+    runs = {"early": _runs(curves, EARLY_FRAC, last=False), "final": _runs(curves, FINAL_FRAC, last=True)}
     budget = _budgets(cells, curves)
-    ev = _eval_means(sw)
+    ho = _held_rows(sw)
 
     def held(cid: str) -> list[str]:  # per held-out set: "tracked % / MPJPE"
-        return _held(ev, cid, _tracked_mpjpe)
+        return _held(ho, cid, _tracked_mpjpe)
 
     out = [f"### LoRA injection scope (sweep `{sw.name}`)", "",
            "Paper: S7 (LoRA on the actor backbone, proprioception input, action output and critic "
@@ -407,8 +430,12 @@ def scope_section(sw: data.Sweep) -> list[str]:
             for name, m, order in (("final", final, ranked),
                                    ("early", early, sorted(sc["cell_id"], key=lambda c: -early[c]))):
                 best_scope = sc.loc[sc["cell_id"] == order[0], "scope"].iloc[0]
+                # S7 against the best other scope: agrees only where S7 is above it beyond the seeds' noise
+                rival = next(c for c in order if c != by["S7"])
+                rival_scope = sc.loc[sc["cell_id"] == rival, "scope"].iloc[0]
+                d = reward_diff(runs[name][by["S7"]], runs[name][rival])
                 checks.append(f"S7 has the highest {name} reward of the {len(order)} scopes: "
-                              f"{_verdict(order[0] == by['S7'])} (S7 ranks {order.index(by['S7']) + 1}; "
+                              f"{d.text()} (S7 minus {rival_scope}; S7 ranks {order.index(by['S7']) + 1}; "
                               f"best is {best_scope} at {_fmt(m[order[0]])})")
             noise = _seed_noise(final_sd, sc["cell_id"])
             if noise is not None:
@@ -417,11 +444,11 @@ def scope_section(sw: data.Sweep) -> list[str]:
                               f"(mean s.d.)")
             if "S9" in by:
                 checks.append(f"S7 above S9, the whole policy (final reward {_fmt(final[by['S7']])} vs "
-                              f"{_fmt(final[by['S9']])}): {_verdict(final[by['S7']] > final[by['S9']])}")
+                              f"{_fmt(final[by['S9']])}): {reward_diff(runs['final'][by['S7']], runs['final'][by['S9']]).text()}")
             if len(scratch):
                 cid = scratch["cell_id"].iloc[0]
                 checks.append(f"S7 above Scratch (final reward {_fmt(final[by['S7']])} vs {_fmt(final[cid])}): "
-                              f"{_verdict(final[by['S7']] > final[cid])}")
+                              f"{reward_diff(runs['final'][by['S7']], runs['final'][cid]).text()}")
         out += [f"- {c}" for c in checks] + [""]
     return out
 

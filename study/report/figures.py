@@ -21,11 +21,13 @@ import pandas as pd
 from matplotlib.figure import Figure
 
 from study.report.data import (
-    ANY2ANY, COLORS, FINAL_FRAC, HELDOUT, KINDS, RADAR_AXES, SCRATCH, Sweep, TERMS, seed_band, final_stats,
+    ANY2ANY, COLORS, FINAL_FRAC, HELDOUT, KINDS, SCRATCH, Sweep, TERMS, seed_band, final_stats,
     format_key, join_cells, ordered_labels, to_pct, scope_number, seed_count, context_slug, context_title,
     contexts, corpus_note, heldout_source, reward_weights, set_name,
 )
 from study.report import canvas
+from study.report import radar as radar_mod
+from study.report.uncertainty import Held
 from study.report.canvas import Artifact, Rendered
 from study.report.progress import progress
 from study.report.tables import cost_table, table_latex, table_markdown
@@ -68,89 +70,12 @@ def _env_axis(ax, curves: pd.DataFrame) -> None:
 
 
 def radar(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
-    """Radar per pair and held-out benchmark: Any2Any vs Scratch on the deployment metrics."""
-    if sw.eval is None:
-        rendered.skipped.append(f"radar [{sw.name}]: no eval.parquet")
-        return
-    ev = join_cells(sw.eval, sw.cells)
-    made = 0
-    for ctx, cells in contexts(sw.cells):
-        cmp_cells = cells[cells["base_label"].isin([ANY2ANY, SCRATCH])]
-        if not {ANY2ANY, SCRATCH} <= set(cmp_cells["base_label"]):
-            continue
-        order = ordered_labels(cmp_cells)
-        pal = _palette(cmp_cells)
-        sub = ev[ev["cell_id"].isin(cmp_cells["cell_id"])]
-        sets = [s for s in HELDOUT if s in set(sub["set"])]
-        for s in sets:
-            rows = sub[sub["set"] == s]
-            if not {ANY2ANY, SCRATCH} <= set(rows["base_label"]):
-                continue
-            labels = [l for l in order if l in set(rows["label"])]
-            sname = set_name(s, heldout_source(rows))
-            means = rows.groupby("label")[[c for c, *_ in RADAR_AXES]].mean()
-            raw = np.array([[means.loc[l, c] for c, *_ in RADAR_AXES] for l in labels], dtype=np.float64)
-            score = _radar_scores(raw)
-            fig = Figure(figsize=(5.2, 5.0))
-            ax = fig.add_subplot(projection="polar")
-            ang = np.linspace(0, 2 * np.pi, len(RADAR_AXES), endpoint=False)
-            for i, l in enumerate(labels):
-                v = np.append(score[i], score[i][0])
-                a = np.append(ang, ang[0])
-                ax.plot(a, v, color=pal[l], lw=2, label=l)
-                ax.fill(a, v, color=pal[l], alpha=0.15)
-            ticks = []
-            for j, (c, name, unit, _) in enumerate(RADAR_AXES):
-                vals = [_radar_fmt(c, raw[i, j]) for i in range(len(labels))]
-                ticks.append(f"{name} ({unit})\n" + " | ".join(vals))
-            ax.set_xticks(ang)
-            ax.set_xticklabels(ticks, fontsize=7)
-            ax.tick_params(axis="x", pad=16)
-            ax.set_ylim(0, 1.05)
-            ax.set_yticks([0.25, 0.5, 0.75, 1.0])
-            ax.set_yticklabels([])
-            ax.set_ylabel("ratio to the best method", fontsize=7, labelpad=28)
-            ax.set_title(f"{context_title(ctx, sw.cells)} - {sname}", fontsize=9, pad=18)
-            ax.legend(loc="upper right", bbox_to_anchor=(1.3, 1.12), fontsize=7, title=f"held-out: {sname}",
-                      title_fontsize=7)
-            fig.text(0.5, -0.02, "each axis: ratio to the best method (outer ring = best, outward is better); "
-                     "raw values in legend order", ha="center", fontsize=6)
-            stem = f"radar_{context_slug(ctx, sw.cells)}_{s}"
-            paths_ = canvas.save(fig, out_dir / sw.name, stem, tight=True)
-            a2a = labels.index(next(l for l in labels if l.startswith(ANY2ANY)))
-            scr = labels.index(SCRATCH)
-            cap = (
-                f"{labels[a2a]} vs Scratch on {ctx['pair']}, {sname} "
-                f"({seed_count(rows)} seeds): success {100 * raw[a2a, 0]:.1f} % vs {100 * raw[scr, 0]:.1f} %, "
-                f"MPJPE {raw[a2a, 1]:.1f} vs {raw[scr, 1]:.1f} mm."
-            )
-            rendered.artifacts.append(Artifact("radar", sw.name, stem, paths_, cap))
-            made += 1
-    if not made:
-        rendered.skipped.append(f"radar [{sw.name}]: no held-out (static/lafan) eval rows for both {ANY2ANY} and Scratch")
+    """Radar per pair and held-out benchmark: Any2Any vs Scratch on the deployment metrics (``report.radar``)."""
+    radar_mod.radar(sw, out_dir, rendered, _palette)
 
 
-def _radar_scores(raw: np.ndarray) -> np.ndarray:
-    score = np.zeros_like(raw)
-    for j, (_, _, _, higher) in enumerate(RADAR_AXES):
-        v = raw[:, j]
-        ok = ~np.isnan(v)
-        if not ok.any():
-            continue
-        if higher:
-            best = v[ok].max()
-            score[ok, j] = v[ok] / best if best > 0 else 0.0
-        else:
-            best = v[ok].min()
-            with np.errstate(divide="ignore", invalid="ignore"):
-                score[ok, j] = np.where(v[ok] > 0, best / v[ok], 1.0)
-    return score
-
-
-def _radar_fmt(col: str, v: float) -> str:
-    if np.isnan(v):
-        return "n/a"
-    return f"{100 * v:.1f}" if col == "success_rate" else f"{v:.1f}"
+_radar_scores = radar_mod.scores
+_radar_fmt = radar_mod.fmt
 
 
 def curves(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
@@ -233,6 +158,7 @@ def data_fraction(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
         rendered.skipped.append(f"data_fraction [{sw.name}]: no eval.parquet")
         return
     ev = join_cells(sw.eval, sw.cells)
+    held = Held(sw.eval, str(sw.path / "eval.parquet"))
     for ctx, cells in contexts(sw.cells, vary=("data_fraction",)):
         sub = ev[ev["cell_id"].isin(cells["cell_id"])]
         sets = [s for s in HELDOUT if s in set(sub["set"])] or sorted(set(sub["set"]))
@@ -252,13 +178,17 @@ def data_fraction(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
                     d = rows[rows["label"] == l]
                     if d.empty:
                         continue
-                    g = d.groupby("data_fraction")[col]
-                    x = np.array([to_pct(f) for f in g.groups])
-                    y = scale * g.mean().to_numpy()
-                    sd = scale * g.std(ddof=1).fillna(0.0).to_numpy()
-                    ax.errorbar(x, y, yerr=sd, color=pal[l], marker="o", capsize=3, label=l)
+                    fracs = sorted(set(d["data_fraction"]))
+                    est = [held.estimate(d.loc[d["data_fraction"] == f, "cell_id"].iloc[0], s, col) for f in fracs]
+                    x = np.array([to_pct(f) for f in fracs])
+                    y = scale * np.array([e.value for e in est])
+                    # the 95 % interval over clips; the seeds' s.d. where the rows have no per-clip outcomes
+                    err = np.array([[e.value - e.lo, e.hi - e.value] if not math.isnan(e.lo) else
+                                    [0.0 if math.isnan(e.sd) else e.sd] * 2 for e in est]).T * scale
+                    ax.errorbar(x, y, yerr=err, color=pal[l], marker="o", capsize=3, label=l)
+                    unit = "" if scale == 1.0 else " %"
                     bits.append(f"{l} {ylabel.split(' (')[0]} on {snames[s]}: "
-                                + ", ".join(f"{xi:g}% {yi:.1f}" for xi, yi in zip(x, y)))
+                                + ", ".join(f"{xi:g}% {e.text(scale, 1, unit, sd=False)}" for xi, e in zip(x, est)))
                 ax.set_ylabel(ylabel, fontsize=8)
                 ax.set_xticks(sorted({to_pct(f) for f in rows["data_fraction"]}))
                 ax.tick_params(labelsize=7)
@@ -270,13 +200,15 @@ def data_fraction(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
         only = synth and len(synth) == len(snames) and not any("partly" in n for n in synth)
         axes[0, 0].legend(fontsize=7, title_fontsize=7, title=None if not synth else
                           "synthetic held-out clips" if only else "partly synthetic held-out clips")
-        held = "held-out" + (" sets of synthetic clips" if only else ", partly synthetic clips" if synth else "")
-        fig.suptitle(f"Data efficiency, {context_title(ctx, sw.cells)} ({held}, mean +/- std over seeds)", fontsize=10)
+        kind = "held-out" + (" sets of synthetic clips" if only else ", partly synthetic clips" if synth else "")
+        fig.suptitle(f"Data efficiency, {context_title(ctx, sw.cells)} ({kind}; mean over seeds, bars: 95 % interval "
+                     "over clips, or s.d. over seeds without per-clip outcomes)", fontsize=10)
         fig.tight_layout()
         stem = f"data_fraction_{context_slug(ctx, sw.cells)}"
         paths_ = canvas.save(fig, out_dir / sw.name, stem)
         rendered.artifacts.append(Artifact("data_fraction", sw.name, stem, paths_,
-                                           "Held-out metrics vs data fraction: " + "; ".join(bits) + "."))
+                                           "Held-out metrics vs data fraction (95 % intervals over clips): "
+                                           + "; ".join(bits) + "."))
 
 
 def gpu_budget(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:

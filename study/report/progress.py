@@ -4,6 +4,7 @@ evaluated them, against env-steps and training time (runs that resume across cal
 from __future__ import annotations
 
 from pathlib import Path
+import math
 
 import matplotlib
 import numpy as np
@@ -80,12 +81,21 @@ def table(sw: Sweep) -> tuple[str, str]:
     return _markdown(prog), tlabel
 
 
+def _with_interval(r, col: str, scale: float, digits: int, unit: str = "") -> str:
+    """"30.0 % [10.0, 50.0]": a progress row's value and its 95 % interval over clips, where the row has one
+    (rows written before the interval columns show the value alone)."""
+    v, lo, hi = getattr(r, col), getattr(r, f"{col}_lo", math.nan), getattr(r, f"{col}_hi", math.nan)
+    out = f"{scale * v:.{digits}f}{unit}"
+    return out if lo is None or pd.isna(lo) else out + f" [{scale * lo:.{digits}f}, {scale * hi:.{digits}f}]"
+
+
 def _markdown(prog: pd.DataFrame) -> str:
     lines = ["| run | held-out set | iteration | env-steps | minutes | success | window success | MPJPE mm "
              "| base pos. cm | base ori. deg | smoothness mm/frame |", "|---" * 11 + "|"]
     for name, sname, d in runs(prog):
         lines += [f"| {name} | {sname} | {int(r.iteration)} | {r.env_steps / 1e6:.1f}M | {r.minutes:.1f} "
-                  f"| {100 * r.success_rate:.1f} % | {100 * r.window_success_rate:.1f} % | {r.mpjpe_mm:.0f} "
+                  f"| {_with_interval(r, 'success_rate', 100.0, 1, ' %')} "
+                  f"| {_with_interval(r, 'window_success_rate', 100.0, 1, ' %')} | {_with_interval(r, 'mpjpe_mm', 1.0, 0)} "
                   f"| {r.base_pos_err_cm:.1f} | {r.base_ori_err_deg:.1f} | {r.smoothness_mm_per_frame:.0f} |"
                   for r in d.itertuples()]
     return "\n".join(lines) + "\n"
@@ -108,6 +118,9 @@ def progress(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
             for j, x in enumerate((d["env_steps"] / 1e6, d["minutes"])):
                 axes[i, j].plot(x, scale * d[col], color=color, marker=SET_MARKERS.get(d["set"].iloc[0], "^"),
                                 ls="-" if d["set"].iloc[0] == "static" else "--", label=lab if (i, j) == (0, 0) else None)
+                if f"{col}_lo" in d.columns and d[f"{col}_lo"].notna().any():  # the 95 % interval over clips
+                    axes[i, j].fill_between(x, scale * d[f"{col}_lo"], scale * d[f"{col}_hi"], color=color, alpha=0.15,
+                                            lw=0)
         last = d.iloc[-1]
         bits.append(f"{lab} at iteration {int(last['iteration'])} ({last['env_steps'] / 1e6:.1f}M env-steps, "
                     f"{last['minutes']:.1f} min): window success {100 * last['window_success_rate']:.0f} %, "
@@ -123,7 +136,8 @@ def progress(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
             if i == len(PROGRESS_METRICS) - 1:
                 ax.set_xlabel(xlabel, fontsize=8)
     axes[0, 0].legend(fontsize=6)
-    fig.suptitle(f"Held-out metrics during training [{sw.name}] (study sweep progress)", fontsize=10)
+    fig.suptitle(f"Held-out metrics during training [{sw.name}] (study sweep progress; bands: 95 % intervals "
+                 "over clips, where recorded)", fontsize=10)
     fig.tight_layout()
     paths_ = canvas.save(fig, out_dir / sw.name, "progress")
     md = out_dir / sw.name / "progress.md"

@@ -166,9 +166,11 @@ class Cell:
 
     def static_key(self) -> tuple:
         """Cells with equal keys share one compiled program: scope, ranks, alphas, seed, data fraction,
-        iterations and every PPO number but the rollout length and minibatch counts are data."""
+        iterations, the alignment mode and action units, and every PPO number but the rollout length
+        and minibatch counts are data."""
         d = dataclasses.asdict(self)
-        for k in ("rank", "alpha", "critic_rank", "critic_alpha", "scope", "seed", "data_fraction", "iterations"):
+        for k in ("rank", "alpha", "critic_rank", "critic_alpha", "scope", "seed", "data_fraction", "iterations",
+                  "align", "action_units"):  # the alignment is data too (train.alignment_maps)
             d.pop(k)
         d["ppo"] = {k: d["ppo"][k] for k in ppo.STATIC_FIELDS}
         d["peft_static"] = dataclasses.asdict(self.peft_spec.static())

@@ -2,7 +2,7 @@
 compiled step sharded over them (environments split on their axis, everything else replicated).
 
 Duck-typed on ``train.Cell`` (``gpus``, ``total_envs``, ``num_envs``) and ``train.Group``
-(``program``, ``keys``, ``masks``, ``clip_weight``, ``hp``) so that ``train`` can import it.
+(``program``, ``keys``, ``masks``, ``clip_weight``, ``hp``, ``maps``) so that ``train`` can import it.
 """
 
 from __future__ import annotations
@@ -59,8 +59,8 @@ def shard_group(group, devices):
     devices = list(devices)
     if len(devices) <= 1:
         return group
-    vinit = jax.vmap(group.program.init, in_axes=(0, 0, 0, 0, None))
-    abstract = jax.eval_shape(vinit, group.keys, group.masks, group.clip_weight, group.hp, group.bank)
+    vinit = jax.vmap(group.program.init, in_axes=(0, 0, 0, 0, 0, None))
+    abstract = jax.eval_shape(vinit, group.keys, group.masks, group.clip_weight, group.hp, group.maps, group.bank)
     sh = state_shardings(abstract, devices)
     rep = NamedSharding(Mesh(np.asarray(devices), ("env",)), P())
     bank = jax.device_put(group.bank, rep)  # every device reads every clip

@@ -437,11 +437,13 @@ class Env:
                 "clip_end": frame >= bank.length[state.clip] - 1}
         return new, info
 
-    def step(self, bank: Bank, state: EnvState, action, clip_probs):
+    def step(self, bank: Bank, state: EnvState, action, clip_probs, rate_map=None):
         """One 50 Hz step. action (N,) in the robot's own joint order and action units.
 
-        Returns (state, reward, done, truncated, info); an ended episode is reset in
-        place (its final observation is in info['final_obs'] for bootstrapping).
+        ``rate_map`` (P, N): the action-rate penalty's map as data (a transfer group's members may
+        differ in it); None: ``self.rate_map``. Returns (state, reward, done, truncated, info); an
+        ended episode is reset in place (its final observation is in info['final_obs'] for
+        bootstrapping).
         """
         r = self.robot
         key, k_push, k_reset, k_noise = jax.random.split(state.key, 4)
@@ -455,8 +457,8 @@ class Env:
         joint_abs = data.qpos[jnp.asarray(r.qpos_adr)]
         terms = rewards.compute(self.cfg.rewards, ref=info["ref"], robot_bodies=info["bodies"],
                                 anchor_index=r.anchor_index, joint_pos=joint_abs,
-                                ref_joint_pos=info["ref"]["joint_pos"], action=self.policy_units(action),
-                                last_action=self.policy_units(state.last_action), joint_pos_abs=joint_abs,
+                                ref_joint_pos=info["ref"]["joint_pos"], action=self.policy_units(action, rate_map),
+                                last_action=self.policy_units(state.last_action, rate_map), joint_pos_abs=joint_abs,
                                 limits=jnp.asarray(r.joint_limits, jnp.float32))
         reward = rewards.total(self.cfg.rewards, terms)
         timeout = (stepped.t >= self.max_episode_steps) | info["clip_end"]
@@ -471,9 +473,11 @@ class Env:
                "episode_length": stepped.t}
         return new_state, reward, done, truncated, out
 
-    def policy_units(self, action):
-        """An action (N,) in this robot's units -> the policy's output units (the action-rate penalty's)."""
-        return action if self.rate_map is None else self.rate_map @ action
+    def policy_units(self, action, rate_map=None):
+        """An action (N,) in this robot's units -> the policy's output units (the action-rate penalty's);
+        ``rate_map`` overrides ``self.rate_map``."""
+        m = self.rate_map if rate_map is None else rate_map
+        return action if m is None else m @ action
 
     def failure(self, ref, bodies, term: metrics.Termination | None = None):
         """The termination criterion (``term``, default ``cfg.termination``; study.rl.metrics; strict '>')."""

@@ -54,6 +54,7 @@ class TrainState:
     clip_fail: jax.Array  # (C,) EMA of the failure rate per clip (adaptive sampling)
     clip_weight: jax.Array  # (C,) data-fraction mask (1 = clip used for training)
     hp: Any  # PPO numbers of the cell's phase (data)
+    maps: Any  # the cell's alignment as data (alignment_maps): aligned and unaligned cells share a program
     key: jax.Array
     iteration: jax.Array  # () int32
     env_steps: jax.Array  # () float32 (int32 overflows at 2^31)
@@ -66,17 +67,29 @@ class Program:
     """What make_train builds: pure functions plus the static facts a caller needs."""
 
     cell: Cell
-    init: Any  # (key, masks, clip_weight, hp, bank) -> TrainState
+    init: Any  # (key, masks, clip_weight, hp, maps, bank) -> TrainState
     step: Any  # (TrainState, bank) -> (TrainState, metrics)
     act: Any  # (trainable, frozen, norm, obs, key|None) -> target action (deterministic if key None)
     env: env_mod.Env
     bank: env_mod.Bank  # the cell's clips (the argument init and step take)
     net_spec: nets.NetSpec
-    alignment: Any
+    alignment: Any  # this cell's align.Alignment
+    maps: Any  # its alignment_maps (what init takes; act uses them)
+    robots: tuple  # (source, target) Robot
     n_clips: int
     clip_names: tuple
     params_count: dict
     hp: Any  # this cell's PPO numbers (ppo.hparams of its phase)
+
+
+def alignment_maps(al) -> dict:
+    """An ``align.Alignment`` as the arrays the program reads, so they are data: ``phi`` (T, N) and
+    ``phi_action`` (T, N) map target observations into the source layout (rad; action units),
+    ``phi_action_plus`` (N, T) maps the source's action back, ``act_mask`` (T,) marks the source
+    dims that act on the target (1) and those that act on nothing (0: out of the policy's loss)."""
+    return {"phi": jnp.asarray(al.Phi, jnp.float32), "phi_action": jnp.asarray(al.Phi_action, jnp.float32),
+            "phi_action_plus": jnp.asarray(al.Phi_action_plus, jnp.float32),
+            "act_mask": jnp.asarray((np.abs(al.Phi_plus).sum(0) > 0).astype(np.float32))}
 
 
 def clip_weights(n_clips: int, fraction: float, seed: int = 0) -> np.ndarray:
@@ -120,12 +133,11 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
     src = robots_mod.load(cell.source) if robots_override is None else robots_override[0]
     tgt = robots_mod.load(cell.target) if robots_override is None else robots_override[1]
     al = align_mod.make(src, tgt, mode=cell.align, action_units=cell.action_units)
-    phi = jnp.asarray(al.Phi, jnp.float32)  # (T, N), rad
-    phi_action = jnp.asarray(al.Phi_action, jnp.float32)  # (T, N), action units
-    phi_action_plus = jnp.asarray(al.Phi_action_plus, jnp.float32)  # (N, T), action units
-    act_mask = jnp.asarray((np.abs(al.Phi_plus).sum(0) > 0).astype(np.float32))  # (T,) source dims that act
-    # a transfer cell's action-rate penalty is taken in its policy's (the source's) action units
-    env = env_mod.make_env(tgt, cell.env, rate_map=None if cell.method == "scratch" else al.Phi_action)
+    own_maps = alignment_maps(al)  # this cell's; a group's members pass theirs as data (TrainState.maps)
+    # a transfer cell's action-rate penalty is taken in its policy's (the source's) action units:
+    # maps["phi_action"] as data in env.step; a scratch cell's in its robot's own (no map)
+    transfer = cell.method != "scratch"
+    env = env_mod.make_env(tgt, cell.env, rate_map=None)
     if motions is None:
         motions = load_motions(tgt, cell.motions)
     bank = env_mod.make_bank(tgt, motions)
@@ -149,9 +161,9 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
         source_params = jax.tree.map(jnp.asarray, source_params)
 
     # --------------------------------------------------------------- observation plumbing
-    def to_source(o):
+    def to_source(o, maps):
         """Target observation terms -> source-layout {"prop", "ref", "priv"} (any leading axes)."""
-        return obs_mod.to_source(o, phi, phi_action)
+        return obs_mod.to_source(o, maps["phi"], maps["phi_action"])
 
     def forward(trainable, frozen, o):
         model = eqx.combine(trainable["net"], frozen)
@@ -160,19 +172,18 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
     def normalize(norm, o):
         return ppo.norm_apply(norm, o)
 
-    def act(trainable, frozen, norm, o, key=None):
-        """Target action (N,) in the target's action units from its observation terms."""
-        mean, _ = forward(trainable, frozen, normalize(norm, to_source(o)))
+    def act(trainable, frozen, norm, o, key=None, maps=None):
+        """Target action (N,) in the target's action units from its observation terms (``maps``:
+        default this cell's alignment)."""
+        maps = own_maps if maps is None else maps
+        mean, _ = forward(trainable, frozen, normalize(norm, to_source(o, maps)))
         a_src = mean if key is None else ppo.gaussian_sample(key, mean, trainable["log_std"])
-        return a_src @ phi_action_plus.T
-
-    def log_prob(mean, log_std, a):
-        return ppo.gaussian_log_prob(mean, log_std, a, act_mask)
+        return a_src @ maps["phi_action_plus"].T
 
     # --------------------------------------------------------------- init
     opt = ppo.make_optimizer(_labels)
 
-    def init(key, masks, clip_weight, hp, bank):
+    def init(key, masks, clip_weight, hp, maps, bank):
         k_net, k_peft, k_env, k_next = jax.random.split(key, 4)
         if source_params is None:
             base = nets.init(k_net, spec)
@@ -184,14 +195,14 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
         trainable = {"net": tr, "log_std": log_std}
         probs = _clip_probs(jnp.zeros(n_clips), clip_weight)
         env_state = jax.vmap(lambda k: env.reset(bank, k, probs))(jax.random.split(k_env, E))
-        shapes = to_source(jax.tree.map(lambda x: x[0], env.observe(env_state)))
+        shapes = to_source(jax.tree.map(lambda x: x[0], env.observe(env_state)), maps)
         norm = ppo.norm_init(jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, jnp.float32), shapes))
         if source_params is not None and "norm" in source_params:
             norm = jax.tree.map(jnp.asarray, source_params["norm"])
         opt_state = ppo.set_rates(opt.init(trainable), hp["lr"], hp["critic_lr"], hp["max_grad_norm"])
         return TrainState(trainable=trainable, frozen=fr, opt_state=opt_state, norm=norm,
                           env_state=env_state, clip_fail=jnp.zeros(n_clips), clip_weight=clip_weight,
-                          hp=hp, key=k_next, iteration=jnp.zeros((), jnp.int32),
+                          hp=hp, maps=maps, key=k_next, iteration=jnp.zeros((), jnp.int32),
                           env_steps=jnp.zeros((), jnp.float32), bad_kl=jnp.zeros((), jnp.int32),
                           status=jnp.zeros((), jnp.int32))
 
@@ -200,34 +211,38 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
 
     def rollout(state: TrainState, bank):
         probs = _clip_probs(state.clip_fail, state.clip_weight)
+        maps = state.maps
+        rate_map = maps["phi_action"] if transfer else None
+        obs_to_source = jax.vmap(lambda o: to_source(o, maps))
 
         def one(carry, _):
             env_state, key = carry
             key, k_act = jax.random.split(key)
-            obs_raw = jax.vmap(to_source)(env.observe(env_state))
+            obs_raw = obs_to_source(env.observe(env_state))
             o = normalize(state.norm, obs_raw)
             mean, value = batched_forward(state.trainable, state.frozen, o)
             log_std = state.trainable["log_std"]
             a_src = ppo.gaussian_sample(k_act, mean, log_std)
-            a_tgt = a_src @ phi_action_plus.T
-            env_state, reward, done, trunc, info = jax.vmap(env.step, in_axes=(None, 0, 0, None))(
-                bank, env_state, a_tgt, probs)
-            final = normalize(state.norm, jax.vmap(to_source)(info["final_obs"]))
+            a_tgt = a_src @ maps["phi_action_plus"].T
+            env_state, reward, done, trunc, info = jax.vmap(env.step, in_axes=(None, 0, 0, None, None))(
+                bank, env_state, a_tgt, probs, rate_map)
+            final = normalize(state.norm, obs_to_source(info["final_obs"]))
             _, final_value = batched_forward(state.trainable, state.frozen, final)
             tr = {"obs": o, "obs_raw": obs_raw, "actions": a_src, "mean": mean,
-                  "log_std": jnp.broadcast_to(log_std, mean.shape), "log_prob": log_prob(mean, log_std, a_src),
+                  "log_std": jnp.broadcast_to(log_std, mean.shape),
+                  "log_prob": ppo.gaussian_log_prob(mean, log_std, a_src, maps["act_mask"]),
                   "value": value, "reward": reward, "done": done.astype(jnp.float32),
                   "trunc": trunc.astype(jnp.float32), "next_value": final_value, "terms": info["terms"],
                   "clip": info["clip"], "failed": info["failed"], "ep_len": info["episode_length"]}
             return (env_state, key), tr
 
         (env_state, key), traj = jax.lax.scan(one, (state.env_state, state.key), None, length=T)
-        obs_last = normalize(state.norm, jax.vmap(to_source)(env.observe(env_state)))
+        obs_last = normalize(state.norm, obs_to_source(env.observe(env_state)))
         _, last_value = batched_forward(state.trainable, state.frozen, obs_last)
         return env_state, key, traj, last_value
 
     # --------------------------------------------------------------- update
-    def loss_fn(trainable, frozen, mb, hp):
+    def loss_fn(trainable, frozen, mb, hp, act_mask):
         mean, value = batched_forward(trainable, frozen, mb["obs"])
         return ppo.ppo_loss(mean, trainable["log_std"], value, mb, hp, act_mask)
 
@@ -243,7 +258,7 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
 
         def upd(carry, mb):
             trainable, opt_state = carry
-            (loss, m), grads = grad_fn(trainable, state.frozen, mb, hp)
+            (loss, m), grads = grad_fn(trainable, state.frozen, mb, hp, state.maps["act_mask"])
             gnorm = optax.tree.norm(grads)
             lr = ppo.actor_lr(opt_state)
             updates, opt_state = opt.update(grads, opt_state, trainable)
@@ -308,7 +323,7 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
     counts["total"] += t_dim
     counts["trainable_pct"] = 100.0 * counts["trainable"] / counts["total"]
     return Program(cell=cell, init=init, step=step, act=act, env=env, bank=bank, net_spec=spec, alignment=al,
-                   n_clips=n_clips, clip_names=tuple(m.name for m in motions), params_count=counts, hp=hp_cell)
+                   maps=own_maps, robots=(src, tgt), n_clips=n_clips, clip_names=tuple(m.name for m in motions), params_count=counts, hp=hp_cell)
 
 
 def _clip_probs(clip_fail, clip_weight):
@@ -323,16 +338,17 @@ class Group:
 
     cells: tuple
     program: Program
-    init_fn: Any  # jitted vmapped init: (keys (K,), masks, clip_weight (K, C), hp (K,...), bank) -> TrainState (K, ...)
+    init_fn: Any  # jitted vmapped init: (keys (K,), masks, clip_weight (K, C), hp, maps (K, ...), bank) -> TrainState (K, ...)
     step_fn: Any  # jitted vmapped step: (state (K, ...), bank) -> (state, metrics (K,)); the state is donated
     bank: Any  # the clips both take (one for all K cells)
     masks: Any
     clip_weight: Any
     keys: Any
     hp: Any  # (K,) PPO numbers per cell
+    maps: Any  # (K, ...) each cell's alignment_maps
 
-    def init(self, keys, masks, clip_weight, hp):
-        return self.init_fn(keys, masks, clip_weight, hp, self.bank)
+    def init(self, keys, masks, clip_weight, hp, maps=None):
+        return self.init_fn(keys, masks, clip_weight, hp, self.maps if maps is None else maps, self.bank)
 
     def step(self, state):
         return self.step_fn(state, self.bank)
@@ -341,27 +357,31 @@ class Group:
         return self.init(self.keys, self.masks, self.clip_weight, self.hp)
 
 
-def group_data(cells, n_clips: int) -> dict:
-    """The per-cell data of a group, stacked on a leading axis: masks, clip weights, keys, PPO numbers."""
+def group_data(cells, program: Program) -> dict:
+    """The per-cell data of a group, stacked on a leading axis: masks, clip weights, keys, PPO numbers
+    and alignment maps (each cell's ``align`` and ``action_units`` on the program's robot pair)."""
     stack = lambda xs: jax.tree.map(lambda *x: jnp.stack(x), *xs)  # noqa: E731
+    src, tgt = program.robots
+    maps = [program.maps if (c.align, c.action_units) == (program.cell.align, program.cell.action_units)
+            else alignment_maps(align_mod.make(src, tgt, mode=c.align, action_units=c.action_units)) for c in cells]
     return {"masks": stack([peft.masks(c.peft_spec) for c in cells]),
-            "clip_weight": jnp.asarray(np.stack([clip_weights(n_clips, c.data_fraction) for c in cells])),
+            "clip_weight": jnp.asarray(np.stack([clip_weights(program.n_clips, c.data_fraction) for c in cells])),
             "keys": jnp.stack([jax.random.key(c.seed) for c in cells]),
-            "hp": stack([ppo.hparams(c.ppo, c.phase) for c in cells])}
+            "hp": stack([ppo.hparams(c.ppo, c.phase) for c in cells]), "maps": stack(maps)}
 
 
 def make_group(cells, motions=None, source_policy=None) -> Group:
-    """One vmapped program for cells that differ only in data (seed, scope, rank, data fraction, PPO numbers)."""
+    """One vmapped program for cells that differ only in data (seed, scope, rank, data fraction, PPO
+    numbers, alignment mode and action units)."""
     cells = tuple(cells)
     keys = {c.static_key() for c in cells}
     if len(keys) != 1:
         raise ValueError("make_group: cells differ in static settings (robot pair, backbone, method, sizes); "
                          "group them with study.sweep.group_cells")
     prog = make_train(cells[0], motions=motions, source_policy=source_policy)
-    init = jax.jit(jax.vmap(prog.init, in_axes=(0, 0, 0, 0, None)))
+    init = jax.jit(jax.vmap(prog.init, in_axes=(0, 0, 0, 0, 0, None)))
     step = jax.jit(jax.vmap(prog.step, in_axes=(0, None)), donate_argnums=0)
-    return Group(cells=cells, program=prog, init_fn=init, step_fn=step, bank=prog.bank,
-                 **group_data(cells, prog.n_clips))
+    return Group(cells=cells, program=prog, init_fn=init, step_fn=step, bank=prog.bank, **group_data(cells, prog))
 
 
 # What a learner checkpoint keeps of the state. Not the frozen half (the source's base network and the

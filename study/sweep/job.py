@@ -32,8 +32,8 @@ _GROUP_CACHE: dict[tuple, tuple[train.Group, str]] = {}  # static key -> (group,
 
 def _regroup(template: train.Group, cells: Sequence[train.Cell]) -> train.Group:
     """A built group's program for other cells of the same static key and count (what make_group
-    computes per cell: masks, clip weights, keys, PPO numbers)."""
-    return dataclasses.replace(template, cells=tuple(cells), **train.group_data(cells, template.program.n_clips))
+    computes per cell: masks, clip weights, keys, PPO numbers, alignment maps)."""
+    return dataclasses.replace(template, cells=tuple(cells), **train.group_data(cells, template.program))
 
 
 def build_group(members: Sequence[train.Cell], devices=None) -> train.Group:
