@@ -91,7 +91,8 @@ def test_readme_block_is_replaced_only_between_markers(tmp_path):
     plain.write_text("no markers\n")
     assert not claims.update_readme(plain, "x\n") and plain.read_text() == "no markers\n"
     md = claims.claims_markdown(tmp_path / "empty")
-    assert md.startswith("### Not measured yet") and md.count("not measured (no done cells") == 12  # sweeps/ but smoke
+    assert md.startswith("### Not measured yet") and md.count("/`") == 12  # the sweeps/ files but smoke
+    assert md.count("not measured (no done cells") == len({sf.claim for sf in claims.claim_sweeps()})  # one a claim
     # `study figures --readme` with no results at all still fills the block (everything not measured)
     import argparse
 
@@ -112,7 +113,7 @@ def test_readme_block_is_replaced_only_between_markers(tmp_path):
     args = parser.parse_args(["figures", "--results", str(tmp_path / "gpu"), "--readme", str(readme), "--block", "gpu"])
     assert args.func(args) == 0
     text = readme.read_text()
-    assert text.split(b)[0] == before and "(no done cells in `gpu/transfer/`)" in text.split(b)[1]
+    assert text.split(b)[0] == before and "(no done cells in `gpu/transfer/`" in text.split(b)[1]
     args = parser.parse_args(["figures", "--results", str(tmp_path / "gpu"), "--readme", str(plain), "--block", "gpu"])
     assert args.func(args) == 2
 
@@ -177,7 +178,7 @@ def test_claims_come_from_the_sweep_files(tmp_path):
     (folder / "mine.toml").write_text(text.replace('name = "rank"', 'name = "mine"'))
     (folder / "smoke.toml").write_text((paths.SWEEPS_DIR / "smoke.toml").read_text())
     md = claims.claims_markdown(tmp_path / "empty", sweeps_dir=folder)
-    assert md.count("not measured") == 1 and "- LoRA rank (" in md and "`results/mine/`" in md
+    assert md.count("not measured") == 1 and "- LoRA rank: not measured" in md and "`results/mine/`" in md
     (folder / "bad.toml").write_text(text.replace('claim = "rank"', 'claim = "speed"'))
     with pytest.raises(ValueError, match=r"bad.toml: claim = 'speed' is not a claim of the paper; valid: sources, "):
         claims.claim_sweeps(folder)

@@ -503,15 +503,14 @@ def claims_markdown(results_dir: str | Path, shown: str = "results", sweeps_dir:
     sweep files of ``sweeps_dir`` (default ``sweeps/``) that name a claim. ``shown`` is how the text
     names ``results_dir`` (its path from the README)."""
     loaded = data.load_sweeps(results_dir)
-    out, missing = [], []
+    out, missing = [], {}  # claim -> the results folders of its sweeps without done cells
     for sf in claim_sweeps(sweeps_dir):
         sw = loaded.get(sf.name)
         if sw is not None and sw.cells.empty and sw.progress is not None:
             out += running_section(sf, sw, shown)
             continue
         if sw is None or sw.cells.empty or sw.curves is None:
-            missing.append(f"- {CLAIM_TEXT[sf.claim]} ({sf.description}): not measured "
-                           f"(no done cells in `{shown}/{sf.name}/`)")
+            missing.setdefault(sf.claim, []).append(f"`{shown}/{sf.name}/`")
             continue
         if sf.claim in SECTIONS:
             sec = SECTIONS[sf.claim](sw)
@@ -521,8 +520,9 @@ def claims_markdown(results_dir: str | Path, shown: str = "results", sweeps_dir:
             sec = [f"### {sf.name}", "", f"{len(sw.cells)} done cell(s); figures in `{shown}/figures/{sf.name}/`.", ""]
         note = data.corpus_note(sw.cells)  # under the heading: what the section's cells trained on
         out += sec[:2] + [note, ""] + sec[2:] if note else sec
-    if missing:
-        out += ["### Not measured yet", "", *missing, ""]
+    if missing:  # one line a claim (each sweep file's description: sweeps/<name>.toml)
+        out += ["### Not measured yet", "", *(f"- {CLAIM_TEXT[c]}: not measured (no done cells in {', '.join(f)})"
+                                             for c, f in missing.items()), ""]
     return "\n".join(out).rstrip() + "\n"
 
 
