@@ -119,8 +119,11 @@ def progress(sw: Sweep, out_dir: Path, rendered: Rendered) -> None:
                 axes[i, j].plot(x, scale * d[col], color=color, marker=SET_MARKERS.get(d["set"].iloc[0], "^"),
                                 ls="-" if d["set"].iloc[0] == "static" else "--", label=lab if (i, j) == (0, 0) else None)
                 if f"{col}_lo" in d.columns and d[f"{col}_lo"].notna().any():  # the 95 % interval over clips
-                    axes[i, j].fill_between(x, scale * d[f"{col}_lo"], scale * d[f"{col}_hi"], color=color, alpha=0.15,
-                                            lw=0)
+                    lo, hi = scale * d[f"{col}_lo"], scale * d[f"{col}_hi"]
+                    axes[i, j].fill_between(x, lo, hi, color=color, alpha=0.15, lw=0)
+                    # and bars at the points, so an interval shows where a run has one evaluation
+                    axes[i, j].errorbar(x, scale * d[col], yerr=[scale * d[col] - lo, hi - scale * d[col]], fmt="none",
+                                        ecolor=color, elinewidth=0.8, capsize=2)
         last = d.iloc[-1]
         bits.append(f"{lab} at iteration {int(last['iteration'])} ({last['env_steps'] / 1e6:.1f}M env-steps, "
                     f"{last['minutes']:.1f} min): window success {100 * last['window_success_rate']:.0f} %, "
