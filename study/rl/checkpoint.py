@@ -88,6 +88,11 @@ def save(path, tree, config: dict, iteration: int, extra: dict | None = None) ->
     blob = body.getvalue()
     head = {"iteration": int(iteration), "config": config, "extra": extra or {}, "leaves": _leaf_table(tree),
             "sha256": hashlib.sha256(blob).hexdigest()}
+    return _write(path, head, blob)
+
+
+def _write(path: Path, head: dict, blob: bytes) -> Path:
+    """The file: MAGIC, the header as one JSON line, the serialised leaves; atomic."""
     try:
         line = json.dumps(head, default=_json_default)
     except (TypeError, ValueError) as e:
@@ -106,15 +111,7 @@ def amend(path, config: dict | None = None, extra: dict | None = None) -> Path:
     head, blob = _read(path, body=True)
     head["config"] = {**head["config"], **(config or {})}
     head["extra"] = {**head["extra"], **(extra or {})}
-    try:
-        line = json.dumps(head, default=_json_default)
-    except (TypeError, ValueError) as e:
-        raise TypeError(f"checkpoint {path}: config/extra must be JSON serializable: {e}") from e
-    with files.atomic(path) as f:
-        f.write(MAGIC)
-        f.write(line.encode("utf-8") + b"\n")
-        f.write(blob)
-    return path
+    return _write(path, head, blob)
 
 
 # --------------------------------------------------------------------------- load
