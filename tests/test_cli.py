@@ -182,3 +182,14 @@ def test_quiet_filter_keeps_other_output(capsys):
         print("something else")
         print("Failed to import mujoco_warp: No module named 'warp'")
     assert capsys.readouterr().out == "something else\n"
+
+
+def test_pretrain_of_an_unknown_robot_is_one_line_and_writes_nothing(tmp_path, monkeypatch, capsys):
+    """study pretrain / adapt check the robot before making their run folder: one line, exit 2."""
+    from study import cli as study_cli, paths
+
+    monkeypatch.setattr(paths, "RESULTS_DIR", tmp_path / "results")
+    assert study_cli.main(["pretrain", "--robot", "nobot", "--iterations", "1", "--num-envs", "2"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: unknown robot 'nobot'")
+    assert not (tmp_path / "results").exists()

@@ -304,8 +304,12 @@ def test_cli_retarget(tmp_path, results_dir, toy_walk):
     # Without --out a file goes to the target's cache for its split (train here).
     rc, text = _cli("--source", "toy_a", "--target", "toy_b", str(src), "--stance-lock", "fixed")
     assert rc == 0 and (corpus.cache_dir("toy_b", "train") / "walk_0__toy_a.npz").is_file()
-    rc, text = _cli("--source", "toy_a", "--target", "toy_b", str(tmp_path / "missing.csv"))
-    assert rc == 1
+    with pytest.raises(FileNotFoundError, match="missing.csv: no such file or folder"):  # study.cli: exit 2
+        _cli("--source", "toy_a", "--target", "toy_b", str(tmp_path / "missing.csv"))
+    from study import cli as study_cli
+
+    assert study_cli.main(["motions", "retarget", "--source", "toy_a", "--target", "toy_b",
+                           str(tmp_path / "missing.csv")]) == 2
 
 
 def test_cache_names_keep_same_named_clips_apart(tmp_path, toy_walk):

@@ -3,7 +3,6 @@ retarget clips between robots into the cache (``retarget``, ``retarget_cache``).
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
@@ -178,9 +177,8 @@ def _cli_retarget(args) -> int:
             groups: dict = {}
             for a in args.paths:
                 p = Path(a)
-                if not p.exists():
-                    print(f"error: {p}: no such file or folder", file=sys.stderr)
-                    return 1
+                if not p.exists():  # study.cli: one line, exit 2
+                    raise FileNotFoundError(f"{p}: no such file or folder")
                 files = motion_mod.motion_files(p)[0] if p.is_dir() else [p]
                 for fpath in files:
                     split = args.split or _split_of(fpath) or "train"
@@ -199,9 +197,8 @@ def _cli_retarget(args) -> int:
                         print(f"FAILED  {fpath}: {e}")
                         results.append(ClipResult(fpath, "failed", error=str(e)))
                 results += retarget_motions(motions, source, target, out, split, args.force, settings, echo=print)
-    except (ValueError, OSError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
+    except PermissionError as e:  # an output folder it cannot write: one line too
+        raise ValueError(str(e)) from e
     print(_summary(results, t0))
     return 1 if any(r.status == "failed" for r in results) else 0
 

@@ -132,9 +132,9 @@ def _run_dir_for(kind: str, name: str, cell: Cell, run_dir) -> Path:
 
 
 def _cmd_pretrain(args) -> int:
-    import sys
-
+    # a bad setting raises ValueError: study.cli prints it as one line (exit 2), --debug its traceback
     try:
+        robots_mod.load(args.robot)  # an unknown robot fails here, before its run folder is made
         d = Cell(source=args.robot, target=args.robot, backbone=args.backbone, method="scratch").to_dict()
         d.update(num_envs=args.num_envs, iterations=args.iterations, seed=args.seed, gpus=args.gpus)
         if args.num_steps is not None:
@@ -142,17 +142,14 @@ def _cmd_pretrain(args) -> int:
         if args.hidden is not None:
             d["net"]["hidden"] = _int_list(args.hidden)
         cell = Cell.from_dict(_apply_sets(d, args.set))
-    except (ValueError, TypeError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    except TypeError as e:
+        raise ValueError(str(e)) from e
     out = args.out or paths.RESULTS_DIR / "checkpoints" / f"{args.robot}_{args.backbone}{checkpoint.SUFFIX}"
     run_dir = _run_dir_for("pretrain", f"{args.robot}_{args.backbone}", cell, args.run_dir)
     return _single_run(cell, run_dir, out, args, f"pretrain {args.robot}")
 
 
 def _cmd_adapt(args) -> int:
-    import sys
-
     try:
         cfg = checkpoint.header(args.source)[0]
         for k in ("target", "backbone", "net", "env"):
@@ -174,9 +171,9 @@ def _cmd_adapt(args) -> int:
             d["ppo"]["num_steps"] = args.num_steps
         cell = Cell.from_dict(_apply_sets(d, args.set))
         cell.static_key()  # validates method, scope and ranks
-    except (ValueError, TypeError, checkpoint.CheckpointError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        robots_mod.load(cell.target)  # an unknown robot fails here, before its run folder is made
+    except TypeError as e:
+        raise ValueError(str(e)) from e
     out = args.out or paths.RESULTS_DIR / "checkpoints" / f"{cell.source}2{cell.target}_{cell.method}{checkpoint.SUFFIX}"
     run_dir = _run_dir_for("adapt", f"{cell.source}2{cell.target}_{cell.method}", cell, args.run_dir)
     return _single_run(cell, run_dir, out, args, f"adapt {cell.pair}")
