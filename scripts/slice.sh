@@ -8,7 +8,8 @@
 # sources are not present ends at once, so an unfinished source step is never followed by a second
 # source trained inside a transfer step; PRETRAIN=1 lets a step pretrain them; and --max-unfinished-mb
 # RETURN_MIB - 8: a group whose checkpoint could not come back starts only if it can finish, at the
-# fastest program rate any step of this call has seen (--rate-file)), "bench ARGS" (study
+# fastest program rate any step of this call has seen (--rate-file)), "retarget ARGS" (study motions
+# retarget ARGS --jobs $(nproc): a transfer target's clips, into RESULTS's retarget cache), "bench ARGS" (study
 # bench train ARGS) or "bench-physics ARGS" (study bench physics ARGS); a bench writes its JSON
 # under RESULTS/bench unless ARGS give --out. Every sweep checkpoints and resumes, so a step cut short continues the next
 # time. After every step OUTDIR gets meta.tgz (parquet, logs, configs: everything but checkpoints),
@@ -101,7 +102,10 @@ for step in "$@"; do
   if [ $LEFT -lt 60 ]; then echo "== skip '$step' ($LEFT s left)"; continue; fi
   read -r what args <<<"$step"
   echo "== $(date +%T) '$step' with $LEFT s"
-  if [ "$what" = bench ] || [ "$what" = bench-physics ]; then
+  if [ "$what" = retarget ]; then  # a target's clips, made here on every core (the G1 clips travel; H1's do not fit)
+    # shellcheck disable=SC2086
+    timeout "$LEFT" $PY -m study motions retarget $args --jobs "$(nproc)" 2>&1 | tail -n 3 | tee -a "$OUTDIR/log.txt"
+  elif [ "$what" = bench ] || [ "$what" = bench-physics ]; then
     kind=train; [ "$what" = bench-physics ] && kind=physics
     # shellcheck disable=SC2086
     timeout "$LEFT" $PY -m study bench $kind $args 2>&1 | tee -a "$OUTDIR/log.txt"

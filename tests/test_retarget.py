@@ -363,3 +363,20 @@ def test_h1_cannot_reach_the_deep_box_lift():
     _, rep = rt.retarget(m.frames(0, 60), "h1")
     assert rep.poor and rep.poor_frames > 5
     assert {"left_hip_pitch", "right_hip_pitch"} <= set(rep.range_bound.split(","))
+
+
+def test_parallel_retarget_writes_the_files_of_one_process(tmp_path, toy_walk):
+    """jobs=2 retargets the clips in worker processes: the same NPZ arrays and quality rows (but the
+    IK timings) as one process, results in the clips' order; a bad jobs value is refused."""
+    clips = [toy_walk, synthetic.synthesize("toy_a", "squat", 2.0, 0), synthetic.synthesize("toy_a", "stand", 1.0, 0)]
+    one, two = tmp_path / "one", tmp_path / "two"
+    r1 = rc.retarget_motions(clips, "toy_a", "toy_b", one, "static")
+    r2 = rc.retarget_motions(clips, "toy_a", "toy_b", two, "static", jobs=2)
+    assert [r.path.name for r in r1] == [r.path.name for r in r2] and [r.status for r in r2] == ["ok"] * 3
+    for r in r1:
+        a, b = np.load(r.path), np.load(two / r.path.name)
+        assert a.files == b.files and all(np.array_equal(a[k], b[k]) for k in a.files)
+    strip = lambda rows: [{k: v for k, v in row.items() if k not in ("ik_seconds", "ik_fps")} for row in rows]  # noqa: E731, timings
+    assert strip(json.loads((one / "quality.json").read_text())) == strip(json.loads((two / "quality.json").read_text()))
+    with pytest.raises(ValueError, match="jobs = 0"):
+        rc.retarget_motions(clips, "toy_a", "toy_b", two, "static", jobs=0)

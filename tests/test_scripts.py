@@ -357,3 +357,17 @@ def test_compilation_cache_travels_with_jobs(tmp_path):
     assert r3.returncode == 0, r3.stderr
     assert not (tmp_path / "out2" / "jaxcache.tar").exists()
     assert "does not fit what the job returns" in (tmp_path / "out2" / "log.txt").read_text()
+
+
+def test_slice_retarget_step_fills_the_results_cache(tmp_path):
+    """A "retarget ARGS" step runs study motions retarget on every core, into RESULTS's retarget cache
+    (where the transfer steps after it read their target's clips)."""
+    repo = _repo(tmp_path)
+    env = {**os.environ, "SCALE": "slice", "RESULTS": str(tmp_path / "r"), "PY": sys.executable,
+           "PYTHONPATH": str(ROOT), "ANY2ANY_MOTIONS": str(tmp_path / "no_motions")}
+    r = subprocess.run(["bash", "scripts/slice.sh", str(tmp_path / "out"), "300",
+                        "retarget --source toy_a --target toy_b --split static"], cwd=repo, env=env,
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    got = sorted(p.name for p in (tmp_path / "r" / "cache" / "retarget" / "toy_b" / "heldout" / "static").glob("*.npz"))
+    assert got and "retargeted, 0 cached, 0 failed" in (tmp_path / "out" / "log.txt").read_text(), r.stdout[-2000:]

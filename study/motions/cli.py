@@ -172,7 +172,8 @@ def _cli_retarget(args) -> int:
             split = args.split or "train"
             out = Path(args.out) if args.out else corpus.cache_dir(target.name, split)
             print(f"retarget {source.name} -> {target.name}, split {split}, into {out}")
-            results = retarget_corpus(source, target, split, out, args.force, settings, args.motions, echo=print)
+            results = retarget_corpus(source, target, split, out, args.force, settings, args.motions, echo=print,
+                                      jobs=args.jobs)
         else:
             groups: dict = {}
             for a in args.paths:
@@ -196,7 +197,8 @@ def _cli_retarget(args) -> int:
                     except MotionFormatError as e:
                         print(f"FAILED  {fpath}: {e}")
                         results.append(ClipResult(fpath, "failed", error=str(e)))
-                results += retarget_motions(motions, source, target, out, split, args.force, settings, echo=print)
+                results += retarget_motions(motions, source, target, out, split, args.force, settings, echo=print,
+                                            jobs=args.jobs)
     except PermissionError as e:  # an output folder it cannot write: one line too
         raise ValueError(str(e)) from e
     print(_summary(results, t0))
@@ -217,6 +219,7 @@ def _register_retarget(ms) -> None:
                    "from where they lie, heldout/static -> static, heldout/lafan -> lafan, else train)")
     r.add_argument("--out", help="output folder (default: results/cache/retarget/<target>[/heldout/<split>])")
     r.add_argument("--force", action="store_true", help="redo clips already in the cache")
+    r.add_argument("--jobs", type=int, default=1, help="clips retargeted at once, in worker processes (default 1)")
     r.add_argument("--motions", help="motion corpus folder (default: ANY2ANY_MOTIONS, ../shared/motions)")
     r.add_argument("--stance-lock", choices=STANCE_LOCKS, default=Settings.stance_lock,
                    help="stance feet: follow the source's (scaled) displacement, stay fixed, or no lock")

@@ -85,15 +85,28 @@ class ClipResult:
     error: str = ""
 
 
+def _retarget_one(m, target, settings, source):
+    """One clip in a worker process: (motion, report) or the error's text (what a failed clip reports)."""
+    try:
+        return retarget(m, target, settings, source)
+    except (ValueError, RuntimeError, mink.MinkError) as e:
+        return f"{type(e).__name__}: {e}"
+
+
 def retarget_motions(motions, source_robot, target_robot, out_dir, split: str = "train", force: bool = False,
-                     settings: Settings | None = None, echo=None) -> list[ClipResult]:
+                     settings: Settings | None = None, echo=None, jobs: int = 1) -> list[ClipResult]:
     """Retarget clips into ``out_dir`` (one NPZ each; a clip already there is kept unless ``force``,
     or unless it was made with other settings than ``settings``: then it is made again, and says so).
 
     A clip whose source lies under ``heldout/`` is refused for the ``train`` split (nothing
     held out may enter a training corpus). A clip that fails is reported and the run goes on.
-    ``quality.csv`` / ``quality.json`` in ``out_dir`` are updated after every clip.
+    ``quality.csv`` / ``quality.json`` in ``out_dir`` are updated after every clip. ``jobs`` > 1
+    retargets that many clips at once in worker processes (each clip's IK is the same code on the
+    same inputs, so the files are those of one process); files and reports are written here, in
+    the clips' order.
     """
+    if not isinstance(jobs, int) or jobs < 1:
+        raise ValueError(f"retarget: jobs = {jobs!r}; expected a whole number >= 1")
     if split not in corpus.SPLITS:
         raise ValueError(f"unknown split {split!r}; valid: {', '.join(corpus.SPLITS)}")
     source, target = as_robot(source_robot), as_robot(target_robot)
@@ -109,37 +122,53 @@ def retarget_motions(motions, source_robot, target_robot, out_dir, split: str = 
     rows = _read_quality(out_dir)
     digest = settings_digest(settings)
     used: set = set()
-    results = []
-    for m in motions:
+    todo = []  # (motion, path) of the clips to retarget, in order
+    results: dict[int, ClipResult] = {}
+    for i, m in enumerate(motions):
         path = cache_file(out_dir, m, source.name, used)
         if path.is_file() and not force:
             made_with = rows.get(path.name, {}).get("settings")
             if made_with == digest:
-                results.append(ClipResult(path, "cached"))
+                results[i] = ClipResult(path, "cached")
                 if echo:
                     echo(f"cached  {path.name}")
                 continue
             if echo:
                 echo(f"redo    {path.name}: made with " + (f"other retarget settings ({made_with} != {digest})"
                                                             if made_with else "unrecorded retarget settings"))
-        try:
-            out, rep = retarget(m, target, settings, source)
-        except (ValueError, RuntimeError, mink.MinkError) as e:
-            results.append(ClipResult(path, "failed", error=f"{type(e).__name__}: {e}"))
+        todo.append((i, m, path))
+
+    def done(i, path, got) -> None:
+        if isinstance(got, str):
+            results[i] = ClipResult(path, "failed", error=got)
             if echo:
-                echo(f"FAILED  {path.name}: {type(e).__name__}: {e}")
-            continue
+                echo(f"FAILED  {path.name}: {got}")
+            return
+        out, rep = got
         motion_mod.save(out, path, target, derived=False)  # qpos only: load_npz rebuilds the rest
         rows[path.name] = dict(rep.row(path.name), kp_err_by_body_m=rep.kp_err_by_body_m, settings=digest)
         _write_quality(out_dir, rows)
-        results.append(ClipResult(path, "ok", rep))
+        results[i] = ClipResult(path, "ok", rep)
         if echo:
             echo(f"{'poor' if rep.poor else 'ok':8s}{path.name}: {rep.line()}")
-    return results
+
+    if jobs == 1 or len(todo) <= 1:
+        for i, m, path in todo:
+            done(i, path, _retarget_one(m, target, settings, source))
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        # spawn: a forked copy of a process that has started JAX's or MuJoCo's threads is not safe
+        with ProcessPoolExecutor(min(jobs, len(todo)), mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = [pool.submit(_retarget_one, m, target, settings, source) for _, m, _ in todo]
+            for (i, _, path), fut in zip(todo, futures):
+                done(i, path, fut.result())
+    return [results[i] for i in sorted(results)]
 
 
 def retarget_corpus(source_robot, target_robot, split: str = "train", out_dir=None, force: bool = False,
-                    settings: Settings | None = None, motions_dir=None, echo=None) -> list[ClipResult]:
+                    settings: Settings | None = None, motions_dir=None, echo=None, jobs: int = 1) -> list[ClipResult]:
     """Retarget every clip of ``corpus.load(source_robot, split)`` into the target's cache.
 
     ``out_dir`` defaults to ``corpus.cache_dir(target, split)``, the folder ``corpus.load``
@@ -150,4 +179,4 @@ def retarget_corpus(source_robot, target_robot, split: str = "train", out_dir=No
     target = as_robot(target_robot)
     out_dir = Path(out_dir) if out_dir is not None else corpus.cache_dir(target.name, split)
     motions = corpus.load(source_robot, split, motions_dir)
-    return retarget_motions(motions, source_robot, target, out_dir, split, force, settings, echo)
+    return retarget_motions(motions, source_robot, target, out_dir, split, force, settings, echo, jobs)
