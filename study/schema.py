@@ -141,11 +141,12 @@ INTERVAL_METRICS = ("success_rate", "mpjpe_mm", "window_success_rate", "window_m
 INTERVAL_COLUMNS = tuple(f"{m}_{e}" for m in INTERVAL_METRICS for e in ("lo", "hi"))
 # An eval row's metrics (after sweep, cell_id, seed): evaluation.evaluate writes them. "n_clips", "success_rate",
 # "tracked_frac" and the error metrics are over whole held-out clips; the window_* columns over the fixed
-# windows cut from them. success_rate is under the cell's failure test (the paper's by default),
+# windows cut from them: n_windows of n_windows_all (max_clips takes an evenly spaced subset), window_s long,
+# starting every window_stride_s (s; window_s: back to back). success_rate is under the cell's failure test (the paper's by default),
 # success_rate_release and window_success_rate_release under the released code's (metrics.RELEASE).
 EVAL_METRIC_COLUMNS = ("set", "n_clips", "n_left_out", "success_rate", "success_rate_release", "tracked_frac",
                        "mpjpe_mm", "base_pos_err_cm", "base_ori_err_deg", "smoothness_mm_per_frame", "n_windows",
-                       "window_success_rate", "window_success_rate_release", "window_tracked_frac",
+                       "n_windows_all", "window_s", "window_stride_s", "window_success_rate", "window_success_rate_release", "window_tracked_frac",
                        "window_mpjpe_mm", "backend", "source", *INTERVAL_COLUMNS, "outcomes")
 EVAL_COLUMNS = ("sweep", "cell_id", "seed", *EVAL_METRIC_COLUMNS)  # eval.parquet: per cell, seed and set
 # progress.parquet: held-out metrics of a run at an iteration its policy file was written (runs that stop and
@@ -154,13 +155,13 @@ EVAL_COLUMNS = ("sweep", "cell_id", "seed", *EVAL_METRIC_COLUMNS)  # eval.parque
 PROGRESS_COLUMNS = ("sweep", "cell_id", "seed", "iteration", "env_steps", "train_s", "gpus_used", *EVAL_METRIC_COLUMNS)
 # read where present: results written before these columns lack them
 EVAL_OPTIONAL = ("backend", "source", "success_rate_release", "window_success_rate_release", *INTERVAL_COLUMNS,
-                 "outcomes")
+                 "outcomes", "n_windows_all", "window_s", "window_stride_s")
 INT_COLUMNS = frozenset({"rank", "gpus", "gpus_used", "num_envs", "iterations", "trainable_params", "total_params",
-                         "seed", "iteration", "n_clips", "n_left_out", "n_windows"})
+                         "seed", "iteration", "n_clips", "n_left_out", "n_windows", "n_windows_all"})
 FLOAT_COLUMNS = frozenset({
     "data_fraction", "trainable_pct", "compile_s", "wall_s", "fps", "env_steps", "reward_total", "episode_length",
     "collect_s", "learn_s", "kl", "lr", "value_loss", "policy_loss", "entropy", "success_rate", "success_rate_release",
     "window_success_rate_release", "tracked_frac",
     "mpjpe_mm", "base_pos_err_cm", "base_ori_err_deg", "smoothness_mm_per_frame", "window_success_rate",
-    "window_tracked_frac", "window_mpjpe_mm", "train_s", *(f"reward_{t}" for t in REWARD_TERMS), *INTERVAL_COLUMNS,
+    "window_tracked_frac", "window_mpjpe_mm", "window_s", "window_stride_s", "train_s", *(f"reward_{t}" for t in REWARD_TERMS), *INTERVAL_COLUMNS,
 })

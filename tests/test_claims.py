@@ -282,3 +282,13 @@ def test_one_window_of_ten_reads_within_noise(tmp_path):
     with pytest.raises(ValueError, match=r"transfer/eval.parquet: cell transfer-000 set static: field outcomes gives "
                                          r"success_rate 0.2, the column 0.9"):
         claims.claims_markdown(tmp_path)
+
+
+def test_window_text_names_how_the_windows_were_cut():
+    import pandas as pd
+
+    assert claims.window_text(pd.DataFrame({"window_s": [10.0, 10.0], "window_stride_s": [2.5, 2.5]})) == \
+        "windows of 10 s every 2.5 s"
+    mixed = claims.window_text(pd.DataFrame({"window_s": [10.0, 10.0], "window_stride_s": [2.5, float("nan")]}))
+    assert "windows of 10 s every 2.5 s" in mixed and "back to back" in mixed and "rows differ" in mixed
+    assert claims.window_text(pd.DataFrame({"window_s": [10.0]})) == "windows back to back (stride not recorded)"

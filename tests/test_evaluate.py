@@ -338,3 +338,25 @@ def test_g1_lafan_and_static_selection():
     assert lafan_out == {"fallAndGetUp3_subject1": "near_ground"}
     static_out = {x.clip: x.reason for x in sets["static"].left_out}
     assert static_out == {"B_HandsUp": "duplicate"}  # shipped as both CSV and NPZ
+
+
+def test_windows_every_stride_and_n_of_n(toy):
+    """A set's windows start every window_stride_s (overlapping), back to back with None; the set
+    records both and how many windows there were before max_clips took a subset, and the table
+    says "n of N" then."""
+    clip = synthetic.synthesize(toy, "walk", 12.0, 0)
+    clip = clip.frames(0, round(12.0 * clip.fps))  # exactly 12 s
+    back = evaluate.make_set(toy, "static", [clip], window_s=4.0, window_stride_s=None)
+    assert [w.num_frames for w in back.windows] == [round(4.0 * clip.fps)] * 3  # 0-4, 4-8, 8-12
+    every = evaluate.make_set(toy, "static", [clip], window_s=4.0, window_stride_s=2.0)
+    n = round(4.0 * clip.fps)
+    starts = [int(w.name.split("[")[1].split(":")[0]) for w in every.windows]
+    assert starts == list(range(0, clip.num_frames - n + 1, round(2.0 * clip.fps)))  # 0, 2, 4, 6, 8 s
+    assert (every.window_s, every.window_stride_s, every.n_windows_all) == (4.0, 2.0, 5)
+    assert back.window_stride_s == 4.0  # back to back: the stride is the window
+    sub = evaluate.make_set(toy, "static", [clip], window_s=4.0, window_stride_s=2.0, max_clips=2)
+    assert len(sub.windows) == 2 and sub.n_windows_all == 5
+    assert evaluate._n_of({"n_windows": 2, "n_windows_all": 5}) == "2 of 5"
+    assert evaluate._n_of({"n_windows": 5, "n_windows_all": 5}) == "5"
+    with pytest.raises(ValueError, match="window_stride_s 0"):
+        evaluate.make_set(toy, "static", [clip], window_s=4.0, window_stride_s=0)

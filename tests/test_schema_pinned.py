@@ -35,7 +35,8 @@ CURVES = [
 _EVAL_METRICS = [
     ("set", S), ("n_clips", I), ("n_left_out", I), ("success_rate", F), ("success_rate_release", F),
     ("tracked_frac", F), ("mpjpe_mm", F), ("base_pos_err_cm", F), ("base_ori_err_deg", F),
-    ("smoothness_mm_per_frame", F), ("n_windows", I), ("window_success_rate", F),
+    ("smoothness_mm_per_frame", F), ("n_windows", I), ("n_windows_all", I), ("window_s", F),
+    ("window_stride_s", F), ("window_success_rate", F),
     ("window_success_rate_release", F), ("window_tracked_frac", F), ("window_mpjpe_mm", F), ("backend", S),
     ("source", S), ("success_rate_lo", F), ("success_rate_hi", F), ("mpjpe_mm_lo", F), ("mpjpe_mm_hi", F),
     ("window_success_rate_lo", F), ("window_success_rate_hi", F), ("window_mpjpe_mm_lo", F),
@@ -109,7 +110,18 @@ def test_missing_values_keep_the_dtypes(tmp_path):
     assert df["rank"].isna().all() and df["fps"].isna().all() and (df["reason"] == "").all()
 
 
-SHIPPED = sorted(p.relative_to(ROOT).as_posix() for p in (ROOT / "results").rglob("*.parquet"))
+def _shipped() -> list[str]:
+    """The results/**/*.parquet git tracks (outputs of local runs, such as results/smoke/, are not
+    shipped); every one on disk where the tree is not a git checkout."""
+    import subprocess
+
+    r = subprocess.run(["git", "ls-files", "results"], cwd=ROOT, capture_output=True, text=True)
+    if r.returncode == 0 and r.stdout.strip():
+        return sorted(f for f in r.stdout.split() if f.endswith(".parquet"))
+    return sorted(p.relative_to(ROOT).as_posix() for p in (ROOT / "results").rglob("*.parquet"))
+
+
+SHIPPED = _shipped()
 
 
 def test_results_ship_parquet_tables():
@@ -119,7 +131,8 @@ def test_results_ship_parquet_tables():
 
 # columns added after results were shipped: a table written before them lacks them (and only them)
 ADDED_LATER = {"eval": ("success_rate_lo", "success_rate_hi", "mpjpe_mm_lo", "mpjpe_mm_hi", "window_success_rate_lo",
-                        "window_success_rate_hi", "window_mpjpe_mm_lo", "window_mpjpe_mm_hi", "outcomes")}
+                        "window_success_rate_hi", "window_mpjpe_mm_lo", "window_mpjpe_mm_hi", "outcomes",
+                        "n_windows_all", "window_s", "window_stride_s")}
 ADDED_LATER["progress"] = ADDED_LATER["eval"]
 
 
@@ -136,7 +149,8 @@ def test_shipped_table_matches_the_pinned_schema(path):
     assert len(df) > 0
 
 
-ARCHIVED = sorted({Path(p).parent for p in SHIPPED if (ROOT / Path(p).parent / "eval.parquet").is_file()})
+ARCHIVED = sorted({Path(p).parent for p in SHIPPED if p.startswith("results/archive/")
+                   and (ROOT / Path(p).parent / "eval.parquet").is_file()})  # written before the intervals
 
 
 @pytest.mark.parametrize("folder", ARCHIVED, ids=str)

@@ -12,7 +12,7 @@ import math
 from pathlib import Path
 import shutil
 
-from study.evaluation.evaluate import BACKENDS, DEFAULT_BACKEND, SETS, cell_for_eval, evaluate_policy, format_table
+from study.evaluation.evaluate import BACKENDS, DEFAULT_BACKEND, SETS, cell_for_eval, evaluate_policy, format_table, WINDOW_STRIDE_S
 from study.evaluation.video import render_video
 from study.motions import corpus, heldout
 from study.rl import checkpoint, metrics
@@ -54,12 +54,13 @@ def _cli_eval(args) -> int:
     _positive("--window-s", args.window_s)
     _positive("--max-clips", args.max_clips, 1)
     _positive("--num-envs", args.num_envs, 1)
+    _positive("--window-stride-s", args.window_stride_s)
     results = evaluate_policy(args.ckpt, robot=args.robot, sets=sets, window_s=args.window_s,
                               max_clips=args.max_clips, backend=args.backend, num_envs=args.num_envs,
-                              motions_dir=args.motions, synthetic=args.synthetic)
+                              motions_dir=args.motions, synthetic=args.synthetic, window_stride_s=args.window_stride_s)
     r0 = results[0]
     print(f"{args.ckpt}: robot {r0['robot']}, backend {args.backend}; success = a whole clip tracked to its end, "
-          f"window success over windows of {args.window_s:g} s")
+          f"window success over windows of {args.window_s:g} s starting every {args.window_stride_s:g} s")
     print(f"failure: {_criterion(results)}")
     print(f"clip selection: {heldout.RULE.describe()}")
     print(format_table(results))
@@ -107,6 +108,8 @@ def register_cli(sub) -> None:
     e.add_argument("--synthetic", action="store_true",
                    help="allow synthetic held-out clips for a real robot without retargeted ones (sets named *_synthetic)")
     e.add_argument("--window-s", type=float, default=10.0, help="window length in seconds (default: %(default)s)")
+    e.add_argument("--window-stride-s", type=float, default=WINDOW_STRIDE_S,
+                   help="seconds between window starts (default: %(default)s; the window length: back to back)")
     e.add_argument("--num-envs", type=int, help="windows rolled out at once (default: all, at most 1024)")
     e.add_argument("--motions", help="motion corpus folder (default: ANY2ANY_MOTIONS or ../shared/motions)")
     e.add_argument("--out", help="write the results (with per-window metrics) as JSON")

@@ -12,10 +12,12 @@ randomization, pushes and reset noise off:
   tracked to completion without a failure (the paper's success), and MPJPE (tracked
   bodies, root excluded), base position / orientation errors and smoothness are measured
   up to each clip's failure;
-- the same clips cut into fixed windows of ``window_s`` (10 s), each from its own first
-  frame: ``window_success_rate``, ``window_tracked_frac`` (share of each window tracked
-  before its failure) and ``window_mpjpe_mm``, a second, named metric that separates
-  policies that fail somewhere in a long clip.
+- the same clips cut into windows of ``window_s`` (10 s) starting every ``window_stride_s``
+  (2.5 s), each from its own first frame: ``window_success_rate``, ``window_tracked_frac``
+  (share of each window tracked before its failure) and ``window_mpjpe_mm``, a second, named
+  metric that separates policies that fail somewhere in a long clip. Rows record
+  ``window_s``, ``window_stride_s`` and ``n_windows_all`` (the windows before ``max_clips``
+  took a subset: ``n_windows`` of ``n_windows_all``).
 
 Each set's row carries 95 % intervals of success, window success and both MPJPEs (``*_lo``, ``*_hi``:
 a bootstrap over its clips, a clip's windows with it, ``study.evaluation.intervals``) and the per-clip
@@ -92,6 +94,10 @@ CHUNK = 50  # control steps per compiled MJX chunk (1 s)
 
 
 DEFAULT_MAX_ENVS = 1024  # windows rolled out at once when num_envs is not given
+# Windows start every WINDOW_STRIDE_S seconds (overlapping: 10 s windows every 2.5 s are four times as
+# many from the same clips); a clip's windows stay together in the intervals' resampling. None: back
+# to back (results written before the stride was recorded: window_stride_s empty).
+WINDOW_STRIDE_S = 2.5
 
 
 _WARN_BAD = tuple(int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
@@ -120,9 +126,12 @@ class EvalSet:
 
     name: str  # the set ("static", "lafan"); "<set>_synthetic" when built from synthetic clips
     clips: tuple  # Motion clips evaluated whole (each at least 2 frames)
-    windows: tuple  # Motion windows of window_s cut from those clips
+    windows: tuple  # Motion windows of window_s cut from those clips, every window_stride_s
     source: str  # real | retargeted | synthetic (joined with '+' if mixed)
     left_out: tuple = ()  # heldout.LeftOut
+    window_s: float = math.nan  # s
+    window_stride_s: float = math.nan  # s between window starts (window_s: back to back)
+    n_windows_all: int = -1  # windows before max_clips took an evenly spaced subset (-1: not recorded)
 
     @property
     def n_motions(self) -> int:
@@ -134,10 +143,13 @@ def _is_builtin(robot) -> bool:
 
 
 def make_set(robot, name: str, motions, window_s: float = 10.0, max_clips: int | None = None,
-             motions_dir=None, rule: heldout.Rule = heldout.RULE, split: str | None = None) -> EvalSet:
-    """A held-out set from clips: the selection rule (``study.motions.heldout``), then fixed windows of
-    ``window_s``; at most ``max_clips`` windows, evenly spaced over the set so that they come
-    from as many clips as possible."""
+             motions_dir=None, rule: heldout.Rule = heldout.RULE, split: str | None = None,
+             window_stride_s: float | None = WINDOW_STRIDE_S) -> EvalSet:
+    """A held-out set from clips: the selection rule (``study.motions.heldout``), then windows of
+    ``window_s`` starting every ``window_stride_s`` (None: back to back); at most ``max_clips``
+    windows, evenly spaced over the set so that they come from as many clips as possible."""
+    if window_stride_s is not None and not (window_stride_s > 0 and math.isfinite(window_stride_s)):
+        raise ValueError(f"window_stride_s {window_stride_s}: expected a positive number of seconds (or None)")
     motions = list(motions)
     if not motions:
         raise ValueError(f"held-out set {name!r} of {robot.name}: no motions")
@@ -147,7 +159,8 @@ def make_set(robot, name: str, motions, window_s: float = 10.0, max_clips: int |
     if not kept:
         raise ValueError(f"held-out set {name!r} of {robot.name}: no clip of at least 2 frames is left "
                          f"({len(left)} left out: " + ", ".join(f"{x.clip} {x.reason}" for x in left) + ")")
-    wins = [w for m in kept for w in motion_mod.windows(m, window_s) if w.num_frames >= 2]
+    wins = [w for m in kept for w in motion_mod.windows(m, window_s, window_stride_s) if w.num_frames >= 2]
+    n_all = len(wins)
     if max_clips is not None:
         if max_clips < 1:
             raise ValueError(f"max_clips must be >= 1, got {max_clips}")
@@ -155,11 +168,14 @@ def make_set(robot, name: str, motions, window_s: float = 10.0, max_clips: int |
             idx = np.unique(np.linspace(0, len(wins) - 1, max_clips).round().astype(int))
             wins = [wins[i] for i in idx]
     label = f"{name}_synthetic" if kinds == ["synthetic"] else name
-    return EvalSet(name=label, clips=tuple(kept), windows=tuple(wins), source="+".join(kinds), left_out=tuple(left))
+    return EvalSet(name=label, clips=tuple(kept), windows=tuple(wins), source="+".join(kinds), left_out=tuple(left),
+                   window_s=float(window_s), n_windows_all=n_all,
+                   window_stride_s=float(window_s if window_stride_s is None else window_stride_s))
 
 
 def heldout_sets(robot, sets=SETS, window_s: float = 10.0, max_clips: int | None = None, motions_dir=None,
-                 motions: dict | None = None, synthetic: bool = False) -> list[EvalSet]:
+                 motions: dict | None = None, synthetic: bool = False,
+                 window_stride_s: float | None = WINDOW_STRIDE_S) -> list[EvalSet]:
     """The evaluation sets of a robot: ``corpus.load(robot, split=set)``, filtered and cut into windows.
 
     ``motions`` (set name -> list of Motion) replaces the corpus for the sets it names. A real
@@ -181,9 +197,10 @@ def heldout_sets(robot, sets=SETS, window_s: float = 10.0, max_clips: int | None
                     f"{robot.name}: no real or retargeted held-out '{s}' clips (looked in the motion corpus and "
                     f"{corpus.cache_dir(robot.name, s)}); build them with `study motions retarget --source g1 "
                     f"--target {robot.name} --split {s}`, or evaluate on synthetic clips with --synthetic")
-        es = make_set(robot, s, clips, window_s, max_clips, motions_dir, split=s)
-        log.info("%s/%s: %d %s clip(s) evaluated whole, %d window(s) of <= %.1f s; %d left out%s", robot.name,
-                 es.name, len(es.clips), es.source, len(es.windows), window_s, len(es.left_out),
+        es = make_set(robot, s, clips, window_s, max_clips, motions_dir, split=s, window_stride_s=window_stride_s)
+        log.info("%s/%s: %d %s clip(s) evaluated whole, %d of %d window(s) of <= %.1f s every %.1f s; %d left out%s",
+                 robot.name, es.name, len(es.clips), es.source, len(es.windows), es.n_windows_all, window_s,
+                 es.window_stride_s, len(es.left_out),
                  "".join(f"\n  left out {x.clip}: {x.reason} ({x.detail})" for x in es.left_out))
         out.append(es)
     return out
@@ -475,7 +492,8 @@ def evaluate_sets(policy_path, sets, backend: str = DEFAULT_BACKEND, num_envs: i
         row = {"set": es.name, "n_clips": agg["n_clips"], "n_left_out": len(es.left_out),
                **{k: agg[k] for k in ("success_rate", "success_rate_release", "tracked_frac",
                                       *metrics.METRIC_KEYS[1:])},
-               "n_windows": wagg["window_n_clips"], "window_success_rate": wagg["window_success_rate"],
+               "n_windows": wagg["window_n_clips"], "n_windows_all": es.n_windows_all, "window_s": es.window_s,
+               "window_stride_s": es.window_stride_s, "window_success_rate": wagg["window_success_rate"],
                "window_success_rate_release": wagg["window_success_rate_release"],
                "window_tracked_frac": wagg["window_tracked_frac"], "window_mpjpe_mm": wagg["window_mpjpe_mm"],
                "backend": backend, "source": es.source, "robot": whole.robot_name, "n_motions": es.n_motions,
@@ -501,7 +519,8 @@ def policy_robot(policy_path) -> str:
 
 def evaluate_policy(policy_path, robot: str | None = None, sets=SETS, window_s: float = 10.0,
                     max_clips: int | None = None, backend: str = DEFAULT_BACKEND, num_envs: int | None = None,
-                    motions_dir=None, motions: dict | None = None, synthetic: bool = False) -> list[dict]:
+                    motions_dir=None, motions: dict | None = None, synthetic: bool = False,
+                    window_stride_s: float | None = WINDOW_STRIDE_S) -> list[dict]:
     """Evaluate a policy checkpoint on the held-out sets of its target robot; one dict per set
     (``evaluate_sets``). ``max_clips`` caps the windows per set; ``synthetic`` allows synthetic
     sets for a real robot that has no held-out clips."""
@@ -514,8 +533,15 @@ def evaluate_policy(policy_path, robot: str | None = None, sets=SETS, window_s: 
         raise ValueError(f"{policy_path}: the policy was trained for robot {name!r}, not {robot!r}; "
                          f"evaluate it with --robot {name}")
     r = robots_mod.load(name)
-    es = heldout_sets(r, sets, window_s, max_clips, motions_dir, motions, synthetic=synthetic)
+    es = heldout_sets(r, sets, window_s, max_clips, motions_dir, motions, synthetic=synthetic,
+                      window_stride_s=window_stride_s)
     return evaluate_sets(policy_path, es, backend, num_envs, robot=name)
+
+
+def _n_of(r: dict) -> str:
+    """The windows a row evaluated: "n", or "n of N" where max_clips took a subset of the N."""
+    n, n_all = int(r["n_windows"]), int(r.get("n_windows_all", -1))
+    return f"{n} of {n_all}" if n_all > n else str(n)
 
 
 def format_table(results: list[dict]) -> str:
@@ -531,7 +557,7 @@ def format_table(results: list[dict]) -> str:
     rows = [(r["set"], r["source"], f"{r['n_clips']} (+{r['n_left_out']} out)", ci(r, "success_rate"),
              f"{r['success_rate_release']:.3f}", f"{r['tracked_frac']:.3f}", ci(r, "mpjpe_mm"),
              f"{r['base_pos_err_cm']:.2f}", f"{r['base_ori_err_deg']:.2f}", f"{r['smoothness_mm_per_frame']:.2f}",
-             str(r["n_windows"]), ci(r, "window_success_rate"), f"{r['window_success_rate_release']:.3f}",
+             _n_of(r), ci(r, "window_success_rate"), f"{r['window_success_rate_release']:.3f}",
              f"{r['window_tracked_frac']:.3f}", ci(r, "window_mpjpe_mm"))
             for r in results]
     w = [max(len(x) for x in col) for col in zip(head, *rows)]

@@ -530,8 +530,19 @@ def progress_section(sf: ClaimSweep, sw: data.Sweep, shown: str,
                      lead: str = "Held-out metrics at the iterations evaluated") -> list[str]:
     """Held-out metrics of a sweep's runs at every iteration evaluated (``report.progress``), done runs too."""
     md, tlabel = progress.table(sw)
-    return [f"{lead} (`study sweep progress`; minutes: {tlabel}; figure `{shown}/figures/{sf.name}/progress.png`):",
-            "", md.rstrip("\n"), ""]
+    return [f"{lead} (`study sweep progress`; minutes: {tlabel}; {window_text(sw.progress)}; figure "
+            f"`{shown}/figures/{sf.name}/progress.png`):", "", md.rstrip("\n"), ""]
+
+
+def window_text(df) -> str:
+    """How the rows' windows were cut ("windows of 10 s every 2.5 s"), each kind named where they differ;
+    rows written before the stride was recorded: "windows back to back (stride not recorded)"."""
+    if df is None or "window_stride_s" not in df.columns:
+        return "windows back to back (stride not recorded)"
+    kinds = []
+    for w, st in df[["window_s", "window_stride_s"]].drop_duplicates().itertuples(index=False):
+        kinds.append("windows back to back (stride not recorded)" if pd.isna(st) else f"windows of {w:g} s every {st:g} s")
+    return "; ".join(sorted(set(kinds))) + (" (rows differ: compare within one)" if len(set(kinds)) > 1 else "")
 
 
 def running_section(sf: ClaimSweep, sw: data.Sweep, shown: str) -> list[str]:

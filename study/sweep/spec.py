@@ -233,7 +233,7 @@ RANGES: dict[str, Range | ListRange] = {
     "seeds": ListRange(_INDEX, 1, unique=True), "max_group": _COUNT, "ckpt_every": _COUNT,
     "pretrain.seed": _INDEX,
     # [eval] (study.evaluation.evaluate.evaluate_policy keywords)
-    "eval.seeds": ListRange(_INDEX, 1, unique=True), "eval.window_s": _POS, "eval.max_clips": _COUNT,
+    "eval.seeds": ListRange(_INDEX, 1, unique=True), "eval.window_s": _POS, "eval.window_stride_s": _POS, "eval.max_clips": _COUNT,
     "eval.num_envs": _COUNT,
     # [slurm] (submitit's update_parameters; other keys pass through unchecked)
     "slurm.timeout_min": _COUNT, "slurm.nodes": _COUNT, "slurm.tasks_per_node": _COUNT,
