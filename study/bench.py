@@ -4,8 +4,10 @@
 ``study bench train`` times one PPO iteration (rollout plus update) beside the raw
 physics of the same model, settings and batch, the compile time, the speedup of K
 cells vmapped in one program over the same K run one after another, and peak GPU
-memory. Env-steps are 50 Hz control steps. Results go to results/bench/*.json with
-the device, versions and physics settings beside every number.
+memory. ``study bench train --profile`` splits that iteration into physics, observation,
+reference and reward, policy forward and the PPO update (``profile_iteration``). Env-steps
+are 50 Hz control steps. Results go to results/bench/*.json with the device, versions and
+physics settings beside every number.
 """
 
 from __future__ import annotations
@@ -140,6 +142,7 @@ def bench_physics(robot_names, batches, steps=100, out=None, contacts: str = "de
 
 
 def _time_group(group, iters: int):
+    """(seconds per iteration, compile_s, last metrics, state after, compiled step) of a group."""
     state = group.initial_state()
     t0 = time.time()
     compiled = train._compiled_step(group, state)
@@ -150,7 +153,134 @@ def _time_group(group, iters: int):
     for _ in range(iters):
         state, m = compiled(state)
     jax.block_until_ready(m)
-    return (time.time() - t0) / iters, compile_s, jax.device_get(m)
+    return (time.time() - t0) / iters, compile_s, jax.device_get(m), state, compiled
+
+
+# bench train --profile: the parts of one iteration, each the difference of two compiled programs
+PARTS = ("physics", "obs_ref_reward", "policy_forward", "ppo_update")
+PROFILE_METHOD = (
+    "five compiled programs timed interleaved on the same state each repetition (fastest of the reps "
+    "each): the full step; its rollout; that rollout with the policy replaced by a constant action, "
+    "each env's last one (env steps alone); the raw MJX physics of the same T x E steps (Env.physics, "
+    "randomized models, that action held); its PPO update (GAE, epochs x minibatches) on a stored "
+    "rollout. physics = physics program; obs_ref_reward = env steps - physics (observation, reference, "
+    "rewards, pushes, auto-reset); policy_forward = rollout - env steps (actor and critic with the "
+    "observation mapping, normalization and sampling); ppo_update = update program; rest = step - "
+    "rollout - update (normalizer, clip sampling, metrics, less any overlap the whole step gains); "
+    "shares are of the full step")
+
+
+def _profile_programs(group):
+    """The jitted programs ``profile_iteration`` times besides the step, each vmapped over the K cells
+    as the step is: {name: (jitted, takes)}; takes "state" (state, bank) or "traj" (state, traj,
+    last_value, key)."""
+    prog = group.program
+    env, T = prog.env, prog.cell.ppo.num_steps
+    rate_map_of = (lambda maps: maps["phi_action"]) if prog.cell.method != "scratch" else (lambda maps: None)
+
+    def env_steps(state, bank):
+        """The rollout's env steps with a constant action in place of the policy's: each env's last
+        action, held (data, so nothing of it folds into constants)."""
+        probs = train._clip_probs(state.clip_fail, state.clip_weight)
+        rate_map = rate_map_of(state.maps)
+        action = state.env_state.last_action
+
+        def one(es, _):
+            obs = env.observe(es)
+            es, reward, done, trunc, info = jax.vmap(env.step, in_axes=(None, 0, 0, None, None))(
+                bank, es, action, probs, rate_map)
+            return es, {"obs": obs, "reward": reward, "done": done, "trunc": trunc, "terms": info["terms"],
+                        "clip": info["clip"], "failed": info["failed"], "ep_len": info["episode_length"]}
+
+        return jax.lax.scan(one, state.env_state, None, length=T)
+
+    def physics(state, bank):
+        """Env.physics alone for the same T steps, each env's last action held."""
+        ctrl = jax.vmap(env.ctrl)(state.env_state.last_action)
+
+        def one(es, _):
+            return jax.vmap(lambda s, c: s.replace(data=env.physics(s, c)))(es, ctrl), None
+
+        return jax.lax.scan(one, state.env_state, None, length=T)[0].data
+
+    on_state = lambda f: jax.jit(jax.vmap(f, in_axes=(0, None)))  # noqa: E731
+    return {"rollout": (on_state(prog.rollout), "state"), "env_steps": (on_state(env_steps), "state"),
+            "physics": (on_state(physics), "state"), "update": (jax.jit(jax.vmap(prog.update)), "traj")}
+
+
+def _lowered_chars(jitted, *args) -> int:
+    """Characters of a program's lowered (StableHLO) text: the size of what XLA compiles."""
+    return len(jitted.lower(*args).as_text())
+
+
+def program_sizes(group, state) -> dict:
+    """Lowered-text characters of the group's ``init`` and ``step`` programs."""
+    return {"init": _lowered_chars(group.init_fn, group.keys, group.masks, group.clip_weight, group.hp, group.maps,
+                                   group.bank),
+            "step": _lowered_chars(group.step_fn, state, group.bank)}
+
+
+def profile_iteration(group, state, step, reps: int = 5) -> dict:
+    """Split one training iteration of ``group`` into PARTS by timing compiled programs that differ
+    by one piece (PROFILE_METHOD). ``step``: the group's compiled step (it donates its input; the
+    state it returns feeds the next repetition, so the other programs see training advance).
+    Returns seconds per iteration, each part's seconds and share, the programs' times and sizes."""
+    if reps < 1:
+        raise ValueError(f"reps must be >= 1, got {reps}")
+    bank = group.bank
+    progs = _profile_programs(group)
+    compiled, compile_s, chars = {}, {}, {}
+    state = jax.block_until_ready(state)
+    roll = None
+    for name, (fn, takes) in progs.items():
+        if takes == "traj":
+            args = (state, roll[2], roll[3], roll[1])
+        else:
+            args = (state, bank)
+        t0 = time.perf_counter()
+        lowered = fn.lower(*args)
+        chars[name] = len(lowered.as_text())
+        compiled[name] = lowered.compile()
+        compile_s[name] = time.perf_counter() - t0
+        out = jax.block_until_ready(compiled[name](*args))  # a first call outside the timing
+        if name == "rollout":
+            roll = out
+    times = {k: [] for k in ("step", *progs)}
+    for _ in range(reps):  # interleaved: a slow spell of the machine hits every program alike
+        for name, (_, takes) in progs.items():
+            args = (state, roll[2], roll[3], roll[1]) if takes == "traj" else (state, bank)
+            t0 = time.perf_counter()
+            out = jax.block_until_ready(compiled[name](*args))
+            times[name].append(time.perf_counter() - t0)
+            if name == "rollout":
+                roll = out
+        t0 = time.perf_counter()
+        state, m = step(state)  # last: it donates the state the others just read
+        jax.block_until_ready((state, m))
+        times["step"].append(time.perf_counter() - t0)
+    t = {k: min(v) for k, v in times.items()}
+    parts = {"physics": t["physics"], "obs_ref_reward": t["env_steps"] - t["physics"],
+             "policy_forward": t["rollout"] - t["env_steps"], "ppo_update": t["update"]}
+    rest = t["step"] - t["rollout"] - t["update"]
+    cell = group.program.cell
+    env_steps = cell.total_envs * cell.ppo.num_steps
+    return {"method": PROFILE_METHOD, "reps": reps, "iteration_s": t["step"],
+            "train_env_steps_per_s": env_steps / t["step"],
+            "parts_s": parts, "shares": {k: v / t["step"] for k, v in parts.items()},
+            "rest_s": rest, "rest_share": rest / t["step"],
+            "physics_share": t["physics"] / t["step"],
+            "program_s": t, "program_times_s": times,
+            "program_noise_s": {k: max(v) - min(v) for k, v in times.items()},  # spread over the reps
+            "compile_s": compile_s, "lowered_chars": chars}
+
+
+def _profile_line(label: str, p: dict) -> str:
+    names = {"physics": "physics", "obs_ref_reward": "obs/ref/reward", "policy_forward": "policy forward",
+             "ppo_update": "PPO update"}
+    parts = " + ".join(f"{names[k]} {p['parts_s'][k]:.4f} s ({100 * p['shares'][k]:.0f} %)" for k in PARTS)
+    return (f"profile {label}: iteration {p['iteration_s']:.4f} s = {parts} + rest {p['rest_s']:.4f} s "
+            f"({100 * p['rest_share']:.0f} %); parts are differences of compiled programs timed interleaved "
+            f"(fastest of {p['reps']})")
 
 
 # bench train --obs: the paper's observation window (EnvConfig defaults: 10 steps of history, 10
@@ -161,10 +291,13 @@ OBS_CHOICES = ("paper", "short", "both")
 
 
 def bench_train(robot_name="g1", backbone="mlp", batches=(4096, 16384), iters=5, k_cells=3, out=None,
-                num_steps=24, obs: str = "paper", vmap_only: bool = False) -> dict:
+                num_steps=24, obs: str = "paper", vmap_only: bool = False, profile: bool = False,
+                reps: int = 5) -> dict:
     """Training env-steps/s vs raw physics, compile time, K-vmapped vs sequential speedup, memory.
     ``vmap_only``: only the K-cells comparison (at the first batch size), so its two compilations fit
-    one GPU call without the per-batch rows' (the 9-cell run at 512 envs did not, 2026-12-20)."""
+    one GPU call without the per-batch rows' (the 9-cell run at 512 envs did not, 2026-12-20).
+    ``profile``: each row also gets ``profile_iteration``'s split (``reps`` interleaved repetitions)
+    and the lowered sizes of the init and step programs."""
     if obs not in OBS_CHOICES:
         raise ValueError(f"obs {obs!r}; valid: {', '.join(OBS_CHOICES)}")
     labels = list(OBS) if obs == "both" else [obs]
@@ -179,7 +312,7 @@ def bench_train(robot_name="g1", backbone="mlp", batches=(4096, 16384), iters=5,
             cell = train.Cell(source=robot_name, target=robot_name, backbone=backbone, num_envs=E,
                               ppo=ppo.PPOConfig(num_steps=num_steps), env=env_mod.EnvConfig(**OBS[label]))
             group = train.make_group([cell], motions=motions)
-            it_s, compile_s, m = _time_group(group, iters)
+            it_s, compile_s, m, state, step = _time_group(group, iters)
             fps = fps_of[label] = E * num_steps / it_s
             row = {"batch": E, "obs": label, "history": cell.env.history, "future_frames": cell.env.future_frames,
                    "train_env_steps_per_s": fps, "iteration_s": it_s, "compile_s": compile_s,
@@ -189,6 +322,11 @@ def bench_train(robot_name="g1", backbone="mlp", batches=(4096, 16384), iters=5,
             print(f"train {robot_name}/{backbone} E={E} obs={label}: {fps / 1e3:.2f}k env-steps/s, physics "
                   f"{phys['control_steps_per_s'] / 1e3:.2f}k, ratio {row['ratio_train_to_physics']:.2f}, "
                   f"compile {compile_s:.1f} s, peak {row['peak_gib']} GiB", flush=True)
+            if profile:
+                row["lowered_chars"] = program_sizes(group, state)
+                row["profile"] = profile_iteration(group, state, step, reps)
+                print(_profile_line(f"{robot_name}/{backbone} E={E} obs={label}", row["profile"]), flush=True)
+            del state, step  # the next group's state need not share memory with this one's
             res["rows"].append(row)
             _write(res, target)  # after every row, so a time limit keeps what was measured
         if len(fps_of) == 2:
@@ -204,8 +342,8 @@ def bench_train(robot_name="g1", backbone="mlp", batches=(4096, 16384), iters=5,
         policy = jax.device_get(train.policy_tree(train._index(st, 0)))
         scopes = ["S1", "S7", "S9", "S2", "S3", "S4", "S5", "S6", "S8"][:k_cells]
         cells = [dataclasses.replace(base, method="lora", scope=s, source_ckpt="(in memory)") for s in scopes]
-        t_vmap, c_vmap, _ = _time_group(train.make_group(cells, motions=motions, source_policy=policy), iters)
-        t_one, c_one, _ = _time_group(train.make_group(cells[:1], motions=motions, source_policy=policy), iters)
+        t_vmap, c_vmap = _time_group(train.make_group(cells, motions=motions, source_policy=policy), iters)[:2]
+        t_one, c_one = _time_group(train.make_group(cells[:1], motions=motions, source_policy=policy), iters)[:2]
         row = {"k_cells": k_cells, "batch": E, "vmapped_iteration_s": t_vmap, "single_iteration_s": t_one,
                "speedup_vs_sequential": k_cells * t_one / t_vmap, "compile_vmapped_s": c_vmap,
                "compile_single_s": c_one, "peak_gib": _peak_gib()}
@@ -229,8 +367,10 @@ def _cli(args) -> int:
     else:
         if args.vmap_only and args.k_cells < 2:
             raise ValueError(f"--vmap-only needs --k-cells 2 or more, got {args.k_cells}")
+        if args.profile and args.vmap_only:
+            raise ValueError("--profile splits the per-batch rows, which --vmap-only leaves out")
         bench_train(args.robot, args.backbone, batches, args.iters, args.k_cells, args.out, args.num_steps, args.obs,
-                    args.vmap_only)
+                    args.vmap_only, args.profile, args.reps)
     return 0
 
 
@@ -251,5 +391,9 @@ def register_cli(sub) -> None:
     p.add_argument("--k-cells", type=int, default=3, help="cells vmapped together for the speedup figure")
     p.add_argument("--vmap-only", action="store_true",
                    help="train: only the K-cells comparison, at the first of --batches (no per-batch rows)")
+    p.add_argument("--profile", action="store_true",
+                   help="train: split each row's iteration into physics, observation/reference/reward, policy "
+                        "forward and PPO update (differences of compiled programs timed interleaved)")
+    p.add_argument("--reps", type=int, default=5, help="train --profile: interleaved repetitions of each program")
     p.add_argument("--out", help="JSON path (default results/bench/...)")
     p.set_defaults(func=_cli)

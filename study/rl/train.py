@@ -68,7 +68,9 @@ class Program:
 
     cell: Cell
     init: Any  # (key, masks, clip_weight, hp, maps, bank) -> TrainState
-    step: Any  # (TrainState, bank) -> (TrainState, metrics)
+    step: Any  # (TrainState, bank) -> (TrainState, metrics): rollout, then update, then bookkeeping
+    rollout: Any  # (TrainState, bank) -> (env_state, key, traj, last_value): the step's rollout (T x E env steps)
+    update: Any  # (TrainState, traj, last_value, key) -> (trainable, opt_state, metrics): its PPO update
     act: Any  # (trainable, frozen, norm, obs, key|None) -> target action (deterministic if key None)
     env: env_mod.Env
     bank: env_mod.Bank  # the cell's clips (the argument init and step take)
@@ -322,8 +324,9 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
     counts["trainable"] += t_dim  # log_std
     counts["total"] += t_dim
     counts["trainable_pct"] = 100.0 * counts["trainable"] / counts["total"]
-    return Program(cell=cell, init=init, step=step, act=act, env=env, bank=bank, net_spec=spec, alignment=al,
-                   maps=own_maps, robots=(src, tgt), n_clips=n_clips, clip_names=tuple(m.name for m in motions), params_count=counts, hp=hp_cell)
+    return Program(cell=cell, init=init, step=step, rollout=rollout, update=update, act=act, env=env, bank=bank,
+                   net_spec=spec, alignment=al, maps=own_maps, robots=(src, tgt), n_clips=n_clips,
+                   clip_names=tuple(m.name for m in motions), params_count=counts, hp=hp_cell)
 
 
 def _clip_probs(clip_fail, clip_weight):
