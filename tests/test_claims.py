@@ -292,3 +292,13 @@ def test_window_text_names_how_the_windows_were_cut():
     mixed = claims.window_text(pd.DataFrame({"window_s": [10.0, 10.0], "window_stride_s": [2.5, float("nan")]}))
     assert "windows of 10 s every 2.5 s" in mixed and "back to back" in mixed and "rows differ" in mixed
     assert claims.window_text(pd.DataFrame({"window_s": [10.0]})) == "windows back to back (stride not recorded)"
+
+
+def test_subset_note_says_n_of_n():
+    import pandas as pd
+
+    rows = pd.DataFrame({"n_windows": [32, 32], "n_windows_all": [90, 90]})
+    assert claims.subset_note(rows) == " (32 of 90 windows)"
+    assert claims.subset_note(pd.DataFrame({"n_windows": [90], "n_windows_all": [90]})) == ""
+    assert claims.subset_note(pd.DataFrame({"n_windows": [10]})) == ""  # written before the column
+    assert claims.subset_note(pd.DataFrame({"n_windows": [10], "n_windows_all": [pd.NA]})) == ""

@@ -105,8 +105,19 @@ def _held_rows(sw: data.Sweep) -> Held:
 
 
 def _held(held: Held, cid: str, fmt) -> list[str]:
-    """Per held-out set: ``fmt(held, cid, set)``, or "not evaluated"."""
-    return [fmt(held, cid, st) if held.has(cid, st) else "not evaluated" for st in data.HELDOUT]
+    """Per held-out set: ``fmt(held, cid, set)`` ("(n of N windows)" after it where the sweep's
+    eval.max_clips took a subset), or "not evaluated"."""
+    return [fmt(held, cid, st) + subset_note(held.rows[(cid, st)]) if held.has(cid, st) else "not evaluated"
+            for st in data.HELDOUT]
+
+
+def subset_note(rows: pd.DataFrame) -> str:
+    """" (n of N windows)" where the rows evaluated an evenly spaced subset of a set's windows, else ""."""
+    if "n_windows_all" not in rows.columns:
+        return ""
+    n, n_all = rows["n_windows"].astype("Int64"), rows["n_windows_all"].astype("Int64")
+    sub = [(int(a), int(b)) for a, b in zip(n, n_all) if not (pd.isna(a) or pd.isna(b)) and b > a]
+    return "" if not sub else " (" + ", ".join(sorted({f"{a} of {b} windows" for a, b in sub})) + ")"
 
 
 def _rate(held: Held, cid: str, st: str, col: str) -> str:
