@@ -118,11 +118,12 @@ CELL_COLUMNS = (  # cells.parquet: one row per cell
     "trainable_pct", "status", "reason", "compile_s", "wall_s", "fps", "corpus", "git_rev", "config_json",
 )
 # cells.parquet's ``corpus``: the digest of the clips the cell trained on (``study.motions.corpus.digest``;
-# "" until its training reported one). Tables written before the column are read with "unknown" there.
+# "" until its training reported one). Tables written before the column are read with UNKNOWN_CORPUS there.
 # ``recipe`` and ``action_units`` came with task version 4: older tables are read with what their cells
 # were (every Scratch the paper's recipe, every action map radian-preserving), see fill_cell_defaults.
-CELL_DEFAULTS = {"recipe": "paper", "action_units": "radians"}
-CELL_OPTIONAL = ("corpus", *CELL_DEFAULTS)
+UNKNOWN_CORPUS = "unknown"  # the corpus of results and policy files written before they recorded theirs
+CELL_DEFAULTS = {"corpus": UNKNOWN_CORPUS, "recipe": "paper", "action_units": "radians"}
+CELL_OPTIONAL = tuple(CELL_DEFAULTS)
 
 
 def fill_cell_defaults(df):

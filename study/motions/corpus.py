@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from study import logs, paths
+from study import logs, paths, schema
 from study.motions import io as motion_io, synthetic
 from study.motions.errors import WrongRobotError
 from study.motions.motion import Motion, as_robot, load_all, load_npz, motion_files
@@ -28,7 +28,7 @@ SPLITS = {"train": ("train",), "static": ("heldout", "static"), "lafan": ("heldo
 SYNTH_SEED = {"train": 0, "static": 1, "lafan": 2}
 REAL_CLIP_ROBOTS = ("g1", "h1")  # robots the shared corpus has clips for
 DIGEST_HEX = 12  # hex digits of a corpus digest
-UNKNOWN = "unknown"  # the corpus of results written before cells recorded theirs
+UNKNOWN = schema.UNKNOWN_CORPUS  # the corpus of results written before cells recorded theirs
 
 log = logs.module_logger("study.motions.corpus", "motion")
 

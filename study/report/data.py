@@ -33,7 +33,7 @@ REQUIRED = {  # the columns a table must have to be read (study.schema, the one 
     "progress": tuple(c for c in schema.PROGRESS_COLUMNS if c not in schema.EVAL_OPTIONAL),
 }
 CONTEXT = ("pair", "backbone", "data_fraction", "gpus", "corpus")
-UNKNOWN_CORPUS = "unknown"  # study.motions.corpus.UNKNOWN: results written before cells recorded their corpus
+UNKNOWN_CORPUS = schema.UNKNOWN_CORPUS  # results written before cells recorded their corpus
 HELDOUT = ("static", "lafan")
 FINAL_FRAC = 0.10  # the "final" window: each seed's last 10 % of logged iterations (at least one)
 SET_NAMES = {"static": "OMOMO (static)", "lafan": "LAFAN", "train": "train"}
@@ -160,11 +160,9 @@ def load_sweep(results_dir: str | os.PathLike, name: str) -> Sweep:
             raise ValueError(f"{f}: missing columns {missing} (schema: docs/CONTRACTS.md)")
         tables[t] = df
     cells = tables["cells"]
-    cells = schema.fill_cell_defaults(cells)  # recipe, action_units of tables written before them
-    if "corpus" not in cells.columns:  # written before the column: corpus_note says so
-        cells = cells.assign(corpus=UNKNOWN_CORPUS)
-    else:
-        cells = cells.assign(corpus=[str(v) if isinstance(v, str) and v else UNKNOWN_CORPUS for v in cells["corpus"]])
+    cells = schema.fill_cell_defaults(cells)  # corpus, recipe, action_units of tables written before them
+    # a cell that has not reported its corpus ("") is as unknown as one written before the column
+    cells = cells.assign(corpus=[str(v) if isinstance(v, str) and v else UNKNOWN_CORPUS for v in cells["corpus"]])
     n_cells = len(cells)
     prog = tables["progress"]
     if prog is not None and len(prog):

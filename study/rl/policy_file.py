@@ -33,7 +33,7 @@ __all__ = ["net_spec", "like", "config", "cell_of", "skeleton", "load", "save", 
 
 # Keys of a policy file's config besides the cell's (``config``, ``set_corpus``).
 META_KEYS = ("robot", "task_version", "corpus")
-UNKNOWN_CORPUS = "unknown"  # the corpus of a file written before files recorded it (study.motions.corpus.UNKNOWN)
+UNKNOWN_CORPUS = obs_mod.UNKNOWN_CORPUS  # the corpus of a file written before files recorded it
 
 
 def net_spec(cell: Cell, source) -> nets.NetSpec:

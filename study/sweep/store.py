@@ -16,7 +16,7 @@ from study.schema import CELL_COLUMNS, CELL_OPTIONAL, CURVE_COLUMNS, EVAL_COLUMN
 from study.sweep.spec import SweepError
 
 log = logs.module_logger("study.sweep", "sweep")
-UNKNOWN_CORPUS = "unknown"  # study.motions.corpus.UNKNOWN (not imported: the store loads no motion code)
+UNKNOWN_CORPUS = schema.UNKNOWN_CORPUS
 
 
 def read_json(path: Path):
@@ -80,13 +80,10 @@ class ResultStore:
                 missing = [c for c in cols if c not in df.columns and c not in optional]
                 if missing:
                     raise SweepError(f"{f}: missing columns {missing} (schema: docs/CONTRACTS.md)")
-                if "corpus" in optional and "corpus" not in df.columns:
-                    log.warning("%s predates the corpus column: its %d cell(s) get corpus %r (their training "
-                                "corpus is not known)", f, len(df), UNKNOWN_CORPUS)
-                    df = df.assign(corpus=UNKNOWN_CORPUS)
-                if t == "cells" and any(k not in df.columns for k in schema.CELL_DEFAULTS):
-                    log.warning("%s predates task version 4's columns: its cells are read with %s", f,
-                                ", ".join(f"{k}={v!r}" for k, v in schema.CELL_DEFAULTS.items() if k not in df.columns))
+                lacks = {k: v for k, v in schema.CELL_DEFAULTS.items() if k not in df.columns} if t == "cells" else {}
+                if lacks:
+                    log.warning("%s predates the %s column%s: its %d cell(s) are read with %s", f, ", ".join(lacks),
+                                "s" if len(lacks) > 1 else "", len(df), ", ".join(f"{k}={v!r}" for k, v in lacks.items()))
                     df = schema.fill_cell_defaults(df)
                 absent = [c for c in cols if c not in df.columns]  # eval columns added after the table was written
                 if absent:
