@@ -232,11 +232,12 @@ def profile_iteration(group, state, step, reps: int = 5) -> dict:
     compiled, compile_s, chars = {}, {}, {}
     state = jax.block_until_ready(state)
     roll = None
+
+    def args_of(takes):  # a "traj" program takes the rollout's (traj, last_value, key)
+        return (state, roll[2], roll[3], roll[1]) if takes == "traj" else (state, bank)
+
     for name, (fn, takes) in progs.items():
-        if takes == "traj":
-            args = (state, roll[2], roll[3], roll[1])
-        else:
-            args = (state, bank)
+        args = args_of(takes)
         t0 = time.perf_counter()
         lowered = fn.lower(*args)
         chars[name] = len(lowered.as_text())
@@ -248,7 +249,7 @@ def profile_iteration(group, state, step, reps: int = 5) -> dict:
     times = {k: [] for k in ("step", *progs)}
     for _ in range(reps):  # interleaved: a slow spell of the machine hits every program alike
         for name, (_, takes) in progs.items():
-            args = (state, roll[2], roll[3], roll[1]) if takes == "traj" else (state, bank)
+            args = args_of(takes)
             t0 = time.perf_counter()
             out = jax.block_until_ready(compiled[name](*args))
             times[name].append(time.perf_counter() - t0)

@@ -9,11 +9,10 @@ import jax
 import numpy as np
 
 from study import paths
-from study.motions import corpus
 from study.policy import peft as peft_mod
 from study.rl import checkpoint, devices as devices_mod, policy_file
 from study.rl.cell import ALIGN_MODES, BACKBONES, Cell, TASK_VERSION
-from study.rl.train import STATUS, load_motions, make_group, train_group
+from study.rl.train import STATUS, make_group, train_group, training_clips
 from study.robots import model as robots_mod
 
 
@@ -65,8 +64,7 @@ def _single_run(cell: Cell, run_dir: Path, out: Path, args, label: str) -> int:
           + (f" rank {cell.rank} scope {cell.scope}" if cell.method == "lora" else "")
           + f", {cell.iterations} iterations x {cell.total_envs} envs x {cell.ppo.num_steps} steps; run folder {run_dir}",
           flush=True)
-    motions = load_motions(robots_mod.load(cell.target), cell.motions)  # the clips make_train would load
-    corpus_digest = corpus.digest(motions)
+    motions, corpus_digest = training_clips(cell)  # the clips make_train would load
     print(f"training corpus {corpus_digest}: {len(motions)} '{cell.motions}' clips of {cell.target}", flush=True)
     group = make_group([cell], motions=motions)
     n_dev = jax.device_count()

@@ -117,6 +117,13 @@ def load_motions(robot, split: str, motions_dir=None):
     return clips
 
 
+def training_clips(cell: Cell) -> tuple[list, str]:
+    """The clips a cell trains on, loaded as ``make_train`` loads them (``load_motions``), and their
+    corpus digest (``corpus.digest``): hand the clips to ``make_group`` so the digest is of its bank."""
+    motions = load_motions(robots_mod.load(cell.target), cell.motions)
+    return motions, corpus.digest(motions)
+
+
 def _labels(trainable):
     """Optimizer group of each trainable leaf: the actor's network and log-std, the critic's network."""
     net = trainable["net"]
@@ -139,7 +146,7 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
     # a transfer cell's action-rate penalty is taken in its policy's (the source's) action units:
     # maps["phi_action"] as data in env.step; a scratch cell's in its robot's own (no map)
     transfer = cell.method != "scratch"
-    env = env_mod.make_env(tgt, cell.env, rate_map=None)
+    env = env_mod.make_env(tgt, cell.env)
     if motions is None:
         motions = load_motions(tgt, cell.motions)
     bank = env_mod.make_bank(tgt, motions)

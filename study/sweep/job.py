@@ -17,10 +17,8 @@ import numpy as np
 
 from study import files, logs
 from study.evaluation import evaluate
-from study.motions import corpus
 from study.policy import peft
 from study.rl import checkpoint, devices as devices_mod, metrics, policy_file, train
-from study.robots import model as robots_mod
 from study.schema import EVAL_METRIC_COLUMNS
 from study.sweep.store import read_attempts, log_event, read_json
 
@@ -44,7 +42,7 @@ def build_group(members: Sequence[train.Cell], devices=None) -> train.Group:
 
 def build_group_corpus(members: Sequence[train.Cell], devices=None) -> tuple[train.Group, str]:
     """``build_group`` and the digest (``corpus.digest``) of the clips the group trains on: the
-    target's training clips are loaded once, as make_train would (``train.load_motions``), and
+    target's training clips are loaded once, as make_train would (``train.training_clips``), and
     handed to make_group, so the digest is of the very clips in its bank."""
     members = tuple(members)
     devices = list(devices) if devices is not None else None
@@ -52,9 +50,7 @@ def build_group_corpus(members: Sequence[train.Cell], devices=None) -> tuple[tra
     if key in _GROUP_CACHE:
         g, digest = _GROUP_CACHE[key]
         return _regroup(g, members), digest
-    m = members[0]
-    motions = train.load_motions(robots_mod.load(m.target), m.motions)
-    digest = corpus.digest(motions)
+    motions, digest = train.training_clips(members[0])
     g = train.make_group(members, motions=motions)
     if devices is not None and len(devices) > 1:
         g = devices_mod.shard_group(g, devices)
