@@ -216,7 +216,7 @@ def _lowered_chars(jitted, *args) -> int:
 def program_sizes(group, state) -> dict:
     """Lowered-text characters of the group's ``init`` and ``step`` programs."""
     return {"init": _lowered_chars(group.init_fn, group.keys, group.masks, group.clip_weight, group.hp, group.maps,
-                                   group.bank),
+                                   group.bank, group.program.source),
             "step": _lowered_chars(group.step_fn, state, group.bank)}
 
 

@@ -50,7 +50,7 @@ def _lowered_size(toy, seconds: float) -> int:
                       env=env_mod.EnvConfig(history=1, future_frames=1))
     prog = train.make_train(cell, motions=motions)
     args = (jax.random.key(0), {}, jnp.ones(prog.n_clips), prog.hp, prog.bank)
-    state = jax.eval_shape(prog.init, *args[:4], prog.maps, prog.bank)
+    state = jax.eval_shape(prog.init, *args[:4], prog.maps, prog.bank, prog.source)
     return len(jax.jit(prog.step).lower(state, prog.bank).as_text())
 
 

@@ -61,7 +61,7 @@ def policy_path(tmp_path_factory, toy, clips):
                       ppo=ppo.PPOConfig(num_steps=4, minibatches=2), net=NetConfig(hidden=(32, 32)))
     prog = train.make_train(cell, motions=[clips["stand"]])
     masks = peft.masks(cell.peft_spec)
-    shapes = jax.eval_shape(prog.init, jax.random.key(0), masks, jnp.ones(prog.n_clips), prog.hp, prog.maps, prog.bank)  # traced only
+    shapes = jax.eval_shape(prog.init, jax.random.key(0), masks, jnp.ones(prog.n_clips), prog.hp, prog.maps, prog.bank, prog.source)  # traced only
     net = nets.init(jax.random.key(1), prog.net_spec)
     net = eqx.tree_at(lambda n: n.actor.out.w, net, net.actor.out.w * 100.0)
     tree = {"net": net, "log_std": jnp.full((toy.num_joints,), math.log(0.6), jnp.float32),

@@ -284,6 +284,23 @@ def test_aligned_and_unaligned_cells_are_one_program(group2):
                                        err_msg=f"{c.align}/{c.action_units}: {name}")
 
 
+def test_the_source_policy_is_data_of_init_not_a_constant(group2, toy_motions):
+    """A transfer cell's init takes the pretrained source as an argument: its program is the same text
+    for two sources of one shape (a constant source made an H1 LoRA init 9.6 MB of compiled cache), and
+    the state it builds holds that source's numbers."""
+    pol = _trained_source(group2)
+    other = jax.tree.map(lambda x: x + 0.5 if np.issubdtype(np.asarray(x).dtype, np.floating) else x, pol)
+    cell = _cell(method="lora", source_ckpt="(in memory)", rank=4, critic_rank=4, max_rank=4, alpha=8.0)
+    texts = []
+    for p in (pol, other):
+        g = train.make_group([cell], motions=toy_motions, source_policy=p)
+        texts.append(g.init_fn.lower(g.keys, g.masks, g.clip_weight, g.hp, g.maps, g.bank, g.program.source).as_text())
+        st = g.initial_state()
+        np.testing.assert_array_equal(np.asarray(st.trainable["log_std"][0]), np.asarray(p["log_std"]))
+        np.testing.assert_array_equal(np.asarray(st.norm["mean"]["prop"][0]), np.asarray(p["norm"]["mean"]["prop"]))
+    assert texts[0] == texts[1]
+
+
 def test_adaptation_phase_settings_and_frozen_normalizer(group2, toy_motions, tmp_path):
     """A transfer cell trains with the adaptation rates (actor 5e-5, critic 1e-3, clip 0.1); a PEFT
     cell keeps the source's observation normalizer (full fine-tuning updates it, as scratch does:

@@ -13,6 +13,8 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
+from study.rl import train
+
 
 def devices_for(cell, devices=None) -> tuple[list, str]:
     """The devices a ``train.Cell``'s group runs on: up to ``cell.gpus`` of those present, dividing the env count.
@@ -59,8 +61,9 @@ def shard_group(group, devices):
     devices = list(devices)
     if len(devices) <= 1:
         return group
-    vinit = jax.vmap(group.program.init, in_axes=(0, 0, 0, 0, 0, None))
-    abstract = jax.eval_shape(vinit, group.keys, group.masks, group.clip_weight, group.hp, group.maps, group.bank)
+    vinit = jax.vmap(group.program.init, in_axes=train.INIT_AXES)
+    abstract = jax.eval_shape(vinit, group.keys, group.masks, group.clip_weight, group.hp, group.maps, group.bank,
+                              group.program.source)
     sh = state_shardings(abstract, devices)
     rep = NamedSharding(Mesh(np.asarray(devices), ("env",)), P())
     bank = jax.device_put(group.bank, rep)  # every device reads every clip

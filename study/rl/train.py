@@ -67,13 +67,14 @@ class Program:
     """What make_train builds: pure functions plus the static facts a caller needs."""
 
     cell: Cell
-    init: Any  # (key, masks, clip_weight, hp, maps, bank) -> TrainState
+    init: Any  # (key, masks, clip_weight, hp, maps, bank, source) -> TrainState
     step: Any  # (TrainState, bank) -> (TrainState, metrics): rollout, then update, then bookkeeping
     rollout: Any  # (TrainState, bank) -> (env_state, key, traj, last_value): the step's rollout (T x E env steps)
     update: Any  # (TrainState, traj, last_value, key) -> (trainable, opt_state, metrics): its PPO update
     act: Any  # (trainable, frozen, norm, obs, key|None) -> target action (deterministic if key None)
     env: env_mod.Env
     bank: env_mod.Bank  # the cell's clips (the argument init and step take)
+    source: Any  # the pretrained source's policy tree (init's argument, not a constant of its program); None for scratch
     net_spec: nets.NetSpec
     alignment: Any  # this cell's align.Alignment
     maps: Any  # its alignment_maps (what init takes; act uses them)
@@ -192,22 +193,23 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
     # --------------------------------------------------------------- init
     opt = ppo.make_optimizer(_labels)
 
-    def init(key, masks, clip_weight, hp, maps, bank):
+    def init(key, masks, clip_weight, hp, maps, bank, source):
+        # ``source``: the pretrained policy tree as data (a constant, it was 9.6 MB of an H1 init program)
         k_net, k_peft, k_env, k_next = jax.random.split(key, 4)
-        if source_params is None:
+        if source is None:
             base = nets.init(k_net, spec)
             log_std = jnp.full((t_dim,), math.log(nc.init_std), jnp.float32)
         else:
-            base = source_params["net"]
-            log_std = source_params["log_std"]
+            base = source["net"]
+            log_std = source["log_std"]
         tr, fr = peft.partition(peft.adapt(k_peft, base, pspec, masks), pspec)
         trainable = {"net": tr, "log_std": log_std}
         probs = _clip_probs(jnp.zeros(n_clips), clip_weight)
         env_state = jax.vmap(lambda k: env.reset(bank, k, probs))(jax.random.split(k_env, E))
         shapes = to_source(jax.tree.map(lambda x: x[0], env.observe(env_state)), maps)
         norm = ppo.norm_init(jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, jnp.float32), shapes))
-        if source_params is not None and "norm" in source_params:
-            norm = jax.tree.map(jnp.asarray, source_params["norm"])
+        if source is not None and "norm" in source:
+            norm = source["norm"]
         opt_state = ppo.set_rates(opt.init(trainable), hp["lr"], hp["critic_lr"], hp["max_grad_norm"])
         return TrainState(trainable=trainable, frozen=fr, opt_state=opt_state, norm=norm,
                           env_state=env_state, clip_fail=jnp.zeros(n_clips), clip_weight=clip_weight,
@@ -332,7 +334,7 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
     counts["total"] += t_dim
     counts["trainable_pct"] = 100.0 * counts["trainable"] / counts["total"]
     return Program(cell=cell, init=init, step=step, rollout=rollout, update=update, act=act, env=env, bank=bank,
-                   net_spec=spec, alignment=al, maps=own_maps, robots=(src, tgt), n_clips=n_clips,
+                   source=source_params, net_spec=spec, alignment=al, maps=own_maps, robots=(src, tgt), n_clips=n_clips,
                    clip_names=tuple(m.name for m in motions), params_count=counts, hp=hp_cell)
 
 
@@ -342,13 +344,17 @@ def _clip_probs(clip_fail, clip_weight):
     return p / jnp.maximum(p.sum(), 1e-8)
 
 
+# init's vmap axes: keys, masks, clip weights, PPO numbers and maps per cell; the bank and the source shared
+INIT_AXES = (0, 0, 0, 0, 0, None, None)
+
+
 @dataclass(frozen=True)
 class Group:
     """K cells that share one compiled program: state and metrics carry a leading K axis."""
 
     cells: tuple
     program: Program
-    init_fn: Any  # jitted vmapped init: (keys (K,), masks, clip_weight (K, C), hp, maps (K, ...), bank) -> TrainState (K, ...)
+    init_fn: Any  # jitted vmapped init: (keys (K,), masks, clip_weight (K, C), hp, maps (K, ...), bank, source) -> TrainState (K, ...)
     step_fn: Any  # jitted vmapped step: (state (K, ...), bank) -> (state, metrics (K,)); the state is donated
     bank: Any  # the clips both take (one for all K cells)
     masks: Any
@@ -358,7 +364,8 @@ class Group:
     maps: Any  # (K, ...) each cell's alignment_maps
 
     def init(self, keys, masks, clip_weight, hp, maps=None):
-        return self.init_fn(keys, masks, clip_weight, hp, self.maps if maps is None else maps, self.bank)
+        return self.init_fn(keys, masks, clip_weight, hp, self.maps if maps is None else maps, self.bank,
+                            self.program.source)
 
     def step(self, state):
         return self.step_fn(state, self.bank)
@@ -389,7 +396,7 @@ def make_group(cells, motions=None, source_policy=None) -> Group:
         raise ValueError("make_group: cells differ in static settings (robot pair, backbone, method, sizes); "
                          "group them with study.sweep.group_cells")
     prog = make_train(cells[0], motions=motions, source_policy=source_policy)
-    init = jax.jit(jax.vmap(prog.init, in_axes=(0, 0, 0, 0, 0, None)))
+    init = jax.jit(jax.vmap(prog.init, in_axes=INIT_AXES))
     step = jax.jit(jax.vmap(prog.step, in_axes=(0, None)), donate_argnums=0)
     return Group(cells=cells, program=prog, init_fn=init, step_fn=step, bank=prog.bank, **group_data(cells, prog))
 
