@@ -24,7 +24,8 @@
 # suffice; the viewer's glfw, pyopengl and websockets are not imported),
 # STAGE (default build/stage: <robot>/ folders of retargeted clips copied into the cache),
 # CARRY (default build/carry: folders copied into RESULTS before the steps, e.g. a run to resume),
-# PACK (a folder of scripts/pack_gpu.sh archives, jaxcache.tar (a compilation cache a job returned) and REV, the revision the cells record (git describe
+# PACK (a folder of scripts/pack_gpu.sh archives, jaxcache.tar (the compilation cache jobs returned: this
+# call returns only the entries its steps add, as jaxcache.new.part-*, which unslice.sh merges) and REV, the revision the cells record (git describe
 # --always --dirty > PACK/REV before the call), unpacked into PACK_DIR, default /tmp/pack: sets PYTHONPATH,
 # ANY2ANY_BUILT, ANY2ANY_MOTIONS and STAGE; use it instead of WHEELS when the tree is large).
 set -u
@@ -57,6 +58,8 @@ if [ -n "${PACK:-}" ]; then  # scripts/pack_gpu.sh's archives: Python packages, 
       && echo "slice: compilation cache from $PACK/jaxcache.tar ($(find "$JAX_COMPILATION_CACHE_DIR" -type f | wc -l) files)"
   fi
 fi
+# the cache entries there before the steps: only the ones the steps add go back
+CACHED=$(mktemp); [ -d "$JAX_COMPILATION_CACHE_DIR" ] && (cd "$JAX_COMPILATION_CACHE_DIR" && find . -type f | sort) >"$CACHED"
 if [ -n "${WHEELS:-}" ]; then
   $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site "$WHEELS"/*.whl \
     || { echo "slice: could not install the wheels in $WHEELS" >&2; exit 1; }
@@ -97,9 +100,12 @@ BEFORE=$(mktemp); $PY "$ROOT/scripts/slice_select.py" --stamps "$R" >"$BEFORE" 2
 # the program rates (env-steps/s) this call's sweeps have seen: --max-unfinished-mb's estimate in later steps
 RATES=$(mktemp)
 command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
+NOCLIPS=""
 for step in "$@"; do
   LEFT=$(( DEADLINE - ($(date +%s) - T0) - 25 ))  # 25 s for packing
   if [ $LEFT -lt 60 ]; then echo "== skip '$step' ($LEFT s left)"; continue; fi
+  if [ -n "$NOCLIPS" ]; then echo "== skip '$step' (the step '$NOCLIPS' failed: the clips after it are missing)" \
+    | tee -a "$OUTDIR/log.txt"; continue; fi
   read -r what args <<<"$step"
   echo "== $(date +%T) '$step' with $LEFT s"
   if [ "$what" = retarget ]; then  # a target's clips, made here on every core (the G1 clips travel; H1's do not fit)
@@ -116,7 +122,9 @@ for step in "$@"; do
       --time-budget "$LEFT" --max-unfinished-mb "$(( ${RETURN_MIB:-64} - 8 ))" \
       --rate-file "$RATES" --no-eval --no-progress $NOPRE 2>&1 | tee -a "$OUTDIR/log.txt"
   fi
-  echo "== $(date +%T) '$step' exit ${PIPESTATUS[0]}"
+  rc=${PIPESTATUS[0]}
+  echo "== $(date +%T) '$step' exit $rc"
+  [ "$what" = retarget ] && [ "$rc" != 0 ] && NOCLIPS=$step  # the steps after it would train on no clips
   pack
 done
 command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=memory.used --format=csv,noheader
@@ -125,13 +133,23 @@ if [ -d "$JAX_COMPILATION_CACHE_DIR" ]; then
   { echo "compilation cache $JAX_COMPILATION_CACHE_DIR: $(du -sk "$JAX_COMPILATION_CACHE_DIR" | cut -f1) kB in" \
       "$(find "$JAX_COMPILATION_CACHE_DIR" -type f | wc -l) files; largest:"
     find "$JAX_COMPILATION_CACHE_DIR" -type f -printf '%s %f\n' | sort -rn | head -5; } | tee -a "$OUTDIR/log.txt"
-  # it comes back (OUTDIR/jaxcache.tar; unslice.sh puts it where pack_gpu.sh's archives are) where it
-  # fits beside what the steps packed
-  left=$(( ${RETURN_MIB:-64} * 1048576 - $(cat "$OUTDIR"/* 2>/dev/null | wc -c) - 1048576 ))
-  if [ "$(du -sb "$JAX_COMPILATION_CACHE_DIR" | cut -f1)" -lt "$left" ]; then
-    tar cf "$OUTDIR/jaxcache.tar" -C "$JAX_COMPILATION_CACHE_DIR" .
-  else
-    echo "slice: the compilation cache does not fit what the job returns; not packed" | tee -a "$OUTDIR/log.txt"
+  # the entries the steps added come back (OUTDIR/jaxcache.new.part-*, 15 MiB parts: a returned file is
+  # at most 16 MiB; unslice.sh merges them into the archive pack_gpu.sh's sit beside) where they fit
+  # beside what the steps packed, in bytes and in files (a call returns at most 8)
+  NEW=$(mktemp); (cd "$JAX_COMPILATION_CACHE_DIR" && find . -type f | sort | comm -23 - "$CACHED") >"$NEW"
+  if [ -s "$NEW" ]; then
+    (cd "$JAX_COMPILATION_CACHE_DIR" && tar cf - -T "$NEW") >"$NEW.tar"
+    size=$(wc -c <"$NEW.tar"); parts=$(( (size + 15728639) / 15728640 ))
+    left=$(( ${RETURN_MIB:-64} * 1048576 - $(cat "$OUTDIR"/* 2>/dev/null | wc -c) - 1048576 ))
+    files=$(( $(find "$OUTDIR" -maxdepth 1 -type f | wc -l) + parts ))
+    if [ "$size" -lt "$left" ] && [ "$files" -le "${RETURN_FILES:-8}" ]; then
+      split -b 15M "$NEW.tar" "$OUTDIR/jaxcache.new.part-"
+      echo "slice: $(wc -l <"$NEW") new cache entries ($size bytes) packed in $parts part(s)" | tee -a "$OUTDIR/log.txt"
+    else
+      echo "slice: the $(wc -l <"$NEW") new cache entries ($size bytes, $parts part(s)) do not fit what the job returns; not packed" \
+        | tee -a "$OUTDIR/log.txt"
+    fi
+    rm -f "$NEW.tar"
   fi
 fi
 ls -la "$OUTDIR"

@@ -78,9 +78,21 @@ EOF
 mkdir -p "$R"
 tar xzf "$F/meta.tgz" -C "$R"
 if ls "$F"/ckpt.tar.part-* >/dev/null 2>&1; then cat "$F"/ckpt.tar.part-* | tar xf - -C "$R"; fi
-# the job's compilation cache goes where scripts/pack_gpu.sh's archives are, for the next job (CACHE_TO)
-if [ -f "$F/jaxcache.tar" ]; then
-  mkdir -p "${CACHE_TO:-build/gpu}" && cp "$F/jaxcache.tar" "${CACHE_TO:-build/gpu}/jaxcache.tar"
-  echo "compilation cache -> ${CACHE_TO:-build/gpu}/jaxcache.tar"
+# the cache entries the job added join the archive beside scripts/pack_gpu.sh's (CACHE_TO), for the next
+# job; the archive keeps the newest entries within CACHE_MAX_MB (default 12: it travels with the tree)
+if ls "$F"/jaxcache.new.part-* >/dev/null 2>&1 || [ -f "$F/jaxcache.tar" ]; then
+  C=${CACHE_TO:-build/gpu}; M=$(mktemp -d "${TMPDIR:-/tmp}/jaxcache.XXXXXX"); mkdir -p "$C"
+  [ -f "$C/jaxcache.tar" ] && tar xf "$C/jaxcache.tar" -C "$M"
+  if [ -f "$F/jaxcache.tar" ]; then tar xf "$F/jaxcache.tar" -C "$M"; fi  # a whole cache (older slice.sh)
+  if ls "$F"/jaxcache.new.part-* >/dev/null 2>&1; then cat "$F"/jaxcache.new.part-* | tar xf - -C "$M"; fi
+  cap=$(( ${CACHE_MAX_MB:-12} * 1048576 )); total=0; : >"$M.keep"
+  while read -r _ size path; do  # newest first
+    total=$(( total + size )); [ "$total" -le "$cap" ] && echo "$path" >>"$M.keep"
+  done < <(cd "$M" && find . -type f -printf '%T@ %s %p\n' | sort -rn)
+  dropped=$(( $(cd "$M" && find . -type f | wc -l) - $(wc -l <"$M.keep") ))
+  rm -f "$C/jaxcache.tar"; (cd "$M" && tar cf - -T "$M.keep") >"$C/jaxcache.tar"
+  echo "compilation cache -> $C/jaxcache.tar ($(wc -l <"$M.keep") entries, $(( $(wc -c <"$C/jaxcache.tar") / 1024 )) kB;" \
+    "$dropped older entries over ${CACHE_MAX_MB:-12} MB dropped)"
+  rm -rf "$M" "$M.keep"
 fi
 echo "unpacked $F into $R${SCALE_FILE:+ (scale $SCALE_FILE)}"

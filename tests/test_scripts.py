@@ -321,42 +321,68 @@ def test_corpus_pack_round_trips_byte_for_byte(tmp_path):
 
 
 def test_compilation_cache_travels_with_jobs(tmp_path):
-    """slice.sh unpacks PACK/jaxcache.tar into the compilation cache folder, returns the folder as
-    OUTDIR/jaxcache.tar (what the steps added included) where it fits, and unslice.sh copies it to
-    CACHE_TO for the next job's PACK; a cache larger than what a job returns stays behind, said in the log."""
+    """slice.sh unpacks PACK/jaxcache.tar into the compilation cache folder and returns only the entries
+    its steps added (OUTDIR/jaxcache.new.part-*, where they fit what a job returns, else said in the
+    log); unslice.sh merges them into CACHE_TO/jaxcache.tar for the next job, newest first within
+    CACHE_MAX_MB."""
     repo = _repo(tmp_path)
     (repo / "pk").mkdir()
     src = tmp_path / "old_cache"
     src.mkdir()
-    (src / "jit_step-abc-cache").write_bytes(b"x" * 1000)
+    (src / "jit_step-old-cache").write_bytes(b"o" * 1_500_000)
+    os.utime(src / "jit_step-old-cache", (1_000_000_000, 1_000_000_000))  # an old entry
     with tarfile.open(repo / "pk" / "jaxcache.tar", "w") as t:
-        t.add(src / "jit_step-abc-cache", arcname="jit_step-abc-cache")
+        t.add(src / "jit_step-old-cache", arcname="./jit_step-old-cache")
     with tarfile.open(repo / "pk" / "robots.tar.xz", "w:xz") as t:
         t.add(repo / "sweeps", arcname="robots")
+    # a step that compiles: the study command of this stand-in Python writes a cache entry of NEWSIZE bytes
+    fake = tmp_path / "python"
+    fake.write_text(f"""#!/usr/bin/env bash
+if [ "$1" = -m ] && [ "$2" = study ]; then head -c "$NEWSIZE" /dev/urandom >"$JAX_COMPILATION_CACHE_DIR/jit_new-cache"; exit 0; fi
+exec {sys.executable} "$@"
+""")
+    fake.chmod(0o755)
     cache = tmp_path / "cache"
-    env = {**os.environ, "SCALE": "slice", "RESULTS": str(tmp_path / "r"), "PY": sys.executable, "PACK": "pk",
-           "PACK_DIR": str(tmp_path / "pack"), "JAX_COMPILATION_CACHE_DIR": str(cache)}
-    r = subprocess.run(["bash", "scripts/slice.sh", str(tmp_path / "out"), "100"], cwd=repo, env=env,
-                       capture_output=True, text=True, timeout=120)
+    env = {**os.environ, "SCALE": "slice", "RESULTS": str(tmp_path / "r"), "PY": str(fake), "PACK": "pk",
+           "PACK_DIR": str(tmp_path / "pack"), "JAX_COMPILATION_CACHE_DIR": str(cache), "NEWSIZE": "600000"}
+    r = subprocess.run(["bash", "scripts/slice.sh", str(tmp_path / "out"), "100", "retarget --source a --target b"],
+                       cwd=repo, env=env, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
-    assert (cache / "jit_step-abc-cache").read_bytes() == b"x" * 1000
+    assert (cache / "jit_step-old-cache").read_bytes() == b"o" * 1_500_000
     assert "compilation cache from pk/jaxcache.tar (1 files)" in r.stdout
-    with tarfile.open(tmp_path / "out" / "jaxcache.tar") as t:
-        assert [n for n in t.getnames() if n.endswith("-cache")] == ["./jit_step-abc-cache"]
-    # back here: unslice copies it next to the archives (a job with no steps packs no meta.tgz: an empty one)
+    parts = sorted((tmp_path / "out").glob("jaxcache.new.part-*"))
+    assert [p.name for p in parts] == ["jaxcache.new.part-aa"]
+    with tarfile.open(parts[0]) as t:
+        assert t.getnames() == ["./jit_new-cache"]  # what the steps added, not what came with the job
+    assert "1 new cache entries (" in (tmp_path / "out" / "log.txt").read_text()
+    # back here: merged into the archive the job came with (a job whose steps wrote no results: empty meta)
     with tarfile.open(tmp_path / "out" / "meta.tgz", "w:gz"):
         pass
-    r2 = subprocess.run(["bash", "scripts/unslice.sh", str(tmp_path / "out"), str(tmp_path / "res")], cwd=repo,
-                        env={**env, "CACHE_TO": str(tmp_path / "next")}, capture_output=True, text=True, timeout=120)
-    assert r2.returncode == 0, r2.stderr
-    assert (tmp_path / "next" / "jaxcache.tar").read_bytes() == (tmp_path / "out" / "jaxcache.tar").read_bytes()
-    # too large for what a job returns: not packed, and the log says so
-    (cache / "big-cache").write_bytes(os.urandom(2 * 1048576))
-    r3 = subprocess.run(["bash", "scripts/slice.sh", str(tmp_path / "out2"), "100"], cwd=repo,
-                        env={**env, "RETURN_MIB": "2"}, capture_output=True, text=True, timeout=120)
+    nxt = tmp_path / "next"
+    nxt.mkdir()
+    (nxt / "jaxcache.tar").write_bytes((repo / "pk" / "jaxcache.tar").read_bytes())
+
+    def unslice(cap_mb):
+        (nxt / "jaxcache.tar").write_bytes((repo / "pk" / "jaxcache.tar").read_bytes())
+        r2 = subprocess.run(["bash", "scripts/unslice.sh", str(tmp_path / "out"), str(tmp_path / "res")], cwd=repo,
+                            env={**env, "PY": sys.executable, "CACHE_TO": str(nxt), "CACHE_MAX_MB": cap_mb},
+                            capture_output=True, text=True, timeout=120)
+        assert r2.returncode == 0, r2.stderr
+        with tarfile.open(nxt / "jaxcache.tar") as t:
+            return sorted(t.getnames()), r2.stdout
+
+    names, _ = unslice("12")
+    assert names == ["./jit_new-cache", "./jit_step-old-cache"]
+    names, out = unslice("1")  # 1 MB: the newest entry (0.6 MB) stays, the old 1.5 MB one goes
+    assert names == ["./jit_new-cache"] and "1 older entries over 1 MB dropped" in out
+    # new entries too large for what a job returns: not packed, and the log says so
+    r3 = subprocess.run(["bash", "scripts/slice.sh", str(tmp_path / "out2"), "100", "retarget --source a --target b"],
+                        cwd=repo, env={**env, "RETURN_MIB": "2", "NEWSIZE": str(2 * 1048576),
+                                       "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "cache2")},
+                        capture_output=True, text=True, timeout=120)
     assert r3.returncode == 0, r3.stderr
-    assert not (tmp_path / "out2" / "jaxcache.tar").exists()
-    assert "does not fit what the job returns" in (tmp_path / "out2" / "log.txt").read_text()
+    assert not list((tmp_path / "out2").glob("jaxcache*"))
+    assert "do not fit what the job returns" in (tmp_path / "out2" / "log.txt").read_text()
 
 
 def test_slice_retarget_step_fills_the_results_cache(tmp_path):
@@ -371,3 +397,18 @@ def test_slice_retarget_step_fills_the_results_cache(tmp_path):
     assert r.returncode == 0, r.stderr
     got = sorted(p.name for p in (tmp_path / "r" / "cache" / "retarget" / "toy_b" / "heldout" / "static").glob("*.npz"))
     assert got and "retargeted, 0 cached, 0 failed" in (tmp_path / "out" / "log.txt").read_text(), r.stdout[-2000:]
+
+
+def test_slice_skips_the_steps_after_a_failed_retarget(tmp_path):
+    """A retarget step that fails (here: an unknown robot) ends the call's training: the steps after it
+    would train on no clips, so each is skipped with a line that names the failed step."""
+    repo = _repo(tmp_path)
+    env = {**os.environ, "SCALE": "slice", "RESULTS": str(tmp_path / "r"), "PY": sys.executable,
+           "PYTHONPATH": str(ROOT), "ANY2ANY_MOTIONS": str(tmp_path / "no_motions")}
+    r = subprocess.run(["bash", "scripts/slice.sh", str(tmp_path / "out"), "300",
+                        "retarget --source toy_a --target no_such_robot", "transfer_mlp"], cwd=repo, env=env,
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    log = (tmp_path / "out" / "log.txt").read_text()
+    assert "== skip 'transfer_mlp' (the step 'retarget --source toy_a --target no_such_robot' failed" in log, r.stdout
+    assert "[sweep]" not in r.stdout
