@@ -361,6 +361,10 @@ def _write(res: dict, path) -> None:
 
 
 def _cli(args) -> int:
+    if args.what == "onnx":
+        return _cli_onnx(args)
+    if args.file:
+        raise ValueError(f"study bench {args.what}: takes no file (got {args.file}); files are for bench onnx")
     batches = [int(b) for b in args.batches.split(",")]
     if args.what == "physics":
         names = args.robots.split(",") if args.robots else list(robot_config.real_names())
@@ -375,9 +379,26 @@ def _cli(args) -> int:
     return 0
 
 
+def _cli_onnx(args) -> int:
+    """``study bench onnx FILE``: one ONNX policy step on one CPU thread (``study.export.onnx.bench_step``)."""
+    from study.export import onnx as onnx_export
+
+    if not args.file:
+        raise ValueError("study bench onnx: name the ONNX policy file (study bench onnx FILE.onnx)")
+    res = onnx_export.bench_step(args.file, calls=args.calls, threads=args.threads)
+    print(onnx_export.format_bench(res))
+    if args.out:
+        _write(res, args.out)
+    return 0
+
+
 def register_cli(sub) -> None:
-    p = sub.add_parser("bench", help="throughput: raw mjx.step (physics) or the full training step (train)")
-    p.add_argument("what", choices=("physics", "train"))
+    p = sub.add_parser("bench", help="throughput: raw mjx.step (physics), the full training step (train), or "
+                                     "the time of one ONNX policy step on one CPU thread (onnx FILE)")
+    p.add_argument("what", choices=("physics", "train", "onnx"))
+    p.add_argument("file", nargs="?", help="onnx: the ONNX policy file (study export-onnx)")
+    p.add_argument("--calls", type=int, default=2000, help="onnx: timed policy steps")
+    p.add_argument("--threads", type=int, default=1, help="onnx: onnxruntime CPU threads")
     p.add_argument("--robots", help="physics: comma list (default: every real robot)")
     p.add_argument("--robot", default="g1")
     p.add_argument("--backbone", default="mlp")

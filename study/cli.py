@@ -29,6 +29,7 @@ COMMAND_MODULES = (
     "study.evaluation.cli",
     "study.report.plots",
     "study.bench",
+    "study.export.onnx",
 )
 
 

@@ -55,11 +55,20 @@ def _cli_eval(args) -> int:
     _positive("--max-clips", args.max_clips, 1)
     _positive("--num-envs", args.num_envs, 1)
     _positive("--window-stride-s", args.window_stride_s)
-    results = evaluate_policy(args.ckpt, robot=args.robot, sets=sets, window_s=args.window_s,
-                              max_clips=args.max_clips, backend=args.backend, num_envs=args.num_envs,
-                              motions_dir=args.motions, synthetic=args.synthetic, window_stride_s=args.window_stride_s)
+    kw = dict(robot=args.robot, sets=sets, window_s=args.window_s, max_clips=args.max_clips, backend=args.backend,
+              num_envs=args.num_envs, motions_dir=args.motions, synthetic=args.synthetic,
+              window_stride_s=args.window_stride_s)
+    if args.onnx:  # the ONNX policy acts in onnxruntime; the sets, rollout and metrics are the same
+        from study.export import onnx as onnx_export
+        results = onnx_export.evaluate_onnx(args.onnx, args.ckpt, **kw)
+    elif args.ckpt is None:
+        raise ValueError("study eval: name a policy file (or an ONNX policy with --onnx FILE)")
+    else:
+        results = evaluate_policy(args.ckpt, **kw)
     r0 = results[0]
-    print(f"{args.ckpt}: robot {r0['robot']}, backend {args.backend}; success = a whole clip tracked to its end, "
+    print(f"{args.ckpt or r0['policy']}: robot {r0['robot']}, backend {args.backend}"
+          + (f", policy run by onnxruntime from {args.onnx}" if args.onnx else "")
+          + "; success = a whole clip tracked to its end, "
           f"window success over windows of {args.window_s:g} s starting every {args.window_stride_s:g} s")
     print(f"failure: {_criterion(results)}")
     print(f"clip selection: {heldout.RULE.describe()}")
@@ -99,7 +108,9 @@ def _cli_video(args) -> int:
 
 def register_cli(sub) -> None:
     e = sub.add_parser("eval", help="evaluate a policy checkpoint on the held-out sets (paper metrics)")
-    e.add_argument("ckpt", help="policy checkpoint (policy_<k>.eqx)")
+    e.add_argument("ckpt", nargs="?", help="policy checkpoint (policy_<k>.eqx; with --onnx: default the one the "
+                                           "ONNX file names)")
+    e.add_argument("--onnx", help="act with this ONNX policy (study export-onnx) in onnxruntime; MuJoCo backend")
     e.add_argument("--robot", help="target robot (default: the one the policy was trained for)")
     e.add_argument("--sets", default=",".join(SETS), help="comma list of static, lafan, train (default: %(default)s)")
     e.add_argument("--backend", choices=BACKENDS, default=DEFAULT_BACKEND,
