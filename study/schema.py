@@ -145,10 +145,17 @@ INTERVAL_COLUMNS = tuple(f"{m}_{e}" for m in INTERVAL_METRICS for e in ("lo", "h
 # windows cut from them: n_windows of n_windows_all (max_clips takes an evenly spaced subset), window_s long,
 # starting every window_stride_s (s; window_s: back to back). success_rate is under the cell's failure test (the paper's by default),
 # success_rate_release and window_success_rate_release under the released code's (metrics.RELEASE).
+# Why rollouts failed (rl.metrics.failure_causes): failed whole clips (fail_*) and windows (window_fail_*) counted
+# by the test that fired at their first failing frame (a clip can count under several), and the tracked body most
+# often furthest off where the body-height test ended one ("" if never).
+FAIL_CAUSES = ("root_height", "tilt", "body_height", "nonfinite")
+FAIL_COLUMNS = (*(f"fail_{c}" for c in FAIL_CAUSES), "fail_top_body")
+FAIL_COUNT_COLUMNS = tuple(f"{p}fail_{c}" for p in ("", "window_") for c in FAIL_CAUSES)
 EVAL_METRIC_COLUMNS = ("set", "n_clips", "n_left_out", "success_rate", "success_rate_release", "tracked_frac",
                        "mpjpe_mm", "base_pos_err_cm", "base_ori_err_deg", "smoothness_mm_per_frame", "n_windows",
                        "n_windows_all", "window_s", "window_stride_s", "window_success_rate", "window_success_rate_release", "window_tracked_frac",
-                       "window_mpjpe_mm", "backend", "source", *INTERVAL_COLUMNS, "outcomes")
+                       "window_mpjpe_mm", "backend", "source", *INTERVAL_COLUMNS, "outcomes", *FAIL_COLUMNS,
+                       *(f"window_{c}" for c in FAIL_COLUMNS))
 EVAL_COLUMNS = ("sweep", "cell_id", "seed", *EVAL_METRIC_COLUMNS)  # eval.parquet: per cell, seed and set
 # progress.parquet: held-out metrics of a run at an iteration its policy file was written (runs that stop and
 # resume across calls are evaluated between calls: `study sweep progress`). train_s is the wall time of the
@@ -156,9 +163,11 @@ EVAL_COLUMNS = ("sweep", "cell_id", "seed", *EVAL_METRIC_COLUMNS)  # eval.parque
 PROGRESS_COLUMNS = ("sweep", "cell_id", "seed", "iteration", "env_steps", "train_s", "gpus_used", *EVAL_METRIC_COLUMNS)
 # read where present: results written before these columns lack them
 EVAL_OPTIONAL = ("backend", "source", "success_rate_release", "window_success_rate_release", *INTERVAL_COLUMNS,
-                 "outcomes", "n_windows_all", "window_s", "window_stride_s")
+                 "outcomes", "n_windows_all", "window_s", "window_stride_s", *FAIL_COLUMNS,
+                 *(f"window_{c}" for c in FAIL_COLUMNS))
 INT_COLUMNS = frozenset({"rank", "gpus", "gpus_used", "num_envs", "iterations", "trainable_params", "total_params",
-                         "seed", "iteration", "n_clips", "n_left_out", "n_windows", "n_windows_all"})
+                         "seed", "iteration", "n_clips", "n_left_out", "n_windows", "n_windows_all",
+                         *FAIL_COUNT_COLUMNS})
 FLOAT_COLUMNS = frozenset({
     "data_fraction", "trainable_pct", "compile_s", "wall_s", "fps", "env_steps", "reward_total", "episode_length",
     "collect_s", "learn_s", "kl", "lr", "value_loss", "policy_loss", "entropy", "success_rate", "success_rate_release",

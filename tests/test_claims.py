@@ -25,7 +25,7 @@ def test_claims_values_by_hand(tmp_path):
     # end is 0; P(<= 4) = 0.957 < 0.975 <= P(<= 5) = 0.989 -> the 2.5 % end is -5/40. Windows: LoRA tracks
     # 24 / 26 of 40, Scratch 26 / 28: they differ on clips 12 and 13 (two windows each), the same sum.
     # Tracked share and MPJPE are the same on every clip: their differences are points, beyond noise.
-    assert ("| g1->oli | Scratch | OMOMO (static) | 52.5 % [30.0, 75.0] sd 3.5 vs 57.5 % [37.5, 80.0] sd 3.5 "
+    assert ("| g1->oli | Scratch | Upper-body moves (static) | 52.5 % [30.0, 75.0] sd 3.5 vs 57.5 % [37.5, 80.0] sd 3.5 "
             "| within noise: -5.0 [-12.5, +0.0] | 62.5 % [42.5, 82.5] sd 3.5 vs 67.5 % [47.5, 87.5] sd 3.5 "
             "| within noise: -5.0 [-12.5, +0.0] | 70.0 % [70.0, 70.0] sd 0.0 vs 75.0 % [75.0, 75.0] sd 0.0 "
             "| disagrees: -5.0 [-5.0, -5.0] | 80.5 [80.5, 80.5] sd 0.7 vs 75.5 [75.5, 75.5] sd 0.7 "
@@ -75,9 +75,9 @@ def test_claims_values_by_hand(tmp_path):
     running = md.split("### Running: source policies (G1 Sonic/MLP/Transformer, Oli MLP/Transformer) "
                        "(sweep `sources`)")[1].split("###")[0]
     assert "minutes: GPU-minutes of training, compile included" in running
-    assert "| g1->g1 mlp Scratch | OMOMO (static) | 300 | 29.5M | 3.0 | 30.0 % | 60.0 % |" in running
+    assert "| g1->g1 mlp Scratch | Upper-body moves (static) | 300 | 29.5M | 3.0 | 30.0 % | 60.0 % |" in running
     assert "| g1->g1 mlp Scratch | LAFAN | 100 | 9.8M | 1.0 | 0.0 % | 10.0 % |" in running
-    assert "- g1->g1 mlp Scratch: continue: window success LAFAN 50 %, OMOMO (static) 60 % (stop at 80 %" in running
+    assert "- g1->g1 mlp Scratch: continue: window success LAFAN 50 %, Upper-body moves (static) 60 % (stop at 80 %" in running
     assert "`results/sources/`" not in md  # neither "not measured" nor anything else
     assert "results/scope/" not in md.split("### Not measured yet")[-1]  # scope has done cells
 
@@ -207,7 +207,7 @@ def test_one_sided_transfer_and_a_done_sources_progress(tmp_path):
     assert "Scratch" not in block.split("Done so far:")[1]  # the running cell is not listed
     src = md.split("### Source policies (sweep `sources`)")[1].split("###")[0]
     assert "Held-out metrics at the iterations evaluated" in src and "### Running" not in md
-    assert "| g1->g1 mlp Scratch | OMOMO (static) | 300 | 29.5M | 3.0 | 30.0 % | 60.0 % |" in src
+    assert "| g1->g1 mlp Scratch | Upper-body moves (static) | 300 | 29.5M | 3.0 | 30.0 % | 60.0 % |" in src
 
 
 def test_claims_against_both_scratches(tmp_path):

@@ -244,7 +244,7 @@ def test_readme(results, rendered):
 def test_progress_plots_each_evaluation_against_env_steps_and_gpu_minutes(figs, results):
     fig = figs[("sources", "progress")]
     axes = _axes(fig)  # rows: window success, whole-clip success, window MPJPE; columns: env-steps, minutes
-    static = [ln for ln in axes[0].get_lines() if "OMOMO" in (ln.get_label() or "")]
+    static = [ln for ln in axes[0].get_lines() if "Upper-body" in (ln.get_label() or "")]
     assert len(static) == 1
     x, y = static[0].get_data()
     np.testing.assert_allclose(x, [it * 4096 * 24 / 1e6 for it in PROGRESS_ITS])
@@ -254,7 +254,7 @@ def test_progress_plots_each_evaluation_against_env_steps_and_gpu_minutes(figs, 
     assert axes[1].get_xlabel() == "" and axes[-1].get_xlabel().startswith("GPU-minutes")
     table = (results / "figures" / "sources" / "progress.md").read_text().splitlines()
     assert len(table) == 2 + 2 * len(PROGRESS_ITS)
-    assert any(r.startswith("| g1->g1 mlp Scratch | OMOMO (static) | 300 | 29.5M | 3.0 | 30.0 % | 60.0 % |")
+    assert any(r.startswith("| g1->g1 mlp Scratch | Upper-body moves (static) | 300 | 29.5M | 3.0 | 30.0 % | 60.0 % |")
                for r in table)
 
 
@@ -466,12 +466,12 @@ def test_synthetic_heldout_sets_are_named(tmp_path, pair, source, expect):
         legends = [leg.get_title().get_text() for leg in _legends(fig)]
         if expect is None:
             assert "synthetic" not in texts, (key, texts)
-            assert "OMOMO (static)" in texts or "LAFAN" in texts
+            assert "Upper-body moves (static)" in texts or "LAFAN" in texts
         else:
             assert any(expect in t for t in titles), (key, titles)
             assert any(expect in t for t in legends), (key, legends)
             if expect == "synthetic":
-                assert "OMOMO" not in texts and "LAFAN" not in texts, (key, texts)
+                assert "Upper-body" not in texts and "LAFAN" not in texts, (key, texts)
     caps = " ".join(a.caption for a in out.artifacts if a.kind in ("radar", "data_fraction"))
     assert ("synthetic" in caps) == (expect is not None)
 
@@ -487,12 +487,12 @@ def test_rendered_pdfs_are_byte_identical(results, rendered, tmp_path):
 
 
 @pytest.mark.parametrize("static, lafan, verdict", [
-    ([0.5, 0.8, 0.9], [0.4, 0.7, 0.8], "stop: window success LAFAN 80 %, OMOMO (static) 90 %, at least 80 %"),
-    ([0.5, 0.8, 0.9], [0.4, 0.7, 0.79], "continue: window success LAFAN 79 %, OMOMO (static) 90 %"),
+    ([0.5, 0.8, 0.9], [0.4, 0.7, 0.8], "stop: window success LAFAN 80 %, Upper-body moves (static) 90 %, at least 80 %"),
+    ([0.5, 0.8, 0.9], [0.4, 0.7, 0.79], "continue: window success LAFAN 79 %, Upper-body moves (static) 90 %"),
     # LAFAN's best before the last two evaluations is 0.6; they reach 0.6 and 0.5: no rise there, but
     # static rises (0.7 -> 0.75): continue
     ([0.5, 0.7, 0.7, 0.75], [0.3, 0.6, 0.6, 0.5], "continue:"),
-    ([0.5, 0.7, 0.7, 0.7], [0.3, 0.6, 0.6, 0.5], "stop: window success LAFAN 50 %, OMOMO (static) 70 %, no rise"),
+    ([0.5, 0.7, 0.7, 0.7], [0.3, 0.6, 0.6, 0.5], "stop: window success LAFAN 50 %, Upper-body moves (static) 70 %, no rise"),
     ([0.5, 0.7], [0.3, 0.3], "continue:"),  # two evaluations: nothing before them to compare with
 ])
 def test_stop_rule_of_the_source_step(static, lafan, verdict):

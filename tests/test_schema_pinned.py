@@ -41,6 +41,9 @@ _EVAL_METRICS = [
     ("source", S), ("success_rate_lo", F), ("success_rate_hi", F), ("mpjpe_mm_lo", F), ("mpjpe_mm_hi", F),
     ("window_success_rate_lo", F), ("window_success_rate_hi", F), ("window_mpjpe_mm_lo", F),
     ("window_mpjpe_mm_hi", F), ("outcomes", S),
+    ("fail_root_height", I), ("fail_tilt", I), ("fail_body_height", I), ("fail_nonfinite", I), ("fail_top_body", S),
+    ("window_fail_root_height", I), ("window_fail_tilt", I), ("window_fail_body_height", I),
+    ("window_fail_nonfinite", I), ("window_fail_top_body", S),
 ]
 EVAL = [("sweep", S), ("cell_id", S), ("seed", I), *_EVAL_METRICS]
 PROGRESS = [("sweep", S), ("cell_id", S), ("seed", I), ("iteration", I), ("env_steps", F), ("train_s", F),
@@ -132,7 +135,10 @@ def test_results_ship_parquet_tables():
 # columns added after results were shipped: a table written before them lacks them (and only them)
 ADDED_LATER = {"eval": ("success_rate_lo", "success_rate_hi", "mpjpe_mm_lo", "mpjpe_mm_hi", "window_success_rate_lo",
                         "window_success_rate_hi", "window_mpjpe_mm_lo", "window_mpjpe_mm_hi", "outcomes",
-                        "n_windows_all", "window_s", "window_stride_s")}
+                        "n_windows_all", "window_s", "window_stride_s", "fail_root_height", "fail_tilt",
+                        "fail_body_height", "fail_nonfinite", "fail_top_body", "window_fail_root_height",
+                        "window_fail_tilt", "window_fail_body_height", "window_fail_nonfinite",
+                        "window_fail_top_body")}
 ADDED_LATER["progress"] = ADDED_LATER["eval"]
 
 
@@ -166,5 +172,6 @@ def test_older_tables_load_through_the_store_and_the_report(folder):
             df = store.frames[t]
             assert _dtypes(df) == TABLES[t]
             assert df["success_rate_lo"].isna().all() and (df["outcomes"] == "").all()
+            assert df["fail_tilt"].isna().all() and (df["window_fail_top_body"] == "").all()
     sw = data.load_sweep(src.parent, src.name)
     assert sw.eval is None or len(sw.eval) > 0

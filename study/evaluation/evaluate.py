@@ -19,6 +19,9 @@ randomization, pushes and reset noise off:
   ``window_s``, ``window_stride_s`` and ``n_windows_all`` (the windows before ``max_clips``
   took a subset: ``n_windows`` of ``n_windows_all``).
 
+Each set's row also counts its failed clips and windows by cause (``fail_*``, ``window_fail_*``:
+``metrics.failure_causes``, the tests that fired at each failure frame and the body most often off).
+
 Each set's row carries 95 % intervals of success, window success and both MPJPEs (``*_lo``, ``*_hi``:
 a bootstrap over its clips, a clip's windows with it, ``study.evaluation.intervals``) and the per-clip
 outcomes they come from (``outcomes``, JSON), which the report pools over seeds and pairs between
@@ -36,6 +39,12 @@ Two simulators step the same built model (``Robot.mj_model``) with the same subs
   (``mj_forward`` for its kinematics, then ``Env.start_at``);
 - ``backend="mjx"``: batched MJX (``Env.physics``), one jitted chunk of control steps;
   episodes start with ``Env.reset_at(bank, clip, 0, key)``.
+
+With MuJoCo a rollout does not depend on its batch (``num_envs``, the other clips beside it): the
+observation, policy, frame and failure tests run row by row (``_rowwise``), each row the same unbatched
+program, so ``study video`` (one clip alone) fails at the frame ``study eval`` records. A vmapped policy
+rounded differently with the number of rows (G1's ``sub3_largebox_003`` failed at 5.72 s among the five
+static clips and never alone). MJX steps its physics batched (vmapped), as training does.
 
 Both build observations with the environment's own code (``Env.advance`` on an ``mjx.Data``
 that carries the MuJoCo fields the observation reads: qpos, qvel, xpos, xquat, cvel,
@@ -206,12 +215,76 @@ def heldout_sets(robot, sets=SETS, window_s: float = 10.0, max_clips: int | None
     return out
 
 
+def _relative(text: str, robot_name: str, split: str, motions_dir=None) -> str:
+    """``text`` with the motion corpus and retarget cache folders written relative (README listings)."""
+    root = paths.motions_dir(motions_dir)
+    for folder, name in ((corpus.cache_dir(robot_name, split), "<cache>"), (root, None)):
+        if folder is not None:
+            text = text.replace(str(Path(folder).resolve()) + "/", "" if name is None else name + "/")
+            text = text.replace(str(folder) + "/", "" if name is None else name + "/")
+    return text
+
+
+def set_listing(robot_names=("g1", "h1"), sets=SETS, motions_dir=None, motions: dict | None = None) -> dict:
+    """Every held-out set's clips per robot as ``heldout_sets`` builds them: {(robot, set): markdown table}
+    of each clip's file (relative to the motion corpus; a retargeted clip's names its source), length and
+    whether it is evaluated, or which rule left it out and why. A set that cannot be built here (no
+    held-out clips for the robot) maps to the one-line reason instead (``<cache>``: the robot's retarget
+    cache for the set). ``motions`` (set name -> clips) replaces the corpus as in ``heldout_sets``."""
+    out = {}
+    for name in robot_names:
+        r = robots_mod.load(name)
+        for s in sets:
+            try:
+                es = heldout_sets(r, (s,), motions_dir=motions_dir, motions=motions)[0]
+            except ValueError as e:
+                out[(name, s)] = f"not built here: {_relative(str(e), name, s, motions_dir)}"
+                continue
+            lines = [f"{name} `{s}` ({es.source} clips): {len(es.clips)} evaluated, {len(es.left_out)} left out",
+                     "", "| Clip | File | Length (s) | Evaluated |", "| --- | --- | ---: | --- |"]
+            for m in es.clips:
+                lines.append(f"| {m.name} | {_relative(m.source, name, s, motions_dir)} | "
+                             f"{m.num_frames / m.fps:.1f} | yes |")
+            for x in es.left_out:
+                lines.append(f"| {x.clip} | | | no: {x.reason} ({_relative(x.detail, name, s, motions_dir)}) |")
+            out[(name, s)] = "\n".join(lines)
+    return out
+
+
+def listing_markdown(blocks: dict) -> str:
+    """results/README.md's held-out section from ``set_listing``'s blocks (robot by robot, set by set)."""
+    lines = ["## Held-out sets", "",
+             "The clips of every held-out set per robot, as `study eval` builds them "
+             "(`study.evaluation.evaluate.set_listing`; tests/test_heldout.py checks this list against the code "
+             "where ../shared is present). The set `static` (its key in eval.parquet and the sweep files) is "
+             "shown as \"Upper-body moves (static)\": g1-moves' bonus clips (hands up, hands chop, two fence "
+             "moves with steps) and, for G1 only, one OMOMO box carry (holosoma `sub3_largebox_003`), which "
+             "H1's retarget cannot make. H1's `static` clips are G1's, retargeted "
+             "(`study motions retarget --source g1 --target h1 --split static`, into "
+             "results/cache/retarget/h1/heldout/static). The rule (`study.motions.heldout`): "
+             + heldout.RULE.describe() + ".", ""]
+    for (name, s), text in blocks.items():
+        lines += [f"### {name} {s}", "", text, ""]
+    return "\n".join(lines).rstrip("\n") + "\n"
+
+
 def cell_for_eval(config: dict, path) -> train.Cell:
     """The training cell of a policy file's config (``path``: the file, named by its errors) with
     randomization, pushes and reset noise off (the failure criterion kept)."""
     cell = policy_file.cell_of(config, path)
     env = dataclasses.replace(cell.env, randomize=False, joint_noise=0.0)
     return dataclasses.replace(cell, env=env)
+
+
+def _rowwise(f, *args):
+    """``f`` over the leading axis of ``args``, one row at a time (``jax.lax.map``).
+
+    Every row runs the same unbatched program whatever the batch size, so its floats do not depend
+    on the batch: a vmapped policy is one matrix product whose kernel (matrix-vector for one row,
+    blocked matrix-matrix for several) and so whose rounding change with the number of rows
+    (G1 LAFAN window success moved from 18.1 % to 16.1 % between the default batch and one env).
+    """
+    return jax.lax.map(lambda a: f(*a), args)
 
 
 class Evaluator:
@@ -273,9 +346,13 @@ class Evaluator:
                    "nonfinite": info["nonfinite"]}
             return new, rec
 
-        def advance(bank, state, data, action, target, alive, stop_on_failure):
-            """One batched step's bookkeeping: records are valid where the env was alive before it."""
-            new, rec = jax.vmap(post, in_axes=(None, 0, 0, 0, 0))(bank, state, data, action, target)
+        def advance(bank, state, data, action, target, alive, stop_on_failure, rows=False):
+            """One batched step's bookkeeping: records are valid where the env was alive before it.
+            ``rows``: the frame and failure tests row by row (``_rowwise``), else vmapped."""
+            if rows:
+                new, rec = _rowwise(lambda s, d, a, t: post(bank, s, d, a, t), state, data, action, target)
+            else:
+                new, rec = jax.vmap(post, in_axes=(None, 0, 0, 0, 0))(bank, state, data, action, target)
             end = new.frame >= bank.length[new.clip] - 1
             stop = rec["nonfinite"] | (rec["failed"] if stop_on_failure else False)
             keep = lambda n, o: jnp.where(alive.reshape((-1,) + (1,) * (n.ndim - 1)), n, o)  # noqa: E731
@@ -292,7 +369,7 @@ class Evaluator:
                 data = template.replace(**{k: v.astype(getattr(template, k).dtype) for k, v in fields.items()})
                 return env.start_at(bank, clip, 0, data, jax.random.key(0))
 
-            return jax.vmap(one)(fields, clips)
+            return _rowwise(one, fields, clips)
 
         def reset(bank, clips):
             keys = jax.random.split(jax.random.key(0), clips.shape[0])
@@ -312,12 +389,12 @@ class Evaluator:
         def mujoco_post(bank, state, fields, action, target, alive, stop_on_failure):
             data = jax.vmap(lambda d, f: d.replace(**{k: v.astype(getattr(d, k).dtype) for k, v in f.items()}))(
                 state.data, fields)
-            return advance(bank, state, data, action, target, alive, stop_on_failure)
+            return advance(bank, state, data, action, target, alive, stop_on_failure, rows=True)
 
         self._reset = jax.jit(reset)
         self._mujoco_init = jax.jit(mujoco_init)
-        self._policy = jax.jit(lambda params, state: jax.vmap(policy, in_axes=(None, 0))(
-            params, jax.vmap(env.observe)(state)))
+        # MuJoCo backend: observation and policy row by row, so that a rollout does not depend on its batch
+        self._policy = jax.jit(lambda params, state: _rowwise(lambda s: policy(params, env.observe(s)), state))
         self._mjx_chunk = jax.jit(mjx_chunk, static_argnums=4)
         self._mujoco_post = jax.jit(mujoco_post, static_argnums=6)
 
@@ -437,7 +514,7 @@ class Evaluator:
         expected = int(self.bank_np.length[tr["clip"]]) - 1
         if k == 0:
             m = {"success": False, "success_release": False, "failure_frame": 0, "failure_reason": "nonfinite",
-                 "n_frames": 0, "n_eval_frames": 0, **{key: math.nan for key in metrics.METRIC_KEYS[1:]}}
+                 "failure_body": -1, "n_frames": 0, "n_eval_frames": 0, **{key: math.nan for key in metrics.METRIC_KEYS[1:]}}
         else:
             args = (tr["ref_root_pos"][:k], tr["root_pos"][:k], tr["ref_root_quat"][:k], tr["root_quat"][:k],
                     tr["ref_body_pos"][:k], tr["body_pos"][:k], tr["target"][:k])
@@ -499,6 +576,9 @@ def evaluate_sets(policy_path, sets, backend: str = DEFAULT_BACKEND, num_envs: i
                "backend": backend, "source": es.source, "robot": whole.robot_name, "n_motions": es.n_motions,
                "seed": whole.config.get("seed"), "iteration": whole.iteration, "policy": str(whole.path),
                "left_out": [dataclasses.asdict(x) for x in es.left_out], "clips": clips, "windows": windows}
+        names = whole.robot.tracked_bodies
+        row.update(metrics.failure_causes(clips, names))  # why whole clips and windows failed
+        row.update({f"window_{k}": v for k, v in metrics.failure_causes(windows, names).items()})
         # the per-clip record the report resamples; the row's intervals come from it as stored (rounded)
         record = intervals.encode(intervals.from_metrics(clips, windows))
         row.update(intervals.row_intervals(intervals.decode(record)), outcomes=record)
@@ -569,4 +649,14 @@ def format_table(results: list[dict]) -> str:
     for r in results:
         for x in r.get("left_out", ()):
             lines.append(f"left out of {r['set']}: {x['clip']} ({x['reason']}: {x['detail']})")
+    for r in results:
+        parts = []
+        for kind, p in (("clips", ""), ("windows", "window_")):
+            if f"{p}fail_tilt" not in r:
+                continue
+            counts = ", ".join(f"{c} {r[f'{p}fail_{c}']}" for c in metrics.CAUSES.values() if r[f"{p}fail_{c}"])
+            body = f" (body most off: {r[f'{p}fail_top_body']})" if r[f"{p}fail_top_body"] else ""
+            parts.append(f"{kind}: {counts or 'none'}{body}")
+        if parts:
+            lines.append(f"failures of {r['set']} by cause: " + "; ".join(parts))
     return "\n".join(lines)

@@ -85,6 +85,15 @@ def write_frames(frames: list[np.ndarray], out, fps: float) -> Path:
     return out
 
 
+def video_rollout(policy_path, m: motion_mod.Motion, robot: str, backend: str = "mujoco"):
+    """(Evaluator, trajectory, metrics) of the rollout ``render_video`` shows: clip ``m`` from its first
+    frame to its end, past a failure, and its metrics cut at the first failure, as ``study eval`` records
+    them (the evaluation's rollouts do not depend on their batch: ``evaluate._rowwise``)."""
+    ev = Evaluator(policy_path, [m], robot=robot)
+    tr = ev.rollout([0], backend=backend, num_envs=1, stop_on_failure=False)[0]
+    return ev, tr, ev.window_metrics(_until_failure(tr))
+
+
 def render_video(policy_path, clip: str, out, robot: str | None = None, seconds: float | None = None,
                  backend: str = "mujoco", width: int = 320, height: int = 400, fps: float = 25.0,
                  motions_dir=None, motion: motion_mod.Motion | None = None) -> dict:
@@ -106,9 +115,7 @@ def render_video(policy_path, clip: str, out, robot: str | None = None, seconds:
             m = m.frames(0, max(2, min(m.num_frames, int(round(seconds / DT_CONTROL)) + 1)))
         if m.num_frames < 2:
             raise ValueError(f"clip {m.name!r} has {m.num_frames} frame(s); a rollout needs 2")
-        ev = Evaluator(policy_path, [m], robot=name)
-        tr = ev.rollout([0], backend=backend, num_envs=1, stop_on_failure=False)[0]
-        met = ev.window_metrics(_until_failure(tr))
+        ev, tr, met = video_rollout(policy_path, m, name, backend)
         ref_q = ev.bank_np.qpos[ev.bank_np.clip_rows(0)][:tr["steps"] + 1]
         sim_q = np.concatenate([tr["qpos0"][None], tr["qpos"]], 0)
         every = max(1, int(round(1.0 / (fps * DT_CONTROL))))

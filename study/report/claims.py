@@ -37,7 +37,7 @@ import numpy as np
 import pandas as pd
 
 from study import paths
-from study.report import data, progress
+from study.report import data, progress, tables
 from study.report.uncertainty import Diff, Held, reward_diff
 from study.schema import CLAIMS, SCOPES, check_claim
 
@@ -464,6 +464,17 @@ def scope_section(sw: data.Sweep) -> list[str]:
     return out
 
 
+def failures_section(sw: data.Sweep) -> list[str]:
+    """Why the held-out rollouts of the done cells failed (eval.parquet fail_*, window_fail_*): failed
+    whole clips and windows per method and set, with the top cause; nothing for tables without them."""
+    ev = sw.eval
+    if ev is None or ev.empty or "fail_body_height" not in ev.columns or ev["fail_body_height"].isna().all():
+        return []
+    return ["Why held-out rollouts failed (summed over seeds; the test that fired at the first failing frame, "
+            "and for the body-height test the body most often furthest off):", "",
+            tables.failure_markdown(tables.failure_table(ev, sw.cells)).rstrip("\n"), ""]
+
+
 # The claim blocks, per claim kind (sweep file key `claim`, study.schema.CLAIMS); a kind without
 # one here (rank, gpu_budget) gets a line naming its done cells and figures.
 SECTIONS = {"sources": sources_section, "transfer": transfer_section, "peft": peft_section, "scope": scope_section,
@@ -524,7 +535,7 @@ def claims_markdown(results_dir: str | Path, shown: str = "results", sweeps_dir:
             missing.setdefault(sf.claim, []).append(f"`{shown}/{sf.name}/`")
             continue
         if sf.claim in SECTIONS:
-            sec = SECTIONS[sf.claim](sw)
+            sec = SECTIONS[sf.claim](sw) + failures_section(sw)
             if sf.claim == "sources" and sw.progress is not None and not sw.progress.empty:
                 sec += progress_section(sf, sw, shown)
         else:

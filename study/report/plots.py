@@ -37,7 +37,7 @@ Conventions:
   built-in robots' sets (``mjcf = "builtin:..."``: no clips of their own) count as
   synthetic and the others as unknown. A set built from synthetic clips is named
   "<set> set (synthetic clips)" (partly: "... (partly synthetic clips)") in titles,
-  legends and captions, never "OMOMO" or "LAFAN".
+  legends and captions, never "Upper-body moves" or "LAFAN".
 """
 
 from __future__ import annotations

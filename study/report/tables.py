@@ -1,11 +1,13 @@
-"""The cost table (trainable %, FPS, seconds per iteration) and its markdown and LaTeX forms."""
+"""The cost table (trainable %, FPS, seconds per iteration) and its markdown and LaTeX forms, and the
+failure-cause table (why held-out rollouts failed, per method and set)."""
 
 from __future__ import annotations
 
 
 import pandas as pd
 
-from study.report.data import final_stats, join_cells, ordered_labels
+from study import schema
+from study.report.data import final_stats, join_cells, ordered_labels, set_name
 
 
 COST_COLUMNS = (  # column, header, format, lower is better
@@ -81,4 +83,60 @@ def table_latex(table: pd.DataFrame) -> str:
             vals.append(rf"\textbf{{{s}}}" if best.get(c) == i else s)
         lines.append(_tex(str(r["method"])) + " & " + " & ".join(vals) + r" \\")
     lines += [r"\bottomrule", r"\end{tabular}"]
+    return "\n".join(lines) + "\n"
+
+
+CAUSE_NAMES = {"root_height": "root height", "tilt": "tilt", "body_height": "body height",
+               "nonfinite": "diverged"}  # schema.FAIL_CAUSES as the table names them
+
+
+def _top_cause(rows: pd.DataFrame, prefix: str) -> str:
+    """The cause with most failures summed over ``rows`` ("n/a" where the rows predate the columns, "-"
+    where nothing failed), with the body most often furthest off when it is body height."""
+    cols = [f"{prefix}fail_{c}" for c in schema.FAIL_CAUSES]
+    if any(c not in rows.columns for c in cols) or pd.isna(rows[cols].to_numpy()).all():
+        return "n/a"
+    sums = {c: int(pd.to_numeric(rows[f"{prefix}fail_{c}"], errors="coerce").fillna(0).sum())
+            for c in schema.FAIL_CAUSES}
+    if not any(sums.values()):
+        return "-"
+    top = max(schema.FAIL_CAUSES, key=lambda c: sums[c])  # ties: the first in FAIL_CAUSES
+    out = f"{CAUSE_NAMES[top]} ({sums[top]})"
+    body = rows.get(f"{prefix}fail_top_body")
+    if top == "body_height" and body is not None:
+        weight = pd.to_numeric(rows[f"{prefix}fail_body_height"], errors="coerce").fillna(0)
+        by = weight[body.fillna("") != ""].groupby(body).sum()
+        if len(by):
+            out += f": {by.sort_values(ascending=False, kind='stable').index[0]}"
+    return out
+
+
+def failure_table(evals: pd.DataFrame, cells: pd.DataFrame) -> pd.DataFrame:
+    """Why held-out rollouts failed, one row per method and set: failed whole clips and windows (summed
+    over seeds, of all evaluated) and the top cause of each (``_top_cause``: eval.parquet fail_* and
+    window_fail_*)."""
+    ev = join_cells(evals, cells)
+    rows = []
+    for l in ordered_labels(cells):
+        d = ev[ev["label"] == l]
+        for st, g in d.groupby("set", sort=False):
+            n = int(g["n_clips"].sum())
+            nw = int(g["n_windows"].sum())
+            rows.append({
+                "method": l, "set": set_name(str(st), g["source"].iloc[0] if "source" in g else None),
+                "failed_clips": f"{round(n - (g['success_rate'] * g['n_clips']).sum())} of {n}",
+                "clip_cause": _top_cause(g, ""),
+                "failed_windows": f"{round(nw - (g['window_success_rate'] * g['n_windows']).sum())} of {nw}",
+                "window_cause": _top_cause(g, "window_"),
+            })
+    return pd.DataFrame(rows, columns=["method", "set", "failed_clips", "clip_cause", "failed_windows",
+                                       "window_cause"])
+
+
+def failure_markdown(table: pd.DataFrame) -> str:
+    """Markdown of ``failure_table``."""
+    lines = ["| Method | Set | Failed clips | Top cause (clips) | Failed windows | Top cause (windows) |",
+             "| --- | --- | ---: | --- | ---: | --- |"]
+    lines += [f"| {r.method} | {r.set} | {r.failed_clips} | {r.clip_cause} | {r.failed_windows} | {r.window_cause} |"
+              for r in table.itertuples()]
     return "\n".join(lines) + "\n"

@@ -40,7 +40,7 @@ namespace of their inputs, so they also work under ``jax.jit``); ``rollout_metri
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -157,8 +157,9 @@ def rollout_metrics(
     ``actions``: ``(T, N)`` policy outputs in rad; ``anchor``: index of the body that
     bodies are taken relative to for MPJPE (default: the root position, body 0, which is then
     left out of the mean like the anchor); ``term``: the failure criterion.
-    Returns success, failure_frame (-1 if none), failure_reason, n_frames,
-    n_eval_frames and the four error metrics.
+    Returns success, failure_frame (-1 if none), failure_reason (the tests that fired there, joined
+    with '+'), failure_body (index into the tracked bodies of the one with the largest height error
+    where the body-height test fired, else -1), n_frames, n_eval_frames and the four error metrics.
     """
     ref_root_pos = np.asarray(ref_root_pos, dtype=np.float64)
     root_pos = np.asarray(root_pos, dtype=np.float64)
@@ -190,8 +191,10 @@ def rollout_metrics(
         f = int(np.argmax(failed))
         end = f + 1
         reason = "+".join(k for k, v in terms.items() if v[f])
+        # the tracked body furthest off in height where the body-height test fired (reporting only)
+        body = int(np.argmax(np.abs(body_pos[f, :, 2] - ref_body_pos[f, :, 2]))) if terms["body_height"][f] else -1
     else:
-        f, end, reason = -1, n, ""
+        f, end, reason, body = -1, n, "", -1
 
     if anchor is None:
         a_ref, a = ref_root_pos[:end, None], root_pos[:end, None]
@@ -214,6 +217,7 @@ def rollout_metrics(
         "success": f < 0,
         "failure_frame": f,
         "failure_reason": reason,
+        "failure_body": body,
         "n_frames": n,
         "n_eval_frames": end,
         "mpjpe_mm": mpjpe,
@@ -246,4 +250,36 @@ def aggregate(clips: Iterable[Mapping]) -> dict:
     for k in METRIC_KEYS[1:]:
         v = np.asarray([c[k] for c in clips], dtype=np.float64)
         out[k] = float(np.mean(v[~np.isnan(v)])) if (~np.isnan(v)).any() else math.nan
+    return out
+
+
+# Failure causes a held-out row counts (eval.parquet fail_* and window_fail_*): the test that fired at
+# a failed rollout's first failing frame (failure_reason), or a diverged simulation.
+CAUSES = dict(zip(("root_height", "root_ori", "body_height", "nonfinite"), schema.FAIL_CAUSES))  # reason -> cause
+CAUSE_COLUMNS = schema.FAIL_COLUMNS
+
+
+def failure_causes(clips: Iterable[Mapping], body_names: Sequence[str]) -> dict:
+    """Counts of a set's failed rollouts by cause: ``fail_root_height``, ``fail_tilt``, ``fail_body_height``
+    and ``fail_nonfinite`` (rollouts, int), and ``fail_top_body``: the tracked body (``body_names``, indexed
+    by ``failure_body``) most often furthest off where the body-height test ended a rollout ("" if never;
+    ties go to the first in body order).
+
+    A rollout whose tests fired together counts under each of them; one stopped by the simulation's float32
+    test at a frame whose float64 errors sit on a threshold (failure_reason "threshold") under none.
+    """
+    out = {f"fail_{c}": 0 for c in CAUSES.values()}
+    bodies = np.zeros(len(body_names), np.int64)
+    for c in clips:
+        if c["success"]:
+            continue
+        for r in filter(None, str(c["failure_reason"]).split("+")):
+            if r in CAUSES:
+                out[f"fail_{CAUSES[r]}"] += 1
+        b = int(c.get("failure_body", -1))
+        if b >= 0 and "body_height" in str(c["failure_reason"]).split("+"):
+            if b >= len(body_names):
+                raise ValueError(f"failure_body {b} of {c.get('name', 'a rollout')}: only {len(body_names)} tracked bodies")
+            bodies[b] += 1
+    out["fail_top_body"] = str(body_names[int(np.argmax(bodies))]) if bodies.any() else ""
     return out
