@@ -10,17 +10,12 @@ from __future__ import annotations
 
 import math
 
-import equinox as eqx
-import jax
-import jax.numpy as jnp
 import pytest
 
 from study.evaluation import evaluate, video
 from study.motions import synthetic
-from study.policy import nets, peft
-from study.rl import checkpoint, policy_file, ppo, train
-from study.rl.cell import NetConfig
 from study.robots import model as robots
+from test_evaluate import write_toy_policy
 
 
 @pytest.fixture(scope="module")
@@ -38,19 +33,7 @@ def clips(toy):
 @pytest.fixture(scope="module")
 def policy_path(tmp_path_factory, toy, clips):
     """A fresh toy_a MLP policy file whose scaled-up output layer moves the joints (test_evaluate's)."""
-    cell = train.Cell(source="toy_a", target="toy_a", backbone="mlp", num_envs=4, iterations=1,
-                      ppo=ppo.PPOConfig(num_steps=4, minibatches=2), net=NetConfig(hidden=(32, 32)))
-    prog = train.make_train(cell, motions=[clips[0]])
-    masks = peft.masks(cell.peft_spec)
-    shapes = jax.eval_shape(prog.init, jax.random.key(0), masks, jnp.ones(prog.n_clips), prog.hp, prog.maps,
-                            prog.bank, prog.source)  # traced only
-    net = nets.init(jax.random.key(1), prog.net_spec)
-    net = eqx.tree_at(lambda n: n.actor.out.w, net, net.actor.out.w * 100.0)
-    tree = {"net": net, "log_std": jnp.full((toy.num_joints,), math.log(0.6), jnp.float32),
-            "norm": ppo.norm_init(shapes.norm["mean"])}
-    path = tmp_path_factory.mktemp("policy") / "policy_0.eqx"
-    checkpoint.save(path, jax.device_get(tree), policy_file.config(cell), 1, extra={"status": 0})
-    return path
+    return write_toy_policy(tmp_path_factory.mktemp("policy") / "policy_0.eqx", toy, clips[0])
 
 
 def _same(a, b) -> bool:

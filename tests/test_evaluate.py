@@ -53,22 +53,28 @@ def clips(toy):
             "lift_small": _lifted(toy, 0.07, 0.2)}  # stays below every threshold
 
 
-@pytest.fixture(scope="module")
-def policy_path(tmp_path_factory, toy, clips):
-    """A policy checkpoint as train_group writes it: a fresh toy_a MLP (hidden 32, 32), its output
-    layer scaled up so that the actions move the joints (about 0.1 rad) instead of holding the pose."""
+def write_toy_policy(path, toy, clip):
+    """Write at ``path`` a policy checkpoint as train_group writes it: a fresh toy_a MLP (hidden 32, 32),
+    its output layer scaled up so that the actions move the joints (about 0.1 rad) instead of holding
+    the pose; ``clip`` (a Motion of ``toy``) builds the training program its shapes come from. Also
+    used by test_eval_batch."""
     cell = train.Cell(source="toy_a", target="toy_a", backbone="mlp", num_envs=4, iterations=1,
                       ppo=ppo.PPOConfig(num_steps=4, minibatches=2), net=NetConfig(hidden=(32, 32)))
-    prog = train.make_train(cell, motions=[clips["stand"]])
+    prog = train.make_train(cell, motions=[clip])
     masks = peft.masks(cell.peft_spec)
     shapes = jax.eval_shape(prog.init, jax.random.key(0), masks, jnp.ones(prog.n_clips), prog.hp, prog.maps, prog.bank, prog.source)  # traced only
     net = nets.init(jax.random.key(1), prog.net_spec)
     net = eqx.tree_at(lambda n: n.actor.out.w, net, net.actor.out.w * 100.0)
     tree = {"net": net, "log_std": jnp.full((toy.num_joints,), math.log(0.6), jnp.float32),
             "norm": ppo.norm_init(shapes.norm["mean"])}
-    path = tmp_path_factory.mktemp("policy") / "policy_0.eqx"
     checkpoint.save(path, jax.device_get(tree), policy_file.config(cell), 1, extra={"status": 0})
     return path
+
+
+@pytest.fixture(scope="module")
+def policy_path(tmp_path_factory, toy, clips):
+    """A fresh toy_a MLP policy file (``write_toy_policy``)."""
+    return write_toy_policy(tmp_path_factory.mktemp("policy") / "policy_0.eqx", toy, clips["stand"])
 
 
 @pytest.fixture(scope="module")

@@ -222,23 +222,27 @@ def test_cli_export_and_bench(lora_file, tmp_path, capsys):
 
 
 def test_eval_onnx_gives_the_jax_metrics(tmp_path, monkeypatch, capsys):
-    """`study eval --onnx` on toy_a's held-out sets rolls out in MuJoCo with onnxruntime acting and gives
-    the JAX policy's metrics: the same successes and failure frames, errors within float noise."""
+    """`study eval --onnx` on toy_a's held-out sets rolls out in MuJoCo with onnxruntime acting (evaluate's
+    ``policy_fn``) and gives the JAX policy's metrics: the same successes and failure frames, errors within
+    float noise. The export ran in the folder with a relative path, which the metadata keeps and the eval,
+    run there, follows to the policy file."""
+    monkeypatch.chdir(tmp_path)
     cell = _cell("mlp", "scratch")
     _policy(tmp_path / "policy_0.eqx", cell, out_gain=100.0)  # actions that move the joints
-    onnx_export.export(tmp_path / "policy_0.eqx", tmp_path / "p.onnx")
+    meta = onnx_export.export("policy_0.eqx", "p.onnx")
+    assert meta["policy_file"] == "policy_0.eqx"  # as given, not this machine's absolute path
     kw = dict(robot="toy_a", sets=("static",), window_s=0.2, max_clips=3)
     want = evaluate.evaluate_policy(tmp_path / "policy_0.eqx", backend="mujoco", **kw)
     calls = []
     real_run = onnx_export.run
     monkeypatch.setattr(onnx_export, "run", lambda s, o: calls.append(o.shape) or real_run(s, o))
     out = tmp_path / "eval.json"
-    rc = cli.main(["eval", "--onnx", str(tmp_path / "p.onnx"), "--robot", "toy_a", "--sets", "static",
+    rc = cli.main(["eval", "--onnx", "p.onnx", "--robot", "toy_a", "--sets", "static",
                    "--window-s", "0.2", "--max-clips", "3", "--out", str(out)], modules=("study.evaluation.cli",))
     text = capsys.readouterr().out
     assert rc == 0, text
     assert "policy run by onnxruntime from" in text and calls  # the ONNX policy acted
-    assert evaluate.Evaluator.__name__ == "Evaluator"  # the JAX Evaluator is back
+    assert {shape[1] for shape in calls} == {onnx_export.metadata("p.onnx")["observation"]["size"]}
     got = json.loads(out.read_text())
     assert len(got) == len(want) == 1
     g, w = got[0], want[0]
@@ -251,3 +255,28 @@ def test_eval_onnx_gives_the_jax_metrics(tmp_path, monkeypatch, capsys):
         assert g[k] == pytest.approx(w[k], rel=1e-3, abs=1e-3), k
     with pytest.raises(ValueError, match=r"p\.onnx: an ONNX policy is evaluated with --backend mujoco, not 'mjx'"):
         onnx_export.evaluate_onnx(tmp_path / "p.onnx", backend="mjx", **kw)
+
+
+def test_policy_fn_hook(lora_file, tmp_path):
+    """evaluate's ``policy_fn`` hook: refused with the MJX backend and when not callable (one-line errors,
+    before anything is built), and its output checked: a pair (action, joint_pos_target) of (E, N) each."""
+    _, path = lora_file
+    fn = lambda obs: (None, None)  # noqa: E731
+    with pytest.raises(ValueError, match=r"^policy_fn runs with backend 'mujoco' only"):
+        evaluate.evaluate_policy(path, backend="mjx", policy_fn=fn)
+    with pytest.raises(ValueError, match=r"^policy_fn runs with backend 'mujoco' only"):
+        evaluate.evaluate_sets(path, [], backend="mjx", policy_fn=fn)
+    with pytest.raises(TypeError, match="policy_fn must be callable"):
+        evaluate.evaluate_sets(path, [], policy_fn="not a function")
+    ev = object.__new__(evaluate.Evaluator)  # only the output check, no compiled rollout
+    ev.robot = robots.load("toy_b")
+    obs = {"joint_pos": np.zeros((3, 2, 20), np.float32)}
+    ev.policy_fn = lambda o: (np.zeros((3, 20)), np.ones((3, 20)))
+    a, q = ev._call_policy_fn(obs)
+    assert a.dtype == q.dtype == jnp.float32 and a.shape == q.shape == (3, 20) and float(q[0, 0]) == 1.0
+    ev.policy_fn = lambda o: np.zeros((3, 20))
+    with pytest.raises(ValueError, match=r"policy_fn returned ndarray; expected \(action, joint_pos_target\)"):
+        ev._call_policy_fn(obs)
+    ev.policy_fn = lambda o: (np.zeros((3, 19)), np.zeros((3, 20)))
+    with pytest.raises(ValueError, match=r"expected \(3, 20\) each"):
+        ev._call_policy_fn(obs)

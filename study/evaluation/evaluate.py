@@ -46,6 +46,16 @@ program, so ``study video`` (one clip alone) fails at the frame ``study eval`` r
 rounded differently with the number of rows (G1's ``sub3_largebox_003`` failed at 5.72 s among the five
 static clips and never alone). MJX steps its physics batched (vmapped), as training does.
 
+Another implementation of the policy (the ONNX graph of ``study export-onnx`` in onnxruntime) acts
+through ``policy_fn`` (``evaluate_policy``, ``evaluate_sets``, ``Evaluator``; MuJoCo backend only): a
+callable given each control step's observation terms of the batch's E rollouts (ended and padding
+rows included; their outputs are not used), numpy ``{term: (E, steps, size)}`` built by the
+environment's own code (``Env.observe``, row by row), that returns numpy ``(action,
+joint_pos_target)``, each ``(E, N)``: the action in the robot's action units (the next observation's
+``last_action``) and the joint-position targets sent to the actuators (rad). The rollout, records and
+metrics are the evaluation's own, and the policy file still gives the cell and environment. Without
+it the policy file's JAX policy acts, row by row.
+
 Both build observations with the environment's own code (``Env.advance`` on an ``mjx.Data``
 that carries the MuJoCo fields the observation reads: qpos, qvel, xpos, xquat, cvel,
 subtree_com, geom_xpos, as they stand after the last substep, exactly as in MJX), so they
@@ -287,14 +297,28 @@ def _rowwise(f, *args):
     return jax.lax.map(lambda a: f(*a), args)
 
 
+def _check_policy_fn(policy_fn, backend: str | None = None) -> None:
+    """Refuse a ``policy_fn`` that is not callable, or with the MJX backend (its compiled rollout has no host step)."""
+    if policy_fn is not None and not callable(policy_fn):
+        raise TypeError(f"policy_fn must be callable (observations -> (action, joint_pos_target)), got "
+                        f"{type(policy_fn).__name__}")
+    if policy_fn is not None and backend == "mjx":
+        raise ValueError("policy_fn runs with backend 'mujoco' only: the MJX rollout is one compiled program")
+
+
 class Evaluator:
     """A policy rebuilt on a bank of evaluation clips, with the compiled rollout functions.
 
     ``clip_ids`` index ``windows`` (the bank: whole clips or windows). Compiled functions
     are kept, so several rollouts of one Evaluator compile once per backend and batch size.
+    ``policy_fn`` (optional; MuJoCo backend only): computes the actions in place of the policy
+    file's JAX policy, from numpy observation terms {term: (E, steps, size)} to numpy
+    ``(action, joint_pos_target)`` (E, N) each (the module docstring).
     """
 
-    def __init__(self, policy_path, windows, robot: str | None = None):
+    def __init__(self, policy_path, windows, robot: str | None = None, policy_fn=None):
+        _check_policy_fn(policy_fn)
+        self.policy_fn = policy_fn
         self.path = Path(policy_path)
         config = checkpoint.header(self.path)[0]
         self.cell = cell_for_eval(config, self.path)  # a file without a cell fails here, naming it
@@ -394,9 +418,26 @@ class Evaluator:
         self._reset = jax.jit(reset)
         self._mujoco_init = jax.jit(mujoco_init)
         # MuJoCo backend: observation and policy row by row, so that a rollout does not depend on its batch
-        self._policy = jax.jit(lambda params, state: _rowwise(lambda s: policy(params, env.observe(s)), state))
+        if self.policy_fn is None:
+            self._policy = jax.jit(lambda params, state: _rowwise(lambda s: policy(params, env.observe(s)), state))
+        else:
+            observe = jax.jit(lambda state: _rowwise(env.observe, state))
+            self._policy = lambda params, state: self._call_policy_fn(observe(state))
         self._mjx_chunk = jax.jit(mjx_chunk, static_argnums=4)
         self._mujoco_post = jax.jit(mujoco_post, static_argnums=6)
+
+    def _call_policy_fn(self, obs):
+        """``policy_fn`` on the observations (numpy), its (action, target) checked and as float32 arrays."""
+        obs = jax.device_get(obs)
+        E, n = jax.tree.leaves(obs)[0].shape[0], self.robot.num_joints
+        out = self.policy_fn(obs)
+        if not (isinstance(out, (tuple, list)) and len(out) == 2):
+            raise ValueError(f"policy_fn returned {type(out).__name__}; expected (action, joint_pos_target)")
+        a, q = (np.asarray(x, np.float32) for x in out)
+        if a.shape != (E, n) or q.shape != (E, n):
+            raise ValueError(f"policy_fn returned action {a.shape} and joint_pos_target {q.shape}; expected ({E}, {n}) "
+                             "each")
+        return jnp.asarray(a), jnp.asarray(q)
 
     # ------------------------------------------------------------------ rollouts
     def rollout(self, clip_ids, backend: str = "mjx", num_envs: int | None = None,
@@ -411,6 +452,7 @@ class Evaluator:
         """
         if backend not in BACKENDS:
             raise ValueError(f"backend {backend!r}; valid: {', '.join(BACKENDS)}")
+        _check_policy_fn(self.policy_fn, backend)
         clip_ids = [int(c) for c in clip_ids]
         if not clip_ids:
             return []
@@ -544,9 +586,11 @@ def _summary(clips: list[dict], prefix: str = "") -> dict:
 
 
 def evaluate_sets(policy_path, sets, backend: str = DEFAULT_BACKEND, num_envs: int | None = None,
-                  robot: str | None = None) -> list[dict]:
+                  robot: str | None = None, policy_fn=None) -> list[dict]:
     """Evaluate a policy on EvalSets: each set's whole clips (success = tracked to the end, the paper's
     metric; MPJPE, base errors, smoothness) and its windows (window success, tracked share, MPJPE).
+    ``policy_fn``: the actions from another implementation of the policy (MuJoCo backend only; the
+    module docstring), the policy file giving the rest.
 
     One dict per set: the eval.parquet columns (``EVAL_COLUMNS``) plus ``source``, ``robot``,
     ``n_motions``, ``seed``, ``iteration``, ``policy``, ``left_out`` and per-clip / per-window
@@ -554,9 +598,10 @@ def evaluate_sets(policy_path, sets, backend: str = DEFAULT_BACKEND, num_envs: i
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend {backend!r}; valid: {', '.join(BACKENDS)}")
+    _check_policy_fn(policy_fn, backend)
     sets = list(sets)
-    whole = Evaluator(policy_path, [c for es in sets for c in es.clips], robot=robot)
-    wins = Evaluator(policy_path, [w for es in sets for w in es.windows], robot=robot)
+    whole = Evaluator(policy_path, [c for es in sets for c in es.clips], robot=robot, policy_fn=policy_fn)
+    wins = Evaluator(policy_path, [w for es in sets for w in es.windows], robot=robot, policy_fn=policy_fn)
     n_c = num_envs or min(max(len(es.clips) for es in sets), DEFAULT_MAX_ENVS)
     n_w = num_envs or min(max(len(es.windows) for es in sets), DEFAULT_MAX_ENVS)
     results, oc, ow = [], 0, 0
@@ -600,12 +645,14 @@ def policy_robot(policy_path) -> str:
 def evaluate_policy(policy_path, robot: str | None = None, sets=SETS, window_s: float = 10.0,
                     max_clips: int | None = None, backend: str = DEFAULT_BACKEND, num_envs: int | None = None,
                     motions_dir=None, motions: dict | None = None, synthetic: bool = False,
-                    window_stride_s: float | None = WINDOW_STRIDE_S) -> list[dict]:
+                    window_stride_s: float | None = WINDOW_STRIDE_S, policy_fn=None) -> list[dict]:
     """Evaluate a policy checkpoint on the held-out sets of its target robot; one dict per set
     (``evaluate_sets``). ``max_clips`` caps the windows per set; ``synthetic`` allows synthetic
-    sets for a real robot that has no held-out clips."""
+    sets for a real robot that has no held-out clips; ``policy_fn`` computes the actions from the
+    observations in place of the checkpoint's JAX policy (MuJoCo backend only; the module docstring)."""
     if backend not in BACKENDS:
         raise ValueError(f"backend {backend!r}; valid: {', '.join(BACKENDS)}")
+    _check_policy_fn(policy_fn, backend)
     if isinstance(sets, str):
         sets = tuple(s for s in sets.split(",") if s)
     name = policy_robot(policy_path)
@@ -615,7 +662,7 @@ def evaluate_policy(policy_path, robot: str | None = None, sets=SETS, window_s: 
     r = robots_mod.load(name)
     es = heldout_sets(r, sets, window_s, max_clips, motions_dir, motions, synthetic=synthetic,
                       window_stride_s=window_stride_s)
-    return evaluate_sets(policy_path, es, backend, num_envs, robot=name)
+    return evaluate_sets(policy_path, es, backend, num_envs, robot=name, policy_fn=policy_fn)
 
 
 def _n_of(r: dict) -> str:

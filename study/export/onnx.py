@@ -21,12 +21,14 @@ The graph is built with the ``onnx`` package's helper API (opset ``OPSET``) and 
 onnxruntime. Its ``metadata_props`` hold what a controller needs (``METADATA_KEYS``; JSON values):
 joint names in order, kp, kd, action scale, default pose, control period and the observation
 layout. MLP, Transformer and Sonic-style actors; every method (scratch, full, lora, adapter, prefix).
+``policy_file`` is the policy file's path as given to ``export`` (a relative path stays relative, so
+a file made on one machine does not carry its folder layout): ``study eval --onnx FILE`` finds the
+policy file from it when run from the directory the export ran in, or takes it as its argument.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import math
 import platform
@@ -42,6 +44,7 @@ from onnx import TensorProto, helper, numpy_helper
 
 from study import align as align_mod, schema as obs_mod
 from study.policy import nets, peft
+from study.rl.ppo import NORM_CLIP, NORM_EPS  # ppo.norm_apply's defaults, which the graph's normalizer uses
 from study.robots import model as robots_mod
 from study.robots.config import DT_CONTROL
 
@@ -57,7 +60,6 @@ METADATA_KEYS = ("format", "robot", "source_robot", "backbone", "method", "align
                  "kp", "kd", "action_scale", "default_joint_pos", "control_dt", "action_clip", "observation",
                  "outputs", "policy_file", "iteration")
 ACTION_CLIP = 100.0  # Env.step / Env.ctrl clip the policy action to +-100
-NORM_CLIP, NORM_EPS = 10.0, 1e-2  # ppo.norm_apply's defaults
 
 
 # --------------------------------------------------------------------------- observation layout
@@ -324,7 +326,7 @@ def build(tree: dict, cell, maps: dict, target, where: str = "policy") -> tuple[
 
 
 def _meta(cell, target, layout, policy_path, iteration: int) -> dict[str, str]:
-    """The controller's facts as metadata_props (JSON values)."""
+    """The controller's facts as metadata_props (JSON values); ``policy_file`` as given (not resolved)."""
     obs = {"input": INPUT, "size": sum(t.width for t in layout), "history": cell.env.history,
            "future_frames": cell.env.future_frames, "future_dt": cell.env.future_dt,
            "order": "terms in order, each (steps, size) row-major; history oldest step first, reference nearest "
@@ -340,13 +342,14 @@ def _meta(cell, target, layout, policy_path, iteration: int) -> dict[str, str]:
                                  "observation's last_action",
                      OUTPUTS[1]: "joint position targets (rad): default_joint_pos + action_scale * action, for PD "
                                  "control with kp, kd"},
-         "policy_file": str(Path(policy_path).resolve()), "iteration": int(iteration)}
+         "policy_file": str(policy_path), "iteration": int(iteration)}
     assert tuple(d) == METADATA_KEYS
     return {k: json.dumps(v) for k, v in d.items()}
 
 
 def export(policy_path, out) -> dict:
-    """Write the ONNX policy of the policy file ``policy_path`` at ``out``; returns its metadata (decoded)."""
+    """Write the ONNX policy of the policy file ``policy_path`` at ``out``; returns its metadata (decoded).
+    The metadata's ``policy_file`` is ``policy_path`` as given, relative to the current directory if it is."""
     from study.rl import policy_file, train  # the training stack, for export only
 
     policy_path, out = Path(policy_path), Path(out)
@@ -447,37 +450,19 @@ def format_bench(r: dict) -> str:
             f"control period)")
 
 
-@contextlib.contextmanager
-def _onnx_evaluators(onnx_path, layout):
-    """While open, ``evaluate.evaluate_sets`` builds Evaluators whose policy step is the ONNX
-    policy in onnxruntime (one thread), fed the observations the environment's own code builds;
-    the rollout, records and metrics are the evaluation's own (MuJoCo backend)."""
-    from study.evaluation import evaluate
-
-    jax_evaluator = evaluate.Evaluator
-
-    class OnnxEvaluator(jax_evaluator):
-        def _build(self):
-            super()._build()
-            sess = session(onnx_path, 1)
-            observe = jax.jit(jax.vmap(self.env.observe))
-
-            def policy(params, state):  # replaces the jitted JAX policy of _run_mujoco
-                a, q = run(sess, flatten_obs(jax.device_get(observe(state)), layout))
-                return jnp.asarray(a), jnp.asarray(q)
-            self._policy = policy
-
-    evaluate.Evaluator = OnnxEvaluator
-    try:
-        yield
-    finally:
-        evaluate.Evaluator = jax_evaluator
+def _onnx_policy_fn(onnx_path, layout):
+    """``evaluate``'s ``policy_fn`` of the ONNX policy at ``onnx_path``: onnxruntime on one thread, fed the
+    observation terms the environment's own code builds (flattened in the graph's ``layout``)."""
+    sess = session(onnx_path, 1)
+    return lambda obs: run(sess, flatten_obs(obs, layout))
 
 
 def evaluate_onnx(onnx_path, policy_path=None, backend: str = "mujoco", **kw) -> list[dict]:
     """``evaluate.evaluate_policy`` with the ONNX policy at ``onnx_path`` acting: the held-out sets,
     clips, windows and metrics of its policy file (``policy_path``; default: the one its metadata
-    names). Only the MuJoCo backend (onnxruntime runs outside the compiled MJX rollout)."""
+    names, relative to the current directory if it was given so to ``export``). Only the MuJoCo backend
+    (onnxruntime runs outside the compiled MJX rollout); the ONNX policy acts through
+    ``evaluate_policy``'s ``policy_fn``."""
     from study.evaluation import evaluate
     from study.rl import checkpoint, policy_file
 
@@ -486,8 +471,8 @@ def evaluate_onnx(onnx_path, policy_path=None, backend: str = "mujoco", **kw) ->
         raise ValueError(f"{onnx_path}: an ONNX policy is evaluated with --backend mujoco, not {backend!r}")
     policy_path = Path(policy_path or meta["policy_file"])
     if not policy_path.is_file():
-        raise FileNotFoundError(f"{onnx_path}: its policy file {policy_path} does not exist: give it as the eval's "
-                                "policy argument")
+        raise FileNotFoundError(f"{onnx_path}: its policy file {policy_path} does not exist (a relative path is read "
+                                "from the current directory): give it as the eval's policy argument")
     cell = policy_file.cell_of(checkpoint.header(policy_path)[0], policy_path)
     target = robots_mod.load(cell.target)
     layout = layout_of(meta)
@@ -495,8 +480,7 @@ def evaluate_onnx(onnx_path, policy_path=None, backend: str = "mujoco", **kw) ->
     if meta["robot"] != target.name or layout != want:
         raise ValueError(f"{onnx_path}: its robot {meta['robot']!r} and observation layout are not those of the "
                          f"policy file {policy_path} ({target.name!r}); export that file again")
-    with _onnx_evaluators(onnx_path, layout):
-        rows = evaluate.evaluate_policy(policy_path, backend=backend, **kw)
+    rows = evaluate.evaluate_policy(policy_path, backend=backend, policy_fn=_onnx_policy_fn(onnx_path, layout), **kw)
     for r in rows:
         r["onnx"] = str(onnx_path)
     return rows

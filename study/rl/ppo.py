@@ -474,7 +474,11 @@ def norm_update(state, batch, mask=None):
     return {"mean": mean, "var": var, "count": tot}
 
 
-def norm_apply(state, x, clip=10.0, eps=1e-2):
+NORM_CLIP = 10.0  # norm_apply's default clip of a normalized observation
+NORM_EPS = 1e-2  # norm_apply's default eps added to the std (rsl_rl's)
+
+
+def norm_apply(state, x, clip=NORM_CLIP, eps=NORM_EPS):
     """(x - mean) / (std + eps), clipped to [-clip, clip] (rsl_rl's eps); any leading axes."""
     return jax.tree.map(
         lambda m, v, a: jnp.clip((a - m) / (jnp.sqrt(v) + eps), -clip, clip).astype(a.dtype),
