@@ -187,8 +187,7 @@ def _profile_programs(group):
 
         def one(es, _):
             obs = env.observe(es)
-            es, reward, done, trunc, info = jax.vmap(env.step, in_axes=(None, 0, 0, None, None))(
-                bank, es, action, probs, rate_map)
+            es, reward, done, trunc, info = prog.env_step(bank, es, action, probs, rate_map)
             return es, {"obs": obs, "reward": reward, "done": done, "trunc": trunc, "terms": info["terms"],
                         "clip": info["clip"], "failed": info["failed"], "ep_len": info["episode_length"]}
 
@@ -289,19 +288,25 @@ def _profile_line(label: str, p: dict) -> str:
 # side by side with their ratio, to state what the longer window costs.
 OBS = {"paper": {}, "short": dict(history=5, future_frames=1, future_dt=0.02)}
 OBS_CHOICES = ("paper", "short", "both")
+RESET_CHOICES = ("step", "chunked", "both")
 
 
 def bench_train(robot_name="g1", backbone="mlp", batches=(4096, 16384), iters=5, k_cells=3, out=None,
                 num_steps=24, obs: str = "paper", vmap_only: bool = False, profile: bool = False,
-                reps: int = 5) -> dict:
+                reps: int = 5, resets: str = "step") -> dict:
     """Training env-steps/s vs raw physics, compile time, K-vmapped vs sequential speedup, memory.
     ``vmap_only``: only the K-cells comparison (at the first batch size), so its two compilations fit
     one GPU call without the per-batch rows' (the 9-cell run at 512 envs did not, 2026-12-20).
     ``profile``: each row also gets ``profile_iteration``'s split (``reps`` interleaved repetitions)
-    and the lowered sizes of the init and step programs."""
+    and the lowered sizes of the init and step programs. ``resets``: "step" (each env resets inside its
+    step, as training does), "chunked" (ended episodes only, ``train.reset_chunk_for`` at a time) or
+    "both" (rows of each, and their ratio)."""
     if obs not in OBS_CHOICES:
         raise ValueError(f"obs {obs!r}; valid: {', '.join(OBS_CHOICES)}")
-    labels = list(OBS) if obs == "both" else [obs]
+    if resets not in RESET_CHOICES:
+        raise ValueError(f"resets {resets!r}; valid: {', '.join(RESET_CHOICES)}")
+    labels = [(o, rs) for o in (list(OBS) if obs == "both" else [obs])
+              for rs in (("step", "chunked") if resets == "both" else (resets,))]
     r = robots.load(robot_name)
     motions = corpus.load(r, split="train")
     target = out or paths.RESULTS_DIR / "bench" / f"train_{robot_name}_{backbone}.json"
@@ -309,30 +314,37 @@ def bench_train(robot_name="g1", backbone="mlp", batches=(4096, 16384), iters=5,
     for E in ([] if vmap_only else batches):
         phys = physics_throughput(r, E)
         fps_of = {}
-        for label in labels:
+        for label, rs in labels:
             cell = train.Cell(source=robot_name, target=robot_name, backbone=backbone, num_envs=E,
                               ppo=ppo.PPOConfig(num_steps=num_steps), env=env_mod.EnvConfig(**OBS[label]))
-            group = train.make_group([cell], motions=motions)
+            group = train.make_group([cell], motions=motions, reset_chunk="auto" if rs == "chunked" else 0)
             it_s, compile_s, m, state, step = _time_group(group, iters)
-            fps = fps_of[label] = E * num_steps / it_s
-            row = {"batch": E, "obs": label, "history": cell.env.history, "future_frames": cell.env.future_frames,
+            fps = fps_of[label, rs] = E * num_steps / it_s
+            row = {"batch": E, "obs": label, "resets": rs, "history": cell.env.history,
+                   "future_frames": cell.env.future_frames,
                    "train_env_steps_per_s": fps, "iteration_s": it_s, "compile_s": compile_s,
                    "physics_control_steps_per_s": phys["control_steps_per_s"],
                    "ratio_train_to_physics": fps / phys["control_steps_per_s"], "peak_gib": _peak_gib(),
                    "reward_total": float(np.asarray(m["reward_total"])[0])}
-            print(f"train {robot_name}/{backbone} E={E} obs={label}: {fps / 1e3:.2f}k env-steps/s, physics "
+            tag = f"{robot_name}/{backbone} E={E} obs={label}" + ("" if resets == "step" else f" resets={rs}")
+            print(f"train {tag}: {fps / 1e3:.2f}k env-steps/s, physics "
                   f"{phys['control_steps_per_s'] / 1e3:.2f}k, ratio {row['ratio_train_to_physics']:.2f}, "
                   f"compile {compile_s:.1f} s, peak {row['peak_gib']} GiB", flush=True)
             if profile:
                 row["lowered_chars"] = program_sizes(group, state)
                 row["profile"] = profile_iteration(group, state, step, reps)
-                print(_profile_line(f"{robot_name}/{backbone} E={E} obs={label}", row["profile"]), flush=True)
+                print(_profile_line(tag, row["profile"]), flush=True)
             del state, step  # the next group's state need not share memory with this one's
             res["rows"].append(row)
             _write(res, target)  # after every row, so a time limit keeps what was measured
-        if len(fps_of) == 2:
+        rs0 = labels[0][1]
+        if ("short", rs0) in fps_of and ("paper", rs0) in fps_of:
             print(f"train {robot_name}/{backbone} E={E}: the paper's observation window runs at "
-                  f"{fps_of['paper'] / fps_of['short']:.2f}x the short window's speed", flush=True)
+                  f"{fps_of['paper', rs0] / fps_of['short', rs0]:.2f}x the short window's speed", flush=True)
+        if (labels[0][0], "chunked") in fps_of and (labels[0][0], "step") in fps_of:
+            print(f"train {robot_name}/{backbone} E={E}: resetting ended episodes only runs at "
+                  f"{fps_of[labels[0][0], 'chunked'] / fps_of[labels[0][0], 'step']:.2f}x resets in every step",
+                  flush=True)
     if k_cells > 1:
         # K LoRA cells differing only in scope: one vmapped program vs K single-cell programs.
         E = batches[0]
@@ -375,7 +387,7 @@ def _cli(args) -> int:
         if args.profile and args.vmap_only:
             raise ValueError("--profile splits the per-batch rows, which --vmap-only leaves out")
         bench_train(args.robot, args.backbone, batches, args.iters, args.k_cells, args.out, args.num_steps, args.obs,
-                    args.vmap_only, args.profile, args.reps)
+                    args.vmap_only, args.profile, args.reps, args.resets)
     return 0
 
 
@@ -408,6 +420,8 @@ def register_cli(sub) -> None:
                    help="physics: the built model (feet and body floor contacts), feet only, or both with their ratio")
     p.add_argument("--obs", choices=OBS_CHOICES, default="paper",
                    help="train: the paper's observation window, the short one of the task before, or both with their ratio")
+    p.add_argument("--resets", choices=RESET_CHOICES, default="step",
+                   help="train: resets inside every env's step (as training), of ended episodes only, or both")
     p.add_argument("--iters", type=int, default=5, help="timed training iterations")
     p.add_argument("--num-steps", type=int, default=24, help="rollout length per iteration")
     p.add_argument("--k-cells", type=int, default=3, help="cells vmapped together for the speedup figure")

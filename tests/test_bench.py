@@ -43,3 +43,18 @@ def test_bench_train_profile_writes_the_four_parts(tmp_path, capsys):
     chars = {**p["lowered_chars"], **row["lowered_chars"]}
     assert chars["step"] > chars["rollout"] > chars["env_steps"] > chars["physics"] > 0
     assert chars["step"] > chars["update"] > 0 and chars["init"] > 0
+
+
+@pytest.mark.slow
+def test_bench_train_resets_both_prints_their_ratio(tmp_path, capsys):
+    """--resets both: a row per reset mode at each batch and the ratio of their speeds in one run."""
+    out = tmp_path / "train.json"
+    rc = cli.main(["bench", "train", "--robot", "toy_a", "--batches", "8", "--num-steps", "4", "--obs", "short",
+                   "--iters", "1", "--k-cells", "1", "--resets", "both", "--out", str(out)])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "E=8 obs=short resets=chunked:" in printed and "resetting ended episodes only runs at" in printed
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["resets"] for r in rows] == ["step", "chunked"]
+    with pytest.raises(SystemExit):
+        cli.main(["bench", "train", "--resets", "sometimes"])

@@ -4,6 +4,7 @@ NaN isolation between vmapped cells, a tiny run that must learn, checkpoint roun
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 
 import jax
@@ -490,3 +491,53 @@ def test_tiny_run_learns():
     assert reward[-5:].mean() > reward[:5].mean() + 0.8, reward
     assert joint[-5:].mean() > joint[:5].mean() + 0.03, joint
     assert std[-1] < 0.9 * std[0], std
+
+
+def test_resetting_only_ended_episodes_keeps_every_number():
+    """The rollout resets ended episodes after each batch step, ``reset_chunk`` at a time (Env.reset_done),
+    where each env's step used to build a fresh episode and keep it where it ended. On the same stepped
+    batch, the two give bit-identical states, with more episodes ending than one chunk holds; whole
+    rollouts of the two compiled programs agree to float rounding (XLA rounds the unchanged parts of
+    two different programs differently, by 1 ulp, before any episode ends)."""
+    r = robots.load("toy_a")
+    motions = [synthetic.synthesize(r, "squat", 1.0, 0), synthetic.synthesize(r, "stand", 1.5, 1)]
+    # episodes of 0.1 s: the 16 envs' first episodes all end at their 5th step, together (> one chunk)
+    cell = _cell(num_envs=16, env=env_mod.EnvConfig(history=2, future_frames=2, episode_s=0.1))
+    progs = {chunk: train.make_train(cell, motions=motions, reset_chunk=chunk) for chunk in (0, 2)}
+    prog = progs[2]
+    env, bank, probs = prog.env, prog.bank, jnp.asarray([0.5, 0.5])
+    state = jax.jit(prog.init)(jax.random.key(3), peft.masks(cell.peft_spec), jnp.ones(prog.n_clips), prog.hp,
+                               prog.maps, bank, prog.source).env_state
+    actions = jnp.zeros((16, env.n))
+
+    @jax.jit
+    def both(state):
+        stepped, _, done, _, info = jax.vmap(functools.partial(env.step, reset=False),
+                                             in_axes=(None, 0, 0, None))(bank, state, actions, probs)
+        in_step = jax.vmap(env.step, in_axes=(None, 0, 0, None))(bank, state, actions, probs)[0]
+        return in_step, env.reset_done(bank, stepped, done, info["reset_key"], probs, 2), done
+
+    ended = 0
+    for _ in range(6):
+        in_step, chunked, done = both(state)
+        ended = max(ended, int(done.sum()))
+        _assert_trees_equal(in_step, chunked)
+        state = chunked
+    assert ended > 4  # most of them at once: the loop ran three times or more
+    trajs = {}
+    for chunk, p in progs.items():
+        st = jax.jit(p.init)(jax.random.key(3), peft.masks(cell.peft_spec), jnp.ones(p.n_clips), p.hp, p.maps,
+                             p.bank, p.source)
+        trajs[chunk] = jax.device_get(jax.jit(p.rollout)(st, p.bank)[2])
+    assert trajs[0]["done"].sum() > 16
+    for k in ("reward", "value", "done", "ep_len", "clip"):
+        np.testing.assert_allclose(trajs[2][k], trajs[0][k], rtol=1e-4, atol=1e-5, err_msg=k)
+
+
+def _assert_trees_equal(a, b):
+    """Every leaf equal, bit for bit (random keys by their data), naming the leaves that differ."""
+    (fa, ta), (fb, tb) = jax.tree_util.tree_flatten_with_path(a), jax.tree_util.tree_flatten_with_path(b)
+    assert ta == tb
+    as_np = lambda x: np.asarray(jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x)  # noqa: E731
+    bad = [jax.tree_util.keystr(p) for (p, x), (_, y) in zip(fa, fb) if not np.array_equal(as_np(x), as_np(y))]
+    assert not bad, bad

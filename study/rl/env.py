@@ -437,13 +437,15 @@ class Env:
                 "clip_end": frame >= bank.length[state.clip] - 1}
         return new, info
 
-    def step(self, bank: Bank, state: EnvState, action, clip_probs, rate_map=None):
+    def step(self, bank: Bank, state: EnvState, action, clip_probs, rate_map=None, reset: bool = True):
         """One 50 Hz step. action (N,) in the robot's own joint order and action units.
 
         ``rate_map`` (P, N): the action-rate penalty's map as data (a transfer group's members may
         differ in it); None: ``self.rate_map``. Returns (state, reward, done, truncated, info); an
         ended episode is reset in place (its final observation is in info['final_obs'] for
-        bootstrapping).
+        bootstrapping). ``reset=False`` leaves that to the caller: the state comes back as stepped and
+        info['reset_key'] is the key the reset takes (``reset_done`` resets a batch's ended episodes
+        with it, to the same numbers, computing fresh episodes for those envs only).
         """
         r = self.robot
         key, k_push, k_reset, k_noise = jax.random.split(state.key, 4)
@@ -467,11 +469,35 @@ class Env:
         truncated = timeout & ~terminated
         reward = jnp.where(info["nonfinite"], 0.0, reward)
         stepped = stepped.replace(key=key, push_timer=jnp.where(push, self._push_time(k_push), state.push_timer - 1))
-        fresh = self.reset(bank, k_reset, clip_probs)
-        new_state = jax.tree.map(lambda f, s: jnp.where(done, f, s), fresh, stepped)
         out = {"terms": terms, "final_obs": self.observe(stepped), "clip": state.clip, "failed": terminated,
                "episode_length": stepped.t}
+        if not reset:
+            return stepped, reward, done, truncated, {**out, "reset_key": k_reset}
+        fresh = self.reset(bank, k_reset, clip_probs)
+        new_state = jax.tree.map(lambda f, s: jnp.where(done, f, s), fresh, stepped)
         return new_state, reward, done, truncated, out
+
+    def reset_done(self, bank: Bank, state: EnvState, done, keys, clip_probs, chunk: int) -> EnvState:
+        """Reset a batch's ended episodes in place: ``state`` (E, ...) as ``step(reset=False)`` left it,
+        ``done`` (E,), ``keys`` (E,) its info['reset_key']. Each ended env gets ``reset(bank, key)``, the
+        episode ``step``'s in-place reset draws, but only ended envs compute one: ``chunk`` of them at a
+        time (static), in a loop that runs ceil(ended / chunk) times (once in most steps: a few of 4096
+        episodes end in a step), where ``step`` builds E fresh episodes every step and keeps the ended."""
+        E = done.shape[0]
+        rank = jnp.cumsum(done.astype(jnp.int32)) - 1  # (E,) the order of each ended env among them
+        n_done = rank[-1] + 1
+        fresh_of = jax.vmap(lambda k: self.reset(bank, k, clip_probs))
+
+        def body(carry):
+            st, c = carry
+            mine = done & (rank >= c * chunk) & (rank < (c + 1) * chunk)
+            idx = jnp.nonzero(mine, size=chunk, fill_value=E)[0]  # (chunk,), E past the last: dropped
+            fresh = fresh_of(keys[jnp.minimum(idx, E - 1)])
+            st = jax.tree.map(lambda s, f: s.at[idx].set(f, mode="drop"), st, fresh)
+            return st, c + 1
+
+        state, _ = jax.lax.while_loop(lambda carry: carry[1] * chunk < n_done, body, (state, jnp.zeros((), jnp.int32)))
+        return state
 
     def policy_units(self, action, rate_map=None):
         """An action (N,) in this robot's units -> the policy's output units (the action-rate penalty's);

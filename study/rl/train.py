@@ -20,6 +20,7 @@ import collections
 from dataclasses import dataclass
 import dataclasses
 import json
+import functools
 import math
 from pathlib import Path
 import time
@@ -41,6 +42,7 @@ from study.robots import model as robots_mod
 from study.robots import config as robot_config
 
 
+RESET_CHUNK_DIV = 16  # reset_chunk="auto": ended episodes reset E / 16 at a time (reset_chunk_for)
 STATUS = {0: "ok", 1: "non-finite", 2: "diverged: KL", 3: "diverged: value loss"}
 
 
@@ -73,6 +75,7 @@ class Program:
     update: Any  # (TrainState, traj, last_value, key) -> (trainable, opt_state, metrics): its PPO update
     act: Any  # (trainable, frozen, norm, obs, key|None) -> target action (deterministic if key None)
     env: env_mod.Env
+    env_step: Any  # (bank, env_state (E, ...), actions (E, N), clip_probs, rate_map) -> Env.step's returns, batched
     bank: env_mod.Bank  # the cell's clips (the argument init and step take)
     source: Any  # the pretrained source's policy tree (init's argument, not a constant of its program); None for scratch
     net_spec: nets.NetSpec
@@ -133,12 +136,21 @@ def _labels(trainable):
             "log_std": "actor"}
 
 
-def make_train(cell: Cell, motions=None, robots_override=None, source_policy=None) -> Program:
+def reset_chunk_for(num_envs: int) -> int:
+    """How many ended episodes the rollout resets at a time (``Env.reset_done``): E / 16, at least 1."""
+    return max(1, num_envs // RESET_CHUNK_DIV)
+
+
+def make_train(cell: Cell, motions=None, robots_override=None, source_policy=None, reset_chunk=0) -> Program:
     """Build everything for one cell and return its pure init/step functions.
 
     ``motions``: the target's clips (default: its ``cell.motions`` corpus); ``robots_override``:
     (source, target) Robot objects; ``source_policy``: the source's policy tree (default: read
-    from ``cell.source_ckpt``) for transfer cells.
+    from ``cell.source_ckpt``) for transfer cells; ``reset_chunk``: 0 (default): every env builds a
+    fresh episode inside its step and keeps it where its episode ended; N > 0 (or "auto":
+    ``reset_chunk_for``): ended episodes reset after the batch's step, N per loop pass, only they
+    computing one (Env.reset_done; the same resets, a larger program: measured by ``study bench
+    train --resets both`` before it becomes the default).
     """
     src = robots_mod.load(cell.source) if robots_override is None else robots_override[0]
     tgt = robots_mod.load(cell.target) if robots_override is None else robots_override[1]
@@ -158,6 +170,7 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
     pspec = cell.peft_spec
     E = cell.total_envs
     T = cell.ppo.num_steps
+    reset_chunk = reset_chunk_for(E) if reset_chunk == "auto" else int(reset_chunk)
     cfg_ppo = cell.ppo
     hp_cell = ppo.hparams(cfg_ppo, cell.phase)
     # The frozen source stays frozen: a PEFT cell keeps the source's observation normalizer as it
@@ -220,6 +233,17 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
     # --------------------------------------------------------------- rollout
     batched_forward = jax.vmap(forward, in_axes=(None, None, 0))
 
+    def env_batch_step(bank, env_state, actions, probs, rate_map):
+        """One step of the E envs (Env.step's returns, batched); ended episodes reset after it,
+        ``reset_chunk`` at a time (Env.reset_done), or with 0 inside each env's step."""
+        if not reset_chunk:
+            return jax.vmap(env.step, in_axes=(None, 0, 0, None, None))(bank, env_state, actions, probs, rate_map)
+        env_state, reward, done, trunc, info = jax.vmap(
+            functools.partial(env.step, reset=False), in_axes=(None, 0, 0, None, None))(
+            bank, env_state, actions, probs, rate_map)
+        keys = info.pop("reset_key")
+        return env.reset_done(bank, env_state, done, keys, probs, reset_chunk), reward, done, trunc, info
+
     def rollout(state: TrainState, bank):
         probs = _clip_probs(state.clip_fail, state.clip_weight)
         maps = state.maps
@@ -235,8 +259,7 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
             log_std = state.trainable["log_std"]
             a_src = ppo.gaussian_sample(k_act, mean, log_std)
             a_tgt = a_src @ maps["phi_action_plus"].T
-            env_state, reward, done, trunc, info = jax.vmap(env.step, in_axes=(None, 0, 0, None, None))(
-                bank, env_state, a_tgt, probs, rate_map)
+            env_state, reward, done, trunc, info = env_batch_step(bank, env_state, a_tgt, probs, rate_map)
             final = normalize(state.norm, obs_to_source(info["final_obs"]))
             _, final_value = batched_forward(state.trainable, state.frozen, final)
             tr = {"obs": o, "obs_raw": obs_raw, "actions": a_src, "mean": mean,
@@ -333,7 +356,8 @@ def make_train(cell: Cell, motions=None, robots_override=None, source_policy=Non
     counts["trainable"] += t_dim  # log_std
     counts["total"] += t_dim
     counts["trainable_pct"] = 100.0 * counts["trainable"] / counts["total"]
-    return Program(cell=cell, init=init, step=step, rollout=rollout, update=update, act=act, env=env, bank=bank,
+    return Program(cell=cell, init=init, step=step, rollout=rollout, update=update, act=act, env=env,
+                   env_step=env_batch_step, bank=bank,
                    source=source_params, net_spec=spec, alignment=al, maps=own_maps, robots=(src, tgt), n_clips=n_clips,
                    clip_names=tuple(m.name for m in motions), params_count=counts, hp=hp_cell)
 
@@ -387,15 +411,16 @@ def group_data(cells, program: Program) -> dict:
             "hp": stack([ppo.hparams(c.ppo, c.phase) for c in cells]), "maps": stack(maps)}
 
 
-def make_group(cells, motions=None, source_policy=None) -> Group:
+def make_group(cells, motions=None, source_policy=None, reset_chunk: int = 0) -> Group:
     """One vmapped program for cells that differ only in data (seed, scope, rank, data fraction, PPO
-    numbers, alignment mode and action units)."""
+    numbers, alignment mode and action units). ``reset_chunk``: make_train's (0: resets inside each
+    env's step)."""
     cells = tuple(cells)
     keys = {c.static_key() for c in cells}
     if len(keys) != 1:
         raise ValueError("make_group: cells differ in static settings (robot pair, backbone, method, sizes); "
                          "group them with study.sweep.group_cells")
-    prog = make_train(cells[0], motions=motions, source_policy=source_policy)
+    prog = make_train(cells[0], motions=motions, source_policy=source_policy, reset_chunk=reset_chunk)
     init = jax.jit(jax.vmap(prog.init, in_axes=INIT_AXES))
     step = jax.jit(jax.vmap(prog.step, in_axes=(0, None)), donate_argnums=0)
     return Group(cells=cells, program=prog, init_fn=init, step_fn=step, bank=prog.bank, **group_data(cells, prog))
