@@ -24,6 +24,7 @@ import numpy as np
 from mujoco import mjx
 
 from study import files, paths
+from study.export import onnx as onnx_export
 from study.motions import corpus
 from study.rl import env as env_mod, ppo, train
 from study.robots import model as robots
@@ -393,7 +394,6 @@ def _cli(args) -> int:
 
 def _cli_onnx(args) -> int:
     """``study bench onnx FILE``: one ONNX policy step on one CPU thread (``study.export.onnx.bench_step``)."""
-    from study.export import onnx as onnx_export
 
     if not args.file:
         raise ValueError("study bench onnx: name the ONNX policy file (study bench onnx FILE.onnx)")

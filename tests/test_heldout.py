@@ -79,17 +79,17 @@ RESULTS_README = paths.PROJECT_ROOT / "results" / "README.md"
 
 @pytest.mark.shared
 def test_results_readme_lists_the_heldout_sets_the_code_builds():
-    """results/README.md's held-out section is what ``evaluate.set_listing`` builds from ../shared (and
+    """results/README.md's held-out section is what ``sets.set_listing`` builds from ../shared (and
     the retarget cache where a set comes from it): every set built here appears there word for word,
     its rule and label line with it. A set not built here (no cache) is checked where it is built."""
-    from study.evaluation import evaluate
+    from study.evaluation import sets
     from study.report import data
 
     text = RESULTS_README.read_text()
-    blocks = evaluate.set_listing()
+    blocks = sets.set_listing()
     built = {k: v for k, v in blocks.items() if not v.startswith("not built here")}
     assert ("g1", "static") in built and ("g1", "lafan") in built, blocks
-    head = evaluate.listing_markdown({})
+    head = sets.listing_markdown({})
     assert head.strip() in text, "results/README.md: the held-out section's introduction is out of date"
     assert f'"{data.SET_NAMES["static"]}"' in head
     for (robot, s), block in built.items():
@@ -99,13 +99,13 @@ def test_results_readme_lists_the_heldout_sets_the_code_builds():
 def test_listing_names_every_clip_and_why_it_was_left_out(toy):
     """The listing of a toy set: the kept 1 s clip (50 frames) evaluated, a lying copy left out as
     near ground (its root at 0.3 x standing height for the whole second)."""
-    from study.evaluation import evaluate
+    from study.evaluation import sets
 
     stand = synthetic.synthesize(toy, "stand", 1.0, seed=1)
     low = np.array(stand.qpos, np.float64)
     low[:, 2] = 0.3 * toy.root_height
     lying = motion.from_qpos(toy, low, stand.fps, "lying", "synthetic:lying")
-    got = evaluate.set_listing(("toy_a",), ("static",), motions={"static": [stand, lying]})
+    got = sets.set_listing(("toy_a",), ("static",), motions={"static": [stand, lying]})
     z, secs = 0.5 * toy.root_height, stand.num_frames / stand.fps
     assert got == {("toy_a", "static"): "\n".join([
         "toy_a `static` (synthetic clips): 1 evaluated, 1 left out", "",

@@ -16,6 +16,7 @@ LAYERS = (
     ("study.align",),
     ("study.policy",),
     ("study.rl",),
+    ("study.export",),
     ("study.evaluation",),
     ("study.sweep",),
     ("study.report",),

@@ -254,7 +254,7 @@ def test_eval_onnx_gives_the_jax_metrics(tmp_path, monkeypatch, capsys):
     for k in ("mpjpe_mm", "window_mpjpe_mm", "base_pos_err_cm", "base_ori_err_deg"):
         assert g[k] == pytest.approx(w[k], rel=1e-3, abs=1e-3), k
     with pytest.raises(ValueError, match=r"p\.onnx: an ONNX policy is evaluated with --backend mujoco, not 'mjx'"):
-        onnx_export.evaluate_onnx(tmp_path / "p.onnx", backend="mjx", **kw)
+        evaluate.evaluate_onnx(tmp_path / "p.onnx", backend="mjx", **kw)
 
 
 def test_policy_fn_hook(lora_file, tmp_path):

@@ -12,7 +12,8 @@ import math
 from pathlib import Path
 import shutil
 
-from study.evaluation.evaluate import BACKENDS, DEFAULT_BACKEND, SETS, cell_for_eval, evaluate_policy, format_table, WINDOW_STRIDE_S
+from study.evaluation.evaluate import (BACKENDS, DEFAULT_BACKEND, SETS, cell_for_eval, evaluate_onnx, evaluate_policy,
+                                      format_table, WINDOW_STRIDE_S)
 from study.evaluation.video import render_video
 from study.motions import corpus, heldout
 from study.rl import checkpoint, metrics
@@ -59,8 +60,7 @@ def _cli_eval(args) -> int:
               num_envs=args.num_envs, motions_dir=args.motions, synthetic=args.synthetic,
               window_stride_s=args.window_stride_s)
     if args.onnx:  # the ONNX policy acts in onnxruntime; the sets, rollout and metrics are the same
-        from study.export import onnx as onnx_export
-        results = onnx_export.evaluate_onnx(args.onnx, args.ckpt, **kw)
+        results = evaluate_onnx(args.onnx, args.ckpt, **kw)
     elif args.ckpt is None:
         raise ValueError("study eval: name a policy file (or an ONNX policy with --onnx FILE)")
     else:

@@ -44,12 +44,13 @@ from onnx import TensorProto, helper, numpy_helper
 
 from study import align as align_mod, schema as obs_mod
 from study.policy import nets, peft
+from study.rl import policy_file, train
 from study.rl.ppo import NORM_CLIP, NORM_EPS  # ppo.norm_apply's defaults, which the graph's normalizer uses
 from study.robots import model as robots_mod
 from study.robots.config import DT_CONTROL
 
 __all__ = ["FORMAT", "OPSET", "INPUT", "OUTPUTS", "METADATA_KEYS", "Term", "obs_layout", "flatten_obs", "build",
-           "export", "metadata", "layout_of", "session", "run", "bench_step", "format_bench", "evaluate_onnx",
+           "export", "metadata", "layout_of", "session", "run", "bench_step", "format_bench",
            "register_cli"]
 
 FORMAT = "study-onnx-policy/1"  # metadata "format": what this module writes
@@ -350,7 +351,6 @@ def _meta(cell, target, layout, policy_path, iteration: int) -> dict[str, str]:
 def export(policy_path, out) -> dict:
     """Write the ONNX policy of the policy file ``policy_path`` at ``out``; returns its metadata (decoded).
     The metadata's ``policy_file`` is ``policy_path`` as given, relative to the current directory if it is."""
-    from study.rl import policy_file, train  # the training stack, for export only
 
     policy_path, out = Path(policy_path), Path(out)
     if out.suffix != ".onnx":
@@ -448,42 +448,6 @@ def format_bench(r: dict) -> str:
             f"thread(s): median {r['median_ms']:.3f} ms, mean {r['mean_ms']:.3f} ms, p99 {r['p99_ms']:.3f} ms "
             f"over {r['calls']} calls ({100 * r['median_ms'] / r['budget_ms']:.1f} % of the {r['budget_ms']:g} ms "
             f"control period)")
-
-
-def _onnx_policy_fn(onnx_path, layout):
-    """``evaluate``'s ``policy_fn`` of the ONNX policy at ``onnx_path``: onnxruntime on one thread, fed the
-    observation terms the environment's own code builds (flattened in the graph's ``layout``)."""
-    sess = session(onnx_path, 1)
-    return lambda obs: run(sess, flatten_obs(obs, layout))
-
-
-def evaluate_onnx(onnx_path, policy_path=None, backend: str = "mujoco", **kw) -> list[dict]:
-    """``evaluate.evaluate_policy`` with the ONNX policy at ``onnx_path`` acting: the held-out sets,
-    clips, windows and metrics of its policy file (``policy_path``; default: the one its metadata
-    names, relative to the current directory if it was given so to ``export``). Only the MuJoCo backend
-    (onnxruntime runs outside the compiled MJX rollout); the ONNX policy acts through
-    ``evaluate_policy``'s ``policy_fn``."""
-    from study.evaluation import evaluate
-    from study.rl import checkpoint, policy_file
-
-    meta = metadata(onnx_path)
-    if backend != "mujoco":
-        raise ValueError(f"{onnx_path}: an ONNX policy is evaluated with --backend mujoco, not {backend!r}")
-    policy_path = Path(policy_path or meta["policy_file"])
-    if not policy_path.is_file():
-        raise FileNotFoundError(f"{onnx_path}: its policy file {policy_path} does not exist (a relative path is read "
-                                "from the current directory): give it as the eval's policy argument")
-    cell = policy_file.cell_of(checkpoint.header(policy_path)[0], policy_path)
-    target = robots_mod.load(cell.target)
-    layout = layout_of(meta)
-    want = obs_layout(target.num_joints, len(target.tracked_bodies), cell.env.history, cell.env.future_frames)
-    if meta["robot"] != target.name or layout != want:
-        raise ValueError(f"{onnx_path}: its robot {meta['robot']!r} and observation layout are not those of the "
-                         f"policy file {policy_path} ({target.name!r}); export that file again")
-    rows = evaluate.evaluate_policy(policy_path, backend=backend, policy_fn=_onnx_policy_fn(onnx_path, layout), **kw)
-    for r in rows:
-        r["onnx"] = str(onnx_path)
-    return rows
 
 
 # --------------------------------------------------------------------------- CLI

@@ -36,7 +36,7 @@ CONTEXT = ("pair", "backbone", "data_fraction", "gpus", "corpus")
 UNKNOWN_CORPUS = schema.UNKNOWN_CORPUS  # results written before cells recorded their corpus
 HELDOUT = ("static", "lafan")
 FINAL_FRAC = 0.10  # the "final" window: each seed's last 10 % of logged iterations (at least one)
-# the held-out sets by what they hold (results/README.md lists their clips per robot: evaluate.set_listing):
+# the held-out sets by what they hold (results/README.md lists their clips per robot: sets.set_listing):
 # "static" is g1-moves' upper-body moves (two with steps) and, for G1 only, one OMOMO box carry
 SET_NAMES = {"static": "Upper-body moves (static)", "lafan": "LAFAN", "train": "train"}
 CLIP_SOURCES = ("real", "retargeted", "synthetic")  # eval rows' ``source`` (joined with '+' if mixed)
