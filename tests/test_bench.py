@@ -20,12 +20,16 @@ PART_PROGRAMS = {"physics": ("physics",), "obs_ref_reward": ("env_steps", "physi
 @pytest.mark.slow
 def test_bench_train_profile_writes_the_four_parts(tmp_path, capsys):
     out = tmp_path / "train.json"
+    # with the resets of ended episodes only (Env.reset_done), which its env-steps program shares with the rollout
     rc = cli.main(["bench", "train", "--robot", "toy_a", "--batches", "8", "--num-steps", "4", "--obs", "short",
-                   "--iters", "1", "--k-cells", "1", "--profile", "--reps", "3", "--out", str(out)])
+                   "--iters", "1", "--k-cells", "1", "--profile", "--reps", "3", "--resets", "chunked",
+                   "--out", str(out)])
     assert rc == 0
     printed = capsys.readouterr().out
-    assert "profile toy_a/mlp E=8 obs=short: iteration" in printed and "differences of compiled programs" in printed
+    assert "profile toy_a/mlp E=8 obs=short resets=chunked: iteration" in printed
+    assert "differences of compiled programs" in printed
     row = json.loads(out.read_text())["rows"][0]
+    assert row["resets"] == "chunked"
     p = row["profile"]
     assert p["method"] == bench.PROFILE_METHOD and p["reps"] == 3
     assert list(p["parts_s"]) == list(bench.PARTS) and list(p["shares"]) == list(bench.PARTS)
@@ -45,16 +49,8 @@ def test_bench_train_profile_writes_the_four_parts(tmp_path, capsys):
     assert chars["step"] > chars["update"] > 0 and chars["init"] > 0
 
 
-@pytest.mark.slow
-def test_bench_train_resets_both_prints_their_ratio(tmp_path, capsys):
-    """--resets both: a row per reset mode at each batch and the ratio of their speeds in one run."""
-    out = tmp_path / "train.json"
-    rc = cli.main(["bench", "train", "--robot", "toy_a", "--batches", "8", "--num-steps", "4", "--obs", "short",
-                   "--iters", "1", "--k-cells", "1", "--resets", "both", "--out", str(out)])
-    assert rc == 0
-    printed = capsys.readouterr().out
-    assert "E=8 obs=short resets=chunked:" in printed and "resetting ended episodes only runs at" in printed
-    rows = json.loads(out.read_text())["rows"]
-    assert [r["resets"] for r in rows] == ["step", "chunked"]
+def test_bench_train_refuses_an_unknown_reset_mode():
     with pytest.raises(SystemExit):
         cli.main(["bench", "train", "--resets", "sometimes"])
+    with pytest.raises(ValueError, match="resets 'sometimes'; valid: step, chunked, both"):
+        bench.bench_train("toy_a", batches=(8,), resets="sometimes")

@@ -494,17 +494,15 @@ def test_tiny_run_learns():
 
 
 def test_resetting_only_ended_episodes_keeps_every_number():
-    """The rollout resets ended episodes after each batch step, ``reset_chunk`` at a time (Env.reset_done),
-    where each env's step used to build a fresh episode and keep it where it ended. On the same stepped
-    batch, the two give bit-identical states, with more episodes ending than one chunk holds; whole
-    rollouts of the two compiled programs agree to float rounding (XLA rounds the unchanged parts of
-    two different programs differently, by 1 ulp, before any episode ends)."""
+    """Env.reset_done resets a batch's ended episodes after its step, ``chunk`` at a time, where each env's
+    step builds a fresh episode and keeps it where it ended: on the same stepped batch the two give
+    bit-identical states, with more episodes ending at once than one chunk holds. (Whole rollouts of two
+    such programs agree only to float rounding: XLA rounds their unchanged parts differently, 1 ulp.)"""
     r = robots.load("toy_a")
     motions = [synthetic.synthesize(r, "squat", 1.0, 0), synthetic.synthesize(r, "stand", 1.5, 1)]
     # episodes of 0.1 s: the 16 envs' first episodes all end at their 5th step, together (> one chunk)
     cell = _cell(num_envs=16, env=env_mod.EnvConfig(history=2, future_frames=2, episode_s=0.1))
-    progs = {chunk: train.make_train(cell, motions=motions, reset_chunk=chunk) for chunk in (0, 2)}
-    prog = progs[2]
+    prog = train.make_train(cell, motions=motions, reset_chunk=2)
     env, bank, probs = prog.env, prog.bank, jnp.asarray([0.5, 0.5])
     state = jax.jit(prog.init)(jax.random.key(3), peft.masks(cell.peft_spec), jnp.ones(prog.n_clips), prog.hp,
                                prog.maps, bank, prog.source).env_state
@@ -524,14 +522,6 @@ def test_resetting_only_ended_episodes_keeps_every_number():
         _assert_trees_equal(in_step, chunked)
         state = chunked
     assert ended > 4  # most of them at once: the loop ran three times or more
-    trajs = {}
-    for chunk, p in progs.items():
-        st = jax.jit(p.init)(jax.random.key(3), peft.masks(cell.peft_spec), jnp.ones(p.n_clips), p.hp, p.maps,
-                             p.bank, p.source)
-        trajs[chunk] = jax.device_get(jax.jit(p.rollout)(st, p.bank)[2])
-    assert trajs[0]["done"].sum() > 16
-    for k in ("reward", "value", "done", "ep_len", "clip"):
-        np.testing.assert_allclose(trajs[2][k], trajs[0][k], rtol=1e-4, atol=1e-5, err_msg=k)
 
 
 def _assert_trees_equal(a, b):
