@@ -150,12 +150,13 @@ INTERVAL_COLUMNS = tuple(f"{m}_{e}" for m in INTERVAL_METRICS for e in ("lo", "h
 # often furthest off where the body-height test ended one ("" if never).
 FAIL_CAUSES = ("root_height", "tilt", "body_height", "nonfinite")
 FAIL_COLUMNS = (*(f"fail_{c}" for c in FAIL_CAUSES), "fail_top_body")
+WINDOW_FAIL_COLUMNS = tuple(f"window_{c}" for c in FAIL_COLUMNS)
 FAIL_COUNT_COLUMNS = tuple(f"{p}fail_{c}" for p in ("", "window_") for c in FAIL_CAUSES)
 EVAL_METRIC_COLUMNS = ("set", "n_clips", "n_left_out", "success_rate", "success_rate_release", "tracked_frac",
                        "mpjpe_mm", "base_pos_err_cm", "base_ori_err_deg", "smoothness_mm_per_frame", "n_windows",
                        "n_windows_all", "window_s", "window_stride_s", "window_success_rate", "window_success_rate_release", "window_tracked_frac",
                        "window_mpjpe_mm", "backend", "source", *INTERVAL_COLUMNS, "outcomes", *FAIL_COLUMNS,
-                       *(f"window_{c}" for c in FAIL_COLUMNS))
+                       *WINDOW_FAIL_COLUMNS)
 EVAL_COLUMNS = ("sweep", "cell_id", "seed", *EVAL_METRIC_COLUMNS)  # eval.parquet: per cell, seed and set
 # progress.parquet: held-out metrics of a run at an iteration its policy file was written (runs that stop and
 # resume across calls are evaluated between calls: `study sweep progress`). train_s is the wall time of the
@@ -163,8 +164,7 @@ EVAL_COLUMNS = ("sweep", "cell_id", "seed", *EVAL_METRIC_COLUMNS)  # eval.parque
 PROGRESS_COLUMNS = ("sweep", "cell_id", "seed", "iteration", "env_steps", "train_s", "gpus_used", *EVAL_METRIC_COLUMNS)
 # read where present: results written before these columns lack them
 EVAL_OPTIONAL = ("backend", "source", "success_rate_release", "window_success_rate_release", *INTERVAL_COLUMNS,
-                 "outcomes", "n_windows_all", "window_s", "window_stride_s", *FAIL_COLUMNS,
-                 *(f"window_{c}" for c in FAIL_COLUMNS))
+                 "outcomes", "n_windows_all", "window_s", "window_stride_s", *FAIL_COLUMNS, *WINDOW_FAIL_COLUMNS)
 INT_COLUMNS = frozenset({"rank", "gpus", "gpus_used", "num_envs", "iterations", "trainable_params", "total_params",
                          "seed", "iteration", "n_clips", "n_left_out", "n_windows", "n_windows_all",
                          *FAIL_COUNT_COLUMNS})

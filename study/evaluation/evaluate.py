@@ -572,8 +572,7 @@ def evaluate_onnx(onnx_path, policy_path=None, backend: str = "mujoco", **kw) ->
     cell = policy_file.cell_of(checkpoint.header(policy_path)[0], policy_path)
     target = robots_mod.load(cell.target)
     layout = onnx_export.layout_of(meta)
-    want = onnx_export.obs_layout(target.num_joints, len(target.tracked_bodies), cell.env.history, cell.env.future_frames)
-    if meta["robot"] != target.name or layout != want:
+    if meta["robot"] != target.name or layout != onnx_export.layout_for(cell, target):
         raise ValueError(f"{onnx_path}: its robot {meta['robot']!r} and observation layout are not those of the "
                          f"policy file {policy_path} ({target.name!r}); export that file again")
     rows = evaluate_policy(policy_path, backend=backend, policy_fn=_onnx_policy_fn(onnx_path, layout), **kw)

@@ -37,7 +37,6 @@ from dataclasses import dataclass, asdict
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
@@ -45,12 +44,13 @@ from onnx import TensorProto, helper, numpy_helper
 from study import align as align_mod, schema as obs_mod
 from study.policy import nets, peft
 from study.rl import policy_file, train
+from study.rl.env import ACTION_CLIP  # Env.step / Env.ctrl clip the policy action to it
 from study.rl.ppo import NORM_CLIP, NORM_EPS  # ppo.norm_apply's defaults, which the graph's normalizer uses
 from study.robots import model as robots_mod
 from study.robots.config import DT_CONTROL
 
-__all__ = ["FORMAT", "OPSET", "INPUT", "OUTPUTS", "METADATA_KEYS", "Term", "obs_layout", "flatten_obs", "build",
-           "export", "metadata", "layout_of", "session", "run", "bench_step", "format_bench",
+__all__ = ["FORMAT", "OPSET", "INPUT", "OUTPUTS", "METADATA_KEYS", "Term", "obs_layout", "layout_for", "flatten_obs",
+           "build", "export", "metadata", "layout_of", "session", "run", "bench_step", "format_bench",
            "register_cli"]
 
 FORMAT = "study-onnx-policy/1"  # metadata "format": what this module writes
@@ -60,7 +60,6 @@ OUTPUTS = ("action", "joint_pos_target")
 METADATA_KEYS = ("format", "robot", "source_robot", "backbone", "method", "align", "action_units", "joint_names",
                  "kp", "kd", "action_scale", "default_joint_pos", "control_dt", "action_clip", "observation",
                  "outputs", "policy_file", "iteration")
-ACTION_CLIP = 100.0  # Env.step / Env.ctrl clip the policy action to +-100
 
 
 # --------------------------------------------------------------------------- observation layout
@@ -91,6 +90,11 @@ def obs_layout(n_joints: int, n_bodies: int, history: int, future_frames: int) -
             out.append(Term(name, kind, int(steps), int(sizes[name]), off))
             off += int(steps) * int(sizes[name])
     return tuple(out)
+
+
+def layout_for(cell, target) -> tuple[Term, ...]:
+    """The input layout of ``cell``'s actor on the Robot ``target`` (its history and future frames)."""
+    return obs_layout(target.num_joints, len(target.tracked_bodies), cell.env.history, cell.env.future_frames)
 
 
 def flatten_obs(obs: dict, layout: tuple[Term, ...]) -> np.ndarray:
@@ -145,7 +149,7 @@ class _Graph:
         """Reshape; a 0 in ``shape`` keeps that axis (the batch)."""
         return self.op("Reshape", x, self.ints(shape))
 
-    def layer_norm(self, ln: nets.LayerNorm, x: str, eps: float = 1e-5) -> str:
+    def layer_norm(self, ln: nets.LayerNorm, x: str, eps: float = nets.LN_EPS) -> str:
         mu = self.op("ReduceMean", x, axes=[-1], keepdims=1)
         xc = self.op("Sub", x, mu)
         var = self.op("ReduceMean", self.op("Mul", xc, xc), axes=[-1], keepdims=1)
@@ -196,16 +200,12 @@ def _stack(g: _Graph, s, x: str, where: str) -> str:
 
 def _fsq(g: _Graph, z: str, spec: nets.NetSpec) -> str:
     """nets.fsq in the forward pass (its straight-through term written out as JAX computes it)."""
-    levels = spec.fsq_levels
-    lv = jnp.asarray(levels, jnp.float32)
-    half = (lv - 1.0) * (1.0 - 1e-3) / 2.0
-    offset = jnp.where(jnp.asarray(levels) % 2 == 0, 0.5, 0.0)
-    shift = jnp.arctanh(offset / half)
-    zc = g.reshape(z, (0, spec.fsq_codes, len(levels)))  # (N, codes, levels)
+    half, offset, shift, scale = nets.fsq_grid(spec.fsq_levels)
+    zc = g.reshape(z, (0, spec.fsq_codes, len(spec.fsq_levels)))  # (N, codes, levels)
     bounded = g.op("Sub", g.op("Mul", g.op("Tanh", g.op("Add", zc, g.const(shift))), g.const(half)),
                    g.const(offset))
     rounded = g.op("Add", bounded, g.op("Sub", g.op("Round", bounded), bounded))
-    code = g.op("Div", rounded, g.const(jnp.floor(lv / 2.0)))
+    code = g.op("Div", rounded, g.const(scale))
     return g.reshape(code, (0, spec.code_dim))
 
 
@@ -289,7 +289,7 @@ def build(tree: dict, cell, maps: dict, target, where: str = "policy") -> tuple[
     actor = jax.tree.map(lambda x: np.asarray(x) if isinstance(x, (jax.Array, np.ndarray)) else x, tree["net"].actor)
     if cell.method == "lora":
         actor = peft.merge_lora(actor)
-    layout = obs_layout(target.num_joints, len(target.tracked_bodies), cell.env.history, cell.env.future_frames)
+    layout = layout_for(cell, target)
     dim = sum(t.width for t in layout)
     phi = np.asarray(maps["phi"], np.float32)  # (T, N): source joints from target joints
     phi_a = np.asarray(maps["phi_action"], np.float32)  # (T, N)

@@ -160,11 +160,14 @@ class Linear(eqx.Module):
         return x @ self.w + self.b
 
 
+LN_EPS = 1e-5  # LayerNorm's default eps (the ONNX export writes the same)
+
+
 class LayerNorm(eqx.Module):
     scale: Any  # (d,)
     bias: Any  # (d,)
 
-    def __call__(self, x: jax.Array, eps: float = 1e-5) -> jax.Array:
+    def __call__(self, x: jax.Array, eps: float = LN_EPS) -> jax.Array:
         mu = jnp.mean(x, axis=-1, keepdims=True)
         var = jnp.mean(jnp.square(x - mu), axis=-1, keepdims=True)
         return (x - mu) * jax.lax.rsqrt(var + eps) * self.scale + self.bias
@@ -200,13 +203,19 @@ def fsq(z: jax.Array, levels: tuple[int, ...]) -> jax.Array:
     Each dimension is bounded by a shifted tanh to (L-1)/2 around a grid of L integers,
     rounded (identity gradient), and rescaled to about [-1, 1].
     """
+    half, offset, shift, scale = fsq_grid(levels)
+    bounded = jnp.tanh(z + shift) * half - offset
+    rounded = bounded + jax.lax.stop_gradient(jnp.round(bounded) - bounded)
+    return rounded / scale
+
+
+def fsq_grid(levels: tuple[int, ...]):
+    """``fsq``'s constants per dimension, (len(levels),) each: the tanh's half range, the offset of an
+    even grid, the shift that centres it, and the scale that maps the integers to about [-1, 1]."""
     lv = jnp.asarray(levels, jnp.float32)
     half = (lv - 1.0) * (1.0 - 1e-3) / 2.0
     offset = jnp.where(jnp.asarray(levels) % 2 == 0, 0.5, 0.0)
-    shift = jnp.arctanh(offset / half)
-    bounded = jnp.tanh(z + shift) * half - offset
-    rounded = bounded + jax.lax.stop_gradient(jnp.round(bounded) - bounded)
-    return rounded / jnp.floor(lv / 2.0)
+    return half, offset, jnp.arctanh(offset / half), jnp.floor(lv / 2.0)
 
 
 # --------------------------------------------------------------------------- transformer

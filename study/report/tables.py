@@ -96,8 +96,8 @@ def _top_cause(rows: pd.DataFrame, prefix: str) -> str:
     cols = [f"{prefix}fail_{c}" for c in schema.FAIL_CAUSES]
     if any(c not in rows.columns for c in cols) or pd.isna(rows[cols].to_numpy()).all():
         return "n/a"
-    sums = {c: int(pd.to_numeric(rows[f"{prefix}fail_{c}"], errors="coerce").fillna(0).sum())
-            for c in schema.FAIL_CAUSES}
+    sums = {c: int(pd.to_numeric(rows[col], errors="coerce").fillna(0).sum())
+            for c, col in zip(schema.FAIL_CAUSES, cols)}
     if not any(sums.values()):
         return "-"
     top = max(schema.FAIL_CAUSES, key=lambda c: sums[c])  # ties: the first in FAIL_CAUSES

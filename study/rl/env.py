@@ -36,6 +36,8 @@ from study.rl import metrics, rewards
 from study.robots.config import DT_CONTROL
 from study.robots.model import Robot
 
+ACTION_CLIP = 100.0  # a policy action is clipped to +-ACTION_CLIP before it sets joint targets
+
 
 def pytree_dataclass(cls):
     """A frozen dataclass registered as a pytree, with ``.replace``."""
@@ -269,7 +271,7 @@ class Env:
     def ctrl(self, action):
         """Joint-position targets (rad) of a policy action (N,) in the robot's action units."""
         r = self.robot
-        action = jnp.clip(action, -100.0, 100.0)
+        action = jnp.clip(action, -ACTION_CLIP, ACTION_CLIP)
         return jnp.asarray(r.default_joint_pos, jnp.float32) + jnp.asarray(r.action_scale, jnp.float32) * action
 
     def physics(self, state: EnvState, ctrl):
@@ -449,7 +451,7 @@ class Env:
         """
         r = self.robot
         key, k_push, k_reset, k_noise = jax.random.split(state.key, 4)
-        action = jnp.clip(action, -100.0, 100.0)
+        action = jnp.clip(action, -ACTION_CLIP, ACTION_CLIP)
         # Push: a random horizontal velocity kick when the timer runs out.
         push = state.push_timer <= 0
         kick = jax.random.uniform(k_push, (2,), minval=-self.cfg.push_vel, maxval=self.cfg.push_vel)

@@ -273,11 +273,12 @@ def failure_causes(clips: Iterable[Mapping], body_names: Sequence[str]) -> dict:
     for c in clips:
         if c["success"]:
             continue
-        for r in filter(None, str(c["failure_reason"]).split("+")):
+        reasons = str(c["failure_reason"]).split("+")
+        for r in reasons:
             if r in CAUSES:
                 out[f"fail_{CAUSES[r]}"] += 1
         b = int(c.get("failure_body", -1))
-        if b >= 0 and "body_height" in str(c["failure_reason"]).split("+"):
+        if b >= 0 and "body_height" in reasons:
             if b >= len(body_names):
                 raise ValueError(f"failure_body {b} of {c.get('name', 'a rollout')}: only {len(body_names)} tracked bodies")
             bodies[b] += 1
