@@ -46,7 +46,7 @@ EXPECTED = {
     "gpu_budget": {"cpu": (6, 6, 6, 1), "gpu": (6, 18, 6, 1)},
     "rank": {"cpu": (10, 10, 2, 2), "gpu": (10, 30, 2, 2)},
     "sources": {"cpu": (5, 5, 5, 0), "slice": (5, 5, 5, 0), "gpu": (5, 5, 5, 0)},
-    "transfer_mlp": {"cpu": (3, 3, 3, 1), "cpu_long": (3, 6, 3, 1), "slice": (3, 9, 3, 1), "gpu": (3, 9, 3, 1)},
+    "transfer_mlp": {"cpu": (6, 6, 6, 1), "cpu_long": (6, 12, 6, 1), "slice": (6, 18, 6, 1), "gpu": (6, 18, 6, 1)},
     "data_fraction_mlp": {"cpu": (6, 6, 2, 1), "cpu_long": (6, 12, 2, 1), "slice": (6, 18, 2, 1),
                           "gpu": (6, 18, 6, 1)},
     "peft_mlp": {"cpu": (7, 7, 5, 1), "cpu_long": (7, 14, 7, 1), "slice": (7, 21, 5, 1), "gpu": (7, 21, 7, 1)},
@@ -1004,7 +1004,7 @@ def test_scale_pretrain_ckpt_points_at_another_scales_source(tmp_path):
     g1 = [c for c in src.cells if c.record["target"] == "g1" and c.record["backbone"] == "mlp"]
     assert [c.export for c in g1] == [want]  # what the sources sweep exports at scale slice
     lora = [c for c in sl.cells if c.record["method"] == "lora"]
-    assert [c.cell.source_ckpt for c in lora] == [str(want)]
+    assert [c.cell.source_ckpt for c in lora] == [str(want)] * 2  # g1->h1 and g1->oli
     assert _plan("transfer_mlp", "cpu", res).pretrains["g1/mlp"].ckpt == res / "checkpoints" / "cpu" / "g1_mlp.eqx"
     bad = (SWEEPS / "transfer_mlp.toml").read_text().replace(
         'pretrain.ckpt = "checkpoints/slice/{robot}_{backbone}.eqx"', "pretrain.ckpt = 3")
