@@ -9,7 +9,10 @@
 # source trained inside a transfer step; PRETRAIN=1 lets a step pretrain them; and --max-unfinished-mb
 # RETURN_MIB - 8: a group whose checkpoint could not come back starts only if it can finish, at the
 # fastest program rate any step of this call has seen (--rate-file)), "retarget ARGS" (study motions
-# retarget ARGS --jobs $(nproc): a transfer target's clips, into RESULTS's retarget cache), "bench ARGS" (study
+# retarget ARGS --jobs $(nproc): a transfer target's clips, into RESULTS's retarget cache), "retarget-bg ARGS"
+# (the same in the background on all cores but two, while the GPU steps after it train; a later "retarget
+# ARGS" of the same ARGS waits for it, then finds its clips cached; one still running at the call's end is
+# stopped, and the clips it finished stay in the cache for the next call on a machine that stays warm), "bench ARGS" (study
 # bench train ARGS) or "bench-physics ARGS" (study bench physics ARGS); a bench writes its JSON
 # under RESULTS/bench unless ARGS give --out. Every sweep checkpoints and resumes, so a step cut short continues the next
 # time. After every step OUTDIR gets meta.tgz (parquet, logs, configs: everything but checkpoints),
@@ -101,6 +104,20 @@ BEFORE=$(mktemp); $PY "$ROOT/scripts/slice_select.py" --stamps "$R" >"$BEFORE" 2
 RATES=$(mktemp)
 command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 NOCLIPS=""
+declare -A BG  # "retarget-bg" ARGS -> the pid of its timeout, while it runs
+BGLOG=$(mktemp -d)
+bg_collect() {  # $1: ARGS of a background retarget; $2: wait up to this many seconds (0: stop it now)
+  local pid=${BG[$1]} n=0
+  while kill -0 "$pid" 2>/dev/null && [ "$n" -lt "$2" ]; do sleep 1; n=$((n + 1)); done
+  if kill -0 "$pid" 2>/dev/null; then
+    kill "$pid" 2>/dev/null; wait "$pid" 2>/dev/null
+    echo "== $(date +%T) 'retarget-bg $1' stopped: the clips it finished stay in $R/cache/retarget" | tee -a "$OUTDIR/log.txt"
+  else
+    wait "$pid"; echo "== $(date +%T) 'retarget-bg $1' exit $?" | tee -a "$OUTDIR/log.txt"
+  fi
+  cat "$BGLOG/${pid}.log" 2>/dev/null | tail -n 3 | tee -a "$OUTDIR/log.txt"
+  unset "BG[$1]"
+}
 for step in "$@"; do
   LEFT=$(( DEADLINE - ($(date +%s) - T0) - 25 ))  # 25 s for packing
   if [ $LEFT -lt 60 ]; then echo "== skip '$step' ($LEFT s left)"; continue; fi
@@ -108,6 +125,16 @@ for step in "$@"; do
     | tee -a "$OUTDIR/log.txt"; continue; fi
   read -r what args <<<"$step"
   echo "== $(date +%T) '$step' with $LEFT s"
+  if [ "$what" = retarget-bg ]; then  # the GPU steps need one core to drive them (and one for this script)
+    jobs=$(( $(nproc) > 3 ? $(nproc) - 2 : 1 ))
+    # shellcheck disable=SC2086
+    timeout "$LEFT" $PY -m study motions retarget $args --jobs "$jobs" >"$BGLOG/pending.log" 2>&1 &
+    BG[$args]=$!; mv "$BGLOG/pending.log" "$BGLOG/$!.log"
+    echo "== '$step' runs in the background on $jobs cores" | tee -a "$OUTDIR/log.txt"
+    continue
+  fi
+  if [ "$what" = retarget ] && [ -n "${BG[$args]:-}" ]; then bg_collect "$args" "$LEFT"; fi
+  LEFT=$(( DEADLINE - ($(date +%s) - T0) - 25 )); [ "$LEFT" -lt 1 ] && LEFT=1
   if [ "$what" = retarget ]; then  # a target's clips, made here on every core (the G1 clips travel; H1's do not fit)
     # shellcheck disable=SC2086
     timeout "$LEFT" $PY -m study motions retarget $args --jobs "$(nproc)" 2>&1 | tail -n 3 | tee -a "$OUTDIR/log.txt"
@@ -127,6 +154,7 @@ for step in "$@"; do
   [ "$what" = retarget ] && [ "$rc" != 0 ] && NOCLIPS=$step  # the steps after it would train on no clips
   pack
 done
+for a in "${!BG[@]}"; do bg_collect "$a" 0; done
 command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=memory.used --format=csv,noheader
 # the persistent compilation cache the steps left: its size says whether it could travel with a job
 if [ -d "$JAX_COMPILATION_CACHE_DIR" ]; then

@@ -412,3 +412,27 @@ def test_slice_skips_the_steps_after_a_failed_retarget(tmp_path):
     log = (tmp_path / "out" / "log.txt").read_text()
     assert "== skip 'transfer_mlp' (the step 'retarget --source toy_a --target no_such_robot' failed" in log, r.stdout
     assert "[sweep]" not in r.stdout
+
+
+def test_slice_background_retarget_is_waited_for_and_stopped_at_the_end(tmp_path):
+    """A "retarget-bg ARGS" step runs while the steps after it do; a later "retarget ARGS" of the same ARGS
+    waits for it and then finds every clip cached. One still running when the steps end is stopped (here a
+    stand-in that never ends), and the log says so."""
+    repo = _repo(tmp_path)
+    env = {**os.environ, "SCALE": "slice", "RESULTS": str(tmp_path / "r"), "PY": sys.executable,
+           "PYTHONPATH": str(ROOT), "ANY2ANY_MOTIONS": str(tmp_path / "no_motions")}
+    args = "--source toy_a --target toy_b --split static"
+    r = subprocess.run(["bash", "scripts/slice.sh", str(tmp_path / "out"), "300", f"retarget-bg {args}",
+                        f"retarget {args}"], cwd=repo, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    log = (tmp_path / "out" / "log.txt").read_text()
+    assert f"'retarget-bg {args}' runs in the background" in log and f"'retarget-bg {args}' exit 0" in log, log
+    assert 0 <= log.find("6 retargeted, 0 cached, 0 failed") < log.find("0 retargeted, 6 cached, 0 failed"), log
+    # a background step still running at the end: a stand-in Python whose retarget never ends
+    fake = tmp_path / "py"
+    fake.write_text(f'#!/bin/sh\ncase "$*" in *"motions retarget"*) exec sleep 600;; esac\nexec {sys.executable} "$@"\n')
+    fake.chmod(0o755)
+    r2 = subprocess.run(["bash", "scripts/slice.sh", str(tmp_path / "out2"), "300", f"retarget-bg {args}"],
+                        cwd=repo, env={**env, "PY": str(fake)}, capture_output=True, text=True, timeout=120)
+    assert r2.returncode == 0, r2.stderr
+    assert f"'retarget-bg {args}' stopped: the clips it finished stay in" in (tmp_path / "out2" / "log.txt").read_text()
