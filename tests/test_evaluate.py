@@ -366,3 +366,24 @@ def test_windows_every_stride_and_n_of_n(toy):
     assert evaluate._n_of({"n_windows": 5, "n_windows_all": 5}) == "5"
     with pytest.raises(ValueError, match="window_stride_s 0"):
         evaluate.make_set(toy, "static", [clip], window_s=4.0, window_stride_s=0)
+
+
+def test_rows_made_with_reads_the_settings_each_row_records():
+    """Whether stored evaluation rows were made with a sweep's [eval] settings, by hand: sets, window
+    length, stride (not recorded: back to back) and the windows max_clips leaves of n_windows_all."""
+    from study.evaluation.sets import rows_made_with
+
+    row = {"set": "static", "window_s": 10.0, "window_stride_s": 2.5, "n_windows": 32, "n_windows_all": 340}
+    lafan = {**row, "set": "lafan"}
+    assert rows_made_with([row, lafan], ("static", "lafan"), max_clips=32) is None
+    assert rows_made_with([lafan, row], ["lafan", "static"], max_clips=32, backend="mjx") is None
+    assert "340" in rows_made_with([row, lafan], ("static", "lafan"))  # all windows wanted: 340, not 32
+    assert rows_made_with([{**row, "n_windows": 340}], ("static",)) is None
+    assert rows_made_with([{**row, "n_windows": 20, "n_windows_all": 20}], ("static",), max_clips=32) is None
+    assert "sets" in rows_made_with([row], ("static", "lafan"), max_clips=32)
+    assert "window_s" in rows_made_with([row], ("static",), window_s=5.0, max_clips=32)
+    assert "window_stride_s" in rows_made_with([row], ("static",), max_clips=32, window_stride_s=None)
+    legacy = {**row, "window_stride_s": float("nan"), "n_windows_all": -1}  # back to back, count unknown
+    assert rows_made_with([legacy], ("static",), window_stride_s=None) is None
+    assert "window_stride_s" in rows_made_with([legacy], ("static",))
+    assert rows_made_with([{**row, "set": "static_synthetic"}], ("static",), max_clips=32) is None

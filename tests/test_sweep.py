@@ -859,8 +859,8 @@ def test_shard_state_over_four_cpu_devices(tmp_path):
 
 
 def test_eval_job_reevaluates_rows_missing_a_column(tmp_path, monkeypatch):
-    """Stored evaluation rows written before a column joined the schema are evaluated again;
-    complete rows are kept."""
+    """Stored evaluation rows written before a column joined the schema, or made with other [eval]
+    settings (here max_clips), are evaluated again; complete rows are kept."""
     from study.evaluation import evaluate
 
     calls = []
@@ -871,13 +871,15 @@ def test_eval_job_reevaluates_rows_missing_a_column(tmp_path, monkeypatch):
 
     monkeypatch.setattr(evaluate, "evaluate_policy", fake)
     want = [c for c in sweep.EVAL_COLUMNS if c not in ("sweep", "cell_id", "seed")]
-    full = {c: 1.0 for c in want}
-    old = {c: 1.0 for c in want if c != "tracked_frac"}
-    result = {"status": [0, 0, 1], "policies": ["policy_0.eqx", "policy_1.eqx", "policy_2.eqx"],
-              "eval": {"0": [old], "1": [full]}}
-    job = {"eval": {"sets": ["static"]}, "eval_members": [0, 1, 2], "group_id": "g"}
+    full = {**{c: 1.0 for c in want}, "set": "static", "window_s": 10.0, "window_stride_s": 2.5, "n_windows": 8,
+            "n_windows_all": 40}
+    old = {c: v for c, v in full.items() if c != "tracked_frac"}
+    other = {**full, "n_windows": 40}  # all 40 windows: made without the job's max_clips = 8
+    result = {"status": [0, 0, 1, 0], "policies": ["policy_0.eqx", "policy_1.eqx", "policy_2.eqx", "policy_3.eqx"],
+              "eval": {"0": [old], "1": [full], "3": [other]}}
+    job = {"eval": {"sets": ["static"], "max_clips": 8}, "eval_members": [0, 1, 2, 3], "group_id": "g"}
     out = sweep_job._eval_job(job, result, tmp_path, tmp_path, time.time())
-    assert calls == ["policy_0.eqx"]  # member 1 is complete, member 2 failed in training
+    assert calls == ["policy_0.eqx", "policy_3.eqx"]  # member 1 is complete, member 2 failed in training
     assert out["eval"]["0"] == [{**{c: 0.5 for c in want}, "set": "static"}]
     assert out["eval"]["1"] == [full]
     assert json.loads((tmp_path / "result.json").read_text())["eval"]["0"] == out["eval"]["0"]

@@ -180,3 +180,33 @@ def listing_markdown(blocks: dict) -> str:
     for (name, s), text in blocks.items():
         lines += [f"### {name} {s}", "", text, ""]
     return "\n".join(lines).rstrip("\n") + "\n"
+
+
+def rows_made_with(rows, sets=SETS, window_s: float = 10.0, max_clips: int | None = None,
+                   window_stride_s: float | None = WINDOW_STRIDE_S, **_ignored) -> str | None:
+    """Why evaluation rows (one dict per set, as ``evaluate_sets`` writes them) were not made with these
+    settings, or None when they were: the same sets, window length and stride, and as many windows as
+    ``max_clips`` leaves of the set's (``n_windows_all``; rows that did not record it pass that test).
+    A sweep whose [eval] settings changed evaluates its done runs again instead of keeping numbers that
+    mean something else. Other keywords (backend, num_envs) are accepted and not compared."""
+    rows = list(rows)
+    base = lambda r: str(r.get("set", "")).removesuffix("_synthetic")  # noqa: E731
+    got, want = sorted(base(r) for r in rows), sorted(sets)
+    if got != want:
+        return f"sets {got} != {want}"
+    stride = window_s if window_stride_s is None else window_stride_s
+    num = lambda v: None if v is None or not math.isfinite(float(v)) else float(v)  # noqa: E731
+    for r in rows:
+        have_s = num(r.get("window_s"))
+        have_stride = num(r.get("window_stride_s"))  # not recorded: back to back (WINDOW_STRIDE_S)
+        for key, have, value in (("window_s", have_s, window_s),
+                                 ("window_stride_s", have_s if have_stride is None else have_stride, stride)):
+            if have is None or not math.isclose(have, float(value)):
+                return f"{r['set']}: {key} {have} != {value}"
+        n_all = r.get("n_windows_all")
+        if n_all is None or not math.isfinite(float(n_all)) or int(n_all) < 0:
+            continue
+        expect = int(n_all) if max_clips is None else min(int(max_clips), int(n_all))
+        if int(r.get("n_windows", -1)) != expect:
+            return f"{r['set']}: {r.get('n_windows')} windows, max_clips {max_clips} gives {expect} of {int(n_all)}"
+    return None

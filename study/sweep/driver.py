@@ -15,6 +15,7 @@ import jax
 import numpy as np
 
 from study import files, logs
+from study.evaluation import sets as eval_sets
 from study.policy import peft
 from study.rl import checkpoint, policy_file, train
 from study.schema import CURVE_COLUMNS
@@ -295,7 +296,7 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
     do_eval = evaluate and plan.eval.get("enabled", True)
     if not do_eval:
         log.info("evaluation off (%s)", "--no-eval" if not evaluate else "[eval] enabled = false")
-    have_eval = store.eval_cells()
+    have_eval = _current_evals(plan, store) if do_eval else store.eval_cells()
     eval_seeds = plan.eval.get("seeds")
 
     def eval_members(gp: GroupPlan) -> list[int]:
@@ -584,6 +585,22 @@ def _ingest(plan: Plan, store: ResultStore, gp: GroupPlan, res: dict, rev: str, 
     store.update(cell_rows, curve_rows, eval_rows if finished else None, replace_ids=ids)
     log_event(plan.folder, "group_written", group_id=gp.group_id, cells=ids, finished=finished,
            eval_rows=len(eval_rows))
+
+
+def _current_evals(plan: Plan, store) -> set[tuple[str, int]]:
+    """(cell_id, seed) pairs whose evaluation rows were made with the plan's [eval] settings (sets,
+    windows, max_clips); the others are logged with the reason and evaluated again."""
+    ev = {k: v for k, v in plan.eval.items() if k not in ("seeds", "enabled")}
+    ev["sets"] = tuple(ev.get("sets", eval_sets.SETS))
+    out = set()
+    for key, rows in store.eval_rows().items():
+        why = eval_sets.rows_made_with(rows, **ev)
+        if why is None:
+            out.add(key)
+        else:
+            log.info("cell %s seed %d: its evaluation was made with other [eval] settings (%s); evaluating again",
+                     key[0], key[1], why)
+    return out
 
 
 def _backfill_eval(plan, store, cells, status, runner, progress, eval_members, remaining) -> None:

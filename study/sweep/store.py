@@ -101,6 +101,13 @@ class ResultStore:
         df = self.frames["eval"]
         return {(c, int(s)) for c, s in zip(df["cell_id"], df["seed"])}
 
+    def eval_rows(self) -> dict[tuple[str, int], list[dict]]:
+        """(cell_id, seed) -> its evaluation rows (one per set)."""
+        out: dict[tuple[str, int], list[dict]] = {}
+        for r in self.frames["eval"].to_dict("records"):
+            out.setdefault((r["cell_id"], int(r["seed"])), []).append(r)
+        return out
+
     def progress_keys(self) -> set[tuple[str, int, int]]:
         """(cell_id, seed, iteration) triples that have progress rows."""
         df = self.frames["progress"]
