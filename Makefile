@@ -32,6 +32,7 @@ smoke:
 figures:  # results/ -> the README's Results block; results/gpu (GPU slices) -> its GPU block
 	$(STUDY) figures --readme README.md
 	$(STUDY) figures --results results/gpu --readme README.md --block gpu
+	$(STUDY) bench table --readme README.md
 
 bench:
 	$(STUDY) bench train

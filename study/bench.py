@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import platform
+import sys
 import time
 
 import jax
@@ -26,6 +27,7 @@ from mujoco import mjx
 from study import files, paths
 from study.export import onnx as onnx_export
 from study.motions import corpus
+from study.report import performance
 from study.rl import env as env_mod, ppo, train
 from study.robots import model as robots
 from study.robots import config as robot_config
@@ -331,13 +333,14 @@ def bench_train(robot_name="g1", backbone="mlp", batches=(4096, 16384), iters=5,
             print(f"train {tag}: {fps / 1e3:.2f}k env-steps/s, physics "
                   f"{phys['control_steps_per_s'] / 1e3:.2f}k, ratio {row['ratio_train_to_physics']:.2f}, "
                   f"compile {compile_s:.1f} s, peak {row['peak_gib']} GiB", flush=True)
+            res["rows"].append(row)
+            _write(res, target)  # after every row (and before its profile), so a time limit keeps what was measured
             if profile:
                 row["lowered_chars"] = program_sizes(group, state)
                 row["profile"] = profile_iteration(group, state, step, reps)
                 print(_profile_line(tag, row["profile"]), flush=True)
+                _write(res, target)
             del state, step  # the next group's state need not share memory with this one's
-            res["rows"].append(row)
-            _write(res, target)  # after every row, so a time limit keeps what was measured
         rs0 = labels[0][1]
         if ("short", rs0) in fps_of and ("paper", rs0) in fps_of:
             print(f"train {robot_name}/{backbone} E={E}: the paper's observation window runs at "
@@ -373,9 +376,26 @@ def _write(res: dict, path) -> None:
     print(f"wrote {path}")
 
 
+def _cli_table(args) -> int:
+    """``study bench table``: the Performance block (study.report.performance) printed, or written into
+    ``--readme``'s performance markers."""
+    body = performance.performance_markdown(args.bench_dirs.split(","), args.runs.split(","))
+    if not args.readme:
+        print(body)
+        return 0
+    if not performance.update_readme(args.readme, body):
+        begin, end = performance.MARKERS
+        print(f"{args.readme}: no {begin} ... {end} markers to fill", file=sys.stderr)
+        return 2
+    print(f"performance   {args.readme} (from {args.bench_dirs} and the attempts under {args.runs})")
+    return 0
+
+
 def _cli(args) -> int:
     if args.what == "onnx":
         return _cli_onnx(args)
+    if args.what == "table":
+        return _cli_table(args)
     if args.file:
         raise ValueError(f"study bench {args.what}: takes no file (got {args.file}); files are for bench onnx")
     batches = [int(b) for b in args.batches.split(",")]
@@ -405,9 +425,10 @@ def _cli_onnx(args) -> int:
 
 
 def register_cli(sub) -> None:
-    p = sub.add_parser("bench", help="throughput: raw mjx.step (physics), the full training step (train), or "
-                                     "the time of one ONNX policy step on one CPU thread (onnx FILE)")
-    p.add_argument("what", choices=("physics", "train", "onnx"))
+    p = sub.add_parser("bench", help="throughput: raw mjx.step (physics), the full training step (train), "
+                                     "the time of one ONNX policy step on one CPU thread (onnx FILE), or the "
+                                     "README's Performance block from the measurements (table)")
+    p.add_argument("what", choices=("physics", "train", "onnx", "table"))
     p.add_argument("file", nargs="?", help="onnx: the ONNX policy file (study export-onnx)")
     p.add_argument("--calls", type=int, default=2000, help="onnx: timed policy steps")
     p.add_argument("--threads", type=int, default=1, help="onnx: onnxruntime CPU threads")
@@ -432,4 +453,9 @@ def register_cli(sub) -> None:
                         "forward and PPO update (differences of compiled programs timed interleaved)")
     p.add_argument("--reps", type=int, default=5, help="train --profile: interleaved repetitions of each program")
     p.add_argument("--out", help="JSON path (default results/bench/...)")
+    p.add_argument("--bench-dirs", default="results/bench,results/gpu/bench",
+                   help="table: comma list of folders of benchmark JSON files")
+    p.add_argument("--runs", default="results/gpu",
+                   help="table: comma list of results folders whose runs' training attempts are listed")
+    p.add_argument("--readme", help="table: write the block between this file's performance markers")
     p.set_defaults(func=_cli)

@@ -239,6 +239,7 @@ def _train_job(job: dict, members, run_dir: Path, folder: Path, t_job: float) ->
     attempt = {"t": time.time(), "host": socket.gethostname(), "from": first.get("it", out["iteration"]),
                "to": out["iteration"], "finished": bool(out["finished"]), "compile_s": out["compile_s"],
                "wall_s": out["wall_s"], "startup_s": first.get("startup_s"), "gpus_used": len(devices),
+               "device": str(devices[0].device_kind),
                "corpus": corpus_digest}
     with open(run_dir / "attempts.jsonl", "a") as f:
         f.write(json.dumps(attempt) + "\n")
