@@ -6,6 +6,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -416,23 +417,27 @@ def test_slice_skips_the_steps_after_a_failed_retarget(tmp_path):
 
 def test_slice_background_retarget_is_waited_for_and_stopped_at_the_end(tmp_path):
     """A "retarget-bg ARGS" step runs while the steps after it do; a later "retarget ARGS" of the same ARGS
-    waits for it and then finds every clip cached. One still running when the steps end is stopped (here a
-    stand-in that never ends), and the log says so."""
+    starts only after it ended. One still running when the steps end is stopped, and the log says so.
+    The retarget is a stand-in (a Python whose ``motions retarget`` sleeps, then says it ran)."""
     repo = _repo(tmp_path)
-    env = {**os.environ, "SCALE": "slice", "RESULTS": str(tmp_path / "r"), "PY": sys.executable,
-           "PYTHONPATH": str(ROOT), "ANY2ANY_MOTIONS": str(tmp_path / "no_motions")}
+    fake = tmp_path / "py"
+    fake.write_text(f'#!/bin/sh\ncase "$*" in *"motions retarget"*) sleep "${{NAP:-2}}"; echo "stand-in retarget";'
+                    f' exit 0;; esac\nexec {sys.executable} "$@"\n')
+    fake.chmod(0o755)
+    env = {**os.environ, "SCALE": "slice", "RESULTS": str(tmp_path / "r"), "PY": str(fake), "PYTHONPATH": str(ROOT)}
     args = "--source toy_a --target toy_b --split static"
     r = subprocess.run(["bash", "scripts/slice.sh", str(tmp_path / "out"), "300", f"retarget-bg {args}",
-                        f"retarget {args}"], cwd=repo, env=env, capture_output=True, text=True, timeout=600)
+                        f"retarget {args}"], cwd=repo, env=env, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     log = (tmp_path / "out" / "log.txt").read_text()
-    assert f"'retarget-bg {args}' runs in the background" in log and f"'retarget-bg {args}' exit 0" in log, log
-    assert 0 <= log.find("6 retargeted, 0 cached, 0 failed") < log.find("0 retargeted, 6 cached, 0 failed"), log
-    # a background step still running at the end: a stand-in Python whose retarget never ends
-    fake = tmp_path / "py"
-    fake.write_text(f'#!/bin/sh\ncase "$*" in *"motions retarget"*) exec sleep 600;; esac\nexec {sys.executable} "$@"\n')
-    fake.chmod(0o755)
+    assert f"'retarget-bg {args}' runs in the background on" in log, log
+    # the foreground retarget (2 s) ran after the background one (2 s) ended: 4 s or more from start to end
+    clock = {w: re.search(rf"== (\d\d):(\d\d):(\d\d) '{w}", r.stdout) for w in ("retarget-bg", f"retarget {args}' exit")}
+    secs = {w: int(m[1]) * 3600 + int(m[2]) * 60 + int(m[3]) for w, m in clock.items()}
+    assert (secs[f"retarget {args}' exit"] - secs["retarget-bg"]) % 86400 >= 4, r.stdout
+    assert r.stdout.index(f"'retarget-bg {args}' exit 0") < r.stdout.index(f"'retarget {args}' exit 0"), r.stdout
+    assert log.count("stand-in retarget") == 2, log
     r2 = subprocess.run(["bash", "scripts/slice.sh", str(tmp_path / "out2"), "300", f"retarget-bg {args}"],
-                        cwd=repo, env={**env, "PY": str(fake)}, capture_output=True, text=True, timeout=120)
+                        cwd=repo, env={**env, "NAP": "600"}, capture_output=True, text=True, timeout=120)
     assert r2.returncode == 0, r2.stderr
     assert f"'retarget-bg {args}' stopped: the clips it finished stay in" in (tmp_path / "out2" / "log.txt").read_text()
