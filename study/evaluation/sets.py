@@ -210,3 +210,10 @@ def rows_made_with(rows, sets=SETS, window_s: float = 10.0, max_clips: int | Non
         if int(r.get("n_windows", -1)) != expect:
             return f"{r['set']}: {r.get('n_windows')} windows, max_clips {max_clips} gives {expect} of {int(n_all)}"
     return None
+
+
+def rows_match_eval(rows, ev: dict) -> str | None:
+    """``rows_made_with`` against a sweep's [eval] table ``ev`` (its ``seeds`` and ``enabled`` are not
+    settings of the rows; ``sets`` defaults to SETS)."""
+    kw = {k: v for k, v in ev.items() if k not in ("sets", "seeds", "enabled")}
+    return rows_made_with(rows, tuple(ev.get("sets", SETS)), **kw)

@@ -580,9 +580,14 @@ def running_section(sf: ClaimSweep, sw: data.Sweep, shown: str) -> list[str]:
 def update_readme(readme: str | Path, body: str, block: str | None = None) -> bool:
     """Replace the text between the README's markers of ``block`` (``markers``) with ``body``;
     False when the markers are absent."""
+    return replace_between(readme, *markers(block), body)
+
+
+def replace_between(readme: str | Path, begin: str, end: str, body: str) -> bool:
+    """Replace the text between the first ``begin`` and the ``end`` after it with ``body``; False when
+    the markers are absent."""
     readme = Path(readme)
     text = readme.read_text()
-    begin, end = markers(block)
     pat = re.compile(re.escape(begin) + r".*?" + re.escape(end), re.S)
     if not pat.search(text):
         return False

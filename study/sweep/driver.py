@@ -296,7 +296,7 @@ def run(plan: Plan, *, retry_failed: bool = False, time_budget: float | None = N
     do_eval = evaluate and plan.eval.get("enabled", True)
     if not do_eval:
         log.info("evaluation off (%s)", "--no-eval" if not evaluate else "[eval] enabled = false")
-    have_eval = _current_evals(plan, store) if do_eval else store.eval_cells()
+    have_eval = _current_evals(plan, store) if do_eval else set()
     eval_seeds = plan.eval.get("seeds")
 
     def eval_members(gp: GroupPlan) -> list[int]:
@@ -590,11 +590,9 @@ def _ingest(plan: Plan, store: ResultStore, gp: GroupPlan, res: dict, rev: str, 
 def _current_evals(plan: Plan, store) -> set[tuple[str, int]]:
     """(cell_id, seed) pairs whose evaluation rows were made with the plan's [eval] settings (sets,
     windows, max_clips); the others are logged with the reason and evaluated again."""
-    ev = {k: v for k, v in plan.eval.items() if k not in ("seeds", "enabled")}
-    ev["sets"] = tuple(ev.get("sets", eval_sets.SETS))
     out = set()
     for key, rows in store.eval_rows().items():
-        why = eval_sets.rows_made_with(rows, **ev)
+        why = eval_sets.rows_match_eval(rows, plan.eval)
         if why is None:
             out.add(key)
         else:

@@ -271,17 +271,16 @@ def _eval_job(job: dict, result: dict, run_dir: Path, folder: Path, t_job: float
     want = EVAL_METRIC_COLUMNS
     stored = result.get("eval", {})
 
-    kwargs = {k: v for k, v in ev.items() if k not in ("sets", "seeds", "enabled")}
-    sets = tuple(ev.get("sets", evaluate.SETS))
-
     def complete(k) -> bool:  # rows written before a column joined the schema, or with other [eval]
         rows = stored.get(str(k))  # settings, are evaluated again
         return bool(rows) and all(c in r for r in rows for c in want) \
-            and eval_sets.rows_made_with(rows, sets, **kwargs) is None
+            and eval_sets.rows_match_eval(rows, ev) is None
 
     todo = [k for k in job.get("eval_members", []) if result["status"][k] == 0 and not complete(k)]
     if not todo:
         return result
+    kwargs = {k: v for k, v in ev.items() if k not in ("sets", "seeds", "enabled")}
+    sets = tuple(ev.get("sets", evaluate.SETS))
     budget = job.get("time_budget_s")
     errors = dict(result.get("eval_errors", {}))
     for k in todo:

@@ -96,11 +96,6 @@ class ResultStore:
         df = self.frames["cells"]
         return {r["cell_id"]: r for r in df.to_dict("records")}
 
-    def eval_cells(self) -> set[tuple[str, int]]:
-        """(cell_id, seed) pairs that have evaluation rows."""
-        df = self.frames["eval"]
-        return {(c, int(s)) for c, s in zip(df["cell_id"], df["seed"])}
-
     def eval_rows(self) -> dict[tuple[str, int], list[dict]]:
         """(cell_id, seed) -> its evaluation rows (one per set)."""
         out: dict[tuple[str, int], list[dict]] = {}
