@@ -32,7 +32,8 @@ smoke:
 figures:  # results/ -> the README's Results block; results/gpu (GPU slices) -> its GPU block
 	$(STUDY) figures --readme README.md
 	$(STUDY) figures --results results/gpu --readme README.md --block gpu
-	$(STUDY) bench table --readme README.md
+	$(STUDY) bench table --readme README.md --tables train,jobs
+	$(STUDY) bench table --readme results/gpu/README.md
 
 bench:
 	$(STUDY) bench train

@@ -379,7 +379,7 @@ def _write(res: dict, path) -> None:
 def _cli_table(args) -> int:
     """``study bench table``: the Performance block (study.report.performance) printed, or written into
     ``--readme``'s performance markers."""
-    body = performance.performance_markdown(args.bench_dirs.split(","), args.runs.split(","))
+    body = performance.performance_markdown(args.bench_dirs.split(","), args.runs.split(","), args.tables.split(","))
     if not args.readme:
         print(body)
         return 0
@@ -457,5 +457,7 @@ def register_cli(sub) -> None:
                    help="table: comma list of folders of benchmark JSON files")
     p.add_argument("--runs", default="results/gpu",
                    help="table: comma list of results folders whose runs' training attempts are listed")
+    p.add_argument("--tables", default=",".join(performance.TABLES),
+                   help="table: comma list of " + ", ".join(performance.TABLES) + " (default: all)")
     p.add_argument("--readme", help="table: write the block between this file's performance markers")
     p.set_defaults(func=_cli)

@@ -82,11 +82,22 @@ def test_bench_table_fills_the_readme_markers(tmp_path, capsys):
     assert "no <!-- performance:begin --> ... <!-- performance:end --> markers" in capsys.readouterr().err
 
 
-def test_readme_performance_block_is_current():
-    """The committed block is what `make figures` writes from the committed files."""
-    text = (ROOT / "README.md").read_text()
+@pytest.mark.parametrize("readme, tables", [("README.md", ("train", "jobs")),
+                                            ("results/gpu/README.md", performance.TABLES)])
+def test_committed_performance_blocks_are_current(readme, tables):
+    """The committed blocks are what `make figures` writes from the committed files (README.md: the
+    training step and the jobs; results/gpu/README.md: every table)."""
+    text = (ROOT / readme).read_text()
     begin, end = performance.MARKERS
     block = text[text.index(begin) + len(begin) + 1:text.index(end)]
     want = performance.performance_markdown([ROOT / "results" / "bench", ROOT / "results" / "gpu" / "bench"],
-                                            [ROOT / "results" / "gpu"])
+                                            [ROOT / "results" / "gpu"], tables)
     assert block == want.replace(str(ROOT) + "/", ""), "run make figures"
+
+
+def test_tables_are_chosen_by_name(tmp_path):
+    _bench(tmp_path / "bench")
+    md = performance.performance_markdown([tmp_path / "bench"], [], ("physics",))
+    assert "416.2k" in md and "193.2k" not in md
+    with pytest.raises(ValueError, match=r"unknown table\(s\) \['speed'\]; valid: train, physics, jobs"):
+        performance.performance_markdown([tmp_path / "bench"], [], ("speed",))

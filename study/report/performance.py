@@ -3,8 +3,9 @@
 training attempts of the study's own runs (``<results>/<sweep>/runs/<group>/attempts.jsonl``: every
 job that trained a group, with its compile time and time to the first iteration).
 
-``performance_markdown(bench_dirs, results_roots)`` is the block; ``study bench table --readme
-README.md`` (``make figures``) writes it between ``<!-- performance:begin -->`` and ``<!-- performance:end -->``.
+``performance_markdown(bench_dirs, results_roots, tables)`` is the block; ``study bench table --readme
+FILE [--tables ...]`` (``make figures``: the README's training-step and jobs tables, every table in
+``results/gpu/README.md``) writes it between ``<!-- performance:begin -->`` and ``<!-- performance:end -->``.
 """
 
 from __future__ import annotations
@@ -12,6 +13,8 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+
+from study.report import claims
 
 MARKERS = ("<!-- performance:begin -->", "<!-- performance:end -->")
 
@@ -85,14 +88,14 @@ def attempt_rows(results_roots) -> list[dict]:
     out = []
     for root in results_roots:
         for att in sorted(Path(root).glob("*/runs/*/attempts.jsonl")):
-            run = att.parent
-            group = _read_json(run / "group.json") if (run / "group.json").is_file() else None
-            if group is None:
+            run, gj = att.parent, att.parent / "group.json"
+            if not gj.is_file():
                 raise BenchFileError(f"{att}: its run folder has no group.json (the group's members and sizes)")
-            members = _field(group, "members", run / "group.json")
-            envs = sum(int(_field(m, "num_envs", run / "group.json", "members: ")) for m in members)
-            steps = sum(int(m["num_envs"]) * int(_field(m.get("ppo", {}), "num_steps", run / "group.json",
-                                                        "members: ppo: ")) for m in members)
+            members = _field(_read_json(gj), "members", gj)
+            per = [int(_field(m, "num_envs", gj, "members: ")) for m in members]  # envs of each member
+            envs = sum(per)
+            steps = sum(e * int(_field(m.get("ppo", {}), "num_steps", gj, "members: ppo: "))
+                        for e, m in zip(per, members))  # env-steps of one iteration
             for n, line in enumerate(att.read_text().splitlines(), 1):
                 if not line.strip():
                     continue
@@ -114,12 +117,20 @@ def attempt_rows(results_roots) -> list[dict]:
     return out
 
 
-def performance_markdown(bench_dirs, results_roots) -> str:
-    """The Performance block: training-step and physics benchmarks, then the study's training jobs."""
+TABLES = ("train", "physics", "jobs")
+
+
+def performance_markdown(bench_dirs, results_roots, tables=TABLES) -> str:
+    """The Performance block: of ``tables``, the training-step benchmarks (with their profile shares),
+    the raw-physics benchmarks, then the study's training jobs."""
+    bad = [t for t in tables if t not in TABLES]
+    if bad:
+        raise ValueError(f"unknown table(s) {bad}; valid: {', '.join(TABLES)}")
     train, physics = bench_rows(bench_dirs)
-    attempts = attempt_rows(results_roots)
-    lines = ["Written by `study bench table --readme README.md` (`make figures`) from the files named; "
-             "nothing here is typed by hand.", ""]
+    train, physics = (train if "train" in tables else []), (physics if "physics" in tables else [])
+    attempts = attempt_rows(results_roots) if "jobs" in tables else []
+    lines = ["Written by `study bench table` (`make figures`) from the files named; nothing here is typed by hand.",
+             ""]
     if train:
         lines += ["Training step (`study bench train`: the whole PPO iteration against raw MJX physics of the same "
                   "robot and batch, measured in one run):", "",
@@ -168,11 +179,4 @@ def performance_markdown(bench_dirs, results_roots) -> str:
 
 def update_readme(readme, body: str) -> bool:
     """Replace the text between the README's performance markers with ``body``; False when absent."""
-    readme = Path(readme)
-    text = readme.read_text()
-    begin, end = MARKERS
-    i, j = text.find(begin), text.find(end)
-    if i < 0 or j < i:
-        return False
-    readme.write_text(text[:i] + f"{begin}\n{body}{end}" + text[j + len(end):])
-    return True
+    return claims.replace_between(readme, *MARKERS, body)
